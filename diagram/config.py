@@ -1,0 +1,159 @@
+"""Every tunable of pickreach, in one dataclass tree, with the defaults users get.
+
+Build a variant with ``dataclasses.replace`` or ``Config.with_overrides``; nothing else in the
+package holds a default of its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+RIGHT_ARM_JOINTS = ("r_arm_shy", "r_arm_shx", "r_arm_shz", "r_arm_ely", "r_arm_wrz", "r_arm_wry")
+WAIST_JOINTS = ("back_bkz", "back_bky")
+NECK_JOINTS = ("neck_ry",)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    time_step: float = 0.002            # s, discrete MultibodyPlant step (SAP solver)
+    contact_model: str = "point"        # "point" (cheapest) or "hydroelastic_with_fallback"
+    gravity_feedforward: bool = False   # add gravity torques to the PD actuation (no droop)
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """The seated start pose: neck pitched down at the controls (the seed's one_shot_move)."""
+
+    joints: dict = field(default_factory=lambda: {
+        "back_bkz": 0.0, "back_bky": 0.0, "neck_ry": 0.85,
+        "r_arm_shy": -0.55, "r_arm_shx": -0.15, "r_arm_shz": 0.0,
+        "r_arm_ely": -1.45, "r_arm_wrz": 0.0, "r_arm_wry": 0.0,
+    })
+
+
+@dataclass(frozen=True)
+class GainsConfig:
+    """MultibodyPlant's built-in joint PD gains (N·m/rad, N·m·s/rad)."""
+
+    kp: dict = field(default_factory=lambda: {
+        "back_bkz": 3000.0, "back_bky": 3000.0, "neck_ry": 300.0,
+        "r_arm_shy": 150.0, "r_arm_shx": 150.0, "r_arm_shz": 80.0,
+        "r_arm_ely": 100.0, "r_arm_wrz": 20.0, "r_arm_wry": 20.0,
+    })
+    kd: dict = field(default_factory=lambda: {
+        "back_bkz": 150.0, "back_bky": 150.0, "neck_ry": 8.0,
+        "r_arm_shy": 12.0, "r_arm_shx": 12.0, "r_arm_shz": 4.0,
+        "r_arm_ely": 6.0, "r_arm_wrz": 0.6, "r_arm_wry": 0.6,
+    })
+
+
+@dataclass(frozen=True)
+class NeckScanConfig:
+    enabled: bool = False               # sweep the neck so that the cameras move
+    amplitude: float = 0.15             # rad, around the start pose
+    period: float = 8.0                 # s for one sweep there and back
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    width: int = 1024                   # px per camera (MultiSense SL: 1024x544 at 10 Hz)
+    height: int = 544
+    horizontal_fov_deg: float = 80.0    # deg; square pixels, principal point at the centre
+    baseline: float = 0.07              # m between the optical centres (MultiSense SL)
+    rate_hz: float = 10.0               # stereo frames per simulated second
+    near: float = 0.15                  # m, render clipping
+    far: float = 8.0
+    num_disparities: int = 128          # SGBM search range, a positive multiple of 16
+    min_disparity: int = 16             # px; 16..144 px covers 0.30-2.7 m at f=610, B=0.07
+    block_size: int = 5                 # SGBM matching window (odd)
+    mode: str = "sgbm3way"              # "sgbm", "sgbm3way", "hh" (OpenCV StereoSGBM modes)
+    uniqueness_ratio: int = 15          # % margin the best match must win by
+    speckle_window: int = 100           # px, speckle regions smaller than this are removed
+    speckle_range: int = 2              # disparity levels within one speckle region
+    lr_max_diff: float = 1.0            # px, left-right consistency check
+    texture_threshold: float = 4.0      # min local intensity std-dev for a pixel to be matched
+    noise_std: float = 1.5              # grey levels of Gaussian image noise (0 = clean)
+    disparity_sigma: float = 0.25       # px, the matcher's sub-pixel error, used for σz
+    seed: int = 0                       # noise seed (per frame: seed + frame index)
+
+
+@dataclass(frozen=True)
+class SelectorConfig:
+    window_radius: int = 7              # px, half-size of the window around the click
+    min_support: int = 8                # valid points needed to accept a pick
+    depth_gate: float = 0.03            # m, keep points this close to the clicked surface
+    color_gate: float | None = None     # RGB distance gate (None: depth only)
+    mad_k: float = 3.0                  # outlier rejection at k robust sigmas
+    history: float = 5.0                # s of clouds kept, so that an old image still resolves
+    period: float = 0.02                # s, how often the click queue is drained
+
+
+@dataclass(frozen=True)
+class TransformConfig:
+    period: float = 0.01                # s, recording period (100 Hz)
+    cache_duration: float = 10.0        # s of history kept (tf's default)
+
+
+@dataclass(frozen=True)
+class ReachConfig:
+    joints: tuple = RIGHT_ARM_JOINTS    # the joint mask: only these joints move
+    period: float = 0.1                 # s, one Jacobian-transpose step (seed: 10 Hz)
+    gain: float | None = None           # α of dq = α·Jᵀ·dp (rad/m²); None: Buss's adaptive α
+    max_step: float = 0.05              # rad, max |dq| per step (the seed's 0.05)
+    move_duration: float = 0.3          # s, smooth move from one command to the next
+    mode: str = "commanded"             # "commanded" (integral, seed) or "actual" (gentle)
+    anti_windup: bool = True            # bound command lead and pause without progress
+    max_lead: float = 0.12              # rad, command may lead the measured angle by this much
+    progress_eps: float = 0.002         # m per step: less progress than this counts as blocked
+    arrive_tolerance: float = 0.01      # m, "arrived" when the hand error is below this
+
+
+@dataclass(frozen=True)
+class MeshcatConfig:
+    enabled: bool = True                # start Meshcat (tests turn it off)
+    port: int | None = None             # None: Drake picks (7000 or the next free)
+    publish_period: float = 0.05        # s, robot visualisation
+    cloud_period: float = 0.1           # s, stereo cloud visualisation
+    cloud_stride: int = 2               # draw every n-th pixel of the cloud
+    cloud_path: str = "/drake/stereo_cloud"
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    enabled: bool = True                # serve the pick page
+    host: str = "127.0.0.1"
+    port: int = 7001
+    click_timeout: float = 2.0          # s an HTTP click waits for the simulation's answer
+
+
+@dataclass(frozen=True)
+class Config:
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    gains: GainsConfig = field(default_factory=GainsConfig)
+    neck_scan: NeckScanConfig = field(default_factory=NeckScanConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    selector: SelectorConfig = field(default_factory=SelectorConfig)
+    transforms: TransformConfig = field(default_factory=TransformConfig)
+    reach: ReachConfig = field(default_factory=ReachConfig)
+    meshcat: MeshcatConfig = field(default_factory=MeshcatConfig)
+    server: ServerConfig = field(default_factory=ServerConfig)
+    # Which parts build_diagram adds (tests build smaller diagrams).
+    with_stereo: bool = True
+    with_selector: bool = True
+    with_reach: bool = True
+
+    def with_overrides(self, **sections) -> Config:
+        """``cfg.with_overrides(stereo={"width": 640}, plant={"gravity_feedforward": True})``."""
+        updates = {}
+        for name, values in sections.items():
+            current = getattr(self, name)
+            if dataclasses.is_dataclass(current):
+                updates[name] = dataclasses.replace(current, **values)
+            else:
+                updates[name] = values
+        return dataclasses.replace(self, **updates)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

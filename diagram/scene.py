@@ -1,0 +1,242 @@
+"""The plant and scene graph: the seated robot in the vehicle cabin, its PD gains, named frames,
+the stereo cameras' render models, and the known positions of the scene's controls.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import (
+    ClippingRange,
+    CollisionFilterDeclaration,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    GeometrySet,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    Role,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.tree import JointActuatorIndex, PdControllerGains, RevoluteJoint
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
+from pydrake.systems.sensors import CameraInfo
+
+from diagram.config import Config, StereoConfig
+from diagram.types import CameraIntrinsics
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+RENDERER = "vtk"
+ROBOT_MODEL = "pickreach_robot"
+
+# DESIGN.md frame name -> the plant frame that carries it.
+NAMED_FRAMES = {
+    "pelvis": "pelvis",
+    "head": "head",
+    "left_camera_optical_frame": "left_camera_optical_frame",
+    "right_camera_optical_frame": "right_camera_optical_frame",
+    "r_hand": "r_hand",
+    "utorso": "utorso",
+}
+# The published frame tree: child -> (parent, plant frame of the child).
+FRAME_TREE = {
+    "pelvis": ("world", "pelvis"),
+    "utorso": ("pelvis", "utorso"),
+    "head": ("utorso", "head"),
+    "left_camera_optical_frame": ("head", "left_camera_optical_frame"),
+    "right_camera_optical_frame": ("head", "right_camera_optical_frame"),
+    "r_hand": ("pelvis", "r_hand"),
+}
+
+
+@dataclass
+class Scene:
+    """Handles to what add_scene built."""
+
+    plant: MultibodyPlant
+    scene_graph: object
+    robot: object            # ModelInstanceIndex
+    vehicle: object
+    actuated_joints: tuple   # joint names in the robot's actuator order
+
+
+def add_scene(builder, config: Config) -> Scene:
+    """Adds the discrete (SAP) plant, the scene graph with a VTK renderer, both models, welds,
+    actuators with PD gains and the hand's collision filter; returns the finalized plant."""
+    plant_config = MultibodyPlantConfig(
+        time_step=config.plant.time_step,
+        discrete_contact_approximation="sap",
+        contact_model=config.plant.contact_model,
+    )
+    plant, scene_graph = AddMultibodyPlant(plant_config, builder)
+    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    parser = Parser(plant)
+    (vehicle,) = parser.AddModels(str(MODELS_DIR / "vehicle.sdf"))
+    (robot,) = parser.AddModels(str(MODELS_DIR / "robot.sdf"))
+    plant.WeldFrames(plant.GetFrameByName("seat", vehicle), plant.GetFrameByName("pelvis", robot))
+
+    names = []
+    for joint_index in plant.GetJointIndices(robot):
+        joint = plant.get_joint(joint_index)
+        if not isinstance(joint, RevoluteJoint):
+            continue
+        name = joint.name()
+        if name not in config.gains.kp:
+            raise ValueError(f"joint {name!r} has no PD gain in GainsConfig.kp "
+                             f"(known: {sorted(config.gains.kp)})")
+        # The SDF's <effort> limit already made an actuator for every revolute joint.
+        actuator = plant.GetJointActuatorByName(name, robot)
+        actuator.set_controller_gains(PdControllerGains(p=config.gains.kp[name],
+                                                        d=config.gains.kd[name]))
+        names.append(name)
+    plant.Finalize()
+
+    # The palm is driven onto picked surface points (position only, as in the seed), so the hand
+    # does not collide with the wheel rim and the shifter; it does collide with the dashboard.
+    hand = plant.GetBodyByName("r_hand_link", robot)
+    hand_geoms = GeometrySet(plant.GetCollisionGeometriesForBody(hand))
+    controls = GeometrySet()
+    for body_name in ("steering_wheel", "shifter"):
+        controls.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, vehicle)))
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeBetween(hand_geoms, controls))
+    return Scene(plant, scene_graph, robot, vehicle, tuple(names))
+
+
+def set_start_pose(plant: MultibodyPlant, plant_context, config: Config) -> None:
+    for name, q in config.pose.joints.items():
+        plant.GetJointByName(name).set_angle(plant_context, q)
+
+
+def start_positions(scene: Scene, config: Config) -> np.ndarray:
+    """The start pose in the robot's actuator order."""
+    return np.array([config.pose.joints[n] for n in scene.actuated_joints])
+
+
+def joint_limits(plant: MultibodyPlant, names) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([plant.GetJointByName(n).position_lower_limits()[0] for n in names])
+    hi = np.array([plant.GetJointByName(n).position_upper_limits()[0] for n in names])
+    return lo, hi
+
+
+def declare_scratch_plant_context(system: LeafSystem, plant: MultibodyPlant):
+    """A cache entry holding a plant Context for scratch computations (Drake's idiom: scratch
+    data lives in the system's Context, not in a Python member)."""
+    return system.DeclareCacheEntry(
+        description="scratch plant context",
+        value_producer=ValueProducer(
+            allocate=lambda: AbstractValue.Make(plant.CreateDefaultContext()),
+            calc=lambda context, value: None),
+        prerequisites_of_calc={system.nothing_ticket()})
+
+
+def scratch_context(cache_entry, context):
+    """The plant Context held in ``cache_entry`` of ``context`` (mutable scratch)."""
+    return cache_entry.get_mutable_cache_entry_value(context).GetMutableValueOrThrow()
+
+
+class GravityFeedForward(LeafSystem):
+    """Gravity torques of the robot's actuated joints, added to the PD actuation.
+
+    .. pydrake_system::
+
+        name: GravityFeedForward
+        input_ports:
+        - robot_state
+        output_ports:
+        - actuation
+    """
+
+    def __init__(self, *, plant: MultibodyPlant, robot) -> None:
+        super().__init__()
+        self._plant = plant
+        self._robot = robot
+        nu = plant.num_actuated_dofs(robot)
+        self._b = plant.MakeActuationMatrix()
+        self._rows = [plant.get_joint_actuator(JointActuatorIndex(int(i)))
+                      for i in plant.GetJointActuatorIndices(robot)]
+        self._u_rows = [a.input_start() for a in self._rows]
+        self._v_rows = [a.joint().velocity_start() for a in self._rows]
+        self._state_port = self.DeclareVectorInputPort("robot_state",
+                                                       plant.num_multibody_states())
+        self._scratch = declare_scratch_plant_context(self, plant)
+        self.DeclareVectorOutputPort("actuation", BasicVector(nu), self._calc,
+                                     {self.input_port_ticket(self._state_port.get_index())})
+
+    def _calc(self, context, output) -> None:
+        plant_context = scratch_context(self._scratch, context)
+        self._plant.SetPositionsAndVelocities(plant_context,
+                                              self._state_port.Eval(context))
+        tau_g = self._plant.CalcGravityGeneralizedForces(plant_context)
+        output.SetFromVector(-tau_g[self._v_rows])
+
+
+# ----------------------------------------------------------------------------------- cameras
+def camera_intrinsics(stereo: StereoConfig) -> CameraIntrinsics:
+    fx = (stereo.width / 2.0) / math.tan(math.radians(stereo.horizontal_fov_deg) / 2.0)
+    return CameraIntrinsics(width=stereo.width, height=stereo.height, fx=fx, fy=fx,
+                            cx=(stereo.width - 1) / 2.0, cy=(stereo.height - 1) / 2.0)
+
+
+def render_cameras(stereo: StereoConfig) -> tuple[ColorRenderCamera, DepthRenderCamera]:
+    k = camera_intrinsics(stereo)
+    info = CameraInfo(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+    core = RenderCameraCore(RENDERER, info, ClippingRange(stereo.near, stereo.far),
+                            RigidTransform())
+    return (ColorRenderCamera(core, False),
+            DepthRenderCamera(core, DepthRange(stereo.near * 1.01, stereo.far * 0.99)))
+
+
+def camera_poses_in_head(plant: MultibodyPlant) -> tuple[RigidTransform, RigidTransform]:
+    """X_HeadLeft, X_HeadRight: the optical frames in the head body's frame (fixed offsets)."""
+    left = plant.GetFrameByName("left_camera_optical_frame")
+    right = plant.GetFrameByName("right_camera_optical_frame")
+    return left.GetFixedPoseInBodyFrame(), right.GetFixedPoseInBodyFrame()
+
+
+# ----------------------------------------------------------------------------------- targets
+def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
+    """Scene targets in the world frame: name -> (centre, radius of the surface around it).
+
+    The visible surface point of a target is ``centre + radius·unit(camera − centre)``.
+    """
+    from models import make_models as m
+
+    wx, wy, wz = m.WHEEL_CENTER
+    pitch = m.WHEEL_TILT - math.pi / 2 + math.pi
+    c, s = math.cos(pitch), math.sin(pitch)
+
+    def rim(angle: float) -> np.ndarray:
+        lx, ly = 0.17 * math.cos(angle), 0.17 * math.sin(angle)
+        return np.array([wx + c * lx, wy + ly, wz - s * lx])
+
+    return {
+        "shifter_handle": (np.asarray(m.shifter_handle_center()), 0.035),
+        "steering_wheel": (rim(-math.pi / 2), 0.016),          # right side of the rim
+        "steering_wheel_bottom": (rim(0.0) if c * 0.17 < 0 else rim(math.pi), 0.016),
+        "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), 0.016),
+        "dashboard": (np.array([m.DASH_FACE_X, -0.30, 0.75]), 0.0),
+        "right_knee": (np.array([0.44, -0.11, m.SEAT_TOP_Z + m.PELVIS_ON_SEAT[2] + 0.045]), 0.0),
+    }
+
+
+def visible_surface_point(name: str, p_W_camera: np.ndarray) -> np.ndarray:
+    targets = named_target_points()
+    if name not in targets:
+        raise ValueError(f"unknown target {name!r}; known: {sorted(targets)}")
+    centre, radius = targets[name]
+    d = np.asarray(p_W_camera, float) - centre
+    return centre + radius * d / np.linalg.norm(d)
+
+
+def robot_geometry_role_check(scene: Scene) -> int:
+    """Number of perception geometries (for sanity checks in tests)."""
+    inspector = scene.scene_graph.model_inspector()
+    return inspector.NumGeometriesWithRole(Role.kPerception)

@@ -1,0 +1,96 @@
+"""Message types shared by the systems: stamped headers, points, clouds and clicks.
+
+All are frozen dataclasses; arrays inside them are treated as read-only by every user.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Header:
+    """When (simulation seconds) and in which frame a piece of data was captured."""
+
+    stamp: float
+    frame_id: str
+
+
+@dataclass(frozen=True)
+class PointStamped:
+    """A 3-D point (metres) in ``header.frame_id`` at ``header.stamp``.
+
+    ``seq`` counts accepted picks so that a consumer can tell a new pick from the old one;
+    0 means "no point yet".
+    """
+
+    header: Header
+    point: np.ndarray
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.point, dtype=float).reshape(-1)
+        if p.shape != (3,):
+            raise ValueError(f"point must have 3 coordinates, got shape {np.shape(self.point)}")
+        object.__setattr__(self, "point", p)
+
+    def to_dict(self) -> dict:
+        return {
+            "frame": self.header.frame_id,
+            "stamp": self.header.stamp,
+            "xyz": [float(x) for x in self.point],
+            "seq": self.seq,
+        }
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of a rectified camera (pixels)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@dataclass(frozen=True)
+class OrganizedCloud:
+    """An organized XYZRGB cloud: pixel (u, v) is column u, row v, as the seed's ``v * width + u``.
+
+    xyz is (H, W, 3) float32 in ``header.frame_id`` with NaN where stereo found no match;
+    rgb is (H, W, 3) uint8. ``baseline`` (m) and ``disparity_sigma`` (px) let consumers
+    compute the expected depth uncertainty σz = z²·σd/(f·B).
+    """
+
+    header: Header
+    xyz: np.ndarray
+    rgb: np.ndarray
+    intrinsics: CameraIntrinsics
+    baseline: float = 0.07
+    disparity_sigma: float = 0.25
+
+    @property
+    def height(self) -> int:
+        return int(self.xyz.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.xyz.shape[1])
+
+    def valid_mask(self) -> np.ndarray:
+        return np.isfinite(self.xyz[..., 2])
+
+
+@dataclass(frozen=True)
+class Click:
+    """A pixel (u = column, v = row) clicked on the cloud image stamped ``image_stamp``."""
+
+    u: float
+    v: float
+    image_stamp: float | None = None
+    source: str = "page"
+    extra: dict = field(default_factory=dict)

@@ -1,0 +1,106 @@
+"""Foundation: models, frames, PD holding and droop, determinism, what the head sees."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.analysis import Simulator
+
+from diagram.build import build_diagram
+from diagram.config import RIGHT_ARM_JOINTS
+from diagram.scene import MODELS_DIR, NAMED_FRAMES, camera_poses_in_head, render_cameras
+from tests.conftest import bare_config
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def _arm_angles(built, context) -> np.ndarray:
+    pc = built.plant.GetMyContextFromRoot(context)
+    return np.array([built.plant.GetJointByName(n).get_angle(pc) for n in RIGHT_ARM_JOINTS])
+
+
+def test_models_parse_on_their_own():
+    for name in ("robot.sdf", "vehicle.sdf"):
+        plant = MultibodyPlant(0.0)
+        models = Parser(plant).AddModels(str(MODELS_DIR / name))
+        assert len(models) == 1
+        plant.Finalize()
+        assert plant.num_bodies() > 1
+
+
+def test_every_named_frame_exists_and_cameras_are_a_multisense_baseline_apart(bare):
+    built = build_diagram(bare)
+    for frame in NAMED_FRAMES.values():
+        assert built.plant.HasFrameNamed(frame), frame
+    X_HL, X_HR = camera_poses_in_head(built.plant)
+    p_LR_L = (X_HL.inverse() @ X_HR).translation()
+    # The right camera sits 0.07 m along the left optical frame's +x (right).
+    np.testing.assert_allclose(p_LR_L, [0.07, 0.0, 0.0], atol=1e-9)
+    # Optical frame convention: +z forward (head +x), +y down (head -z).
+    R = X_HL.rotation().matrix()
+    np.testing.assert_allclose(R[:, 2], [1, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(R[:, 1], [0, 0, -1], atol=1e-9)
+
+
+def test_right_arm_has_six_revolute_joints_with_limits(bare):
+    built = build_diagram(bare)
+    for name in RIGHT_ARM_JOINTS:
+        joint = built.plant.GetJointByName(name)
+        assert joint.num_positions() == 1
+        assert joint.position_lower_limits()[0] < joint.position_upper_limits()[0]
+        assert np.isfinite(joint.position_lower_limits()[0])
+    mass = sum(built.plant.GetBodyByName(b).default_mass()
+               for b in ("r_clav", "r_scap", "r_uarm", "r_larm", "r_wrist", "r_hand_link"))
+    assert 4.0 < mass < 15.0
+
+
+def _hold_error_deg(gravity_feedforward: bool) -> np.ndarray:
+    cfg = bare_config(plant={"gravity_feedforward": gravity_feedforward})
+    built = build_diagram(cfg)
+    context = built.create_context()
+    q_cmd = _arm_angles(built, context)
+    sim = Simulator(built.diagram, context)
+    sim.AdvanceTo(2.0)
+    return np.degrees(np.abs(_arm_angles(built, context) - q_cmd))
+
+
+def test_arm_holds_commanded_pose_within_2_degrees_with_gravity_feedforward():
+    err = _hold_error_deg(True)
+    print("hold error with feed-forward (deg):", np.round(err, 3))
+    assert err.max() < 2.0
+
+
+def test_arm_droops_measurably_without_gravity_feedforward():
+    err = _hold_error_deg(False)
+    print("droop without feed-forward (deg):", np.round(err, 3))
+    assert err.max() > 2.0
+
+
+def test_five_seconds_twice_give_identical_states(bare):
+    finals = []
+    for _ in range(2):
+        built = build_diagram(bare)
+        context = built.create_context()
+        Simulator(built.diagram, context).AdvanceTo(5.0)
+        finals.append(built.plant.GetMyContextFromRoot(context).get_discrete_state_vector()
+                      .CopyToVector())
+    np.testing.assert_array_equal(finals[0], finals[1])
+
+
+def test_left_camera_sees_the_steering_wheel_and_the_shifter_handle(bare):
+    built = build_diagram(bare)
+    context = built.create_context()
+    sg = built.scene_graph
+    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+    color_camera, _ = render_cameras(bare.stereo)
+    head = built.plant.GetBodyFrameIdOrThrow(built.plant.GetBodyByName("head").index())
+    X_HL, _ = camera_poses_in_head(built.plant)
+    labels = np.array(query.RenderLabelImage(color_camera, head, X_HL).data)[:, :, 0]
+    total = labels.size
+    for body in ("steering_wheel", "shifter"):
+        label = int(built.plant.GetBodyByName(body).index())   # Drake labels by body index
+        fraction = np.count_nonzero(labels == label) / total
+        print(f"{body}: {fraction:.1%} of the left image")
+        assert fraction > 0.002, body
