@@ -313,9 +313,6 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
     g(_geom("seat_back", "box", (0.08, 0.5, 0.6), ((-0.30, 0, SEAT_TOP_Z + 0.3), (0, 0, 0)),
             uniform))
     dash_depth, dash_z0, dash_z1 = 0.30, 0.58, 0.92
-    g(_geom("dashboard", "box", (dash_depth, 1.4, dash_z1 - dash_z0),
-            ((DASH_FACE_X + dash_depth / 2, 0, (dash_z0 + dash_z1) / 2), (0, 0, 0)),
-            (0.55, 0.57, 0.6, 1), tex["dash_panel"]))
     g(_geom("dash_top", "box", (0.45, 1.4, 0.03),
             ((DASH_FACE_X + 0.2, 0, dash_z1 + 0.015), (0, 0, 0)), uniform))
     g(_geom("firewall", "box", (0.04, 1.4, 0.58), ((DASH_FACE_X + 0.32, 0, 0.29), (0, 0, 0)),
@@ -325,10 +322,18 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
     for side, y in (("l", 0.7), ("r", -0.7)):
         g(_geom(f"{side}_pillar", "box", (0.05, 0.05, 1.2), ((0.93, y, 1.15), (0, 0, 0)), roof,
                 collision=False))
+    # Textured panels (one body, so that benchmarks can tell textured from uniform surfaces by
+    # the label image): the dashboard's face, the centre console, the pedals.
+    links = {"cabin": parts, "dashboard": []}
+    g = links["dashboard"].append
+    g(_geom("dashboard", "box", (dash_depth, 1.4, dash_z1 - dash_z0),
+            ((DASH_FACE_X + dash_depth / 2, 0, (dash_z0 + dash_z1) / 2), (0, 0, 0)),
+            (0.55, 0.57, 0.6, 1), tex["dash_panel"]))
     # Centre console beside the seat, carrying the shifter.
     g(_geom("console", "box", (0.5, 0.16, 0.45), ((0.38, -0.34, 0.225), (0, 0, 0)),
             (0.5, 0.5, 0.52, 1), tex["console"]))
-    links = {"cabin": parts}
+    parts = []
+    g = parts.append
     parts = []
     g = parts.append
     links["steering_wheel"] = parts
@@ -372,7 +377,7 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
     g(_geom("shifter_handle", "sphere", (0.035,), (shifter_handle_center(), (0, 0, 0)),
             (0.55, 0.32, 0.14, 1), tex["shifter_brown"]))
     # Two pedals on the floor under the dashboard.
-    g = links["cabin"].append
+    g = links["dashboard"].append
     for name, y in (("brake_pedal", 0.05), ("gas_pedal", -0.15)):
         g(_geom(name, "box", (0.03, 0.09, 0.14), ((0.72, y, 0.14), (0, -0.5, 0)),
                 (0.35, 0.35, 0.37, 1), tex["pedal_rubber"]))

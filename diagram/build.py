@@ -1,0 +1,179 @@
+"""build_diagram(config): the whole pickreach diagram, wired as DESIGN.md draws it."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from diagram.click_queue import ClickQueue
+from diagram.config import Config
+from diagram.scene import (
+    FRAME_TREE,
+    GravityFeedForward,
+    Scene,
+    add_scene,
+    camera_intrinsics,
+    camera_poses_in_head,
+    render_cameras,
+    set_start_pose,
+    start_positions,
+)
+from diagram.systems.joint_command import JointCommandMux
+from diagram.systems.stereo_depth import StereoDepthRenderer
+
+
+@dataclass
+class BuiltDiagram:
+    """The diagram and named handles to its parts."""
+
+    diagram: Diagram
+    scene: Scene
+    config: Config
+    systems: dict = field(default_factory=dict)   # dotted name -> system
+    meshcat: Meshcat | None = None
+    click_queue: ClickQueue | None = None
+
+    @property
+    def plant(self):
+        return self.scene.plant
+
+    @property
+    def scene_graph(self):
+        return self.scene.scene_graph
+
+    def create_context(self):
+        """A root Context with the robot in its start pose."""
+        context = self.diagram.CreateDefaultContext()
+        set_start_pose(self.plant, self.plant.GetMyMutableContextFromRoot(context), self.config)
+        return context
+
+    def subcontext(self, name: str, root_context):
+        return self.systems[name].GetMyContextFromRoot(root_context)
+
+
+def _quiet_drake_texture_warning() -> None:
+    # Meshcat draws primitives untextured; Drake warns once about that. We know.
+    logging.getLogger("drake").setLevel(logging.ERROR)
+
+
+def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,
+                  click_queue: ClickQueue | None = None, pipelined_stereo: bool = False
+                  ) -> BuiltDiagram:
+    """Builds the plant, the stereo renderer, the transform store, the click selector and the
+    Jacobian-transpose integrator (each as ``config`` enables), wired together.
+
+    ``meshcat``: draw into this Meshcat (None with config.meshcat.enabled starts one).
+    ``click_queue``: where the pick page's clicks arrive (None makes one).
+    """
+    config = config or Config()
+    _quiet_drake_texture_warning()
+    builder = DiagramBuilder()
+    scene = add_scene(builder, config)
+    plant = scene.plant
+    systems: dict = {"plant": plant, "scene_graph": scene.scene_graph}
+
+    # Joint commands: start pose, neck scan, and the arm controller's command.
+    mux = builder.AddNamedSystem("joint_command", JointCommandMux(
+        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
+        arm_joints=config.reach.joints, neck_scan=config.neck_scan))
+    builder.Connect(mux.desired_state_output_port(), plant.get_desired_state_input_port(
+        scene.robot))
+    systems["joint_command"] = mux
+
+    if config.plant.gravity_feedforward:
+        gff = builder.AddNamedSystem("gravity_feedforward",
+                                     GravityFeedForward(plant=plant, robot=scene.robot))
+        builder.Connect(plant.get_state_output_port(), gff.get_input_port(0))
+        builder.Connect(gff.get_output_port(0), plant.get_actuation_input_port(scene.robot))
+        systems["gravity_feedforward"] = gff
+    else:
+        zero = builder.AddNamedSystem("zero_actuation", ConstantVectorSource(
+            [0.0] * plant.num_actuated_dofs(scene.robot)))
+        builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
+
+    # Stamped transforms of the named frames.
+    from diagram.systems.transform_store import StampedTransformStore
+
+    store = builder.AddNamedSystem("transforms", StampedTransformStore(
+        plant=plant, tree=FRAME_TREE, period=config.transforms.period,
+        cache_duration=config.transforms.cache_duration))
+    builder.Connect(plant.get_state_output_port(), store.robot_state_input_port())
+    systems["transforms"] = store
+
+    stereo = None
+    if config.with_stereo:
+        color_camera, _ = render_cameras(config.stereo)
+        X_HL, X_HR = camera_poses_in_head(plant)
+        stereo = builder.AddNamedSystem("stereo", StereoDepthRenderer(
+            plant=plant, config=config.stereo, intrinsics=camera_intrinsics(config.stereo),
+            color_camera=color_camera, X_HeadLeft=X_HL, X_HeadRight=X_HR,
+            cloud_stride=config.meshcat.cloud_stride, pipelined=pipelined_stereo))
+        builder.Connect(scene.scene_graph.get_query_output_port(),
+                        stereo.query_object_input_port())
+        systems["stereo"] = stereo
+
+    click_queue = click_queue or ClickQueue()
+    if stereo is not None and config.with_selector:
+        from diagram.systems.click_selector import ClickToPointSelector
+
+        selector = builder.AddNamedSystem("selector", ClickToPointSelector(
+            config=config.selector, click_queue=click_queue))
+        builder.Connect(stereo.point_cloud_output_port(), selector.point_cloud_input_port())
+        systems["selector"] = selector
+
+    if config.with_reach:
+        from diagram.systems.jacobian_transpose import JacobianTransposeIntegrator
+
+        reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
+            plant=plant, config=config.reach))
+        builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
+        builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
+        builder.Connect(reach.desired_state_output_port(), mux.arm_desired_state_input_port())
+        if "selector" in systems:
+            builder.Connect(systems["selector"].picked_point_output_port(),
+                            reach.goal_input_port())
+        systems["reach"] = reach
+
+    if meshcat is None and config.meshcat.enabled:
+        meshcat = Meshcat(config.meshcat.port) if config.meshcat.port else Meshcat()
+    if meshcat is not None:
+        _add_meshcat(builder, config, scene, systems, meshcat)
+
+    diagram = builder.Build()
+    diagram.set_name("pickreach")
+    return BuiltDiagram(diagram=diagram, scene=scene, config=config, systems=systems,
+                        meshcat=meshcat, click_queue=click_queue)
+
+
+def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: Meshcat) -> None:
+    from pydrake.geometry import MeshcatPointCloudVisualizer
+
+    params = MeshcatVisualizerParams(role=Role.kIllustration,
+                                     publish_period=config.meshcat.publish_period)
+    systems["meshcat_visualizer"] = MeshcatVisualizer.AddToBuilder(
+        builder, scene.scene_graph, meshcat, params)
+    stereo = systems.get("stereo")
+    if stereo is not None:
+        cloud_viz = builder.AddNamedSystem("stereo.cloud_visualizer", MeshcatPointCloudVisualizer(
+            meshcat, config.meshcat.cloud_path, config.meshcat.cloud_period))
+        cloud_viz.set_point_size(0.004)
+        builder.Connect(stereo.drake_point_cloud_output_port(), cloud_viz.cloud_input_port())
+        builder.Connect(stereo.camera_pose_output_port(), cloud_viz.pose_input_port())
+        systems["stereo.cloud_visualizer"] = cloud_viz
+    from diagram.markers import MeshcatMarkers
+
+    markers = builder.AddNamedSystem("markers", MeshcatMarkers(
+        meshcat=meshcat, plant=scene.plant, publish_period=config.meshcat.publish_period))
+    builder.Connect(scene.plant.get_state_output_port(), markers.robot_state_input_port())
+    if "transforms" in systems and "selector" in systems:
+        builder.Connect(systems["selector"].picked_point_output_port(),
+                        markers.picked_point_input_port())
+        builder.Connect(systems["transforms"].transforms_output_port(),
+                        markers.transforms_input_port())
+    if "reach" in systems:
+        builder.Connect(systems["reach"].status_output_port(), markers.reach_status_input_port())
+    systems["markers"] = markers

@@ -1,0 +1,437 @@
+"""Simulated stereo: two rendered cameras on the head, matched with OpenCV's semi-global
+matcher into an organized, stamped XYZRGB cloud with holes where matching fails.
+
+``match_stereo`` and ``disparity_to_xyz`` are pure functions (no Drake), usable on any rectified
+pair; ``StereoDepthRenderer`` is the Drake system that renders, matches and publishes.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.perception import BaseField, Fields, PointCloud
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from diagram.config import StereoConfig
+from diagram.types import CameraIntrinsics, Header, OrganizedCloud
+
+LEFT_FRAME = "left_camera_optical_frame"
+INVALID_RGB = (255, 0, 0)       # the seed paints pixels without a stereo match pure red
+
+_MODES = {
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "sgbm3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+    "hh4": cv2.STEREO_SGBM_MODE_HH4,
+}
+
+
+def _check_image(name: str, image) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"{name} must be uint8, got dtype {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"{name} must be an (H, W, 3) RGB image, got shape {image.shape}")
+    return image
+
+
+def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray, num_disparities: int = 64, *,
+                 block_size: int = 5, mode: str = "sgbm3way", uniqueness_ratio: int = 15,
+                 speckle_window: int = 100, speckle_range: int = 2, lr_max_diff: float = 1.0,
+                 texture_threshold: float = 4.0, min_disparity: int = 0,
+                 refine_iterations: int = 2) -> np.ndarray:
+    """Disparity (pixels, float32, sub-pixel) of a rectified RGB pair, NaN where untrustworthy.
+
+    Matching is OpenCV's StereoSGBM on the grey images. A pixel is NaN when SGBM finds no
+    match, when the left-right consistency check fails (more than ``lr_max_diff`` px),
+    when the best cost does not beat the second by ``uniqueness_ratio`` %, when it lies in a
+    speckle smaller than ``speckle_window`` px, or when its neighbourhood has less intensity
+    spread than ``texture_threshold`` grey levels (flat, uniform surfaces, where SGBM's smoothness
+    term would otherwise invent depth; stereo_image_proc's texture threshold does the same).
+
+    SGBM's parabola-fit sub-pixel disparity is biased towards whole pixels ("pixel locking");
+    ``refine_iterations`` Gauss-Newton steps of windowed intensity alignment (``refine_subpixel``)
+    remove that bias.
+    """
+    left_rgb = _check_image("left_rgb", left_rgb)
+    right_rgb = _check_image("right_rgb", right_rgb)
+    if left_rgb.shape != right_rgb.shape:
+        raise ValueError(f"left and right images differ in size: {left_rgb.shape} vs "
+                         f"{right_rgb.shape}")
+    if (not isinstance(num_disparities, (int, np.integer)) or isinstance(num_disparities, bool)
+            or num_disparities <= 0 or num_disparities % 16):
+        raise ValueError(f"num_disparities={num_disparities!r} must be a positive multiple of 16")
+    if block_size < 1 or block_size % 2 == 0:
+        raise ValueError(f"block_size={block_size!r} must be a positive odd number")
+    if mode not in _MODES:
+        raise ValueError(f"mode={mode!r} must be one of {sorted(_MODES)}")
+    height, width = left_rgb.shape[:2]
+    if width <= num_disparities:
+        raise ValueError(f"image width {width} must exceed num_disparities={num_disparities}")
+
+    left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY)
+    right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2GRAY)
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=min_disparity, numDisparities=int(num_disparities), blockSize=block_size,
+        P1=8 * block_size * block_size, P2=32 * block_size * block_size,
+        disp12MaxDiff=int(max(lr_max_diff, 0)), preFilterCap=31,
+        uniquenessRatio=uniqueness_ratio, speckleWindowSize=speckle_window,
+        speckleRange=speckle_range, mode=_MODES[mode])
+    raw = matcher.compute(left, right)
+    disparity = raw.astype(np.float32) / 16.0
+    invalid = raw < (min_disparity * 16)
+    # SGBM marks the left border it cannot search as min_disparity - 1; also drop zero disparity.
+    invalid |= disparity <= max(min_disparity, 0)
+    if texture_threshold > 0:
+        invalid |= local_std(left, block_size) < texture_threshold
+    disparity[invalid] = np.nan
+    if refine_iterations > 0:
+        disparity = refine_subpixel(left, right, disparity, block_size, refine_iterations)
+    return disparity
+
+
+def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray,
+                    block_size: int = 5, iterations: int = 2) -> np.ndarray:
+    """Gauss-Newton refinement of a disparity map by 1-D intensity alignment in a window.
+
+    For each pixel, δ = −Σ g·r / Σ g² over the block, with r = L(u) − R(u − d) and g the
+    horizontal gradient of the warped right image; d += δ (|δ| ≤ 1 px per step). Pixels that
+    lose their texture or move too far stay as SGBM had them; NaN stays NaN.
+    """
+    left = left_gray.astype(np.float32)
+    right = right_gray.astype(np.float32)
+    h, w = left.shape
+    valid = np.isfinite(disparity)
+    d = np.where(valid, disparity, 0).astype(np.float32)
+    xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    k = (block_size, block_size)
+    grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    def cost(disp: np.ndarray) -> np.ndarray:
+        warped = cv2.remap(right, xs - disp, ys, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        return cv2.boxFilter((left - warped) ** 2, -1, k, normalize=False)
+
+    start = d.copy()
+    for _ in range(iterations):
+        warped = cv2.remap(right, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        g = cv2.remap(grad_right, xs - d, ys, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+        r = left - warped
+        num = cv2.boxFilter(g * r, -1, k, normalize=False)
+        den = cv2.boxFilter(g * g, -1, k, normalize=False)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # R(u - d - δ) ≈ R(u - d) - δ·g, so minimising Σ(r + δ·g)² gives δ = -Σg·r/Σg².
+            step = np.where(den > 1e-3, -num / den, 0.0).astype(np.float32)
+        d = d + np.clip(step, -1.0, 1.0)
+    # Keep a refinement only where it stayed near SGBM's answer and fits the window better
+    # (at depth edges and on strongly slanted patches the fronto-parallel model does not hold).
+    better = (np.abs(d - start) <= 1.0) & (cost(d) < cost(start))
+    out = np.where(valid & better, d, np.where(valid, disparity, np.nan)).astype(np.float32)
+    return out
+
+
+def local_std(gray: np.ndarray, block_size: int) -> np.ndarray:
+    """Standard deviation of intensity in a block_size² window around each pixel."""
+    g = gray.astype(np.float32)
+    k = (block_size, block_size)
+    mean = cv2.boxFilter(g, -1, k, borderType=cv2.BORDER_REFLECT)
+    mean_sq = cv2.boxFilter(g * g, -1, k, borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+
+
+def disparity_to_xyz(disparity: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                     baseline: float) -> np.ndarray:
+    """(H, W, 3) float32 points in the left optical frame (+z forward, +x right, +y down),
+    NaN where the disparity is NaN or not positive. z = fx·B/d; x = (u−cx)·z/fx; y = (v−cy)·z/fy.
+    """
+    d = np.asarray(disparity, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
+    if not (fx > 0 and fy > 0 and baseline > 0):
+        raise ValueError(f"fx={fx!r}, fy={fy!r} and baseline={baseline!r} must be positive")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(d > 0, np.float32(fx * baseline) / d, np.nan).astype(np.float32)
+    height, width = d.shape
+    u = np.arange(width, dtype=np.float32)[None, :]
+    v = np.arange(height, dtype=np.float32)[:, None]
+    xyz = np.empty((height, width, 3), np.float32)
+    xyz[..., 0] = (u - np.float32(cx)) * z / np.float32(fx)
+    xyz[..., 1] = (v - np.float32(cy)) * z / np.float32(fy)
+    xyz[..., 2] = z
+    return xyz
+
+
+def cloud_image(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """RGBA image of a cloud: its colour where valid, pure red where stereo failed (the seed's)."""
+    valid = np.isfinite(xyz[..., 2])
+    out = np.empty(rgb.shape[:2] + (4,), np.uint8)
+    out[..., :3] = INVALID_RGB
+    out[..., 3] = 255
+    out[valid, :3] = rgb[valid]
+    return out
+
+
+def depth_sigma(z, focal: float, baseline: float, disparity_sigma: float):
+    """The stereo depth limit σz = z²·σd/(f·B)."""
+    return np.asarray(z) ** 2 * disparity_sigma / (focal * baseline)
+
+
+def add_image_noise(image: np.ndarray, std: float, seed: int) -> np.ndarray:
+    """Gaussian sensor noise of ``std`` grey levels, reproducible from ``seed``.
+
+    OpenCV's generator is used for speed (a tenth of numpy's for a megapixel); it is
+    per-thread, and seeded right before use, so the result depends on the seed alone.
+    """
+    if std <= 0:
+        return image
+    cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
+    noise = np.empty(image.shape, np.int16)
+    channels = image.shape[2] if image.ndim == 3 else 1
+    cv2.randn(noise, (0.0,) * channels, (float(std),) * channels)
+    return cv2.add(image, noise, dtype=cv2.CV_8U)
+
+
+@dataclass(frozen=True, eq=False)
+class StereoFrame:
+    """One stereo capture, immutable once made (its arrays are read-only), so Context copies
+    share it instead of duplicating megabytes per event."""
+
+    index: int
+    cloud: OrganizedCloud
+    cloud_rgba: np.ndarray
+    left_rgba: np.ndarray
+    X_WC: RigidTransform          # left optical frame in world at capture time
+    timing: dict                  # wall seconds: render, match, triangulate
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+def _freeze(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.flags.writeable = False
+
+
+def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.ndarray,
+                  X_WC: RigidTransform, intrinsics: CameraIntrinsics, cfg: StereoConfig,
+                  render_s: float = 0.0) -> StereoFrame:
+    """Noise, match, triangulate: the part of a stereo frame that needs no renderer."""
+    seed = (cfg.seed * 1_000_003 + index) * 2
+    left_rgb = add_image_noise(left_rgb, cfg.noise_std, seed)
+    right_rgb = add_image_noise(right_rgb, cfg.noise_std, seed + 1)
+    t0 = time.perf_counter()
+    disparity = match_stereo(
+        left_rgb, right_rgb, cfg.num_disparities, block_size=cfg.block_size, mode=cfg.mode,
+        uniqueness_ratio=cfg.uniqueness_ratio, speckle_window=cfg.speckle_window,
+        speckle_range=cfg.speckle_range, lr_max_diff=cfg.lr_max_diff,
+        texture_threshold=cfg.texture_threshold, min_disparity=cfg.min_disparity)
+    t1 = time.perf_counter()
+    k = intrinsics
+    xyz = disparity_to_xyz(disparity, k.fx, k.fy, k.cx, k.cy, cfg.baseline)
+    rgba = cloud_image(xyz, left_rgb)
+    left_rgba = np.concatenate([left_rgb, np.full(left_rgb.shape[:2] + (1,), 255, np.uint8)],
+                               axis=2)
+    t2 = time.perf_counter()
+    _freeze(xyz, left_rgb, rgba, left_rgba)
+    cloud = OrganizedCloud(header=Header(stamp=float(stamp), frame_id=LEFT_FRAME), xyz=xyz,
+                           rgb=left_rgb, intrinsics=k, baseline=cfg.baseline,
+                           disparity_sigma=cfg.disparity_sigma)
+    return StereoFrame(index=index, cloud=cloud, cloud_rgba=rgba, left_rgba=left_rgba, X_WC=X_WC,
+                       timing={"render": render_s, "match": t1 - t0, "triangulate": t2 - t1})
+
+
+def _empty_frame(intrinsics: CameraIntrinsics, cfg: StereoConfig) -> StereoFrame:
+    h, w = intrinsics.height, intrinsics.width
+    xyz = np.full((h, w, 3), np.nan, np.float32)
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgba = cloud_image(xyz, rgb)
+    left = np.zeros((h, w, 4), np.uint8)
+    _freeze(xyz, rgb, rgba, left)
+    cloud = OrganizedCloud(header=Header(stamp=-1.0, frame_id=LEFT_FRAME), xyz=xyz, rgb=rgb,
+                           intrinsics=intrinsics, baseline=cfg.baseline,
+                           disparity_sigma=cfg.disparity_sigma)
+    return StereoFrame(index=-1, cloud=cloud, cloud_rgba=rgba, left_rgba=left,
+                       X_WC=RigidTransform(), timing={})
+
+
+class _Pending:
+    """A stereo frame being matched in the worker thread. The result depends only on the
+    rendered images, never on thread timing, so a pipelined run is as deterministic as a
+    synchronous one. Copies of a Context share the one in-flight computation."""
+
+    def __init__(self, future: concurrent.futures.Future, index: int) -> None:
+        self.future = future
+        self.index = index
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+class StereoDepthRenderer(LeafSystem):
+    """Renders the head's stereo pair, matches it, publishes an organized stamped cloud.
+
+    .. pydrake_system::
+
+        name: StereoDepthRenderer
+        input_ports:
+        - query_object
+        output_ports:
+        - point_cloud
+        - cloud_image
+        - left_image
+        - drake_point_cloud
+        - X_WC
+
+    Every 1/rate_hz seconds (and at initialization) an unrestricted update renders the left
+    and right colour images at the head body's current pose (the cameras move with the neck),
+    adds image noise, matches with ``match_stereo``, triangulates and stores the frame in the
+    Context. ``point_cloud`` is an OrganizedCloud stamped with the capture time in
+    ``left_camera_optical_frame``; ``cloud_image`` (RGBA) is its colour where valid and pure red
+    where not; ``left_image`` is the (noisy) left camera image; ``drake_point_cloud`` holds the
+    valid points (every cloud_stride-th pixel) for MeshcatPointCloudVisualizer, to be drawn at
+    ``X_WC``, the left optical frame's world pose at capture time.
+
+    With ``pipelined=True`` the matching of frame k runs in a worker thread while the
+    simulation advances, and frame k is published one period later (its stamp stays the
+    capture time): the cloud is one period older, the simulation is faster on two cores.
+    """
+
+    def __init__(self, *, plant, config: StereoConfig, intrinsics: CameraIntrinsics,
+                 color_camera, head_body_name: str = "head", X_HeadLeft: RigidTransform,
+                 X_HeadRight: RigidTransform, cloud_stride: int = 2,
+                 pipelined: bool = False) -> None:
+        super().__init__()
+        if config.rate_hz <= 0:
+            raise ValueError(f"rate_hz={config.rate_hz!r} must be positive")
+        if cloud_stride < 1:
+            raise ValueError(f"cloud_stride={cloud_stride!r} must be >= 1")
+        self._cfg = config
+        self._k = intrinsics
+        self._camera = color_camera
+        self._head_frame_id = plant.GetBodyFrameIdOrThrow(
+            plant.GetBodyByName(head_body_name).index())
+        self._X_HL = X_HeadLeft
+        self._X_HR = X_HeadRight
+        self._stride = cloud_stride
+        self._pipelined = pipelined
+        self._executor = (concurrent.futures.ThreadPoolExecutor(max_workers=1,
+                                                                thread_name_prefix="stereo")
+                          if pipelined else None)
+
+        self._query_port = self.DeclareAbstractInputPort(
+            "query_object", AbstractValue.Make(_query_object_model()))
+        empty = _empty_frame(intrinsics, config)
+        self._frame_index = self.DeclareAbstractState(AbstractValue.Make(empty))
+        self._pending_index = self.DeclareAbstractState(AbstractValue.Make(None))
+        period = 1.0 / config.rate_hz
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+
+        state_ticket = {self.abstract_state_ticket(self._frame_index)}
+        self._cloud_port = self.DeclareAbstractOutputPort(
+            "point_cloud", lambda: AbstractValue.Make(empty.cloud),
+            lambda ctx, out: out.set_value(self._frame(ctx).cloud), state_ticket)
+        h, w = intrinsics.height, intrinsics.width
+        self._image_port = self.DeclareAbstractOutputPort(
+            "cloud_image", lambda: AbstractValue.Make(ImageRgba8U(w, h)),
+            lambda ctx, out: self._copy_image(self._frame(ctx).cloud_rgba, out), state_ticket)
+        self._left_port = self.DeclareAbstractOutputPort(
+            "left_image", lambda: AbstractValue.Make(ImageRgba8U(w, h)),
+            lambda ctx, out: self._copy_image(self._frame(ctx).left_rgba, out), state_ticket)
+        fields = Fields(BaseField.kXYZs | BaseField.kRGBs)
+        self._drake_cloud_port = self.DeclareAbstractOutputPort(
+            "drake_point_cloud", lambda: AbstractValue.Make(PointCloud(0, fields)),
+            self._calc_drake_cloud, state_ticket)
+        self._pose_port = self.DeclareAbstractOutputPort(
+            "X_WC", lambda: AbstractValue.Make(RigidTransform()),
+            lambda ctx, out: out.set_value(self._frame(ctx).X_WC), state_ticket)
+
+    # ------------------------------------------------------------------ accessors
+    def query_object_input_port(self):
+        return self._query_port
+
+    def point_cloud_output_port(self):
+        return self._cloud_port
+
+    def cloud_image_output_port(self):
+        return self._image_port
+
+    def left_image_output_port(self):
+        return self._left_port
+
+    def drake_point_cloud_output_port(self):
+        return self._drake_cloud_port
+
+    def camera_pose_output_port(self):
+        return self._pose_port
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._k
+
+    def frame(self, context) -> StereoFrame:
+        """The latest published frame (for tests, benchmarks and the page)."""
+        return self._frame(context)
+
+    # ------------------------------------------------------------------ events
+    def _frame(self, context) -> StereoFrame:
+        return context.get_abstract_state(self._frame_index).get_value()
+
+    def render_pair(self, query_object) -> tuple[np.ndarray, np.ndarray, RigidTransform, float]:
+        t0 = time.perf_counter()
+        left = query_object.RenderColorImage(self._camera, self._head_frame_id, self._X_HL)
+        right = query_object.RenderColorImage(self._camera, self._head_frame_id, self._X_HR)
+        render_s = time.perf_counter() - t0
+        X_WH = query_object.GetPoseInWorld(self._head_frame_id)
+        return (np.array(left.data[:, :, :3]), np.array(right.data[:, :, :3]),
+                X_WH @ self._X_HL, render_s)
+
+    def _update(self, context, state) -> None:
+        query_object = self._query_port.Eval(context)
+        previous = self._frame(context)
+        index = previous.index + 1
+        pending = context.get_abstract_state(self._pending_index).get_value()
+        if self._pipelined and pending is not None:
+            index = pending.index + 1
+        left, right, X_WC, render_s = self.render_pair(query_object)
+        stamp = context.get_time()
+        if not self._pipelined:
+            frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s)
+            state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+            return
+        future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
+                                       self._cfg, render_s)
+        if pending is not None:
+            state.get_mutable_abstract_state(self._frame_index).set_value(pending.future.result())
+        state.get_mutable_abstract_state(self._pending_index).set_value(_Pending(future, index))
+
+    # ------------------------------------------------------------------ outputs
+    @staticmethod
+    def _copy_image(rgba: np.ndarray, out) -> None:
+        out.get_mutable_value().mutable_data[:] = rgba
+
+    def _calc_drake_cloud(self, context, out) -> None:
+        frame = self._frame(context)
+        s = self._stride
+        xyz = frame.cloud.xyz[::s, ::s].reshape(-1, 3)
+        rgb = frame.cloud.rgb[::s, ::s].reshape(-1, 3)
+        keep = np.isfinite(xyz[:, 2])
+        cloud = PointCloud(int(keep.sum()), Fields(BaseField.kXYZs | BaseField.kRGBs))
+        cloud.mutable_xyzs()[:] = xyz[keep].T
+        cloud.mutable_rgbs()[:] = rgb[keep].T
+        out.set_value(cloud)
+
+
+def _query_object_model():
+    from pydrake.geometry import QueryObject
+
+    return QueryObject()

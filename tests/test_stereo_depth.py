@@ -1,0 +1,147 @@
+"""StereoDepthRenderer and its pure functions: synthetic pairs, the scene, bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from diagram.build import build_diagram
+from diagram.scene import camera_intrinsics, camera_poses_in_head, render_cameras
+from diagram.systems.stereo_depth import (
+    LEFT_FRAME,
+    cloud_image,
+    disparity_to_xyz,
+    match_stereo,
+)
+from tests.conftest import bare_config
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _texture(h: int, w: int, seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    acc = np.zeros((h, w), np.float32)
+    for cells, weight in ((16, 0.6), (64, 1.0), (w // 3, 0.7)):
+        small = rng.standard_normal((max(cells * h // w, 2), cells)).astype(np.float32)
+        acc += weight * cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    acc = (acc - acc.mean()) / acc.std()
+    grey = np.clip(128 + 45 * acc, 0, 255).astype(np.uint8)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+@pytest.mark.parametrize("d", [20.0, 33.5, 47.25])
+def test_synthetic_shifted_plane_recovers_its_disparity_within_a_quarter_pixel(d):
+    h, w = 240, 400
+    big = _texture(h, w + 80)
+    # Left pixel u sees texture(u); the right camera sees that point at u - d, so right pixel
+    # u' sees texture(u' + d) (sampled sub-pixel).
+    xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    left = cv2.remap(big, xs, ys, cv2.INTER_CUBIC)
+    right = cv2.remap(big, xs + np.float32(d), ys, cv2.INTER_CUBIC)
+    disp = match_stereo(left, right, 64, block_size=5, mode="sgbm3way")
+    inner = disp[10:-10, 80:-10]
+    ok = np.abs(inner - d) <= 0.25
+    print(f"d={d}: {ok.mean():.1%} within 0.25 px, {np.isfinite(inner).mean():.1%} valid")
+    assert ok.mean() >= 0.95
+
+
+def test_uniform_pair_gives_nan_almost_everywhere():
+    grey = np.full((200, 320, 3), 140, np.uint8)
+    disp = match_stereo(grey, grey.copy(), 64)
+    assert np.isnan(disp).mean() > 0.99
+
+
+def test_disparity_to_xyz_inverts_the_pinhole():
+    d = np.full((4, 6), 10.0, np.float32)
+    d[0, 0] = np.nan
+    xyz = disparity_to_xyz(d, fx=500.0, fy=500.0, cx=2.5, cy=1.5, baseline=0.1)
+    assert np.isnan(xyz[0, 0]).all()
+    np.testing.assert_allclose(xyz[1, 3], [(3 - 2.5) * 5 / 500, (1 - 1.5) * 5 / 500, 5.0],
+                               rtol=1e-6)
+    rgba = cloud_image(xyz, np.zeros((4, 6, 3), np.uint8))
+    assert tuple(rgba[0, 0]) == (255, 0, 0, 255)
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    ({"right": np.zeros((10, 90, 3), np.uint8)}, "differ in size"),
+    ({"left": np.zeros((20, 100, 3), np.float32)}, "dtype float32"),
+    ({"left": np.zeros((20, 100), np.uint8)}, "shape (20, 100)"),
+    ({"num_disparities": 20}, "num_disparities=20"),
+    ({"num_disparities": 0}, "num_disparities=0"),
+    ({"num_disparities": -16}, "num_disparities=-16"),
+])
+def test_bad_input_raises_value_error_naming_the_value(kwargs, fragment):
+    left = kwargs.get("left", np.zeros((20, 100, 3), np.uint8))
+    right = kwargs.get("right", np.zeros((20, 100, 3), np.uint8))
+    with pytest.raises(ValueError) as e:
+        match_stereo(left, right, kwargs.get("num_disparities", 16))
+    assert fragment in str(e.value)
+
+
+# ------------------------------------------------------------------------------- in the scene
+def _stereo_diagram(neck: float | None = None):
+    cfg = bare_config()
+    cfg = cfg.__class__(**{**cfg.__dict__, "with_stereo": True})
+    if neck is not None:
+        cfg = cfg.with_overrides(pose={"joints": {**cfg.pose.joints, "neck_ry": neck}})
+    built = build_diagram(cfg)
+    context = built.create_context()
+    return built, context
+
+
+def _truth(built, context):
+    """Ground-truth depth and labels from the left camera, rendered by Drake."""
+    sg = built.scene_graph
+    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+    color, depth = render_cameras(built.config.stereo)
+    head = built.plant.GetBodyFrameIdOrThrow(built.plant.GetBodyByName("head").index())
+    X_HL, _ = camera_poses_in_head(built.plant)
+    z = np.array(query.RenderDepthImage(depth, head, X_HL).data)[:, :, 0]
+    labels = np.array(query.RenderLabelImage(color, head, X_HL).data)[:, :, 0]
+    return z, labels
+
+
+def test_wheel_and_shifter_points_lie_within_1cm_of_ground_truth_and_cloud_is_stamped():
+    built, context = _stereo_diagram()
+    sim = Simulator(built.diagram, context)
+    sim.AdvanceTo(0.35)
+    stereo = built.systems["stereo"]
+    frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+    assert frame.cloud.header.frame_id == LEFT_FRAME
+    assert frame.cloud.header.stamp == pytest.approx(0.3)      # the 10 Hz capture at 0.3 s
+    z_true, labels = _truth(built, context)     # the robot holds still: same view as at 0.3 s
+    k = camera_intrinsics(built.config.stereo)
+    for body in ("steering_wheel", "shifter"):
+        mask = labels == int(built.plant.GetBodyByName(body).index())
+        valid = mask & np.isfinite(frame.cloud.xyz[..., 2]) & np.isfinite(z_true)
+        assert valid.sum() > 200, f"{body}: only {valid.sum()} valid stereo points"
+        v, u = np.nonzero(valid)
+        zt = z_true[valid]
+        p_true = np.stack([(u - k.cx) * zt / k.fx, (v - k.cy) * zt / k.fy, zt], axis=1)
+        err = np.linalg.norm(frame.cloud.xyz[valid] - p_true, axis=1)
+        print(f"{body}: {valid.sum()} points, median {np.median(err) * 1000:.2f} mm, "
+              f"p90 {np.percentile(err, 90) * 1000:.2f} mm")
+        assert np.percentile(err, 90) < 0.01
+
+
+def test_moving_the_neck_moves_the_cameras_and_the_cloud():
+    seen = []
+    for neck in (0.75, 0.95):
+        built, context = _stereo_diagram(neck)
+        Simulator(built.diagram, context).AdvanceTo(0.05)
+        stereo = built.systems["stereo"]
+        frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+        _, labels = _truth(built, context)
+        mask = (labels == int(built.plant.GetBodyByName("shifter").index())) & np.isfinite(
+            frame.cloud.xyz[..., 2])
+        p_C = np.median(frame.cloud.xyz[mask], axis=0)
+        p_W = frame.X_WC.multiply(p_C.astype(float))
+        seen.append((frame.X_WC, p_C, p_W))
+    (X0, c0, w0), (X1, c1, w1) = seen
+    assert not X0.IsNearlyEqualTo(X1, 1e-3), "the camera did not move with the neck"
+    print("shifter in camera:", c0, c1, "in world:", w0, w1)
+    assert np.linalg.norm(c0 - c1) > 0.03, "the cloud did not move in the camera frame"
+    assert np.linalg.norm(w0 - w1) < 0.01, "the shifter moved in the world frame"
