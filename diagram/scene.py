@@ -236,6 +236,14 @@ def visible_surface_point(name: str, p_W_camera: np.ndarray) -> np.ndarray:
     return centre + radius * d / np.linalg.norm(d)
 
 
+def project_to_pixel(X_WC: RigidTransform, p_W, intrinsics: CameraIntrinsics
+                     ) -> tuple[float, float, float]:
+    """(u, v, z) of a world point in a camera at X_WC (u column, v row, z depth)."""
+    p_C = X_WC.inverse().multiply(np.asarray(p_W, float))
+    k = intrinsics
+    return k.fx * p_C[0] / p_C[2] + k.cx, k.fy * p_C[1] / p_C[2] + k.cy, float(p_C[2])
+
+
 def robot_geometry_role_check(scene: Scene) -> int:
     """Number of perception geometries (for sanity checks in tests)."""
     inspector = scene.scene_graph.model_inspector()

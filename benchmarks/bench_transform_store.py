@@ -1,0 +1,244 @@
+"""Speed of the TransformBuffer and of the StampedTransformStore in a stepped diagram.
+
+Run from the repository root as ``python -m benchmarks.bench_transform_store`` or
+``python benchmarks/bench_transform_store.py``. Prints one table; ``--quick`` runs shorter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import resource
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+from pydrake.math import RigidTransform, RollPitchYaw  # noqa: E402
+from pydrake.multibody.plant import MultibodyPlant  # noqa: E402
+from pydrake.multibody.tree import FixedOffsetFrame, RevoluteJoint, SpatialInertia  # noqa: E402
+from pydrake.systems.analysis import Simulator  # noqa: E402
+from pydrake.systems.framework import DiagramBuilder  # noqa: E402
+
+from diagram.systems.transform_store import (  # noqa: E402
+    StampedTransformStore,
+    TransformBuffer,
+)
+from diagram.types import Header, PointStamped  # noqa: E402
+
+PLANT_STEP = 0.001  # s, discrete plant time step
+STORE_PERIOD = 0.01  # s, 100 Hz
+CACHE = 10.0  # s, the store's default cache_duration
+
+
+def chain_plant(n_links: int) -> tuple[MultibodyPlant, dict[str, tuple[str, str]]]:
+    """``n_links`` bodies on revolute joints in a chain (axes alternate z, y), and its tree."""
+    plant = MultibodyPlant(time_step=PLANT_STEP)
+    inertia = SpatialInertia.SolidBoxWithMass(1.0, 0.1, 0.1, 0.1)
+    parent_frame = plant.world_frame()
+    tree = {}
+    parent_name = "world"
+    for i in range(n_links):
+        body = plant.AddRigidBody(f"link{i + 1}", inertia)
+        axis = [0, 0, 1] if i % 2 == 0 else [0, 1, 0]
+        plant.AddJoint(RevoluteJoint(f"j{i + 1}", parent_frame, body.body_frame(), axis))
+        parent_frame = plant.AddFrame(
+            FixedOffsetFrame(f"link{i + 1}_tip", body.body_frame(), RigidTransform([0.3, 0, 0]))
+        )
+        tree[body.name()] = (parent_name, body.name())
+        parent_name = body.name()
+    plant.Finalize()
+    return plant, tree
+
+
+def simulate(n_links: int, with_store: bool, warmup: float, seconds: float) -> dict[str, float]:
+    """Wall time per plant step over ``seconds`` of simulation after ``warmup`` seconds (which
+    fills the store's cache); with the store, also the time spent inside its update handler and
+    the deep copies of its buffer that the framework makes (count and time)."""
+    handler_times: list[float] = []
+    copy_times: list[float] = []
+
+    class TimedStore(StampedTransformStore):
+        def _record(self, context, state):
+            start = time.perf_counter()
+            super()._record(context, state)
+            handler_times.append(time.perf_counter() - start)
+
+    builder = DiagramBuilder()
+    plant, tree = chain_plant(n_links)
+    builder.AddSystem(plant)
+    if with_store:
+        store = builder.AddSystem(
+            TimedStore(plant=plant, tree=tree, period=STORE_PERIOD, cache_duration=CACHE)
+        )
+        builder.Connect(plant.get_state_output_port(), store.robot_state_input_port())
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    plant_context = plant.GetMyMutableContextFromRoot(simulator.get_mutable_context())
+    plant.SetVelocities(plant_context, np.linspace(0.5, 1.5, plant.num_velocities()))
+    simulator.Initialize()
+    simulator.AdvanceTo(warmup)
+
+    handler_times.clear()
+    start = time.perf_counter()
+    simulator.AdvanceTo(warmup + seconds)
+    wall = time.perf_counter() - start
+
+    if with_store:  # a short extra run with the buffer's __deepcopy__ instrumented
+        original = TransformBuffer.__deepcopy__
+
+        def timed_deepcopy(self, memo):
+            start = time.perf_counter()
+            result = original(self, memo)
+            copy_times.append(time.perf_counter() - start)
+            return result
+
+        TransformBuffer.__deepcopy__ = timed_deepcopy
+        try:
+            updates_before = len(handler_times)
+            simulator.AdvanceTo(warmup + seconds + 0.5)
+            updates = len(handler_times) - updates_before
+        finally:
+            TransformBuffer.__deepcopy__ = original
+    steps = round(seconds / PLANT_STEP)
+    return {
+        "step_us": wall / steps * 1e6,
+        "handler_us": float(np.median(handler_times)) * 1e6 if handler_times else math.nan,
+        "copies_per_update": len(copy_times) / updates if copy_times else math.nan,
+        "copy_us": float(np.median(copy_times)) * 1e6 if copy_times else math.nan,
+    }
+
+
+def best_of(repeats: int, fn: Callable[[], dict[str, float]]) -> dict[str, float]:
+    """The run with the lowest per-step time (the least disturbed by other processes)."""
+    return min((fn() for _ in range(repeats)), key=lambda r: r["step_us"])
+
+
+def per_call_us(fn: Callable[[], object], min_seconds: float) -> float:
+    """Wall time of ``fn`` in µs: the best mean over 5 rounds of batches of ``min_seconds / 5``."""
+    fn()
+    best = math.inf
+    for _ in range(5):
+        calls, elapsed = 0, 0.0
+        while elapsed < min_seconds / 5:
+            start = time.perf_counter()
+            for _ in range(100):
+                fn()
+            elapsed += time.perf_counter() - start
+            calls += 100
+        best = min(best, elapsed / calls * 1e6)
+    return best
+
+
+def faults_per_call(fn: Callable[[], object], calls: int) -> float:
+    """Minor page faults per call of ``fn`` (fresh memory being touched)."""
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(calls):
+        fn()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / calls
+
+
+def filled_buffer(n_edges: int, n_samples: int, chain: bool) -> TransformBuffer:
+    """``n_edges`` edges (one chain, or all children of world) with ``n_samples`` samples each
+    at 100 Hz."""
+    buf = TransformBuffer(cache_duration=n_samples * STORE_PERIOD, capacity_hint=n_samples + 2)
+    rng = np.random.default_rng(0)
+    names = ["world"] + [f"f{i}" for i in range(n_edges)]
+    for k in range(n_samples + 5):  # a few extra so that the rings have wrapped
+        t = k * STORE_PERIOD
+        for i in range(n_edges):
+            parent = names[i] if chain else "world"
+            X = RigidTransform(RollPitchYaw(rng.uniform(-1, 1, 3)), rng.uniform(-1, 1, 3))
+            buf.set_transform(parent, names[i + 1], t, X)
+    return buf
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="shorter runs, noisier numbers")
+    args = parser.parse_args(argv)
+    min_seconds = 0.05 if args.quick else 0.3
+    warmup = 1.0 if args.quick else CACHE + 0.5
+    seconds = 0.5 if args.quick else 2.0
+
+    rows: list[tuple[str, str]] = []
+
+    chain3 = filled_buffer(3, 1000, chain=True)
+    t_latest = chain3.latest_common_time("world", "f2")
+    t_mid = t_latest - 3.5 * STORE_PERIOD - 0.001
+    point = PointStamped(header=Header(stamp=t_mid, frame_id="f2"), point=np.array([0.1, 0.2, 1]))
+    rows += [
+        (
+            "lookup, 3-edge chain, latest (µs)",
+            f"{per_call_us(lambda: chain3.lookup('world', 'f2'), min_seconds):.1f}",
+        ),
+        (
+            "lookup, 3-edge chain, interpolated (µs)",
+            f"{per_call_us(lambda: chain3.lookup('world', 'f2', t_mid), min_seconds):.1f}",
+        ),
+        (
+            "can_transform, 3-edge chain (µs)",
+            f"{per_call_us(lambda: chain3.can_transform('world', 'f2', t_mid), min_seconds):.1f}",
+        ),
+        (
+            "transform_point, 3-edge chain (µs)",
+            f"{per_call_us(lambda: chain3.transform_point(point, 'world'), min_seconds):.1f}",
+        ),
+    ]
+
+    buf8 = filled_buffer(8, 1000, chain=False)
+    deepcopy_us = per_call_us(lambda: copy.deepcopy(buf8), min_seconds)
+    faults = faults_per_call(lambda: copy.deepcopy(buf8), 500)
+    rows += [
+        ("deepcopy, 8 edges x 1000 samples (µs)", f"{deepcopy_us:.1f}"),
+        # ~0 when malloc reuses freed memory; ~60 when glibc trimmed the heap after each free.
+        ("  minor page faults per deepcopy", f"{faults:.0f}"),
+    ]
+    X = RigidTransform(RollPitchYaw(0.1, 0.2, 0.3), [1.0, 2.0, 3.0])
+    clock = [buf8.latest_common_time("world", "f0")]
+
+    def insert_8() -> None:
+        clock[0] += STORE_PERIOD
+        for i in range(8):
+            buf8.set_transform("world", f"f{i}", clock[0], X)
+
+    rows.append(
+        ("set_transform x 8 edges, full rings (µs)", f"{per_call_us(insert_8, min_seconds):.1f}")
+    )
+
+    repeats = 1 if args.quick else 3
+    for n_links in (2, 8):
+        bare = best_of(repeats, lambda n=n_links: simulate(n, False, warmup, seconds))
+        stored = best_of(repeats, lambda n=n_links: simulate(n, True, warmup, seconds))
+        label = f"{n_links}-link plant, {n_links} frames"
+        rows += [
+            (f"{label}: store handler per 100 Hz update (µs)", f"{stored['handler_us']:.1f}"),
+            (f"{label}: framework deep copies per update", f"{stored['copies_per_update']:.1f}"),
+            (f"{label}: one framework deep copy, in the loop (µs)", f"{stored['copy_us']:.1f}"),
+            (f"{label}: diagram per 1 ms step, no store (µs)", f"{bare['step_us']:.1f}"),
+            (f"{label}: diagram per 1 ms step, with store (µs)", f"{stored['step_us']:.1f}"),
+            (f"{label}: ratio with / without", f"{stored['step_us'] / bare['step_us']:.2f}"),
+            (
+                f"{label}: store cost per update, all included (µs)",
+                f"{(stored['step_us'] - bare['step_us']) * STORE_PERIOD / PLANT_STEP:.1f}",
+            ),
+        ]
+
+    width = max(len(name) for name, _ in rows)
+    print(
+        f"StampedTransformStore / TransformBuffer (cache {CACHE:g} s at "
+        f"{1 / STORE_PERIOD:g} Hz, plant step {PLANT_STEP * 1e3:g} ms, warm-up {warmup:g} s)"
+    )
+    print(f"{'measurement':<{width}}  value")
+    print(f"{'-' * width}  -----")
+    for name, value in rows:
+        print(f"{name:<{width}}  {value:>7}")
+
+
+if __name__ == "__main__":
+    main()
