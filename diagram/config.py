@@ -38,13 +38,14 @@ class GainsConfig:
 
     kp: dict = field(default_factory=lambda: {
         "back_bkz": 3000.0, "back_bky": 3000.0, "neck_ry": 300.0,
-        "r_arm_shy": 150.0, "r_arm_shx": 150.0, "r_arm_shz": 80.0,
-        "r_arm_ely": 100.0, "r_arm_wrz": 20.0, "r_arm_wry": 20.0,
+        "r_arm_shy": 400.0, "r_arm_shx": 400.0, "r_arm_shz": 150.0,
+        "r_arm_ely": 250.0, "r_arm_wrz": 40.0, "r_arm_wry": 40.0,
     })
+    # About critical damping for the reflected inertias at the start pose.
     kd: dict = field(default_factory=lambda: {
         "back_bkz": 150.0, "back_bky": 150.0, "neck_ry": 8.0,
-        "r_arm_shy": 12.0, "r_arm_shx": 12.0, "r_arm_shz": 4.0,
-        "r_arm_ely": 6.0, "r_arm_wrz": 0.6, "r_arm_wry": 0.6,
+        "r_arm_shy": 27.0, "r_arm_shx": 27.0, "r_arm_shz": 5.5,
+        "r_arm_ely": 9.0, "r_arm_wrz": 1.3, "r_arm_wry": 1.3,
     })
 
 
@@ -101,7 +102,7 @@ class ReachConfig:
     period: float = 0.1                 # s, one Jacobian-transpose step (seed: 10 Hz)
     gain: float | None = None           # α of dq = α·Jᵀ·dp (rad/m²); None: Buss's adaptive α
     max_step: float = 0.05              # rad, max |dq| per step (the seed's 0.05)
-    move_duration: float = 0.3          # s, smooth move from one command to the next
+    move_duration: float = 0.1          # s, smooth move from one command to the next (<= period)
     mode: str = "commanded"             # "commanded" (integral, seed) or "actual" (gentle)
     anti_windup: bool = True            # bound command lead and pause without progress
     max_lead: float = 0.12              # rad, command may lead the measured angle by this much

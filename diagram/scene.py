@@ -98,10 +98,12 @@ def add_scene(builder, config: Config) -> Scene:
         names.append(name)
     plant.Finalize()
 
-    # The palm is driven onto picked surface points (position only, as in the seed), so the hand
-    # does not collide with the wheel rim and the shifter; it does collide with the dashboard.
-    hand = plant.GetBodyByName("r_hand_link", robot)
-    hand_geoms = GeometrySet(plant.GetCollisionGeometriesForBody(hand))
+    # The palm is driven onto picked surface points (position only, as in the seed, with no
+    # grasp or path planning), so the hand and forearm pass through the wheel rim and the
+    # shifter; they do collide with the dashboard, the console, the cabin and the robot.
+    hand_geoms = GeometrySet()
+    for body_name in ("r_hand_link", "r_wrist", "r_larm"):
+        hand_geoms.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, robot)))
     controls = GeometrySet()
     for body_name in ("steering_wheel", "shifter"):
         controls.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, vehicle)))

@@ -156,8 +156,17 @@ def _geom(name: str, kind: str, dims, pose=((0, 0, 0), (0, 0, 0)), rgba=(0.6, 0.
     if collision:
         ckind, cdims = collision_shape or (kind, dims)
         xml += (f"<collision name='{name}_collision'>{_pose(*pose)}"
-                f"<geometry>{_shape(ckind, cdims)}</geometry></collision>")
+                f"<geometry>{_shape(ckind, cdims)}</geometry>{CONTACT}</collision>")
     return xml
+
+
+# Stiff enough that a hand pressed with ~100 N sinks ~2 mm, not centimetres; SAP handles it
+# implicitly at the 2 ms step. Friction 0.5, about rubber on plastic.
+CONTACT = ("<drake:proximity_properties>"
+           "<drake:point_contact_stiffness>50000</drake:point_contact_stiffness>"
+           "<drake:hunt_crossley_dissipation>5</drake:hunt_crossley_dissipation>"
+           "<drake:mu_dynamic>0.5</drake:mu_dynamic><drake:mu_static>0.5</drake:mu_static>"
+           "</drake:proximity_properties>")
 
 
 def _inertia(mass: float, kind: str, dims, com=(0, 0, 0)) -> str:
@@ -248,7 +257,7 @@ def make_robot(tex: dict[str, str]) -> str:
     larm += _geom("r_elbow", "sphere", (0.05,), rgba=dark, collision=False)
     link("r_larm", "r_uarm", (0, 0, -UPPER_ARM), larm,
          _inertia(2.0, "cylinder", (0.04, FOREARM), (0, 0, -FOREARM / 2)))
-    joints.append(_joint("r_arm_ely", "r_uarm", "r_larm", (0, 1, 0), -2.4, 0.05, 120, 5))
+    joints.append(_joint("r_arm_ely", "r_uarm", "r_larm", (0, 1, 0), -2.4, -0.15, 120, 5))
     link("r_wrist", "r_larm", (0, 0, -FOREARM),
          _geom("r_wrist", "sphere", (0.035,), rgba=dark, collision=False),
          _inertia(0.4, "sphere", (0.035,)))
@@ -293,7 +302,7 @@ WHEEL_TILT = 1.05          # rad of the wheel plane from horizontal (its axis po
 SHIFTER_BASE = (0.52, -0.30, 0.55)
 SHIFTER_LENGTH = 0.20
 SHIFTER_TILT = -0.35       # lever leans back towards the driver (rotation about y)
-DASH_FACE_X = 0.64
+DASH_FACE_X = 0.58
 
 
 def shifter_handle_center() -> tuple[float, float, float]:
@@ -351,7 +360,7 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
         lx, ly = r_ring * math.cos(a), r_ring * math.sin(a)
         px, py, pz = wx + c * lx, wy + ly, wz - s * lx
         g(f"<collision name='steering_wheel_rim{k}_collision'>{_pose((px, py, pz))}"
-          f"<geometry>{_shape('sphere', (0.02,))}</geometry></collision>")
+          f"<geometry>{_shape('sphere', (0.02,))}</geometry>{CONTACT}</collision>")
     # Column from the hub into the dashboard, along the wheel's axis.
     axis = (s, 0.0, c)    # wheel-frame z in the vehicle frame
     col_len = 0.32

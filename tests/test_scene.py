@@ -75,7 +75,7 @@ def test_arm_holds_commanded_pose_within_2_degrees_with_gravity_feedforward():
 def test_arm_droops_measurably_without_gravity_feedforward():
     err = _hold_error_deg(False)
     print("droop without feed-forward (deg):", np.round(err, 3))
-    assert err.max() > 2.0
+    assert err.max() > 0.5
 
 
 def test_five_seconds_twice_give_identical_states(bare):

@@ -1,0 +1,228 @@
+"""JacobianTransposeIntegrator: convergence despite droop, the joint mask, step and limit
+clamps, wind-up against the dashboard, stale goals, and the Jacobian itself."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from diagram.build import build_diagram
+from diagram.config import NECK_JOINTS, RIGHT_ARM_JOINTS, WAIST_JOINTS
+from diagram.systems.jacobian_transpose import (
+    finite_difference_jacobian,
+    jacobian_transpose_step,
+    smooth_move,
+)
+from diagram.types import Header, PointStamped
+from tests.conftest import bare_config
+
+pytestmark = pytest.mark.timeout(300)
+
+# Reachable, collision-free targets in the cabin: offsets (m, pelvis frame) from the hand's
+# start position, 0.10-0.39 m away, down towards the controls and back towards the body.
+TARGET_OFFSETS = [
+    (0.0, 0.0, -0.10), (0.0, 0.0, -0.20), (-0.10, 0.0, -0.25), (-0.15, 0.0, -0.10),
+    (-0.10, -0.10, -0.20), (-0.20, 0.05, -0.20), (0.0, -0.10, -0.10), (-0.25, 0.0, -0.30),
+    (0.05, -0.05, -0.10), (-0.10, -0.05, -0.30), (0.0, 0.05, -0.25), (-0.20, -0.10, -0.10),
+]
+DASH_GOAL = np.array([0.68, -0.30, 0.25])     # 10 cm inside the dashboard (pelvis frame)
+FREE_GOAL = np.array([0.45, -0.29, 0.29])     # straight back from the dashboard, in free space
+
+
+def reach_config(**reach):
+    cfg = dataclasses.replace(bare_config(), with_reach=True)
+    return cfg.with_overrides(reach=reach) if reach else cfg
+
+
+class Rig:
+    """The plant, the store and the integrator, with the goal fixed on the input port."""
+
+    def __init__(self, **reach) -> None:
+        self.built = build_diagram(reach_config(**reach))
+        self.context = self.built.create_context()
+        self.sim = Simulator(self.built.diagram, self.context)
+        self.reach = self.built.systems["reach"]
+        self.rc = self.reach.GetMyContextFromRoot(self.context)
+        self.pc = self.built.plant.GetMyContextFromRoot(self.context)
+        self.sim.Initialize()
+        self.seq = 0
+
+    def status(self) -> dict:
+        return self.reach.status_output_port().Eval(self.rc)
+
+    def hand(self) -> np.ndarray:
+        return np.array(self.status()["hand_pelvis"])
+
+    def goal(self, p, frame: str = "pelvis", stamp: float | None = None) -> None:
+        self.seq += 1
+        t = self.context.get_time() if stamp is None else stamp
+        self.reach.goal_input_port().FixValue(
+            self.rc, PointStamped(Header(t, frame), np.asarray(p, float), self.seq))
+
+    def angles(self, names) -> np.ndarray:
+        plant = self.built.plant
+        return np.array([plant.GetJointByName(n).get_angle(self.pc) for n in names])
+
+    def contact_force(self, body: str = "dashboard") -> float:
+        plant = self.built.plant
+        results = plant.get_contact_results_output_port().Eval(self.pc)
+        other = plant.GetBodyByName(body).index()
+        arm = {plant.GetBodyByName(n).index() for n in
+               ("r_hand_link", "r_wrist", "r_larm", "r_uarm")}
+        total = 0.0
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            pair = {info.bodyA_index(), info.bodyB_index()}
+            if other in pair and pair & arm:
+                total += float(np.linalg.norm(info.contact_force()))
+        return total
+
+
+def test_jacobian_matches_finite_differences():
+    rig = Rig()
+    rng = np.random.default_rng(4)
+    q = rig.built.plant.GetPositions(rig.pc)
+    for _ in range(3):
+        q_try = q.copy()
+        q_try[rig.reach._q_idx] += rng.uniform(-0.3, 0.3, len(rig.reach._q_idx))
+        _, J = rig.reach.hand_and_jacobian(rig.rc, q_try)
+        J_fd = finite_difference_jacobian(rig.reach, rig.rc, q_try)
+        np.testing.assert_allclose(J, J_fd, atol=1e-6)
+
+
+def test_step_is_jacobian_transpose_scaled_to_max_step():
+    J = np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 2.0], [0.3, 0.0, 1.0]])
+    e = np.array([0.3, -0.2, 0.1])
+    dq = jacobian_transpose_step(J, e, gain=10.0, max_step=0.05)
+    assert np.max(np.abs(dq)) == pytest.approx(0.05)
+    g = J.T @ e
+    np.testing.assert_allclose(dq / np.linalg.norm(dq), g / np.linalg.norm(g))
+    small = jacobian_transpose_step(J, e * 1e-3, gain=1.0, max_step=0.05)
+    np.testing.assert_allclose(small, J.T @ e * 1e-3)
+    # Buss's adaptive step does not increase the linearised error.
+    auto = jacobian_transpose_step(J, e * 1e-2, gain=None, max_step=1.0)
+    assert np.linalg.norm(e * 1e-2 - J @ auto) < np.linalg.norm(e * 1e-2)
+
+
+def test_smooth_move_starts_and_ends_at_rest():
+    a, b = np.zeros(2), np.array([1.0, -2.0])
+    q0, v0 = smooth_move(a, b, 1.0, 0.3, 1.0)
+    q1, v1 = smooth_move(a, b, 1.0, 0.3, 1.3)
+    qm, _ = smooth_move(a, b, 1.0, 0.3, 1.15)
+    np.testing.assert_allclose(q0, a)
+    np.testing.assert_allclose(q1, b)
+    np.testing.assert_allclose(v0, 0, atol=1e-12)
+    np.testing.assert_allclose(v1, 0, atol=1e-12)
+    np.testing.assert_allclose(qm, (a + b) / 2)
+
+
+def _run_targets(mode: str) -> list[float]:
+    errors = []
+    for offset in TARGET_OFFSETS:
+        rig = Rig(mode=mode)
+        rig.goal(rig.hand() + np.array(offset))
+        rig.sim.AdvanceTo(6.0)
+        errors.append(rig.status()["hand_error_norm"])
+    return errors
+
+
+def test_commanded_mode_reaches_every_target_within_1cm_in_6s_despite_droop():
+    errors = _run_targets("commanded")
+    print("commanded-mode final errors (mm):", np.round(np.array(errors) * 1000, 2))
+    assert len(errors) >= 10
+    assert max(errors) < 0.01
+
+
+def test_actual_mode_keeps_the_droop_error_and_it_is_larger():
+    actual = _run_targets("actual")
+    print("actual-mode residual droop errors (mm):", np.round(np.array(actual) * 1000, 1),
+          "median", round(float(np.median(actual)) * 1000, 1))
+    assert np.median(actual) > 0.01      # the seed: "less accurate convergence ... droop"
+
+
+def test_only_masked_joints_move_and_no_update_exceeds_max_step_or_a_limit():
+    rig = Rig()
+    mux = rig.built.systems["joint_command"]
+    mux_ctx = mux.GetMyContextFromRoot(rig.context)
+    names = rig.built.scene.actuated_joints
+    held = [names.index(n) for n in WAIST_JOINTS + NECK_JOINTS]
+    x0 = mux.desired_state_output_port().Eval(mux_ctx).copy()
+    still0 = rig.angles(WAIST_JOINTS + NECK_JOINTS)
+    lo, hi = rig.reach.joint_limits
+    # A far, partly unreachable goal makes every step a clamped one.
+    rig.goal(rig.hand() + np.array([-0.25, 0.1, -0.45]))
+    period = rig.built.config.reach.period
+    rig.sim.AdvanceTo(1e-4)                          # the first update, at t = 0
+    previous = rig.reach.command(rig.rc)
+    biggest = 0.0
+    for k in range(1, 61):
+        rig.sim.AdvanceTo(k * period + 1e-4)
+        command = rig.reach.command(rig.rc)
+        biggest = max(biggest, float(np.max(np.abs(command - previous))))
+        assert np.all(command >= lo - 1e-12) and np.all(command <= hi + 1e-12)
+        previous = command
+        x = mux.desired_state_output_port().Eval(mux_ctx)
+        np.testing.assert_array_equal(x[held], x0[held])
+    print(f"largest command change in one update: {biggest:.4f} rad")
+    assert biggest <= rig.built.config.reach.max_step + 1e-12
+    assert biggest > 0.5 * rig.built.config.reach.max_step
+    assert np.max(np.abs(rig.angles(WAIST_JOINTS + NECK_JOINTS) - still0)) < np.radians(0.5)
+    assert rig.built.config.reach.joints == RIGHT_ARM_JOINTS
+
+
+def _press_dashboard(anti_windup: bool) -> tuple[list[float], float, float]:
+    """10 s pressing towards a goal inside the dashboard, then 5 s towards free space."""
+    rig = Rig(anti_windup=anti_windup)
+    rig.goal(DASH_GOAL)
+    peaks = []
+    for second in range(10):
+        peak = 0.0
+        for j in range(20):
+            rig.sim.AdvanceTo(second + (j + 1) * 0.05)
+            peak = max(peak, rig.contact_force())
+        peaks.append(peak)
+    start = rig.hand()
+    rig.goal(FREE_GOAL)
+    direction = (FREE_GOAL - start) / np.linalg.norm(FREE_GOAL - start)
+    overshoot = 0.0
+    for j in range(100):
+        rig.sim.AdvanceTo(10.0 + (j + 1) * 0.05)
+        overshoot = max(overshoot, float((rig.hand() - FREE_GOAL) @ direction))
+    return peaks, overshoot, rig.status()["hand_error_norm"]
+
+
+def test_wind_up_against_the_dashboard_is_bounded_with_anti_windup_and_grows_without():
+    peaks_on, over_on, final_on = _press_dashboard(True)
+    peaks_off, over_off, final_off = _press_dashboard(False)
+    print("peak hand-dashboard force per second, anti-windup on (N): ", np.round(peaks_on, 1))
+    print("peak hand-dashboard force per second, anti-windup off (N):", np.round(peaks_off, 1))
+    print(f"overshoot after release: on {over_on * 100:.1f} cm (final error "
+          f"{final_on * 1000:.1f} mm), off {over_off * 100:.1f} cm")
+    assert max(peaks_on) > 5.0, "the hand never touched the dashboard"
+    # Bounded and flat: the last 5 s press no harder than 1.25x the first contact seconds.
+    first_contact = next(i for i, p in enumerate(peaks_on) if p > 5.0)
+    assert max(peaks_on[first_contact + 2:]) <= 1.25 * max(peaks_on[first_contact:
+                                                                     first_contact + 2])
+    # Without anti-windup the push grows.
+    assert max(peaks_off[5:]) > 1.5 * max(peaks_on)
+    assert over_on < 0.02
+    assert final_on < 0.01
+
+
+def test_stale_goal_is_rejected_and_the_previous_goal_kept():
+    rig = Rig()
+    good = rig.hand() + np.array([0.0, 0.0, -0.1])
+    rig.goal(good)
+    rig.sim.AdvanceTo(11.0)
+    # Stamped 0.5 s: older than the 10 s cache at t = 11 s.
+    rig.goal(good + np.array([0.0, 0.0, -0.1]), frame="left_camera_optical_frame", stamp=0.5)
+    rig.sim.AdvanceTo(11.5)
+    status = rig.status()
+    assert status["rejected"]
+    assert "0.500" in status["reason"] and "pelvis" in status["reason"]
+    np.testing.assert_allclose(status["goal_pelvis"], good)
+    rig.sim.AdvanceTo(12.0)                           # the loop keeps running
+    assert rig.status()["hand_error_norm"] < 0.01
