@@ -61,13 +61,14 @@ def _quiet_drake_texture_warning() -> None:
 
 
 def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,
-                  click_queue: ClickQueue | None = None, pipelined_stereo: bool = False
-                  ) -> BuiltDiagram:
+                  click_queue: ClickQueue | None = None, pipelined_stereo: bool = False,
+                  scheduled_clicks=()) -> BuiltDiagram:
     """Builds the plant, the stereo renderer, the transform store, the click selector and the
     Jacobian-transpose integrator (each as ``config`` enables), wired together.
 
     ``meshcat``: draw into this Meshcat (None with config.meshcat.enabled starts one).
     ``click_queue``: where the pick page's clicks arrive (None makes one).
+    ``scheduled_clicks``: (time, Click) pairs the selector resolves when due (tests, scripts).
     """
     config = config or Config()
     _quiet_drake_texture_warning()
@@ -116,12 +117,14 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
                         stereo.query_object_input_port())
         systems["stereo"] = stereo
 
-    click_queue = click_queue or ClickQueue()
+    if click_queue is None:
+        click_queue = ClickQueue()
     if stereo is not None and config.with_selector:
         from diagram.systems.click_selector import ClickToPointSelector
 
         selector = builder.AddNamedSystem("selector", ClickToPointSelector(
-            config=config.selector, click_queue=click_queue))
+            config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
+            block_size=config.stereo.block_size))
         builder.Connect(stereo.point_cloud_output_port(), selector.point_cloud_input_port())
         systems["selector"] = selector
 

@@ -81,7 +81,7 @@ class StereoConfig:
 
 @dataclass(frozen=True)
 class SelectorConfig:
-    window_radius: int = 7              # px, half-size of the window around the click
+    window_radius: int = 10             # px, half-size of the window around the click
     min_support: int = 8                # valid points needed to accept a pick
     depth_gate: float = 0.03            # m, keep points this close to the clicked surface
     color_gate: float | None = None     # RGB distance gate (None: depth only)

@@ -8,7 +8,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
-from diagram.scene import camera_intrinsics, camera_poses_in_head, render_cameras
+from diagram.scene import camera_intrinsics, render_cameras
 from diagram.systems.stereo_depth import (
     LEFT_FRAME,
     cloud_image,
@@ -92,15 +92,14 @@ def _stereo_diagram(neck: float | None = None):
     return built, context
 
 
-def _truth(built, context):
-    """Ground-truth depth and labels from the left camera, rendered by Drake."""
+def _truth(built, context, X_WC):
+    """Ground-truth depth and labels of a camera at X_WC (the cloud's capture pose)."""
     sg = built.scene_graph
     query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
     color, depth = render_cameras(built.config.stereo)
-    head = built.plant.GetBodyFrameIdOrThrow(built.plant.GetBodyByName("head").index())
-    X_HL, _ = camera_poses_in_head(built.plant)
-    z = np.array(query.RenderDepthImage(depth, head, X_HL).data)[:, :, 0]
-    labels = np.array(query.RenderLabelImage(color, head, X_HL).data)[:, :, 0]
+    world = sg.world_frame_id()
+    z = np.array(query.RenderDepthImage(depth, world, X_WC).data)[:, :, 0]
+    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0]
     return z, labels
 
 
@@ -112,7 +111,7 @@ def test_wheel_and_shifter_points_lie_within_1cm_of_ground_truth_and_cloud_is_st
     frame = stereo.frame(stereo.GetMyContextFromRoot(context))
     assert frame.cloud.header.frame_id == LEFT_FRAME
     assert frame.cloud.header.stamp == pytest.approx(0.3)      # the 10 Hz capture at 0.3 s
-    z_true, labels = _truth(built, context)     # the robot holds still: same view as at 0.3 s
+    z_true, labels = _truth(built, context, frame.X_WC)     # as seen at capture time
     k = camera_intrinsics(built.config.stereo)
     for body in ("steering_wheel", "shifter"):
         mask = labels == int(built.plant.GetBodyByName(body).index())
@@ -134,7 +133,7 @@ def test_moving_the_neck_moves_the_cameras_and_the_cloud():
         Simulator(built.diagram, context).AdvanceTo(0.05)
         stereo = built.systems["stereo"]
         frame = stereo.frame(stereo.GetMyContextFromRoot(context))
-        _, labels = _truth(built, context)
+        _, labels = _truth(built, context, frame.X_WC)
         mask = (labels == int(built.plant.GetBodyByName("shifter").index())) & np.isfinite(
             frame.cloud.xyz[..., 2])
         p_C = np.median(frame.cloud.xyz[mask], axis=0)

@@ -1,0 +1,190 @@
+"""ClickToPointSelector: stamped picks in the clicked cloud, robust against single pixels,
+stale images, bad clicks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from diagram.build import build_diagram
+from diagram.click_queue import ClickQueue
+from diagram.config import Config, SelectorConfig
+from diagram.scene import (
+    camera_intrinsics,
+    project_to_pixel,
+    render_cameras,
+    visible_surface_point,
+)
+from diagram.systems.click_selector import robust_pick, single_pixel_pick
+from diagram.systems.stereo_depth import LEFT_FRAME
+from diagram.types import Click
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def picking_config(width=1024, height=544, stereo=None, **sections) -> Config:
+    cfg = dataclasses.replace(Config(), with_reach=False)
+    return cfg.with_overrides(meshcat={"enabled": False}, server={"enabled": False},
+                              stereo={"width": width, "height": height, **(stereo or {})},
+                              **sections)
+
+
+def target_pixel(built, context, name: str) -> tuple[float, float, np.ndarray]:
+    plant = built.plant
+    X_WC = plant.GetFrameByName(LEFT_FRAME).CalcPoseInWorld(plant.GetMyContextFromRoot(context))
+    p_W = visible_surface_point(name, X_WC.translation())
+    u, v, _ = project_to_pixel(X_WC, p_W, camera_intrinsics(built.config.stereo))
+    return u, v, p_W
+
+
+def true_points(built, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth for a cloud captured at camera pose X_WC: every left pixel's point (left
+    optical frame) and the label image, rendered by Drake's depth and label cameras."""
+    sg = built.scene_graph
+    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+    color, depth = render_cameras(built.config.stereo)
+    world = sg.world_frame_id()
+    z = np.array(query.RenderDepthImage(depth, world, X_WC).data)[:, :, 0]
+    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0]
+    k = camera_intrinsics(built.config.stereo)
+    v, u = np.mgrid[0:k.height, 0:k.width]
+    xyz = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
+    return xyz, labels
+
+
+def test_scheduled_click_on_shifter_handle_gives_stamped_point_within_1cm():
+    probe = build_diagram(picking_config())
+    u, v, p_W = target_pixel(probe, probe.create_context(), "shifter_handle")
+    built = build_diagram(picking_config(), scheduled_clicks=[(0.55, Click(u, v, 0.3, "test"))])
+    context = built.create_context()
+    Simulator(built.diagram, context).AdvanceTo(0.6)
+    sel = built.systems["selector"]
+    picked = sel.picked_point_output_port().Eval(sel.GetMyContextFromRoot(context))
+    status = sel.status_output_port().Eval(sel.GetMyContextFromRoot(context))
+    assert status["last_pick"]["accepted"], status
+    assert picked.seq == 1
+    assert picked.header.frame_id == LEFT_FRAME
+    assert picked.header.stamp == pytest.approx(0.3)       # the clicked image's capture time
+    stereo = built.systems["stereo"]
+    X_WC = stereo.frame(stereo.GetMyContextFromRoot(context)).X_WC   # pose at capture (0.5 s)
+    xyz_true, _ = true_points(built, context, X_WC)
+    p_true = xyz_true[int(round(v)), int(round(u))]
+    err = np.linalg.norm(picked.point - p_true)
+    print(f"shifter pick: {picked.point} vs {p_true}: {err * 1000:.1f} mm, "
+          f"support {status['last_pick']['support']}, "
+          f"±{status['last_pick']['uncertainty'] * 1000:.2f} mm")
+    assert err < 0.01
+
+
+def test_robust_pick_beats_a_single_pixel_on_textured_surfaces():
+    # A noisy camera: 8 grey levels of Gaussian noise per pixel (benchmarks/ has other levels).
+    cfg = picking_config(stereo={"noise_std": 8.0})
+    built = build_diagram(cfg)
+    context = built.create_context()
+    Simulator(built.diagram, context).AdvanceTo(0.05)
+    stereo = built.systems["stereo"]
+    frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+    cloud = frame.cloud
+    xyz_true, labels = true_points(built, context, frame.X_WC)
+    textured = np.isin(labels, [int(built.plant.GetBodyByName(b).index())
+                                for b in ("dashboard", "steering_wheel")])
+    # Keep clicks away from object borders, where "the true point" of a pixel is ill-defined.
+    textured = cv2.erode(textured.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
+    rng = np.random.default_rng(11)
+    vs, us = np.nonzero(textured)
+    cfg_sel = built.config.selector
+    robust_err, single_err, single_rejected = [], [], 0
+    for i in rng.permutation(len(us)):
+        click = Click(float(us[i]), float(vs[i]), cloud.header.stamp, "test")
+        r, s1 = robust_pick(cloud, click, cfg_sel), single_pixel_pick(cloud, click)
+        single_rejected += r.accepted and not s1.accepted
+        if not (r.accepted and s1.accepted):
+            continue
+        p_true = xyz_true[vs[i], us[i]]
+        robust_err.append(np.linalg.norm(r.point.point - p_true))
+        single_err.append(np.linalg.norm(s1.point.point - p_true))
+        if len(robust_err) == 100:
+            break
+    robust_med, single_med = np.median(robust_err), np.median(single_err)
+    print(f"{len(robust_err)} clicks: median error robust {robust_med * 1000:.2f} mm, "
+          f"single pixel {single_med * 1000:.2f} mm ({single_med / robust_med:.1f}x); "
+          f"{single_rejected} more clicks had no single-pixel point at all")
+    assert len(robust_err) >= 50
+    assert robust_med * 2 <= single_med
+
+
+def test_click_on_an_image_2s_old_resolves_in_that_cloud_with_its_stamp():
+    cfg = picking_config(640, 360, neck_scan={"enabled": True, "amplitude": 0.2, "period": 4.0})
+    probe = build_diagram(cfg)
+    u, v, _ = target_pixel(probe, probe.create_context(), "steering_wheel")
+    clicks = [(2.5, Click(u, v, 0.5, "test")), (2.54, Click(u, v, None, "test"))]
+    built = build_diagram(cfg, scheduled_clicks=clicks)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sel = built.systems["selector"]
+    stereo = built.systems["stereo"]
+    sim.AdvanceTo(0.55)
+    cloud_05 = stereo.frame(stereo.GetMyContextFromRoot(context)).cloud
+    assert cloud_05.header.stamp == pytest.approx(0.5)
+    expected = robust_pick(cloud_05, Click(u, v, 0.5), cfg.selector)
+    sim.AdvanceTo(2.51)
+    old = sel.status_output_port().Eval(sel.GetMyContextFromRoot(context))["last_pick"]
+    sim.AdvanceTo(2.55)
+    new = sel.status_output_port().Eval(sel.GetMyContextFromRoot(context))["last_pick"]
+    assert old["accepted"] and old["stamp"] == pytest.approx(0.5)
+    np.testing.assert_allclose(old["point"]["xyz"], expected.point.point)
+    assert new["accepted"] and new["stamp"] == pytest.approx(2.5)
+    moved = np.linalg.norm(np.subtract(old["point"]["xyz"], new["point"]["xyz"]))
+    print(f"same pixel, clouds 2 s apart with the neck scanning: {moved * 1000:.0f} mm apart")
+    assert moved > 0.02
+
+
+def test_bad_clicks_are_rejected_clearly_and_the_loop_keeps_running():
+    cfg = picking_config(640, 360)
+    probe = build_diagram(cfg)
+    u, v, _ = target_pixel(probe, probe.create_context(), "shifter_handle")
+    queue = ClickQueue()
+    built = build_diagram(cfg, click_queue=queue)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sel = built.systems["selector"]
+    sim.AdvanceTo(0.25)
+    cases = [
+        (Click(5000.0, 10.0, 0.2), "outside the 640x360 image"),
+        (Click(-1.0, 10.0, 0.2), "outside"),
+        (Click(float("nan"), 10.0, 0.2), "must be finite"),
+        (Click(5.0, 5.0, 0.2), "invalid (red)"),            # the unmatched left border
+        (Click(u, v, 123.0), "no cloud stamped 123.000"),
+        (Click(u, v, float("inf")), "finite"),
+        (Click("12", v, 0.2), "must be a number"),
+        (Click(u, v, 0.2), ""),
+    ]
+    tickets = [queue.put(c) for c, _ in cases]
+    t = 0.25
+    for _ in range(10):
+        t += 0.02
+        sim.AdvanceTo(t)
+        if all(tk.done() for tk in tickets):
+            break
+    for ticket, (_, fragment) in zip(tickets, cases):
+        result = ticket.wait(0)
+        assert result is not None
+        if fragment:
+            assert not result["accepted"], result
+            assert fragment in result["reason"], result["reason"]
+        else:
+            assert result["accepted"], result
+    sim.AdvanceTo(t + 0.5)
+    status = sel.status_output_port().Eval(sel.GetMyContextFromRoot(context))
+    assert status["accepted"] == 1 and status["rejected"] == len(cases) - 1
+
+
+def test_selector_rejects_bad_configuration_with_the_value():
+    from diagram.systems.click_selector import ClickToPointSelector
+
+    with pytest.raises(ValueError, match="min_support=0"):
+        ClickToPointSelector(config=SelectorConfig(min_support=0))
