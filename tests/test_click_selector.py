@@ -170,7 +170,7 @@ def test_bad_clicks_are_rejected_clearly_and_the_loop_keeps_running():
         sim.AdvanceTo(t)
         if all(tk.done() for tk in tickets):
             break
-    for ticket, (_, fragment) in zip(tickets, cases):
+    for ticket, (_, fragment) in zip(tickets, cases, strict=True):
         result = ticket.wait(0)
         assert result is not None
         if fragment:

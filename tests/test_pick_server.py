@@ -1,0 +1,944 @@
+"""PickServer: the browser picking page and its small HTTP API.
+
+The clicks in these tests are answered by a *test consumer* (``CloudPickConsumer``): a small
+function that runs on the simulation thread, in the monitor of a real Drake Simulator, drains the
+real ClickQueue and resolves each ticket by indexing the synthetic organized cloud of the stamp the
+click names, the way the ClickToPointSelector (built elsewhere) looks a click up in the very cloud
+the user saw. Everything else is real: the server, its sockets, the queue, the simulator loop and,
+for the page, headless Chromium.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import http.client
+import json
+import math
+import os
+import re
+import socket
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, EventStatus
+from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
+
+from diagram.click_queue import ClickQueue
+from diagram.pick_server import (
+    WEB_DIR,
+    PickServer,
+    RequestError,
+    parse_click_body,
+    request_path,
+)
+from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud, PointStamped
+
+W, H = 64, 48
+INTRINSICS = CameraIntrinsics(width=W, height=H, fx=50.0, fy=50.0, cx=31.5, cy=23.5)
+FRAME = "left_camera_optical_frame"
+NO_MATCH_COLUMNS = 8  # columns 0..7: stereo found no match there (NaN xyz, pure red pixels)
+PERIOD = 0.1  # s between stereo frames
+UNCERTAINTY = 0.0015  # m, what the test consumer reports
+CLOUD_PATH = "/drake/stereo_cloud"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-quic", "--no-first-run", "--disable-component-update",
+                 "--disable-sync"]
+STATUS = {"goal": {"frame": "pelvis", "xyz": [0.45, -0.25, 0.1]}, "hand_error": 0.012,
+          "arm": {"joints": 7, "saturated": False}, "cloud_path": CLOUD_PATH,
+          "camera": {"fx": INTRINSICS.fx, "fy": INTRINSICS.fy, "cx": INTRINSICS.cx,
+                     "cy": INTRINSICS.cy, "width": W, "height": H}}
+
+
+# ---- a synthetic stereo head ---------------------------------------------------------------
+
+def synthetic_cloud(stamp: float) -> OrganizedCloud:
+    """A tilted plane 0.8-0.93 m ahead whose depth also shifts a little from frame to frame,
+    so a click resolved against the wrong stamp's cloud gives a different point."""
+    k = round(stamp / PERIOD)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = 0.8 + 0.002 * u + 0.001 * (k % 10)
+    xyz = np.stack([(u - INTRINSICS.cx) * z / INTRINSICS.fx,
+                    (v - INTRINSICS.cy) * z / INTRINSICS.fy, z], axis=-1).astype(np.float32)
+    xyz[:, :NO_MATCH_COLUMNS] = np.nan
+    rgb = np.stack([u * 3, v * 5, np.full_like(u, 128)], axis=-1).astype(np.uint8)
+    return OrganizedCloud(Header(stamp, FRAME), xyz, rgb, INTRINSICS)
+
+
+def cloud_image(cloud: OrganizedCloud) -> np.ndarray:
+    rgba = np.concatenate([cloud.rgb, np.full((H, W, 1), 255, np.uint8)], axis=-1)
+    rgba[~cloud.valid_mask()] = (255, 0, 0, 255)
+    return rgba
+
+
+def left_image(cloud: OrganizedCloud) -> np.ndarray:
+    return np.ascontiguousarray(cloud.rgb[:, :, ::-1])
+
+
+class CloudPickConsumer:
+    """The test consumer: resolves clicks against the remembered cloud of the clicked stamp,
+    rounding (u, v) to the nearest pixel centre as the ClickToPointSelector does."""
+
+    def __init__(self, keep: int = 200) -> None:
+        self.clouds: collections.OrderedDict[float, OrganizedCloud] = collections.OrderedDict()
+        self.keep = keep
+        self.handled: list[tuple[Click, dict]] = []
+        self.seq = 0
+
+    def remember(self, cloud: OrganizedCloud) -> None:
+        self.clouds[cloud.header.stamp] = cloud
+        while len(self.clouds) > self.keep:
+            self.clouds.popitem(last=False)
+
+    def resolve_clicks(self, queue: ClickQueue) -> None:
+        for ticket in queue.drain():
+            result = self.pick(ticket.click)
+            self.handled.append((ticket.click, result))
+            ticket.resolve(result)
+
+    def pick(self, click: Click) -> dict:
+        cloud = self.clouds.get(click.image_stamp)
+        if cloud is None:
+            return {"accepted": False, "reason": f"no cloud with stamp {click.image_stamp!r}"}
+        u, v = int(round(click.u)), int(round(click.v))  # pixel centres are integers
+        if not (0 <= u < cloud.width and 0 <= v < cloud.height):
+            return {"accepted": False, "reason": f"pixel ({u}, {v}) is outside the "
+                                                 f"{cloud.width}x{cloud.height} image"}
+        xyz = cloud.xyz[v, u]
+        if not np.all(np.isfinite(xyz)):
+            return {"accepted": False, "reason": f"pixel ({u}, {v}) has no stereo match"}
+        self.seq += 1
+        point = PointStamped(cloud.header, xyz.astype(float), seq=self.seq)
+        return {"accepted": True, "reason": "", "point": point.to_dict(), "support": 1,
+                "uncertainty": UNCERTAINTY, "pixel": [u, v]}
+
+
+class StereoSim:
+    """A real Drake Simulator whose 10 Hz ZeroOrderHold events pace the loop. Its monitor, on
+    the simulation thread, plays the stereo head (one frame per period, stamped with the
+    simulation time), publishes the status, and runs the test consumer."""
+
+    def __init__(self, server: PickServer, queue: ClickQueue, consumer: CloudPickConsumer):
+        builder = DiagramBuilder()
+        source = builder.AddSystem(ConstantVectorSource([0.0]))
+        hold = builder.AddSystem(ZeroOrderHold(PERIOD, 1))
+        builder.Connect(source.get_output_port(), hold.get_input_port())
+        self.server, self.queue, self.consumer = server, queue, consumer
+        self._last_frame = None
+        self.simulator = Simulator(builder.Build())
+        self.simulator.set_monitor(self._monitor)
+        self.simulator.Initialize()
+
+    def _monitor(self, context) -> EventStatus:
+        t = context.get_time()
+        k = round(t / PERIOD)
+        if k != self._last_frame and abs(t - k * PERIOD) < 1e-9:
+            self._last_frame = k
+            cloud = synthetic_cloud(t)
+            self.consumer.remember(cloud)
+            self.server.publish_frame(cloud_image(cloud), t, left_image(cloud))
+        self.consumer.resolve_clicks(self.queue)
+        self.server.publish_status({"sim_time": t, **STATUS})
+        return EventStatus.Succeeded()
+
+    @property
+    def time(self) -> float:
+        return self.simulator.get_context().get_time()
+
+    def step(self, periods: int = 1) -> None:
+        for _ in range(periods):
+            self.simulator.AdvanceTo(self.time + PERIOD)
+
+    def run_until(self, done, max_steps: int = 1000) -> bool:
+        """Step until ``done()`` (bounded tries; the short pause lets the HTTP thread run)."""
+        for _ in range(max_steps):
+            if done():
+                return True
+            self.step()
+            time.sleep(0.005)
+        return done()
+
+
+# ---- fixtures and HTTP helpers -------------------------------------------------------------
+
+@dataclass
+class Reply:
+    status: int
+    headers: dict[str, str]
+    body: bytes
+
+    def json(self) -> object:
+        return json.loads(self.body)
+
+
+def wait_until_serving(server: PickServer, tries: int = 100) -> None:
+    for _ in range(tries):
+        try:
+            if request(server, "GET", "/api/status").status == 200:
+                return
+        except OSError:
+            time.sleep(0.02)
+    raise AssertionError(f"{server.url} did not answer")
+
+
+def request(server: PickServer, method: str, path: str, body: bytes | None = None,
+            headers: dict[str, str] | None = None) -> Reply:
+    connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+    try:
+        connection.request(method, path, body=body, headers=headers or {})
+        response = connection.getresponse()
+        return Reply(response.status, {k.lower(): v for k, v in response.getheaders()},
+                     response.read())
+    finally:
+        connection.close()
+
+
+def post_click(server: PickServer, payload: object) -> Reply:
+    return request(server, "POST", "/api/click", json.dumps(payload).encode(),
+                   {"Content-Type": "application/json"})
+
+
+def raw_request(port: int, data: bytes, method: str = "GET") -> Reply:
+    """Send raw bytes, half-close, and read one HTTP answer."""
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
+        try:
+            sock.sendall(data)
+            sock.shutdown(socket.SHUT_WR)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        response = http.client.HTTPResponse(sock, method=method)
+        response.begin()
+        return Reply(response.status, {k.lower(): v for k, v in response.getheaders()},
+                     response.read())
+
+
+def assert_json_error(reply: Reply, *statuses: int, mentions: str = "") -> str:
+    assert reply.status in (statuses or range(400, 500)), (reply.status, reply.body)
+    assert reply.headers["content-type"] == "application/json"
+    message = reply.json()["error"]
+    assert isinstance(message, str) and message
+    assert mentions.lower() in message.lower(), message
+    return message
+
+
+@pytest.fixture
+def queue() -> ClickQueue:
+    return ClickQueue()
+
+
+@pytest.fixture
+def consumer() -> CloudPickConsumer:
+    return CloudPickConsumer()
+
+
+@pytest.fixture
+def server(queue):
+    with PickServer(click_queue=queue, port=0, click_timeout=30.0) as pick_server:
+        wait_until_serving(pick_server)
+        yield pick_server
+    assert pick_server.internal_errors == 0
+
+
+@pytest.fixture
+def sim(server, queue, consumer) -> StereoSim:
+    return StereoSim(server, queue, consumer)
+
+
+@pytest.fixture
+def background():
+    with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+        yield pool
+
+
+# ---- the page and its assets ---------------------------------------------------------------
+
+@pytest.mark.timeout(30)
+def test_page_has_the_element_ids_and_its_assets(server):
+    page = request(server, "GET", "/")
+    assert page.status == 200
+    assert page.headers["content-type"].startswith("text/html")
+    html = page.body.decode()
+    for element_id in ("cloud", "cloud-stamp", "left", "pick-result", "arm-status",
+                       "meshcat-pane"):
+        assert f'id="{element_id}"' in html
+    for asset, kind in (("pick.js", "text/javascript"), ("pick.css", "text/css")):
+        assert f"/static/{asset}" in html
+        reply = request(server, "GET", f"/static/{asset}")
+        assert reply.status == 200 and reply.headers["content-type"].startswith(kind)
+        assert reply.body == (WEB_DIR / asset).read_bytes()
+    head = request(server, "HEAD", "/")
+    assert head.status == 200 and head.body == b""
+
+
+# ---- frames --------------------------------------------------------------------------------
+
+@pytest.mark.timeout(30)
+def test_frame_is_503_json_until_the_first_publish(server):
+    assert_json_error(request(server, "GET", "/api/frame"), 503, mentions="no cloud image")
+    assert_json_error(request(server, "GET", "/api/left"), 503, mentions="no left camera")
+
+
+@pytest.mark.timeout(30)
+def test_frame_after_publish_carries_its_stamp_and_decodes(server, sim):
+    sim.step(3)
+    stamp = sim.time
+    reply = request(server, "GET", "/api/frame")
+    assert reply.status == 200 and reply.headers["content-type"] == "image/png"
+    assert float(reply.headers["x-stamp"]) == stamp
+    assert reply.headers["cache-control"] == "no-store"
+    image = cv2.imdecode(np.frombuffer(reply.body, np.uint8), cv2.IMREAD_UNCHANGED)
+    expected = cloud_image(synthetic_cloud(stamp))
+    assert image.shape == (H, W, 3)
+    np.testing.assert_array_equal(image[:, :, ::-1], expected[:, :, :3])  # PNG is lossless
+    assert tuple(image[10, 2]) == (0, 0, 255)  # pure red (BGR) where stereo failed
+
+    again = request(server, "GET", "/api/frame", headers={"If-None-Match": reply.headers["etag"]})
+    assert again.status == 304 and again.body == b"" and float(again.headers["x-stamp"]) == stamp
+
+    left = request(server, "GET", "/api/left")
+    assert left.status == 200 and left.headers["content-type"] == "image/jpeg"
+    assert float(left.headers["x-stamp"]) == stamp
+    decoded = cv2.imdecode(np.frombuffer(left.body, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape == (H, W, 3)
+
+    sim.step()
+    newer = request(server, "GET", "/api/frame", headers={"If-None-Match": reply.headers["etag"]})
+    assert newer.status == 200 and float(newer.headers["x-stamp"]) == sim.time
+
+
+@pytest.mark.timeout(30)
+def test_publish_frame_copies_and_validates_its_input(server):
+    image = cloud_image(synthetic_cloud(0.0))
+    server.publish_frame(image, 0.5)
+    image[:] = 0  # the caller may reuse its buffer at once
+    reply = request(server, "GET", "/api/frame")
+    decoded = cv2.imdecode(np.frombuffer(reply.body, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert decoded.any()
+    with pytest.raises(ValueError, match="dtype uint8"):
+        server.publish_frame(np.zeros((H, W, 4), np.float32), 1.0)
+    with pytest.raises(ValueError, match=r"shape \(H, W, 4\) or \(H, W, 3\)"):
+        server.publish_frame(np.zeros((H, W, 2), np.uint8), 1.0)
+    with pytest.raises(ValueError, match="stamp"):
+        server.publish_frame(np.zeros((H, W, 4), np.uint8), float("nan"))
+
+
+# ---- status --------------------------------------------------------------------------------
+
+@pytest.mark.timeout(30)
+def test_status_reports_sim_time_goal_hand_error_and_last_pick(server, queue,
+                                                               consumer):
+    empty = request(server, "GET", "/api/status").json()
+    assert empty["sim_time"] is None and empty["last_pick"] is None
+    assert empty["goal"] is None and empty["hand_error"] is None
+    sim = StereoSim(server, queue, consumer)
+    sim.step(2)
+    status = request(server, "GET", "/api/status").json()
+    assert status["sim_time"] == sim.time
+    assert status["goal"] == STATUS["goal"] and status["hand_error"] == STATUS["hand_error"]
+    assert status["camera"] == STATUS["camera"] and status["arm"] == STATUS["arm"]
+    assert status["frame_stamp"] == sim.time and status["last_pick"] is None
+
+    server.publish_status({"sim_time": np.float64(2.5), "goal": np.array([0.1, 0.2, 0.3]),
+                           "hand_error": float("nan"), "arm": {"q": np.zeros(2)}})
+    status = request(server, "GET", "/api/status").json()
+    assert status["sim_time"] == 2.5 and status["goal"] == [0.1, 0.2, 0.3]
+    assert status["hand_error"] is None and status["arm"] == {"q": [0.0, 0.0]}
+
+    server.publish_pick({"accepted": False, "reason": "scripted"})
+    status = request(server, "GET", "/api/status").json()
+    assert status["last_pick"] == {"accepted": False, "reason": "scripted"}
+
+
+# ---- clicks --------------------------------------------------------------------------------
+
+@pytest.mark.timeout(60)
+def test_click_round_trip_gives_the_point_of_the_clicked_frame(server, sim, consumer,
+                                                              background):
+    sim.step(3)
+    clicked_stamp = sim.time
+    sim.step(2)  # newer frames arrive before the click is handled
+    answer = background.submit(post_click, server, {"u": 40.3, "v": 19.6, "stamp": clicked_stamp})
+    assert sim.run_until(answer.done)
+    reply = answer.result()
+    assert reply.status == 200, reply.body
+    result = reply.json()
+    expected = synthetic_cloud(clicked_stamp).xyz[20, 40].astype(float)
+    assert result["accepted"] is True and result["pixel"] == [40, 20]
+    assert result["point"]["frame"] == FRAME and result["point"]["stamp"] == clicked_stamp
+    np.testing.assert_allclose(result["point"]["xyz"], expected, rtol=0, atol=1e-7)
+    click = consumer.handled[-1][0]
+    assert (click.u, click.v, click.image_stamp, click.source) == (40.3, 19.6, clicked_stamp,
+                                                                   "page")
+    status = request(server, "GET", "/api/status").json()
+    assert status["last_pick"] == result
+    assert status["last_pick_seq"] == int(reply.headers["x-pick-seq"])
+
+    for payload, reason in (({"u": 3, "v": 10, "stamp": clicked_stamp}, "no stereo match"),
+                            ({"u": 2000, "v": 5, "stamp": clicked_stamp}, "outside the 64x48"),
+                            ({"u": 40, "v": 20, "stamp": 123.0}, "no cloud with stamp")):
+        answer = background.submit(post_click, server, payload)
+        assert sim.run_until(answer.done)
+        rejected = answer.result()
+        assert rejected.status == 200
+        assert rejected.json()["accepted"] is False and reason in rejected.json()["reason"]
+
+
+@pytest.mark.timeout(30)
+def test_unhandled_click_is_202_and_recorded_once_the_simulation_answers(queue, consumer):
+    with PickServer(click_queue=queue, port=0, click_timeout=0.05) as server:
+        sim = StereoSim(server, queue, consumer)
+        sim.step()
+        reply = post_click(server, {"u": 40, "v": 20, "stamp": sim.time})
+        assert reply.status == 202
+        assert reply.json() == {"accepted": None,
+                                "reason": "queued; the simulation has not handled it yet"}
+        assert len(queue) == 1
+        sim.step()
+        status = request(server, "GET", "/api/status").json()
+        assert status["last_pick"]["accepted"] is True and status["last_pick"]["pixel"] == [40, 20]
+        assert server.internal_errors == 0
+
+
+MALFORMED_CLICKS = [
+    (b"", "not valid JSON"),
+    (b"u=1&v=2", "not valid JSON"),
+    (b"\xff\xfe{}", "not UTF-8"),
+    (b"[1, 2, 3]", "got a JSON array"),
+    (b'"u"', "got a JSON string"),
+    (b"null", "got a JSON null"),
+    (b'{"u": 1, "v": 2}', "missing field 'stamp'"),
+    (b'{"v": 2, "stamp": 1}', "missing field 'u'"),
+    (b'{"u": "1", "v": 2, "stamp": 1}', "field 'u' must be a finite number, got a JSON string"),
+    (b'{"u": 1, "v": true, "stamp": 1}', "field 'v' must be a finite number, got a JSON boolean"),
+    (b'{"u": 1, "v": 2, "stamp": null}', "field 'stamp' must be a finite number"),
+    (b'{"u": [1], "v": 2, "stamp": 1}', "field 'u' must be a finite number, got a JSON array"),
+    (b'{"u": NaN, "v": 2, "stamp": 1}', "field 'u' must be a finite number, got nan"),
+    (b'{"u": 1, "v": -Infinity, "stamp": 1}', "field 'v' must be a finite number"),
+    (b'{"u": 1, "v": 2, "stamp": 1e999}', "field 'stamp' must be a finite number"),
+    (b'{"u": 1, "v": 2, "stamp": 1' + b"0" * 400 + b"}", "field 'stamp' must be a finite"),
+    (b'{"u": 1, "v": 2, "stamp": 1, "w": 4}', "unknown field 'w'"),
+    (b"[" * 2000 + b"]" * 2000, "nested too deeply"),
+]
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("body, message", MALFORMED_CLICKS)
+def test_malformed_click_is_400_naming_what_was_expected(server, queue, body, message):
+    reply = request(server, "POST", "/api/click", body, {"Content-Type": "application/json"})
+    assert_json_error(reply, 400, mentions=message)
+    assert len(queue) == 0
+
+
+@pytest.mark.timeout(30)
+def test_click_transport_errors_are_4xx_json(server, queue):
+    port = server.port
+    good = b'{"u": 1, "v": 2, "stamp": 0}'
+    huge = request(server, "POST", "/api/click", b"{" + b" " * 100_000 + b"}",
+                   {"Content-Type": "application/json"})
+    assert_json_error(huge, 413, mentions="4096-byte limit")
+    form = request(server, "POST", "/api/click", good, {"Content-Type": "text/plain"})
+    assert_json_error(form, 415, mentions="application/json")
+    no_length = raw_request(port, b"POST /api/click HTTP/1.1\r\nHost: x\r\n\r\n" + good)
+    assert_json_error(no_length, 411, mentions="Content-Length")
+    chunked = raw_request(port, b"POST /api/click HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n"
+                                b"1c\r\n" + good + b"\r\n0\r\n\r\n")
+    assert_json_error(chunked, 411, mentions="Transfer-Encoding")
+    short = raw_request(port, b"POST /api/click HTTP/1.1\r\nContent-Length: 90\r\n\r\n" + good)
+    assert_json_error(short, 400, mentions="body ended after 28 of the 90 bytes")
+    for length in (b"-1", b"12abc", b"1e3", b"\xb2"):
+        bad = raw_request(port, b"POST /api/click HTTP/1.1\r\nContent-Length: " + length +
+                          b"\r\n\r\n" + good)
+        assert_json_error(bad, 400, mentions="Content-Length must be one non-negative integer")
+    twice = raw_request(port, b"POST /api/click HTTP/1.1\r\nContent-Length: 28\r\n"
+                              b"Content-Length: 29\r\n\r\n" + good)
+    assert_json_error(twice, 400, mentions="Content-Length")
+    assert len(queue) == 0
+
+
+@pytest.mark.timeout(30)
+def test_content_type_may_carry_parameters_or_be_absent(queue):
+    with PickServer(click_queue=queue, port=0, click_timeout=0.0) as server:
+        body = b'{"u": 1, "v": 2, "stamp": 0}'
+        for headers in ({"Content-Type": "application/json; charset=utf-8"}, {}):
+            reply = request(server, "POST", "/api/click", body, headers)
+            assert reply.status == 202
+        assert [t.click.u for t in queue.drain()] == [1.0, 1.0]
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("method, path, allowed", [
+    ("GET", "/api/click", "POST"), ("PUT", "/api/click", "POST"),
+    ("POST", "/api/status", "GET, HEAD"), ("DELETE", "/", "GET, HEAD"),
+    ("POST", "/api/frame", "GET, HEAD"), ("PATCH", "/static/pick.js", "GET, HEAD"),
+    ("OPTIONS", "/api/left", "GET, HEAD"), ("get", "/", "GET, HEAD"),
+])
+def test_wrong_method_is_405_with_allow(server, method, path, allowed):
+    reply = request(server, method, path)
+    assert_json_error(reply, 405, mentions=f"method {method} is not allowed")
+    assert reply.headers["allow"] == allowed
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("path", ["/nope", "/api", "/api/", "/api/frame/extra", "/static/",
+                                  "/static/missing.js", "/static/pick", "/static/.hidden",
+                                  "/favicon.ico", "/pick_server.py", "/web/index.html"])
+def test_unknown_path_is_404_json(server, path):
+    assert_json_error(request(server, "GET", path), 404)
+
+
+TRAVERSALS = [
+    "/static/../pick_server.py", "/static/%2e%2e/x", "/../etc/passwd", "/static/%2E%2E/types.py",
+    "/static/..%2fpick_server.py", "/static/..%2F..%2Fetc%2Fpasswd", "/static/..%5cpick_server.py",
+    "/static/..\\pick_server.py", "/static/%00", "/static/pick.js%00.png", "/static/%252e%252e/x",
+    "/static/./pick.js", "/static/%2e/pick.js", "/static//etc/passwd", "//etc/passwd",
+    "/static/%c0%ae%c0%ae/pick_server.py", "/static/%ff", "/api/frame/..", "/api/../api/status",
+    "/static/pick.js/..", "etc/passwd", "http://127.0.0.1/../pick_server.py", "*",
+    "/static/" + "/".join([".."] * 8) + "/etc/passwd",
+]
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("path", TRAVERSALS)
+def test_traversal_paths_never_reach_files_outside_web(server, path):
+    reply = raw_request(server.port, f"GET {path} HTTP/1.1\r\nHost: x\r\n\r\n".encode("latin-1"))
+    assert_json_error(reply, 400, 404)
+    assert b"root:" not in reply.body and b"PickServer" not in reply.body
+
+
+BAD_REQUEST_LINES = [
+    b"GARBAGE\r\n\r\n", b"GET /\r\n\r\n", b"GET / HTTP/2.0\r\n\r\n", b"GET / HTTP/1.1 x\r\n\r\n",
+    b"GET / http/1.1\r\n\r\n", b"GET / HTTP/1.x\r\n\r\n", b"   \r\n\r\n",
+    b"\x00\x01\x02 \xff\xfe HTTP/1.1\r\n\r\n", b"G\xc3\xa9T / HTTP/1.1\r\n\r\n",
+    b"GET /" + b"a" * 70_000 + b" HTTP/1.1\r\n\r\n",
+    b"GET / HTTP/1.1\r\nX-Long: " + b"a" * 70_000 + b"\r\n\r\n",
+    b"GET / HTTP/1.1\r\n" + b"".join(b"X-%d: y\r\n" % i for i in range(150)) + b"\r\n",
+]
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("data", BAD_REQUEST_LINES, ids=lambda d: repr(d[:30]))
+def test_malformed_requests_are_4xx_json(server, data):
+    assert_json_error(raw_request(server.port, data))
+
+
+@pytest.mark.timeout(30)
+def test_one_keep_alive_connection_serves_good_and_bad_requests(server, sim):
+    sim.step()
+    connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+    try:
+        for method, path, body, status in (("GET", "/api/status", None, 200),
+                                           ("GET", "/nope", None, 404),
+                                           ("GET", "/api/frame", b"ignored body", 200),
+                                           ("POST", "/api/click", b"{}", 400),
+                                           ("GET", "/", None, 200)):
+            connection.request(method, path, body=body)
+            response = connection.getresponse()
+            response.read()
+            assert response.status == status
+    finally:
+        connection.close()
+
+
+@pytest.mark.timeout(30)
+def test_a_stalled_client_blocks_neither_the_simulation_nor_other_clients(server, sim):
+    stalled = socket.create_connection(("127.0.0.1", server.port), timeout=30)
+    try:  # announces a 100-byte click body and sends one byte of it
+        stalled.sendall(b"POST /api/click HTTP/1.1\r\nContent-Length: 100\r\n\r\n{")
+        sim.step(2)  # publish_frame / publish_status from the simulation thread
+        status = request(server, "GET", "/api/status").json()
+        assert status["sim_time"] == sim.time and status["frame_stamp"] == sim.time
+        assert request(server, "GET", "/api/frame").status == 200
+    finally:
+        stalled.close()
+
+
+# ---- the request parsing rules on their own ------------------------------------------------
+
+@pytest.mark.timeout(10)
+def test_request_path_and_click_body_rules():
+    assert request_path("/static/pick.js?t=1#x") == "/static/pick.js"
+    assert request_path("/static/a%20b.js") == "/static/a b.js"
+    for bad in ("/static/%2e%2e/x", "/a/./b", "/a\\b", "/a%00", "relative", "/%25"):
+        with pytest.raises(RequestError) as error:
+            request_path(bad)
+        assert error.value.status == 400
+    assert parse_click_body(b'{"u": 1, "v": 2.5, "stamp": 0}') == (1.0, 2.5, 0.0)
+
+
+# ---- a property test: 1000+ generated malformed requests ----------------------------------
+
+GET_ROUTES = ["/", "/index.html", "/api/frame", "/api/left", "/api/status", "/api/config"]
+STATIC_FILES = sorted(f"/static/{p.name}" for p in WEB_DIR.iterdir() if p.is_file())
+KNOWN_PATHS = GET_ROUTES + STATIC_FILES + ["/api/click"]
+OTHER_METHODS = ["PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT", "PROPFIND", "BREW",
+                 "get", "Post", "head", "GET\x00", "G(E)T", "M" * 40]
+HEADER_NAMES = ["Host", "Accept", "User-Agent", "Cookie", "Content-Type", "Content-Length",
+                "Transfer-Encoding", "Connection", "Expect", "If-None-Match", "Range",
+                "X-Forwarded-For", "Origin", "Referer", "X-Stamp", "Authorization"]
+SOURCE_MARKERS = [b"root:x:", b"class PickServer", b"def parse_click_body",
+                  b"from __future__ import annotations"]
+
+
+def _servable(method: str, target: str) -> bool:
+    """Whether a well-formed request of this method and target would succeed."""
+    if target.startswith("//"):  # BaseHTTPRequestHandler reads '//x' as '/x'
+        target = "/" + target.lstrip("/")
+    try:
+        path = request_path(target)
+    except RequestError:
+        return False
+    if method in ("GET", "HEAD"):
+        return path in GET_ROUTES or path in STATIC_FILES
+    return method == "POST" and path == "/api/click"
+
+
+def _is_valid_click(body: bytes) -> bool:
+    try:
+        data = json.loads(body)
+    except (ValueError, RecursionError):
+        return False
+    return isinstance(data, dict) and set(data) == {"u", "v", "stamp"} and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+        for x in data.values())
+
+
+header_value = st.text(st.characters(min_codepoint=32, max_codepoint=255), max_size=40)
+header_name = st.one_of(st.sampled_from(HEADER_NAMES),
+                        st.from_regex(r"[A-Za-z][A-Za-z0-9-]{0,15}", fullmatch=True))
+headers = st.lists(st.tuples(header_name, header_value), max_size=6)
+garbage_path = st.one_of(
+    st.sampled_from(TRAVERSALS),
+    st.builds(lambda s: "/" + s, st.text(st.characters(min_codepoint=33, max_codepoint=126),
+                                         max_size=30)),
+    st.builds(lambda p, s: p + s, st.sampled_from(["/static/", "/api/", "/static/..", "/%2e%2e/",
+                                                   "/static/%2e%2e%2f", "//"]),
+              st.text(st.characters(min_codepoint=33, max_codepoint=0x2FF,
+                                    blacklist_characters="\x7f"), max_size=20)),
+)
+bad_click_value = st.one_of(st.text(max_size=5), st.booleans(), st.none(),
+                            st.lists(st.integers(), max_size=2),
+                            st.sampled_from([float("nan"), float("inf"), float("-inf")]),
+                            st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+@st.composite
+def bad_click_body(draw) -> bytes:
+    kind = draw(st.sampled_from(["bytes", "json", "missing", "wrong type", "unknown field"]))
+    if kind == "bytes":
+        body = draw(st.binary(max_size=200))
+    elif kind == "json":
+        body = json.dumps(draw(st.one_of(
+            st.integers(), st.text(max_size=10), st.lists(st.floats(), max_size=4),
+            st.dictionaries(st.text(max_size=6), st.floats(), max_size=4)))).encode()
+    else:
+        click = {"u": draw(st.floats(0, 100)), "v": draw(st.floats(0, 100)),
+                 "stamp": draw(st.floats(0, 10))}
+        if kind == "missing":
+            del click[draw(st.sampled_from(sorted(click)))]
+        elif kind == "wrong type":
+            click[draw(st.sampled_from(sorted(click)))] = draw(bad_click_value)
+        else:
+            click[draw(st.text(min_size=1, max_size=8).filter(lambda k: k not in click))] = 1
+        body = json.dumps(click).encode()
+    return body
+
+
+def _head(method: str, target: str, version: str, fields: list[tuple[str, str]]) -> bytes:
+    lines = [f"{method} {target} {version}"] + [f"{k}: {v}" for k, v in fields]
+    return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1", "replace")
+
+
+@st.composite
+def malformed_request(draw) -> tuple[str, bytes]:
+    """(method, raw bytes) of a request that no correct server may answer with success."""
+    kind = draw(st.sampled_from(["method", "path", "click", "syntax", "framing"]))
+    fields = draw(headers)
+    if kind == "method":  # a method the path does not take
+        target = draw(st.sampled_from(KNOWN_PATHS))
+        method = draw(st.one_of(st.sampled_from(OTHER_METHODS),
+                                st.from_regex(r"[A-Z]{1,12}", fullmatch=True),
+                                st.just("POST" if target != "/api/click" else "GET")))
+        if method in ("GET", "HEAD") and target != "/api/click":
+            method = "PUT"
+        if method == "POST" and target == "/api/click":
+            method = "DELETE"
+        body = draw(st.binary(max_size=64))
+        fields = [f for f in fields if f[0] not in ("Content-Length", "Transfer-Encoding")]
+        return method, _head(method, target, "HTTP/1.1",
+                             [*fields, ("Content-Length", str(len(body)))]) + body
+    if kind == "path":  # traversal or nonsense
+        method = draw(st.sampled_from(["GET", "HEAD", "POST"]))
+        target = draw(garbage_path.map(lambda p: p.encode("latin-1", "replace").decode(
+            "latin-1")).filter(lambda p: not _servable(method, p)))
+        return method, _head(method, target, "HTTP/1.1", fields)
+    if kind == "click":  # POST /api/click with a body that is not a click
+        body = draw(bad_click_body().filter(lambda b: not _is_valid_click(b)))
+        fields = [f for f in fields if f[0] not in ("Content-Length", "Transfer-Encoding",
+                                                    "Content-Type")]
+        content_type = draw(st.sampled_from(["application/json", "application/json; a=b",
+                                             None]))
+        if content_type:
+            fields.append(("Content-Type", content_type))
+        return "POST", _head("POST", "/api/click", "HTTP/1.1",
+                             [*fields, ("Content-Length", str(len(body)))]) + body
+    if kind == "framing":  # a click whose framing or content type is wrong
+        good = b'{"u": 40, "v": 20, "stamp": 0.1}'
+        choice = draw(st.sampled_from(["no length", "chunked", "too long", "short", "bad length",
+                                       "content type"]))
+        fields = [f for f in fields if f[0] not in ("Content-Length", "Transfer-Encoding",
+                                                    "Content-Type", "Expect")]
+        body = good
+        if choice == "chunked":
+            fields.append(("Transfer-Encoding", draw(st.sampled_from(["chunked", "gzip, chunked",
+                                                                      "identity"]))))
+        elif choice == "too long":
+            body = b'{"u": 1, "v": 2, "stamp": 0, "pad": "' + b"x" * draw(
+                st.integers(4100, 70_000)) + b'"}'
+            fields.append(("Content-Length", str(len(body))))
+        elif choice == "short":
+            fields.append(("Content-Length", str(len(good) + draw(st.integers(1, 4000)))))
+        elif choice == "bad length":
+            fields.append(("Content-Length", draw(st.sampled_from(
+                ["-1", "abc", "1e2", " ", "0x20", "99999999999999999999", "²"]))))
+        elif choice == "content type":
+            fields.append(("Content-Length", str(len(good))))
+            fields.append(("Content-Type", draw(st.sampled_from(
+                ["text/plain", "application/x-www-form-urlencoded", "multipart/form-data",
+                 "application/jsonp", "json"]))))
+        return "POST", _head("POST", "/api/click", "HTTP/1.1", fields) + body
+    # syntax: a request line or header block that does not parse
+    choice = draw(st.sampled_from(["garbage", "version", "words", "header"]))
+    if choice == "garbage":
+        line = draw(st.binary(min_size=1, max_size=80).filter(
+            lambda b: b"\n" not in b and b.strip() and len(b.decode("latin-1").split()) != 3))
+        return "GET", line + b"\r\n\r\n"
+    if choice == "version":
+        version = draw(st.sampled_from(["HTTP/2.0", "HTTP/3", "HTTP/1.1.1", "http/1.1", "HTTP/x",
+                                        "HTTP/1." + "1" * 12, "HTTP/", "HTTPS/1.1", "HTTP/-1.1"]))
+        return "GET", _head("GET", draw(st.sampled_from(KNOWN_PATHS)), version, fields)
+    if choice == "words":
+        words = draw(st.lists(st.from_regex(r"[!-~]{1,10}", fullmatch=True), min_size=1,
+                              max_size=6).filter(lambda w: len(w) != 3))
+        return "GET", " ".join(words).encode() + b"\r\n\r\n"
+    many = draw(st.integers(101, 200))
+    return "GET", b"GET / HTTP/1.1\r\n" + b"".join(b"X-%d: v\r\n" % i for i in range(many)) + \
+        b"\r\n"
+
+
+@pytest.mark.timeout(600)
+def test_generated_malformed_requests_all_get_4xx_json_and_the_server_survives(queue):
+    with PickServer(click_queue=queue, port=0, click_timeout=0.05) as server:
+        server.publish_frame(cloud_image(synthetic_cloud(0.1)), 0.1)
+        seen = collections.Counter()
+
+        @settings(max_examples=1100, derandomize=True, deadline=None, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(malformed_request())
+        def answer_is_a_4xx_json_error(case: tuple[str, bytes]) -> None:
+            method, data = case
+            reply = raw_request(server.port, data, method="HEAD" if method == "HEAD" else "GET")
+            seen[reply.status] += 1
+            assert 400 <= reply.status < 500, (data[:200], reply.status, reply.body[:200])
+            assert reply.headers.get("content-type") == "application/json"
+            if method != "HEAD":
+                message = json.loads(reply.body)["error"]
+                assert isinstance(message, str) and message
+            assert not any(marker in reply.body for marker in SOURCE_MARKERS)
+            assert len(queue) == 0, "a malformed request reached the click queue"
+
+        answer_is_a_4xx_json_error()
+        print("statuses of generated requests:", dict(seen))
+        assert sum(seen.values()) >= 1000, seen
+        assert request(server, "GET", "/api/status").status == 200
+        good = request(server, "GET", "/api/frame")
+        assert good.status == 200 and float(good.headers["x-stamp"]) == 0.1
+        assert server.internal_errors == 0
+
+
+# ---- lifecycle -----------------------------------------------------------------------------
+
+@pytest.mark.timeout(30)
+def test_start_stop_and_context_manager(queue):
+    server = PickServer(click_queue=queue, port=0)
+    with pytest.raises(RuntimeError, match="no port until start"):
+        _ = server.url
+    server.start()
+    assert re.fullmatch(r"http://127\.0\.0\.1:\d+/", server.url) and server.serving
+    with pytest.raises(RuntimeError, match="already serving"):
+        server.start()
+    idle = socket.create_connection(("127.0.0.1", server.port))  # an idle keep-alive client
+    port = server.port
+    server.stop()
+    assert not server.serving
+    server.stop()  # a second stop is harmless
+    idle.close()
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=2).close()
+    with PickServer(click_queue=queue, port=0) as again:
+        assert request(again, "GET", "/api/status").status == 200
+    assert not again.serving
+    with pytest.raises(ValueError, match="meshcat_url"):
+        PickServer(click_queue=queue, meshcat_url="localhost:7000")
+    with pytest.raises(TypeError, match="ClickQueue"):
+        PickServer(click_queue=[])  # type: ignore[arg-type]
+
+
+# ---- the page in a real browser ------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing (Debian's chromium package); the browser tests "
+                    f"need it")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def page(browser):
+    context = browser.new_context(viewport={"width": 1400, "height": 1300})
+    tab = context.new_page()
+    tab.set_default_timeout(20_000)
+    errors: list[str] = []
+    tab.on("pageerror", lambda error: errors.append(f"page error: {error}"))
+    tab.on("console", lambda m: errors.append(f"console {m.type}: {m.text}")
+           if m.type == "error" else None)
+    tab.errors = errors
+    yield tab
+    context.close()
+
+
+def shown_numbers(text: str) -> list[float]:
+    return [float(x) for x in re.findall(r"[xyz] (-?\d+\.\d) mm", text)]
+
+
+@pytest.mark.timeout(120)
+def test_browser_click_on_the_cloud_image_shows_the_accepted_point(server, sim, consumer,
+                                                                    page):
+    from playwright.sync_api import expect
+
+    sim.step(3)
+    page.goto(server.url)
+    page.wait_for_function("() => window.pickreach && window.pickreach.state.displayedStamp"
+                           " !== null && document.getElementById('cloud').naturalWidth > 0")
+    shown = page.evaluate("() => window.pickreach.state.displayedStamp")
+    client_w, _, natural_w, natural_h = page.evaluate(
+        "() => { const i = document.getElementById('cloud');"
+        " return [i.clientWidth, i.clientHeight, i.naturalWidth, i.naturalHeight]; }")
+    assert (natural_w, natural_h) == (W, H) and client_w > 4 * W  # CSS scales the image up
+    expect(page.locator("#cloud-stamp")).to_contain_text(f"{shown:.3f} s")
+    expect(page.locator("#arm-status")).to_contain_text("hand error: 12.0 mm")
+    expect(page.locator("#arm-status")).to_contain_text("goal: x 450.0 mm, y -250.0 mm, z 100.0")
+    expect(page.locator("#meshcat-note")).to_contain_text("without meshcat_url")
+    page.wait_for_function("() => document.getElementById('left').naturalWidth > 0")
+
+    box = page.locator("#cloud").bounding_box()
+    u0, v0 = 40, 20  # click near the lower right corner of that pixel, not its centre
+    page.mouse.click(box["x"] + (u0 + 0.85) * box["width"] / W,
+                     box["y"] + (v0 + 0.85) * box["height"] / H)
+    assert sim.run_until(lambda: len(consumer.handled) >= 1)
+    click, result = consumer.handled[0]
+    assert (round(click.u), round(click.v)) == (u0, v0)
+    assert click.u == pytest.approx(u0 + 0.35, abs=0.1) and click.v == pytest.approx(v0 + 0.35,
+                                                                                      abs=0.1)
+    assert click.image_stamp == shown and click.source == "page"
+    assert result["accepted"] is True
+    pick = page.locator("#pick-result")
+    expect(pick).to_contain_text("Accepted")
+    expect(pick).to_contain_text(f"± {UNCERTAINTY * 1000:.1f} mm")
+    expect(pick).to_contain_text(f"frame {FRAME}, stamp {shown:.3f} s, pixel ({u0}, {v0})")
+    np.testing.assert_allclose(shown_numbers(pick.text_content()),
+                               np.array(result["point"]["xyz"]) * 1000, atol=0.051)
+
+    # A red pixel (no stereo match) is rejected, and the page says why.
+    page.mouse.click(box["x"] + 3.5 * box["width"] / W, box["y"] + 10.5 * box["height"] / H)
+    assert sim.run_until(lambda: len(consumer.handled) >= 2)
+    expect(pick).to_contain_text("Rejected: pixel (3, 10) has no stereo match")
+    assert page.errors == []
+
+
+@pytest.mark.timeout(180)
+def test_browser_meshcat_view_loads_and_shift_click_picks_a_cloud_point(queue, consumer,
+                                                                        page):
+    from playwright.sync_api import expect
+    from pydrake.geometry import Meshcat, Rgba
+    from pydrake.math import RigidTransform, RotationMatrix
+    from pydrake.perception import BaseField, Fields, PointCloud
+
+    meshcat = Meshcat()  # Drake's own server, on localhost:7000 or the next free port
+    with PickServer(click_queue=queue, port=0, meshcat_url=meshcat.web_url(),
+                    click_timeout=30.0) as server:
+        sim = StereoSim(server, queue, consumer)
+        sim.step(2)
+        cloud = synthetic_cloud(sim.time)
+        valid = cloud.valid_mask()
+        points = PointCloud(int(valid.sum()), Fields(BaseField.kXYZs | BaseField.kRGBs))
+        points.mutable_xyzs()[:] = cloud.xyz[valid].T
+        points.mutable_rgbs()[:] = cloud.rgb[valid].T
+        meshcat.SetObject(CLOUD_PATH, points, point_size=0.01, rgba=Rgba(1, 1, 1, 1))
+        # The left optical frame at 1 m height looking along world +x (+x right, +y down).
+        R_WC = RotationMatrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+        meshcat.SetTransform(CLOUD_PATH, RigidTransform(R_WC, [0.0, 0.0, 1.0]))
+        meshcat.SetCameraPose(camera_in_world=[-0.7, 0.0, 1.0], target_in_world=[1.0, 0.0, 1.0])
+
+        page.goto(server.url)
+        page.wait_for_function(
+            "(path) => window.pickreach && window.pickreach.findCloudObjects(path).length > 0"
+            " && window.pickreach.state.displayedStamp !== null && window.pickreach.state.status"
+            " && window.pickreach.state.status.camera", arg=CLOUD_PATH)
+        expect(page.locator("#meshcat-note")).to_contain_text("Connected to Meshcat")
+        shown = page.evaluate("() => window.pickreach.state.displayedStamp")
+
+        # Where the cloud point of pixel (u0, v0) is drawn on screen.
+        page.locator("#meshcat-pane").scroll_into_view_if_needed()
+        u0, v0 = 44, 30
+        screen = page.evaluate("""([path, target]) => {
+            const THREE = MeshCat.THREE;
+            const viewer = window.pickreach.state.viewer;
+            const cloud = window.pickreach.findCloudObjects(path)[0];
+            const pos = cloud.geometry.attributes.position;
+            let best = -1, bestD = Infinity;
+            for (let i = 0; i < pos.count; i++) {
+                const d = Math.hypot(pos.getX(i) - target[0], pos.getY(i) - target[1],
+                                     pos.getZ(i) - target[2]);
+                if (d < bestD) { bestD = d; best = i; }
+            }
+            viewer.scene.updateMatrixWorld(true);
+            const p = new THREE.Vector3(pos.getX(best), pos.getY(best), pos.getZ(best));
+            cloud.localToWorld(p);
+            p.project(viewer.camera);
+            const rect = viewer.renderer.domElement.getBoundingClientRect();
+            return {x: rect.left + (p.x + 1) / 2 * rect.width,
+                    y: rect.top + (1 - p.y) / 2 * rect.height, d: bestD,
+                    inside: Math.abs(p.x) < 1 && Math.abs(p.y) < 1 && rect.top >= 0
+                            && rect.bottom <= window.innerHeight};
+        }""", [CLOUD_PATH, cloud.xyz[v0, u0].astype(float).tolist()])
+        assert screen["d"] < 1e-6 and screen["inside"], screen
+
+        page.keyboard.down("Shift")
+        page.mouse.click(screen["x"], screen["y"])
+        page.keyboard.up("Shift")
+        assert sim.run_until(lambda: len(consumer.handled) >= 1)
+        click, result = consumer.handled[0]
+        assert click.u == pytest.approx(u0, abs=0.01) and click.v == pytest.approx(v0, abs=0.01)
+        assert click.image_stamp == shown and result["accepted"] is True
+        expect(page.locator("#pick-result")).to_contain_text(f"pixel ({u0}, {v0})")
+        expect(page.locator("#pick-result")).to_contain_text("Accepted")
+
+        # A plain click (no shift) in the 3-D view only moves the camera: no pick.
+        page.mouse.click(screen["x"], screen["y"])
+        sim.step(3)
+        assert len(consumer.handled) == 1
+        assert server.internal_errors == 0
+    assert page.errors == []
