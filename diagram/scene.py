@@ -224,6 +224,7 @@ def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
         "steering_wheel": (rim(-math.pi / 2), 0.016),          # right side of the rim
         "steering_wheel_bottom": (rim(0.0) if c * 0.17 < 0 else rim(math.pi), 0.016),
         "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), 0.016),
+        "steering_wheel_hub": (np.asarray(m.WHEEL_CENTER, float), 0.025),
         "dashboard": (np.array([m.DASH_FACE_X, -0.30, 0.75]), 0.0),
         "right_knee": (np.array([0.44, -0.11, m.SEAT_TOP_Z + m.PELVIS_ON_SEAT[2] + 0.045]), 0.0),
     }

@@ -34,7 +34,8 @@ def page_status(built: BuiltDiagram, context) -> dict:
     reach = built.systems.get("reach")
     if reach is not None:
         rs = reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
-        out["arm"] = rs
+        out["arm"] = {k: rs[k] for k in ("mode", "control_mode", "anti_windup", "goal_seq",
+                                         "rejected", "reason", "paused", "arrived")}
         out["goal"] = rs["goal_pelvis"]
         out["goal_frame"] = "pelvis"
         out["hand_error"] = rs["hand_error_norm"]
@@ -109,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
                             meshcat={"port": args.meshcat_port})
     meshcat = Meshcat(args.meshcat_port) if args.meshcat_port else Meshcat()
     print(f"Meshcat:   {meshcat.web_url()}", flush=True)
+    # Look over the robot's right shoulder at the controls.
+    meshcat.SetCameraPose([-0.9, -1.1, 1.9], [0.45, -0.1, 0.8])
     built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=not args.synchronous_stereo)
     server = PickServer(click_queue=built.click_queue, host=cfg.server.host, port=args.port,
                         meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout)

@@ -1,0 +1,358 @@
+"""Headless scripted reaches: pick pixels at given times or named scene targets one after
+another, run as fast as the machine allows, write a JSON report and PNG pictures.
+
+    python -m examples.scripted_reach --target shifter_handle --target steering_wheel \\
+        --report out/report.json --plot-dir out/
+    python -m examples.scripted_reach --pick 840 380 --at 0.5 --duration 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydrake.systems.analysis import Simulator
+
+from diagram.build import BuiltDiagram, build_diagram
+from diagram.click_queue import ClickQueue
+from diagram.scene import (
+    named_target_points,
+    project_to_pixel,
+    render_cameras,
+    visible_surface_point,
+)
+from diagram.types import Click
+from examples.common import EventLog, add_config_flags, config_from_flags
+
+CHUNK = 0.05          # s of simulated time between looks at the diagram
+
+
+@dataclass
+class PickPlan:
+    target: str | None            # a named scene target, or None for a pixel pick
+    pixel: tuple | None = None    # (u, v) for a pixel pick
+    at: float | None = None       # when to click (pixel picks; targets go when the last is done)
+
+
+@dataclass
+class PickRecord:
+    plan: PickPlan
+    at: float
+    pixel: tuple
+    image_stamp: float
+    ticket: object
+    result: dict | None = None
+    pick_error: float | None = None
+    goal_pelvis: list | None = None
+    arrived_at: float | None = None
+    final_hand_error: float | None = None
+    errors: list = field(default_factory=list)     # (t, hand error) samples while active
+    done_at: float | None = None
+
+    def report(self) -> dict:
+        r = self.result or {}
+        point = r.get("point")
+        return {
+            "target": self.plan.target,
+            "pixel": [round(float(p), 2) for p in self.pixel],
+            "at": round(self.at, 4),
+            "image_stamp": self.image_stamp,
+            "accepted": bool(r.get("accepted")),
+            "reason": r.get("reason", "not handled"),
+            "point": ({"frame": point["frame"], "stamp": point["stamp"], "xyz": point["xyz"]}
+                      if point else None),
+            "support": r.get("support"),
+            "uncertainty": r.get("uncertainty"),
+            "pick_error": self.pick_error,
+            "goal_pelvis": self.goal_pelvis,
+            "time_to_arrive": (round(self.arrived_at - self.at, 3)
+                               if self.arrived_at is not None else None),
+            "final_hand_error": self.final_hand_error,
+        }
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser(
+        prog="python -m examples.scripted_reach",
+        description="Headless scripted picks and reaches with a JSON report and PNG plots.")
+    parser.add_argument("--pick", nargs=2, type=float, action="append", default=[],
+                        metavar=("U", "V"), help="click pixel (U column, V row); repeatable")
+    parser.add_argument("--at", type=float, action="append", default=[], metavar="T",
+                        help="simulated time of the matching --pick (one per --pick)")
+    names = sorted(named_target_points())
+    parser.add_argument("--target", action="append", default=[], choices=names,
+                        help="pick a named scene target (projected into the camera at the "
+                             "time of the click); repeatable, picked one after another")
+    parser.add_argument("--first-at", type=float, default=0.5, metavar="T",
+                        help="when the first --target is clicked (default %(default)s s)")
+    parser.add_argument("--timeout", type=float, default=8.0, metavar="S",
+                        help="give up on a target's arrival after this long (default "
+                             "%(default)s s)")
+    parser.add_argument("--settle", type=float, default=1.0, metavar="S",
+                        help="keep reaching this long after arrival before the next target "
+                             "(default %(default)s s)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated seconds (default: until every pick is done)")
+    parser.add_argument("--report", metavar="FILE.json", default=None, help="write the report")
+    parser.add_argument("--plot-dir", metavar="DIR", default=None,
+                        help="write hand_error.png and clicks.png here")
+    parser.add_argument("--meshcat", action="store_true", help="also draw in Meshcat")
+    parser.add_argument("--record", metavar="FILE.html", default=None,
+                        help="record the run with Meshcat into a standalone HTML file")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_flags(parser)
+    args = parser.parse_args(argv)
+    if len(args.at) != len(args.pick):
+        parser.error(f"give one --at per --pick: {len(args.pick)} --pick and {len(args.at)} "
+                     f"--at")
+    if not args.pick and not args.target:
+        parser.error("nothing to do: give --target NAME or --pick U V --at T")
+    for t in args.at:
+        if t < 0:
+            parser.error(f"--at {t} must be >= 0")
+    if args.duration is not None and args.duration <= 0:
+        parser.error(f"--duration {args.duration} must be positive")
+    return args
+
+
+class _Progress:
+    """A progress bar on a terminal; a line every few seconds of wall time otherwise."""
+
+    def __init__(self, total: float | None, enabled: bool) -> None:
+        self.total, self.enabled = total, enabled
+        self._tty = sys.stderr.isatty()
+        self._last_wall = -1e9
+
+    def show(self, t: float, wall: float, note: str = "") -> None:
+        if not self.enabled or wall - self._last_wall < (0.25 if self._tty else 5.0):
+            return
+        self._last_wall = wall
+        rtf = t / wall if wall > 0 else 0.0
+        if self.total:
+            n = int(30 * min(t / self.total, 1.0))
+            bar = "[" + "#" * n + "-" * (30 - n) + f"] {t:6.2f}/{self.total:.2f} s"
+        else:
+            bar = f"[sim {t:6.2f} s]"
+        text = f"{bar}  realtime x{rtf:.2f}  {note}"
+        if self._tty:
+            print(f"\r{text:90.90s}", end="", file=sys.stderr, flush=True)
+        else:
+            print(text, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled and self._tty:
+            print(file=sys.stderr)
+
+
+def _latest_frame(built: BuiltDiagram, context):
+    stereo = built.systems["stereo"]
+    return stereo.frame(stereo.GetMyContextFromRoot(context))
+
+
+def _truth_at_pixel(built: BuiltDiagram, context, frame, u: float, v: float):
+    """The true surface point under pixel (u, v) of ``frame`` (its optical frame), from a Drake
+    depth render at the frame's capture pose."""
+    sg = built.scene_graph
+    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+    _, depth = render_cameras(built.config.stereo)
+    z = np.array(query.RenderDepthImage(depth, sg.world_frame_id(), frame.X_WC).data)[:, :, 0]
+    iu, iv = int(round(u)), int(round(v))
+    k = frame.cloud.intrinsics
+    if not (0 <= iu < k.width and 0 <= iv < k.height) or not np.isfinite(z[iv, iu]):
+        return None
+    zz = float(z[iv, iu])
+    return np.array([(iu - k.cx) * zz / k.fx, (iv - k.cy) * zz / k.fy, zz])
+
+
+def run(args) -> dict:
+    cfg = config_from_flags(args, meshcat={"enabled": bool(args.meshcat or args.record)},
+                            server={"enabled": False})
+    queue = ClickQueue()
+    built = build_diagram(cfg, click_queue=queue)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sim.set_target_realtime_rate(0.0)
+    visualizer = built.systems.get("meshcat_visualizer")
+    if args.record and visualizer is not None:
+        visualizer.StartRecording()
+    sim.Initialize()
+    if built.meshcat is not None:
+        print(f"Meshcat: {built.meshcat.web_url()}", flush=True)
+
+    plans = [PickPlan(None, (u, v), t) for (u, v), t in zip(args.pick, args.at, strict=True)]
+    plans.sort(key=lambda p: p.at)
+    targets = [PickPlan(name) for name in args.target]
+    reach = built.systems["reach"]
+    reach_ctx = reach.GetMyContextFromRoot(context)
+    selector = built.systems["selector"]
+    tol = cfg.reach.arrive_tolerance
+    records: list[PickRecord] = []
+    active: PickRecord | None = None
+    log = EventLog()
+    errors_t: list[tuple[float, float]] = []
+    wall0 = time.perf_counter()
+    duration = args.duration
+    progress = _Progress(duration, not args.no_progress)
+    next_target_time = args.first_at
+
+    def submit(plan: PickPlan, t: float) -> PickRecord:
+        frame = _latest_frame(built, context)
+        if plan.target is not None:
+            p_W = visible_surface_point(plan.target, frame.X_WC.translation())
+            u, v, _ = project_to_pixel(frame.X_WC, p_W, frame.cloud.intrinsics)
+        else:
+            u, v = plan.pixel
+        ticket = queue.put(Click(float(u), float(v), frame.cloud.header.stamp, "script"))
+        return PickRecord(plan, t, (u, v), frame.cloud.header.stamp, ticket)
+
+    while True:
+        t = context.get_time()
+        if duration is not None and t >= duration - 1e-9:
+            break
+        # Start the next pick when it is due.
+        if active is None or active.done_at is not None:
+            if plans and plans[0].at <= t + 1e-9:
+                active = submit(plans.pop(0), t)
+                records.append(active)
+            elif targets and not plans and t >= next_target_time - 1e-9:
+                active = submit(targets.pop(0), t)
+                records.append(active)
+            elif not plans and not targets and duration is None:
+                break
+        sim.AdvanceTo(t + CHUNK if duration is None else min(t + CHUNK, duration))
+        t = context.get_time()
+        status = reach.status_output_port().Eval(reach_ctx)
+        log.update(t, selector.status_output_port().Eval(selector.GetMyContextFromRoot(
+            context)), status)
+        if status["hand_error_norm"] is not None:
+            errors_t.append((t, status["hand_error_norm"]))
+        rec = active
+        if rec is None or rec.done_at is not None:
+            continue
+        if rec.result is None and rec.ticket.done():
+            rec.result = rec.ticket.wait(0)
+            frame = _frame_with_stamp(built, context, rec.image_stamp)
+            if rec.result.get("accepted") and frame is not None:
+                truth = _truth_at_pixel(built, context, frame, *rec.pixel)
+                if truth is not None:
+                    rec.pick_error = float(np.linalg.norm(np.array(
+                        rec.result["point"]["xyz"]) - truth))
+            if not rec.result.get("accepted"):
+                rec.done_at = t
+                next_target_time = t
+        accepted_seq = (rec.result or {}).get("point", {}) or {}
+        if accepted_seq and status["goal_seq"] == accepted_seq.get("seq"):
+            rec.goal_pelvis = status["goal_pelvis"]
+            err = status["hand_error_norm"]
+            rec.errors.append((t, err))
+            rec.final_hand_error = err
+            if rec.arrived_at is None and err is not None and err < tol:
+                rec.arrived_at = t
+        settled = rec.arrived_at is not None and t - rec.arrived_at >= args.settle - 1e-9
+        timed_out = t - rec.at >= args.timeout - 1e-9
+        if rec.result is not None and (settled or timed_out) and (
+                plans or targets or duration is None):
+            rec.done_at = t
+            next_target_time = t
+        progress.show(t, time.perf_counter() - wall0,
+                      f"pick {len(records)}: {rec.plan.target or rec.pixel}")
+    progress.close()
+    wall = time.perf_counter() - wall0
+    sim_t = context.get_time()
+    report = {
+        "run": {"sim_seconds": round(sim_t, 4), "wall_seconds": round(wall, 3),
+                "realtime_factor": round(sim_t / wall, 3) if wall > 0 else None,
+                "config": cfg.to_dict()},
+        "picks": [r.report() for r in records],
+    }
+    if args.record and visualizer is not None:
+        visualizer.StopRecording()
+        visualizer.PublishRecording()
+        Path(args.record).write_text(built.meshcat.StaticHtml())
+        print(f"recording written to {args.record}")
+    if args.plot_dir:
+        _plots(Path(args.plot_dir), built, context, records, errors_t, tol)
+    return report
+
+
+def _frame_with_stamp(built, context, stamp):
+    frame = _latest_frame(built, context)
+    if abs(frame.cloud.header.stamp - stamp) < 1e-6:
+        return frame
+    # The selector keeps recent clouds; for the truth we only need the capture pose, which the
+    # transform store has: rebuild X_WC from it.
+    store = built.systems["transforms"]
+    buffer = store.transforms_output_port().Eval(store.GetMyContextFromRoot(context))
+    try:
+        X_WC = buffer.lookup("world", "left_camera_optical_frame", stamp)
+    except LookupError:
+        return None
+    return type(frame)(frame.index, frame.cloud, frame.cloud_rgba, frame.left_rgba, X_WC, {})
+
+
+def _plots(out: Path, built, context, records, errors_t, tol) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 4), dpi=110)
+    if errors_t:
+        t, e = np.array(errors_t).T
+        ax.semilogy(t, np.maximum(e, 1e-4) * 1000, lw=1.5, label="hand error")
+    ax.axhline(tol * 1000, color="tab:green", ls="--", lw=1, label=f"{tol * 1000:.0f} mm")
+    for r in records:
+        ax.axvline(r.at, color="tab:orange", lw=0.8)
+        ax.annotate(r.plan.target or f"({r.pixel[0]:.0f},{r.pixel[1]:.0f})", (r.at, 0.98),
+                    xycoords=("data", "axes fraction"), rotation=90, va="top", fontsize=8)
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("|p_goal - p_hand| (mm)")
+    ax.set_title("right hand error, goals in pelvis")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "hand_error.png")
+    plt.close(fig)
+    frame = _latest_frame(built, context)
+    img = cv2.cvtColor(np.ascontiguousarray(frame.cloud_rgba[:, :, :3]), cv2.COLOR_RGB2BGR)
+    for i, r in enumerate(records):
+        u, v = (int(round(c)) for c in r.pixel)
+        ok = bool((r.result or {}).get("accepted"))
+        color = (0, 220, 0) if ok else (255, 255, 255)
+        cv2.circle(img, (u, v), 9, color, 2, cv2.LINE_AA)
+        cv2.putText(img, f"{i + 1} {r.plan.target or ''}", (u + 12, v - 6),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
+    cv2.putText(img, f"cloud image, stamp {frame.cloud.header.stamp:.2f} s (red: no stereo)",
+                (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.imwrite(str(out / "clicks.png"), img)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    report = run(args)
+    for p in report["picks"]:
+        err = p["final_hand_error"]
+        print(f"{p['target'] or 'pixel'} at {p['pixel']}: "
+              f"{'accepted' if p['accepted'] else 'rejected: ' + p['reason']}"
+              + (f", pick error {p['pick_error'] * 1000:.1f} mm" if p["pick_error"] else "")
+              + (f", arrived in {p['time_to_arrive']:.2f} s" if p["time_to_arrive"] else "")
+              + (f", final hand error {err * 1000:.1f} mm" if err is not None else ""))
+    run_info = report["run"]
+    print(f"simulated {run_info['sim_seconds']:.2f} s in {run_info['wall_seconds']:.1f} s "
+          f"(realtime factor {run_info['realtime_factor']})")
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2))
+        print(f"report written to {args.report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

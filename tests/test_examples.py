@@ -1,0 +1,192 @@
+"""The two examples as users run them: the scripted run with its report and pictures, and the
+interactive one (a real process, its HTTP pages, a real browser click, Ctrl-C)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import cv2
+import pytest
+
+from diagram.build import build_diagram
+from diagram.config import Config
+from diagram.scene import camera_intrinsics, project_to_pixel, visible_surface_point
+from examples import scripted_reach
+
+ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = "/usr/bin/chromium"
+SMALL = ["--resolution", "640x360"]
+
+
+@pytest.mark.timeout(400)
+def test_scripted_reach_on_three_named_targets_writes_report_and_pictures(tmp_path):
+    report_path = tmp_path / "report.json"
+    code = scripted_reach.main([
+        "--target", "shifter_handle", "--target", "steering_wheel",
+        "--target", "steering_wheel_hub", *SMALL, "--no-progress",
+        "--report", str(report_path), "--plot-dir", str(tmp_path / "plots")])
+    assert code == 0
+    report = json.loads(report_path.read_text())
+    assert set(report["run"]) >= {"sim_seconds", "wall_seconds", "realtime_factor", "config"}
+    picks = report["picks"]
+    assert [p["target"] for p in picks] == ["shifter_handle", "steering_wheel",
+                                            "steering_wheel_hub"]
+    for p in picks:
+        print(p["target"], p["pick_error"], p["time_to_arrive"], p["final_hand_error"])
+        assert p["accepted"], p["reason"]
+        assert p["point"]["frame"] == "left_camera_optical_frame"
+        assert p["pick_error"] < 0.01
+        assert p["time_to_arrive"] is not None
+        assert p["final_hand_error"] < 0.01
+        assert len(p["goal_pelvis"]) == 3
+    for name in ("hand_error.png", "clicks.png"):
+        image = cv2.imread(str(tmp_path / "plots" / name))
+        assert image is not None and image.shape[0] > 100, name
+
+
+def test_scripted_reach_explains_bad_flags(capsys):
+    with pytest.raises(SystemExit) as e:
+        scripted_reach.main(["--pick", "10", "10"])
+    assert e.value.code == 2
+    assert "one --at per --pick" in capsys.readouterr().err
+
+
+def _shifter_pixel(width: int, height: int) -> tuple[float, float]:
+    cfg = Config(with_selector=False, with_reach=False).with_overrides(
+        meshcat={"enabled": False}, stereo={"width": width, "height": height})
+    built = build_diagram(cfg)
+    context = built.create_context()
+    plant = built.plant
+    X_WC = plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(
+        plant.GetMyContextFromRoot(context))
+    p_W = visible_surface_point("shifter_handle", X_WC.translation())
+    u, v, _ = project_to_pixel(X_WC, p_W, camera_intrinsics(cfg.stereo))
+    return u, v
+
+
+class App:
+    """python -m examples.hmi_reach as a child process."""
+
+    def __init__(self, *extra: str) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "examples.hmi_reach", "--port", "0", *SMALL,
+             "--duration", "300", *extra],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        self.page = self._wait_for_line("Pick page:").split()[-1]
+        self.meshcat = next(ln for ln in self.lines if ln.startswith("Meshcat:")).split()[-1]
+
+    def _wait_for_line(self, prefix: str) -> str:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+            if line.startswith(prefix):
+                return line.strip()
+        raise AssertionError("the app exited early:\n" + "\n".join(self.lines))
+
+    def get(self, path: str, timeout: float = 10.0):
+        return urllib.request.urlopen(self.page.rstrip("/") + path, timeout=timeout)
+
+    def wait_for_frame(self) -> float:
+        for _ in range(600):            # bounded: each try waits on the server, not a sleep
+            try:
+                with self.get("/api/frame") as r:
+                    return float(r.headers["X-Stamp"])
+            except urllib.error.HTTPError as e:
+                if e.code != 503:
+                    raise
+                with self.get("/api/status"):
+                    pass
+        raise AssertionError("no stereo frame reached the page")
+
+    def stop(self) -> tuple[int, str]:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        out, _ = self.proc.communicate(timeout=60)
+        self.lines += out.splitlines()
+        return self.proc.returncode, "\n".join(self.lines)
+
+
+@pytest.mark.timeout(300)
+def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint():
+    u, v = _shifter_pixel(640, 360)
+    app = App()
+    try:
+        with app.get("/") as r:
+            assert "cloud" in r.read().decode()
+        with urllib.request.urlopen(app.meshcat, timeout=10) as r:
+            assert r.status == 200 and "meshcat" in r.read().decode().lower()
+        stamp = app.wait_for_frame()
+        body = json.dumps({"u": u, "v": v, "stamp": stamp}).encode()
+        request = urllib.request.Request(app.page + "api/click", data=body, method="POST",
+                                         headers={"Content-Type": "application/json"})
+        with urllib.request.urlopen(request, timeout=30) as r:
+            result = json.loads(r.read())
+        print("click result:", result)
+        assert result["accepted"], result
+        assert result["point"]["stamp"] == pytest.approx(stamp)
+        with pytest.raises(urllib.error.HTTPError) as bad:
+            urllib.request.urlopen(urllib.request.Request(
+                app.page + "api/click", data=b"{not json", method="POST",
+                headers={"Content-Type": "application/json"}), timeout=10)
+        assert bad.value.code == 400
+        assert "error" in json.loads(bad.value.read())
+        for _ in range(2000):            # bounded: until the goal reaches the integrator
+            with app.get("/api/status") as r:
+                status = json.loads(r.read())
+            if status["arm"]["goal_seq"] >= 1 and status["goal"] is not None:
+                break
+        assert status["arm"]["goal_seq"] >= 1, status
+        assert status["sim_time"] > stamp                  # the loop kept running
+    finally:
+        code, output = app.stop()
+    print(output[-2000:])
+    assert code == 0, output
+    assert "interrupted; stopping" in output
+    assert "pick accepted" in output and "new goal in pelvis" in output
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser at {CHROMIUM}; "
+                    "install Debian's chromium (.ci/run does)")
+def test_browser_click_on_the_shifter_handle_shows_the_accepted_point():
+    from playwright.sync_api import sync_playwright
+
+    u, v = _shifter_pixel(640, 360)
+    app = App()
+    try:
+        app.wait_for_frame()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+                "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                "--disable-quic", "--no-first-run", "--disable-component-update",
+                "--disable-sync"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(app.page)
+            page.wait_for_function(
+                "() => { const i = document.querySelector('#cloud');"
+                " return i && i.naturalWidth > 0; }", timeout=60000)
+            box = page.locator("#cloud").bounding_box()
+            scale = box["width"] / 640.0
+            page.locator("#cloud").click(position={"x": (u + 0.5) * scale,
+                                                   "y": (v + 0.5) * scale})
+            page.wait_for_function(
+                "() => document.querySelector('#pick-result').dataset.state === 'accepted'",
+                timeout=60000)
+            text = page.locator("#pick-result").inner_text()
+            shot = ROOT / "out" / "pick_page.png"
+            shot.parent.mkdir(exist_ok=True)
+            page.screenshot(path=str(shot))
+            browser.close()
+        print("page shows:", text)
+        assert "left_camera_optical_frame" in text or "mm" in text
+    finally:
+        code, output = app.stop()
+    assert code == 0, output
