@@ -158,6 +158,39 @@ def filled_buffer(n_edges: int, n_samples: int, chain: bool) -> TransformBuffer:
     return buf
 
 
+def robot_scene_step_us(with_store: bool, warmup: float, seconds: float) -> float:
+    """Wall µs per plant step of the real robot-in-cabin plant (the DESIGN.md frames), with or
+    without the store recording them at 100 Hz."""
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from diagram.config import Config
+    from diagram.scene import FRAME_TREE, add_scene, set_start_pose, start_positions
+    from diagram.systems.joint_command import JointCommandMux
+
+    cfg = Config()
+    builder = DiagramBuilder()
+    scene = add_scene(builder, cfg)
+    plant = scene.plant
+    mux = builder.AddSystem(JointCommandMux(joint_names=scene.actuated_joints,
+                                            q_start=start_positions(scene, cfg),
+                                            arm_joints=cfg.reach.joints))
+    builder.Connect(mux.desired_state_output_port(),
+                    plant.get_desired_state_input_port(scene.robot))
+    zero = builder.AddSystem(ConstantVectorSource([0.0] * plant.num_actuated_dofs(scene.robot)))
+    builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
+    if with_store:
+        StampedTransformStore.AddToBuilder(builder, plant=plant, tree=FRAME_TREE)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    set_start_pose(plant, plant.GetMyMutableContextFromRoot(context), cfg)
+    sim = Simulator(diagram, context)
+    sim.AdvanceTo(warmup)
+    t0 = time.perf_counter()
+    sim.AdvanceTo(warmup + seconds)
+    steps = seconds / cfg.plant.time_step
+    return (time.perf_counter() - t0) / steps * 1e6
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="shorter runs, noisier numbers")
@@ -228,6 +261,18 @@ def main(argv: list[str] | None = None) -> None:
                 f"{(stored['step_us'] - bare['step_us']) * STORE_PERIOD / PLANT_STEP:.1f}",
             ),
         ]
+
+    # The real scene: 9-DOF robot in the cabin, SAP, 2 ms steps; the store records the six
+    # DESIGN.md frames every 5th step.
+    scene_seconds = 1.0 if args.quick else 3.0
+    bare_us = min(robot_scene_step_us(False, 0.5, scene_seconds) for _ in range(repeats))
+    store_us = min(robot_scene_step_us(True, 0.5, scene_seconds) for _ in range(repeats))
+    share = (store_us - bare_us) / bare_us
+    rows += [
+        ("robot scene: diagram per 2 ms plant step, no store (µs)", f"{bare_us:.1f}"),
+        ("robot scene: diagram per 2 ms plant step, with store (µs)", f"{store_us:.1f}"),
+        ("robot scene: store share of a step (target <= 5%)", f"{share * 100:.1f}%"),
+    ]
 
     width = max(len(name) for name, _ in rows)
     print(

@@ -47,7 +47,7 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray, num_disparities: i
                  block_size: int = 5, mode: str = "sgbm3way", uniqueness_ratio: int = 15,
                  speckle_window: int = 100, speckle_range: int = 2, lr_max_diff: float = 1.0,
                  texture_threshold: float = 4.0, min_disparity: int = 0,
-                 refine_iterations: int = 2) -> np.ndarray:
+                 refine_iterations: int = 1) -> np.ndarray:
     """Disparity (pixels, float32, sub-pixel) of a rectified RGB pair, NaN where untrustworthy.
 
     Matching is OpenCV's StereoSGBM on the grey images. A pixel is NaN when SGBM finds no
@@ -172,11 +172,11 @@ def disparity_to_xyz(disparity: np.ndarray, fx: float, fy: float, cx: float, cy:
 
 def cloud_image(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     """RGBA image of a cloud: its colour where valid, pure red where stereo failed (the seed's)."""
-    valid = np.isfinite(xyz[..., 2])
-    out = np.empty(rgb.shape[:2] + (4,), np.uint8)
-    out[..., :3] = INVALID_RGB
-    out[..., 3] = 255
-    out[valid, :3] = rgb[valid]
+    out = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2RGBA)
+    invalid = (~np.isfinite(xyz[..., 2])).view(np.uint8)
+    red = np.empty_like(out)
+    red[:] = (*INVALID_RGB, 255)
+    cv2.copyTo(red, invalid, out)
     return out
 
 
@@ -238,8 +238,7 @@ def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.
     k = intrinsics
     xyz = disparity_to_xyz(disparity, k.fx, k.fy, k.cx, k.cy, cfg.baseline)
     rgba = cloud_image(xyz, left_rgb)
-    left_rgba = np.concatenate([left_rgb, np.full(left_rgb.shape[:2] + (1,), 255, np.uint8)],
-                               axis=2)
+    left_rgba = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2RGBA)
     t2 = time.perf_counter()
     _freeze(xyz, left_rgb, rgba, left_rgba)
     cloud = OrganizedCloud(header=Header(stamp=float(stamp), frame_id=LEFT_FRAME), xyz=xyz,
