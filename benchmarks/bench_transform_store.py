@@ -32,6 +32,7 @@ from diagram.systems.transform_store import (  # noqa: E402
 from diagram.types import Header, PointStamped  # noqa: E402
 
 PLANT_STEP = 0.001  # s, discrete plant time step
+PLANT_STEP_SCENE = 0.002  # s, the robot scene's plant step (Config().plant.time_step)
 STORE_PERIOD = 0.01  # s, 100 Hz
 CACHE = 10.0  # s, the store's default cache_duration
 
@@ -158,13 +159,17 @@ def filled_buffer(n_edges: int, n_samples: int, chain: bool) -> TransformBuffer:
     return buf
 
 
-def robot_scene_step_us(with_store: bool, warmup: float, seconds: float) -> float:
-    """Wall µs per plant step of the real robot-in-cabin plant (the DESIGN.md frames), with or
-    without the store recording them at 100 Hz."""
+def _robot_scene(with_store: bool):
     from pydrake.systems.primitives import ConstantVectorSource
 
     from diagram.config import Config
-    from diagram.scene import FRAME_TREE, add_scene, set_start_pose, start_positions
+    from diagram.scene import (
+        FRAME_TREE,
+        add_scene,
+        set_start_pose,
+        start_positions,
+        welded_edges,
+    )
     from diagram.systems.joint_command import JointCommandMux
 
     cfg = Config()
@@ -179,16 +184,45 @@ def robot_scene_step_us(with_store: bool, warmup: float, seconds: float) -> floa
     zero = builder.AddSystem(ConstantVectorSource([0.0] * plant.num_actuated_dofs(scene.robot)))
     builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
     if with_store:
-        StampedTransformStore.AddToBuilder(builder, plant=plant, tree=FRAME_TREE)
+        StampedTransformStore.AddToBuilder(builder, plant=plant, tree=FRAME_TREE,
+                                           static=welded_edges(plant))
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     set_start_pose(plant, plant.GetMyMutableContextFromRoot(context), cfg)
+    return cfg, scene, diagram, context
+
+
+def robot_scene_step_us(with_store: bool, warmup: float, seconds: float) -> float:
+    """Wall µs per plant step of the real robot-in-cabin plant (the DESIGN.md frames), with or
+    without the store recording them at 100 Hz."""
+    cfg, _, diagram, context = _robot_scene(with_store)
     sim = Simulator(diagram, context)
     sim.AdvanceTo(warmup)
     t0 = time.perf_counter()
     sim.AdvanceTo(warmup + seconds)
-    steps = seconds / cfg.plant.time_step
-    return (time.perf_counter() - t0) / steps * 1e6
+    return (time.perf_counter() - t0) / (seconds / cfg.plant.time_step) * 1e6
+
+
+def robot_store_update_us(seconds: float) -> float:
+    """Wall µs of one store update on the robot's frames, the store alone (its input fixed to
+    the robot's start state), so the number is not buried in the plant's run-to-run noise."""
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from diagram.scene import FRAME_TREE, welded_edges
+
+    _, scene, diagram, context = _robot_scene(False)
+    plant = scene.plant
+    x = plant.GetPositionsAndVelocities(plant.GetMyContextFromRoot(context))
+    builder = DiagramBuilder()
+    source = builder.AddSystem(ConstantVectorSource(x))
+    store = builder.AddSystem(StampedTransformStore(plant=plant, tree=FRAME_TREE,
+                                                    static=welded_edges(plant)))
+    builder.Connect(source.get_output_port(), store.robot_state_input_port())
+    sim = Simulator(builder.Build())
+    sim.AdvanceTo(CACHE + 0.5)                       # rings full: the steady state
+    t0 = time.perf_counter()
+    sim.AdvanceTo(CACHE + 0.5 + seconds)
+    return (time.perf_counter() - t0) / (seconds / STORE_PERIOD) * 1e6
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -263,15 +297,18 @@ def main(argv: list[str] | None = None) -> None:
         ]
 
     # The real scene: 9-DOF robot in the cabin, SAP, 2 ms steps; the store records the six
-    # DESIGN.md frames every 5th step.
+    # DESIGN.md frames (three of them welded, so static) every 5th step. Best of several runs:
+    # this VM's step time wanders by +-20% between runs, more than the store costs.
     scene_seconds = 1.0 if args.quick else 3.0
-    bare_us = min(robot_scene_step_us(False, 0.5, scene_seconds) for _ in range(repeats))
-    store_us = min(robot_scene_step_us(True, 0.5, scene_seconds) for _ in range(repeats))
-    share = (store_us - bare_us) / bare_us
+    step_us = min(robot_scene_step_us(False, 0.5, scene_seconds)
+                  for _ in range(max(repeats, 2) + 1))
+    update_us = min(robot_store_update_us(scene_seconds * 2) for _ in range(max(repeats, 2) + 1))
+    per_step = update_us * PLANT_STEP_SCENE / STORE_PERIOD
     rows += [
-        ("robot scene: diagram per 2 ms plant step, no store (µs)", f"{bare_us:.1f}"),
-        ("robot scene: diagram per 2 ms plant step, with store (µs)", f"{store_us:.1f}"),
-        ("robot scene: store share of a step (target <= 5%)", f"{share * 100:.1f}%"),
+        ("robot scene: diagram per 2 ms plant step, no store (µs)", f"{step_us:.1f}"),
+        ("robot scene: one store update, 3 moving + 3 static frames (µs)", f"{update_us:.1f}"),
+        ("robot scene: store per plant step, amortized (µs)", f"{per_step:.1f}"),
+        ("robot scene: store share of a step (target <= 5%)", f"{per_step / step_us:.1%}"),
     ]
 
     width = max(len(name) for name, _ in rows)

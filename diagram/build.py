@@ -21,6 +21,7 @@ from diagram.scene import (
     render_cameras,
     set_start_pose,
     start_positions,
+    welded_edges,
 )
 from diagram.systems.joint_command import JointCommandMux
 from diagram.systems.stereo_depth import StereoDepthRenderer
@@ -101,7 +102,7 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
 
     store = builder.AddNamedSystem("transforms", StampedTransformStore(
         plant=plant, tree=FRAME_TREE, period=config.transforms.period,
-        cache_duration=config.transforms.cache_duration))
+        cache_duration=config.transforms.cache_duration, static=welded_edges(plant)))
     builder.Connect(plant.get_state_output_port(), store.robot_state_input_port())
     systems["transforms"] = store
 

@@ -56,6 +56,21 @@ FRAME_TREE = {
 }
 
 
+def welded_edges(plant: MultibodyPlant, tree: dict = FRAME_TREE) -> tuple[str, ...]:
+    """Children of ``tree`` whose pose in their parent can never change (only welds between the
+    two bodies): the store records those once, as static transforms."""
+    out = []
+    for child, (parent, plant_name) in tree.items():
+        parent_frame = (plant.world_frame() if parent == "world"
+                        else plant.GetFrameByName(tree[parent][1]))
+        child_body = plant.GetFrameByName(plant_name).body()
+        welded = {b.index() for b in plant.GetBodiesWeldedTo(child_body)}
+        if parent_frame.body().index() in welded or parent_frame.body().index() == \
+                child_body.index():
+            out.append(child)
+    return tuple(out)
+
+
 @dataclass
 class Scene:
     """Handles to what add_scene built."""

@@ -1,0 +1,222 @@
+"""Robust pick (click_selector.robust_pick) versus the seed's single-pixel pick.
+
+Run from the repository root as ``python -m benchmarks.bench_picking`` (or
+``python benchmarks/bench_picking.py``); ``--quick`` uses 200 clicks instead of 1000.
+
+For each image-noise level the diagram (plant + stereo, 1024x544) is built and initialized, so
+its first cloud is captured at t = 0 with the robot still in that pose; ground truth is a Drake
+depth and label render of the left camera at the cloud's capture pose ``frame.X_WC`` (as
+tests/test_click_selector.py::true_points). The same random clicks, on textured surfaces
+(dashboard and steering wheel, each label eroded 10 px), go to both pickers in every cloud.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from benchmarks.bench_stereo import (  # noqa: E402
+    TEXTURED_BODIES,
+    CpuWatch,
+    bench_config,
+    body_masks,
+    capture,
+    format_table,
+    ground_truth,
+    machine_lines,
+    progress,
+)
+from diagram.config import SelectorConfig  # noqa: E402
+from diagram.systems.click_selector import PickResult, robust_pick, single_pixel_pick  # noqa: E402
+from diagram.types import Click, OrganizedCloud  # noqa: E402
+
+NOISES = (0.0, 1.5, 4.0, 8.0)       # grey levels of Gaussian image noise
+WINDOWS = (5, 10, 15)               # px, window_radius rows (at WINDOW_NOISE)
+WINDOW_NOISE = 1.5
+ERODE_PX = 10                       # px kept away from every label border
+SEED = 20240611                     # click sampling
+GAUSSIAN_MEDIAN_ABS = 0.6745        # median |e|/σ of a Gaussian: a calibrated σ gives this
+GROSS = 0.020                       # m, an error beyond this is "on the wrong surface"
+
+
+@dataclasses.dataclass
+class Outcome:
+    accepted: np.ndarray            # (n,) bool
+    error: np.ndarray               # (n,) 3-D error (m), NaN where rejected
+    error_z: np.ndarray             # (n,) signed z error (m), NaN where rejected
+    sigma: np.ndarray               # (n,) reported σz (m), NaN where rejected
+    seconds: list                   # per-call wall time
+
+
+def run_picker(pick: Callable[[OrganizedCloud, Click], PickResult], cloud: OrganizedCloud,
+               clicks: np.ndarray, xyz_true: np.ndarray) -> Outcome:
+    n = len(clicks)
+    out = Outcome(np.zeros(n, bool), np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan),
+                  [])
+    for i, (u, v) in enumerate(clicks):
+        click = Click(float(u), float(v), cloud.header.stamp, "bench")
+        t0 = time.perf_counter()
+        result = pick(cloud, click)
+        out.seconds.append(time.perf_counter() - t0)
+        if not result.accepted:
+            continue
+        p_true = xyz_true[v, u]
+        out.accepted[i] = True
+        out.error[i] = np.linalg.norm(result.point.point - p_true)
+        out.error_z[i] = result.point.point[2] - p_true[2]
+        out.sigma[i] = result.uncertainty
+    return out
+
+
+def pct(mask: np.ndarray) -> str:
+    return f"{mask.mean():.1%}" if mask.size else "-"
+
+
+def mm(values: np.ndarray, q: float) -> str:
+    values = values[np.isfinite(values)]
+    return f"{np.percentile(values, q) * 1e3:.2f}" if values.size else "-"
+
+
+def calibration(o: Outcome) -> str:
+    ok = o.accepted & (o.sigma > 0)
+    return f"{np.median(np.abs(o.error_z[ok]) / o.sigma[ok]):.2f}" if ok.any() else "-"
+
+
+def gross(o: Outcome, mask: np.ndarray) -> str:
+    sel = o.accepted & mask
+    return f"{(o.error[sel] > GROSS).mean():.1%}" if sel.any() else "-"
+
+
+def own_row(noise: float, window: int, robust: Outcome, single: Outcome,
+            searchable: np.ndarray) -> list[str]:
+    """Each picker on the clicks it accepted."""
+    every = np.ones(len(robust.accepted), bool)
+    return [
+        f"{noise:g}", f"{window}", f"{len(robust.accepted)}",
+        f"{pct(robust.accepted)} ({pct(robust.accepted[searchable])})",
+        f"{pct(single.accepted)} ({pct(single.accepted[searchable])})",
+        mm(robust.error, 50), mm(robust.error, 90), mm(single.error, 50), mm(single.error, 90),
+        _ratio(single.error[single.accepted], robust.error[robust.accepted], 50),
+        gross(robust, every), gross(single, every),
+        calibration(robust), calibration(single),
+    ]
+
+
+def _ratio(a: np.ndarray, b: np.ndarray, q: float) -> str:
+    if not (a.size and b.size):
+        return "-"
+    return f"{np.percentile(a, q) / np.percentile(b, q):.1f}x"
+
+
+def paired_row(noise: float, window: int, robust: Outcome, single: Outcome) -> list[str]:
+    """The clicks both accepted, and the ones only the robust pick accepted."""
+    both = robust.accepted & single.accepted
+    only = robust.accepted & ~single.accepted
+    r_both, s_both = robust.error[both], single.error[both]
+    return [
+        f"{noise:g}", f"{window}", f"{int(both.sum())}",
+        mm(r_both, 50), mm(r_both, 90), mm(s_both, 50), mm(s_both, 90),
+        _ratio(s_both, r_both, 50), _ratio(s_both, r_both, 90),
+        f"{int(only.sum())}", mm(robust.error[only], 50), mm(robust.error[only], 90),
+        gross(robust, only),
+        f"{np.median(robust.seconds) * 1e6:.0f}", f"{np.median(single.seconds) * 1e6:.0f}",
+    ]
+
+
+def sample_clicks(built, labels: np.ndarray, count: int) -> np.ndarray:
+    textured = body_masks(built, labels, TEXTURED_BODIES, ERODE_PX)
+    vs, us = np.nonzero(textured)
+    rng = np.random.default_rng(SEED)
+    idx = rng.choice(len(us), size=min(count, len(us)), replace=False)
+    return np.stack([us[idx], vs[idx]], axis=1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="200 clicks instead of 1000")
+    parser.add_argument("--clicks", type=int, default=None,
+                        help="number of random clicks (default 1000, --quick 200)")
+    args = parser.parse_args(argv)
+    n_clicks = args.clicks or (200 if args.quick else 1000)
+    if n_clicks < 1:
+        parser.error(f"--clicks={n_clicks} must be >= 1")
+
+    start = time.perf_counter()
+    watch = CpuWatch()
+    print("Picking benchmark: robust_pick vs single_pixel_pick on the stereo cloud"
+          + (" (--quick)" if args.quick else ""))
+    for line in machine_lines():
+        print(line)
+    print()
+    sys.stdout.flush()
+
+    own_rows: list[list[str]] = []
+    paired_rows: list[list[str]] = []
+    clicks = searchable = None
+    default_sel: SelectorConfig | None = None
+    for noise in NOISES:
+        progress(f"noise {noise:g}: capture and ground truth")
+        built, context, frame = capture(bench_config(noise_std=float(noise)))
+        xyz_true, labels = ground_truth(built, context, frame.X_WC)
+        stereo_cfg = built.config.stereo
+        default_sel = built.config.selector
+        block = stereo_cfg.block_size
+        if clicks is None:
+            clicks = sample_clicks(built, labels, n_clicks)
+            searchable = clicks[:, 0] >= stereo_cfg.min_disparity + stereo_cfg.num_disparities
+            band = stereo_cfg.min_disparity + stereo_cfg.num_disparities
+        windows = WINDOWS if noise == WINDOW_NOISE else (default_sel.window_radius,)
+        progress(f"noise {noise:g}: {len(clicks)} clicks x {1 + len(windows)} pickers")
+        single = run_picker(single_pixel_pick, frame.cloud, clicks, xyz_true)
+        for window in windows:
+            sel = dataclasses.replace(default_sel, window_radius=window)
+            robust = run_picker(lambda c, k, s=sel, b=block: robust_pick(c, k, s, b),
+                                frame.cloud, clicks, xyz_true)
+            own_rows.append(own_row(noise, window, robust, single, searchable))
+            paired_rows.append(paired_row(noise, window, robust, single))
+
+    sel = default_sel
+    print(f"Robust vs single-pixel pick, 1024x544, {len(clicks)} random clicks (seed {SEED}) on "
+          f"textured surfaces (dashboard+wheel, each label eroded {ERODE_PX} px,")
+    print(f"  21x21 square); {int((~searchable).sum())} of them lie in the left {band} columns "
+          "where SGBM has no disparity. Same clicks in every row.")
+    print(f"  robust_pick: min_support {sel.min_support}, depth_gate "
+          f"{sel.depth_gate * 1e3:g} mm, mad_k {sel.mad_k:g}; window = window_radius (px), "
+          f"{sel.window_radius} is the default.")
+    print("  error = |p - p_true| (mm), p_true = the clicked pixel's point in the Drake depth "
+          "render at the capture pose.")
+    print()
+    print("Table 1. Each picker on the clicks it accepted")
+    print(f"  acc = accepted, of all clicks (of clicks with u >= {band}); ratio = single median "
+          f"/ robust median; gross = error > {GROSS * 1e3:g} mm;")
+    print(f"  calib = median |error_z| / reported σz: {GAUSSIAN_MEDIAN_ABS:.2f} if σz is right, "
+          "larger = σz too optimistic, smaller = too pessimistic.")
+    print(format_table(
+        ["noise", "window", "clicks", "acc robust", "acc single", "robust med", "robust p90",
+         "single med", "single p90", "ratio", "gross robust", "gross single", "calib robust",
+         "calib single"], own_rows, left=1))
+    print()
+    print("Table 2. Paired: the clicks both accepted; and the clicks only robust_pick accepted "
+          "(single pixel NaN)")
+    print("  ratio = single / robust at the median and at p90; µs = median wall time per pick.")
+    print(format_table(
+        ["noise", "window", "both", "robust med", "robust p90", "single med", "single p90",
+         "ratio med", "ratio p90", "robust only", "only med", "only p90", "only gross",
+         "µs robust", "µs single"], paired_rows, left=1))
+    print()
+    print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,480 @@
+"""Accuracy and cost of the simulated stereo head (StereoDepthRenderer).
+
+Run from the repository root as ``python -m benchmarks.bench_stereo`` (or
+``python benchmarks/bench_stereo.py``); ``--quick`` runs fewer repeats and skips 2048x1088.
+
+Table 1 compares the first stereo cloud of the diagram with ground truth: a Drake depth and
+label render of the left camera at the cloud's capture pose (``frame.X_WC``). The diagram is
+only initialized (``Simulator.Initialize``: the frame captured at t = 0), so the robot is still
+in the pose the cloud was captured in when the truth is rendered.
+Table 2 times one stereo frame (render both cameras, image noise, SGBM, triangulation) at
+three image sizes and two SGBM modes, beside one Drake depth render and one colour render of
+the same camera.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from pydrake.systems.analysis import Simulator  # noqa: E402
+
+from diagram.build import BuiltDiagram, build_diagram  # noqa: E402
+from diagram.config import Config, StereoConfig  # noqa: E402
+from diagram.scene import camera_intrinsics, render_cameras  # noqa: E402
+from diagram.systems.stereo_depth import StereoFrame, compute_frame, depth_sigma  # noqa: E402
+
+TEXTURED_BODIES = ("dashboard", "steering_wheel")
+TEXTURELESS_BODIES = ("cabin",)
+SHIFTER_BODY = "shifter"
+SHIFTER_HANDLE_RADIUS = 0.035      # m, the textured sphere on top of the untextured lever
+ERODE_PX = 5                       # px dropped along every label border (table 1)
+RANGE_BINS = ((0.5, 0.75), (0.75, 1.0), (1.0, 1.5))  # m, true depth
+EXTRA_BINS = ((0.4, 0.5),)         # m, nearer than the bins above (most of the steering wheel)
+DISPARITY_ERROR = 0.25             # px, Δd of the stereo limit Δz ≈ z²·Δd/(f·B)
+TARGET_VALID_TEXTURED = 0.80
+TARGET_VALID_TEXTURELESS = 0.10
+TARGET_MEDIAN_REL = 0.005          # median |Δz| / z
+TARGET_FRAME_S = 0.100             # whole stereo frame at 1024x544
+SIZES = ((640, 360), (1024, 544), (2048, 1088))
+MODES = ("sgbm3way", "sgbm")
+
+_T0 = time.perf_counter()
+
+
+# ------------------------------------------------------------------------------ shared helpers
+def progress(message: str) -> None:
+    """A progress line on stderr (stdout carries only the tables)."""
+    print(f"[{time.perf_counter() - _T0:6.1f} s] {message}", file=sys.stderr, flush=True)
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def package_version(name: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def machine_lines() -> list[str]:
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 0
+    return [
+        f"machine: nproc {usable} (os.cpu_count {os.cpu_count()}), CPU {cpu_model()}",
+        f"         python {platform.python_version()}, drake {package_version('drake')}, "
+        f"cv2 {cv2.__version__} ({cv2.getNumThreads()} threads), numpy {np.__version__}",
+        f"         {load_note()} at start",
+    ]
+
+
+def load_note() -> str:
+    """The 1-minute load average (lags: the per-size 'others' column of table 2 is exact)."""
+    try:
+        return f"load average {os.getloadavg()[0]:.2f}"
+    except OSError:
+        return "load average unknown"
+
+
+def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]],
+                 left: int = 1) -> str:
+    """Plain-text table: the first ``left`` columns left-aligned, the others right-aligned."""
+    cells = [[str(h) for h in headers]] + [[str(c) for c in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+
+    def line(row: Sequence[str]) -> str:
+        return "  ".join(c.ljust(w) if i < left else c.rjust(w)
+                         for i, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
+
+    out = [line(cells[0]), "  ".join("-" * w for w in widths)]
+    out += [line(r) for r in cells[1:]]
+    return "\n".join(out)
+
+
+def bench_config(**stereo) -> Config:
+    """The benchmark diagram: plant and stereo only, no selector, reach, Meshcat or page."""
+    return Config(with_selector=False, with_reach=False).with_overrides(
+        meshcat={"enabled": False}, server={"enabled": False}, stereo=stereo)
+
+
+def capture(cfg: Config) -> tuple[BuiltDiagram, object, StereoFrame]:
+    """Builds the diagram and initializes it: the frame captured at t = 0 (the robot still in
+    its capture pose)."""
+    built = build_diagram(cfg)
+    context = built.create_context()
+    Simulator(built.diagram, context).Initialize()
+    stereo = built.systems["stereo"]
+    return built, context, stereo.frame(stereo.GetMyContextFromRoot(context))
+
+
+def query_object(built: BuiltDiagram, context):
+    sg = built.scene_graph
+    return sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+
+
+def ground_truth(built: BuiltDiagram, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
+    """Every left pixel's true point (left optical frame, NaN where the depth render has none)
+    and the label image (body index), rendered by Drake at the capture pose X_WC."""
+    query = query_object(built, context)
+    color, depth = render_cameras(built.config.stereo)
+    world = built.scene_graph.world_frame_id()
+    z = np.array(query.RenderDepthImage(depth, world, X_WC).data, np.float64)[:, :, 0]
+    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0].astype(np.int64)
+    z[~(np.isfinite(z) & (z > 0))] = np.nan
+    k = camera_intrinsics(built.config.stereo)
+    v, u = np.mgrid[0:k.height, 0:k.width]
+    xyz = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
+    return xyz, labels
+
+
+def body_masks(built: BuiltDiagram, labels: np.ndarray, names: Sequence[str],
+               erode_px: int) -> np.ndarray:
+    """Pixels of the named bodies, each body's mask eroded by ``erode_px`` on its own (so that
+    the border between two of them is dropped too)."""
+    out = np.zeros(labels.shape, bool)
+    kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+    for name in names:
+        mask = labels == int(built.plant.GetBodyByName(name).index())
+        if erode_px > 0:
+            mask = cv2.erode(mask.astype(np.uint8), kernel) > 0
+        out |= mask
+    return out
+
+
+class CpuWatch:
+    """CPU time that other processes (and the hypervisor: steal) took while this run went on,
+    from /proc/stat minus this process's own CPU time: the contention behind the timings."""
+
+    def __init__(self) -> None:
+        self._start = self._sample()
+
+    @staticmethod
+    def _sample() -> tuple[float, float, float] | None:
+        try:
+            with open("/proc/stat", encoding="ascii") as f:
+                values = [int(x) for x in f.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        busy = sum(values[:8]) - values[3] - values[4]   # all but idle and iowait (guest is
+        t = os.times()                                   # counted inside user already)
+        return (time.perf_counter(), busy / os.sysconf("SC_CLK_TCK"),
+                t.user + t.system + t.children_user + t.children_system)
+
+    def other(self) -> tuple[float, float] | None:
+        """(core-seconds used by others since the start, their share of all cores)."""
+        end = self._sample()
+        if self._start is None or end is None:
+            return None
+        wall = end[0] - self._start[0]
+        other = max(end[1] - self._start[1] - (end[2] - self._start[2]), 0.0)
+        return other, other / max(wall * (os.cpu_count() or 1), 1e-9)
+
+    def note(self) -> str:
+        result = self.other()
+        if result is None:
+            return "CPU used by other processes: unknown"
+        other, share = result
+        return (f"other processes used {other:.1f} core-s during the run ({share:.0%} of "
+                f"{os.cpu_count()} cores)" + (": timings inflated" if share > 0.1 else ""))
+
+
+def median_s(samples: Sequence[float]) -> float:
+    return statistics.median(samples) if samples else math.nan
+
+
+# ------------------------------------------------------------------------------ table 1
+def shifter_parts(built: BuiltDiagram, xyz_true: np.ndarray, X_WC, shifter: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Splits shifter pixels into the textured handle (true point on the handle sphere) and the
+    untextured lever (the rest)."""
+    from models.make_models import shifter_handle_center
+
+    p_C = X_WC.inverse().multiply(np.asarray(shifter_handle_center(), float))
+    dist = np.linalg.norm(xyz_true - p_C[None, None, :], axis=2)
+    handle = shifter & (dist <= SHIFTER_HANDLE_RADIUS * 1.05)
+    return handle, shifter & ~handle
+
+
+def coverage_rows(built: BuiltDiagram, frame: StereoFrame, xyz_true, labels, noise: float
+                  ) -> list[list[str]]:
+    cfg = built.config.stereo
+    valid = np.isfinite(frame.cloud.xyz[..., 2])
+    searchable = np.zeros(valid.shape, bool)
+    searchable[:, cfg.min_disparity + cfg.num_disparities:] = True
+    raw_shifter = body_masks(built, labels, (SHIFTER_BODY,), 0)
+    eroded_shifter = body_masks(built, labels, (SHIFTER_BODY,), ERODE_PX)
+    raw_handle, raw_lever = shifter_parts(built, xyz_true, frame.X_WC, raw_shifter)
+    er_handle, er_lever = shifter_parts(built, xyz_true, frame.X_WC, eroded_shifter)
+    surfaces = [
+        ("textured (dashboard+wheel)", body_masks(built, labels, TEXTURED_BODIES, 0),
+         body_masks(built, labels, TEXTURED_BODIES, ERODE_PX), "≥", TARGET_VALID_TEXTURED),
+        ("textureless (cabin)", body_masks(built, labels, TEXTURELESS_BODIES, 0),
+         body_masks(built, labels, TEXTURELESS_BODIES, ERODE_PX), "≤",
+         TARGET_VALID_TEXTURELESS),
+        ("shifter (all)", raw_shifter, eroded_shifter, "", None),
+        ("  shifter handle (textured)", raw_handle, er_handle, "", None),
+        ("  shifter lever (untextured)", raw_lever, er_lever, "", None),
+    ]
+    rows = []
+    for name, raw, eroded, sense, target in surfaces:
+        inner = eroded & searchable
+        f_all = valid[raw].mean() if raw.any() else math.nan
+        f_inner = valid[inner].mean() if inner.any() else math.nan
+        if target is None:
+            tgt, ok = "-", "-"
+        else:
+            tgt = f"{sense} {target:.0%}"
+            passed = [(f >= target) if sense == "≥" else (f <= target) for f in (f_all, f_inner)]
+            ok = "/".join("yes" if p else "NO" for p in passed)
+        rows.append([f"{noise:g}", name, f"{int(raw.sum())}", f"{f_all:.1%}", f"{int(inner.sum())}",
+                     f"{f_inner:.1%}", tgt, ok])
+    return rows
+
+
+def error_rows(built: BuiltDiagram, frame: StereoFrame, xyz_true, labels, noise: float
+               ) -> list[list[str]]:
+    cfg = built.config.stereo
+    k = camera_intrinsics(cfg)
+    z_st = frame.cloud.xyz[..., 2].astype(np.float64)
+    z_tr = xyz_true[..., 2]
+    textured = body_masks(built, labels, TEXTURED_BODIES, ERODE_PX) & np.isfinite(z_tr)
+    use = textured & np.isfinite(z_st)
+    rows = []
+    everything = (EXTRA_BINS[0][0], RANGE_BINS[-1][1])
+    for lo, hi in (*EXTRA_BINS, *RANGE_BINS, everything):
+        in_bin = (z_tr >= lo) & (z_tr < hi)
+        sel = use & in_bin
+        n = int(sel.sum())
+        label = f"{lo:g}-{hi:g}" + {EXTRA_BINS[0]: " (extra)", everything: " (all)"}.get(
+            (lo, hi), "")
+        counts = [f"{int((textured & in_bin).sum())}", f"{n}"]
+        if n == 0:
+            rows.append([f"{noise:g}", label, *counts] + ["-"] * 10)
+            continue
+        dz = z_st[sel] - z_tr[sel]
+        adz = np.abs(dz)
+        rel = adz / z_tr[sel]
+        z_med = float(np.median(z_tr[sel]))
+        limit = float(depth_sigma(z_med, k.fx, cfg.baseline, DISPARITY_ERROR))
+        med_rel = float(np.median(rel))
+        rows.append([
+            f"{noise:g}", label, *counts, f"{z_med:.3f}",
+            f"{np.median(adz) * 1e3:.2f}", f"{med_rel:.3%}",
+            f"{np.percentile(adz, 95) * 1e3:.2f}", f"{np.percentile(rel, 95):.3%}",
+            f"{np.median(dz) * 1e3:+.2f}",
+            f"{limit * 1e3:.2f}", f"{limit / z_med:.3%}",
+            f"≤ {TARGET_MEDIAN_REL:.1%}", "yes" if med_rel <= TARGET_MEDIAN_REL else "NO",
+        ])
+    return rows
+
+
+def accuracy_tables(noises: Sequence[float]) -> str:
+    coverage, errors = [], []
+    cfg = None
+    for noise in noises:
+        progress(f"table 1: capture at 1024x544, noise {noise:g}")
+        built, context, frame = capture(bench_config(noise_std=float(noise)))
+        cfg = built.config.stereo
+        xyz_true, labels = ground_truth(built, context, frame.X_WC)
+        coverage += coverage_rows(built, frame, xyz_true, labels, noise)
+        errors += error_rows(built, frame, xyz_true, labels, noise)
+    band = cfg.min_disparity + cfg.num_disparities
+    k = camera_intrinsics(cfg)
+    out = [
+        f"Table 1a. Valid stereo pixels per surface, {cfg.width}x{cfg.height}, "
+        f"{cfg.mode}, block {cfg.block_size}, disparities {cfg.min_disparity}.."
+        f"{band - 1}, texture threshold {cfg.texture_threshold:g}",
+        "  'all': every pixel with the label; 'inner': the label eroded "
+        f"{ERODE_PX} px (11x11 square, per body)",
+        f"  and u >= {band} (SGBM cannot search the left {band} columns, so they are never "
+        "valid). ok = all/inner.",
+        "  Shifter handle/lever split by the true point's distance to the handle sphere "
+        "(no target).",
+        format_table(["noise", "surface", "px all", "valid all", "px inner", "valid inner",
+                      "target", "ok"], coverage, left=2),
+        "",
+        f"Table 1b. |Δz| = |z_stereo - z_true| on valid textured pixels (dashboard+wheel, each "
+        f"eroded {ERODE_PX} px), by true depth",
+        f"  limit = z²·Δd/(f·B) at the bin's median z, Δd = {DISPARITY_ERROR:g} px, "
+        f"f = {k.fx:.1f} px, B = {cfg.baseline * 1e3:g} mm; rel = |Δz|/z per pixel; "
+        "bias = median signed Δz",
+        "  px textured = eroded textured pixels with true z in the bin; px valid = those with "
+        "a stereo point (the statistics' sample).",
+        format_table(["noise", "z bin (m)", "px textured", "px valid", "median z",
+                      "med |Δz| mm", "med rel", "p95 |Δz| mm", "p95 rel", "bias mm",
+                      "limit mm", "limit rel", "target", "ok"], errors, left=2),
+    ]
+    return "\n".join(out)
+
+
+# ------------------------------------------------------------------------------ table 2
+def time_size(width: int, height: int, repeats: int) -> dict[str, dict[str, list[float]]]:
+    """Per repeat: the stereo pair render, then each SGBM mode's noise/match/triangulate on that
+    pair, a depth render and a colour render of the left camera (order rotated per repeat)."""
+    cfg = bench_config(width=width, height=height)
+    built, context, frame = capture(cfg)
+    stereo = built.systems["stereo"]
+    query = query_object(built, context)
+    color_cam, depth_cam = render_cameras(cfg.stereo)
+    world = built.scene_graph.world_frame_id()
+    X_WC = frame.X_WC
+    k = stereo.intrinsics
+    mode_cfgs = {m: dataclasses.replace(cfg.stereo, mode=m) for m in MODES}
+    samples: dict[str, dict[str, list[float]]] = {
+        name: {"render": [], "noise": [], "match": [], "triangulate": [], "total": []}
+        for name in (*MODES, "depth", "color")}
+    pair: list = []
+
+    def stereo_pair() -> None:
+        t0 = time.perf_counter()
+        left, right, X, _ = stereo.render_pair(query)
+        pair[:] = [left, right, X, time.perf_counter() - t0]
+
+    def match(mode: str) -> Callable[[], None]:
+        def run() -> None:
+            left, right, X, render_s = pair
+            t0 = time.perf_counter()
+            f = compute_frame(0, 0.0, left, right, X, k, mode_cfgs[mode], render_s)
+            wall = time.perf_counter() - t0
+            s = samples[mode]
+            s["render"].append(render_s)
+            s["match"].append(f.timing["match"])
+            s["triangulate"].append(f.timing["triangulate"])
+            s["noise"].append(wall - f.timing["match"] - f.timing["triangulate"])
+            s["total"].append(render_s + wall)
+        return run
+
+    def drake_render(kind: str) -> Callable[[], None]:
+        def run() -> None:
+            t0 = time.perf_counter()
+            if kind == "depth":
+                np.array(query.RenderDepthImage(depth_cam, world, X_WC).data)
+            else:
+                np.array(query.RenderColorImage(color_cam, world, X_WC).data)
+            dt = time.perf_counter() - t0
+            samples[kind]["render"].append(dt)
+            samples[kind]["total"].append(dt)
+        return run
+
+    others = [match(m) for m in MODES] + [drake_render("depth"), drake_render("color")]
+    # Warm-up: the first VTK renders of each kind and the first SGBM calls are slow.
+    for _ in range(2):
+        stereo_pair()
+        for fn in others:
+            fn()
+    for values in samples.values():
+        for v in values.values():
+            v.clear()
+    for r in range(repeats):
+        stereo_pair()
+        shift = r % len(others)
+        for fn in others[shift:] + others[:shift]:
+            fn()
+    return samples
+
+
+def cost_table(sizes: Sequence[tuple[int, int]], repeats: int) -> str:
+    rows = []
+    for width, height in sizes:
+        progress(f"table 2: {width}x{height}, {repeats} repeats")
+        watch = CpuWatch()
+        samples = time_size(width, height, repeats)
+        contention = watch.other()
+        others = f"{contention[1]:.0%}" if contention else "?"
+        depth_ms = median_s(samples["depth"]["render"]) * 1e3
+        for name in (*MODES, "depth", "color"):
+            s = samples[name]
+            total_ms = median_s(s["total"]) * 1e3
+            if name in MODES:
+                what = f"stereo frame, {name}" + (" (default)" if name == "sgbm3way" else "")
+                parts = [f"{median_s(s[p]) * 1e3:.1f}"
+                         for p in ("render", "noise", "match", "triangulate")]
+            else:
+                what = ("Drake RenderDepthImage (1 camera)" if name == "depth"
+                        else "Drake RenderColorImage (1 camera)")
+                parts = [f"{median_s(s['render']) * 1e3:.1f}", "-", "-", "-"]
+            target = "-"
+            if name in MODES and (width, height) == (1024, 544):
+                target = ("yes" if total_ms <= TARGET_FRAME_S * 1e3 else "NO") + \
+                    f" (≤ {TARGET_FRAME_S * 1e3:.0f})"
+            rows.append([f"{width}x{height}", what, *parts, f"{total_ms:.1f}",
+                         f"{min(s['total']) * 1e3:.1f}", f"{1e3 / total_ms:.1f}",
+                         f"{total_ms / depth_ms:.1f}", target, others])
+    cfg = StereoConfig()
+    return "\n".join([
+        f"Table 2. Cost per stereo frame (ms, median of {repeats} repeats after 2 warm-up "
+        f"rounds; {cfg.num_disparities} disparities, block {cfg.block_size}, noise "
+        f"{cfg.noise_std:g})",
+        "  render = both cameras (StereoDepthRenderer.render_pair); noise = image noise and "
+        "the rest of compute_frame outside",
+        "  match/triangulate; match = SGBM + texture mask + sub-pixel refinement; triangulate "
+        "= xyz + cloud image;",
+        "  total = median of per-frame sums (min total: the least disturbed frame); Hz = 1 / "
+        "total; x depth = total / one",
+        "  Drake depth render (the price of real stereo);",
+        "  others = share of the cores other processes took while this size was measured "
+        "(above ~10%: timings inflated).",
+        format_table(["size", "pipeline", "render", "noise", "match", "triang.", "total",
+                      "min total", "Hz", "x depth", "target", "others"], rows, left=2),
+    ])
+
+
+# ------------------------------------------------------------------------------ main
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true",
+                        help="3 repeats, no 2048x1088 (about a quarter of the full run)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="timing repeats per size (default 15, --quick 3)")
+    args = parser.parse_args(argv)
+    repeats = args.repeats or (3 if args.quick else 15)
+    if repeats < 1:
+        parser.error(f"--repeats={repeats} must be >= 1")
+    sizes = SIZES[:2] if args.quick else SIZES
+
+    start = time.perf_counter()
+    watch = CpuWatch()
+    print("Stereo head benchmark: StereoDepthRenderer accuracy and cost"
+          + (" (--quick)" if args.quick else ""))
+    for line in machine_lines():
+        print(line)
+    print()
+    sys.stdout.flush()
+    print(accuracy_tables((StereoConfig().noise_std, 0.0)))
+    print()
+    sys.stdout.flush()
+    print(cost_table(sizes, repeats))
+    print()
+    print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
