@@ -21,6 +21,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 TEXTURES = HERE / "textures"
+# Texture side (px). 256 renders ~25% faster than 512 in VTK here, with the same stereo yield.
+TEXTURE_SIZE = 256
 MESHES = HERE / "meshes"
 
 # Seat top height and the pelvis pose on it, in the vehicle frame (also used by diagram/scene.py
@@ -72,7 +74,7 @@ def make_textures() -> dict[str, str]:
     for name, (grey, contrast) in specs.items():
         bgr = (grey, grey, grey)
         path = TEXTURES / f"{name}.png"
-        cv2.imwrite(str(path), _noise_texture(rng, 512, bgr, contrast))
+        cv2.imwrite(str(path), _noise_texture(rng, TEXTURE_SIZE, bgr, contrast))
         out[name] = f"textures/{name}.png"
     return out
 

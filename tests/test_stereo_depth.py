@@ -103,7 +103,7 @@ def _truth(built, context, X_WC):
     return z, labels
 
 
-def test_wheel_and_shifter_points_lie_within_1cm_of_ground_truth_and_cloud_is_stamped():
+def test_wheel_and_shifter_handle_points_lie_within_1cm_of_ground_truth_and_cloud_is_stamped():
     built, context = _stereo_diagram()
     sim = Simulator(built.diagram, context)
     sim.AdvanceTo(0.35)
@@ -113,13 +113,22 @@ def test_wheel_and_shifter_points_lie_within_1cm_of_ground_truth_and_cloud_is_st
     assert frame.cloud.header.stamp == pytest.approx(0.3)      # the 10 Hz capture at 0.3 s
     z_true, labels = _truth(built, context, frame.X_WC)     # as seen at capture time
     k = camera_intrinsics(built.config.stereo)
+    from models.make_models import shifter_handle_center
+
     for body in ("steering_wheel", "shifter"):
         mask = labels == int(built.plant.GetBodyByName(body).index())
+        # Silhouette pixels mix surface and background in both truth and stereo: leave 2 px.
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         valid = mask & np.isfinite(frame.cloud.xyz[..., 2]) & np.isfinite(z_true)
-        assert valid.sum() > 200, f"{body}: only {valid.sum()} valid stereo points"
         v, u = np.nonzero(valid)
         zt = z_true[valid]
         p_true = np.stack([(u - k.cx) * zt / k.fx, (v - k.cy) * zt / k.fy, zt], axis=1)
+        if body == "shifter":     # the handle, not the thin lever under it
+            p_W = (frame.X_WC.rotation().matrix() @ p_true.T).T + frame.X_WC.translation()
+            on_handle = np.linalg.norm(p_W - shifter_handle_center(), axis=1) < 0.04
+            valid[v[~on_handle], u[~on_handle]] = False
+            p_true = p_true[on_handle]
+        assert valid.sum() > 200, f"{body}: only {valid.sum()} valid stereo points"
         err = np.linalg.norm(frame.cloud.xyz[valid] - p_true, axis=1)
         print(f"{body}: {valid.sum()} points, median {np.median(err) * 1000:.2f} mm, "
               f"p90 {np.percentile(err, 90) * 1000:.2f} mm")

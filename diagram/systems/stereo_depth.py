@@ -99,12 +99,13 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray, num_disparities: i
 
 
 def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray,
-                    block_size: int = 5, iterations: int = 2) -> np.ndarray:
+                    block_size: int = 5, iterations: int = 1) -> np.ndarray:
     """Gauss-Newton refinement of a disparity map by 1-D intensity alignment in a window.
 
     For each pixel, δ = −Σ g·r / Σ g² over the block, with r = L(u) − R(u − d) and g the
-    horizontal gradient of the warped right image; d += δ (|δ| ≤ 1 px per step). Pixels that
-    lose their texture or move too far stay as SGBM had them; NaN stays NaN.
+    horizontal gradient of the warped right image; d += δ (|δ| ≤ 1 px per step). A refinement
+    is kept only where it fits the window better than SGBM's value (at depth edges and on
+    strongly slanted patches the fronto-parallel model does not hold); NaN stays NaN.
     """
     left = left_gray.astype(np.float32)
     right = right_gray.astype(np.float32)
@@ -112,31 +113,31 @@ def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np
     valid = np.isfinite(disparity)
     d = np.where(valid, disparity, 0).astype(np.float32)
     xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
-    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
     k = (block_size, block_size)
     grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    def cost(disp: np.ndarray) -> np.ndarray:
-        warped = cv2.remap(right, xs - disp, ys, cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-        return cv2.boxFilter((left - warped) ** 2, -1, k, normalize=False)
-
-    start = d.copy()
+    # Rectified pair: rows map to themselves; only the column map changes.
+    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    start_cost = None
+    start = d
     for _ in range(iterations):
-        warped = cv2.remap(right, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        g = cv2.remap(grad_right, xs - d, ys, cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE)
+        map_x = xs - d
+        warped = cv2.remap(right, map_x, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        g = cv2.remap(grad_right, map_x, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         r = left - warped
+        if start_cost is None:
+            start_cost = cv2.boxFilter(r * r, -1, k, normalize=False)
         num = cv2.boxFilter(g * r, -1, k, normalize=False)
         den = cv2.boxFilter(g * g, -1, k, normalize=False)
         with np.errstate(divide="ignore", invalid="ignore"):
             # R(u - d - δ) ≈ R(u - d) - δ·g, so minimising Σ(r + δ·g)² gives δ = -Σg·r/Σg².
             step = np.where(den > 1e-3, -num / den, 0.0).astype(np.float32)
         d = d + np.clip(step, -1.0, 1.0)
-    # Keep a refinement only where it stayed near SGBM's answer and fits the window better
-    # (at depth edges and on strongly slanted patches the fronto-parallel model does not hold).
-    better = (np.abs(d - start) <= 1.0) & (cost(d) < cost(start))
-    out = np.where(valid & better, d, np.where(valid, disparity, np.nan)).astype(np.float32)
-    return out
+    if start_cost is None:
+        return disparity
+    warped = cv2.remap(right, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    end_cost = cv2.boxFilter((left - warped) ** 2, -1, k, normalize=False)
+    better = (np.abs(d - start) <= 1.0) & (end_cost < start_cost)
+    return np.where(valid & better, d, disparity).astype(np.float32)
 
 
 def local_std(gray: np.ndarray, block_size: int) -> np.ndarray:
@@ -186,10 +187,10 @@ def depth_sigma(z, focal: float, baseline: float, disparity_sigma: float):
 
 
 def add_image_noise(image: np.ndarray, std: float, seed: int) -> np.ndarray:
-    """Gaussian sensor noise of ``std`` grey levels, reproducible from ``seed``.
+    """Gaussian sensor noise of ``std`` grey levels per channel, reproducible from ``seed``.
 
-    OpenCV's generator is used for speed (a tenth of numpy's for a megapixel); it is
-    per-thread, and seeded right before use, so the result depends on the seed alone.
+    OpenCV's generator is used for speed; it is per-thread and seeded right before use, so the
+    result depends on the seed alone.
     """
     if std <= 0:
         return image
@@ -198,6 +199,37 @@ def add_image_noise(image: np.ndarray, std: float, seed: int) -> np.ndarray:
     channels = image.shape[2] if image.ndim == 3 else 1
     cv2.randn(noise, (0.0,) * channels, (float(std),) * channels)
     return cv2.add(image, noise, dtype=cv2.CV_8U)
+
+
+class NoiseBank:
+    """Pre-drawn Gaussian noise, a margin larger than the image, sampled at a seeded offset per
+    frame: as Gaussian per pixel as fresh noise, at the cost of one addition (drawing 1.7 M
+    normal numbers per camera per frame cost more than the triangulation). Frames get
+    different noise (a different offset), deterministically."""
+
+    MARGIN = 61
+
+    def __init__(self, height: int, width: int, channels: int, std: float, seed: int) -> None:
+        self.shape = (height, width, channels)
+        self.std = float(std)
+        self._bank = None
+        if std > 0:
+            cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
+            noise = np.empty((height + self.MARGIN, width + self.MARGIN, channels), np.int16)
+            cv2.randn(noise, (0.0,) * channels, (float(std),) * channels)
+            self._bank = noise
+        self._seed = seed
+
+    def apply(self, image: np.ndarray, index: int, camera: int) -> np.ndarray:
+        if self._bank is None:
+            return image
+        if image.shape != self.shape:
+            raise ValueError(f"image shape {image.shape} differs from the noise bank's "
+                             f"{self.shape}")
+        rng = np.random.default_rng([self._seed, index, camera])
+        dy, dx = (int(v) for v in rng.integers(0, self.MARGIN + 1, 2))
+        h, w = self.shape[:2]
+        return cv2.add(image, self._bank[dy:dy + h, dx:dx + w], dtype=cv2.CV_8U)
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,11 +255,15 @@ def _freeze(*arrays: np.ndarray) -> None:
 
 def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.ndarray,
                   X_WC: RigidTransform, intrinsics: CameraIntrinsics, cfg: StereoConfig,
-                  render_s: float = 0.0) -> StereoFrame:
+                  render_s: float = 0.0, noise: NoiseBank | None = None) -> StereoFrame:
     """Noise, match, triangulate: the part of a stereo frame that needs no renderer."""
-    seed = (cfg.seed * 1_000_003 + index) * 2
-    left_rgb = add_image_noise(left_rgb, cfg.noise_std, seed)
-    right_rgb = add_image_noise(right_rgb, cfg.noise_std, seed + 1)
+    if noise is not None:
+        left_rgb = noise.apply(left_rgb, index, 0)
+        right_rgb = noise.apply(right_rgb, index, 1)
+    else:
+        seed = (cfg.seed * 1_000_003 + index) * 2
+        left_rgb = add_image_noise(left_rgb, cfg.noise_std, seed)
+        right_rgb = add_image_noise(right_rgb, cfg.noise_std, seed + 1)
     t0 = time.perf_counter()
     disparity = match_stereo(
         left_rgb, right_rgb, cfg.num_disparities, block_size=cfg.block_size, mode=cfg.mode,
@@ -322,6 +358,9 @@ class StereoDepthRenderer(LeafSystem):
         self._X_HR = X_HeadRight
         self._stride = cloud_stride
         self._pipelined = pipelined
+        # Constant for the system's life (drawn from config.seed), not state.
+        self._noise = NoiseBank(intrinsics.height, intrinsics.width, 3, config.noise_std,
+                                config.seed)
         self._executor = (concurrent.futures.ThreadPoolExecutor(max_workers=1,
                                                                 thread_name_prefix="stereo")
                           if pipelined else None)
@@ -404,11 +443,12 @@ class StereoDepthRenderer(LeafSystem):
         left, right, X_WC, render_s = self.render_pair(query_object)
         stamp = context.get_time()
         if not self._pipelined:
-            frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s)
+            frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s,
+                                  self._noise)
             state.get_mutable_abstract_state(self._frame_index).set_value(frame)
             return
         future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
-                                       self._cfg, render_s)
+                                       self._cfg, render_s, self._noise)
         if pending is not None:
             state.get_mutable_abstract_state(self._frame_index).set_value(pending.future.result())
         state.get_mutable_abstract_state(self._pending_index).set_value(_Pending(future, index))
