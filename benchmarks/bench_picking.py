@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clicks", type=int, default=None,
                         help="number of random clicks (default 1000, --quick 200)")
     args = parser.parse_args(argv)
-    n_clicks = args.clicks or (200 if args.quick else 1000)
+    n_clicks = args.clicks if args.clicks is not None else (200 if args.quick else 1000)
     if n_clicks < 1:
         parser.error(f"--clicks={n_clicks} must be >= 1")
 

@@ -49,6 +49,7 @@ TARGET_VALID_TEXTURED = 0.80
 TARGET_VALID_TEXTURELESS = 0.10
 TARGET_MEDIAN_REL = 0.005          # median |Δz| / z
 TARGET_FRAME_S = 0.100             # whole stereo frame at 1024x544
+CONTENDED = 0.10                   # share of the cores taken by others that spoils a timing
 SIZES = ((640, 360), (1024, 544), (2048, 1088))
 MODES = ("sgbm3way", "sgbm")
 
@@ -399,14 +400,31 @@ def time_size(width: int, height: int, repeats: int) -> dict[str, dict[str, list
     return samples
 
 
-def cost_table(sizes: Sequence[tuple[int, int]], repeats: int) -> str:
-    rows = []
-    for width, height in sizes:
-        progress(f"table 2: {width}x{height}, {repeats} repeats")
+def measure_size(width: int, height: int, repeats: int, retries: int
+                 ) -> tuple[dict[str, dict[str, list[float]]], float | None, int]:
+    """time_size, measured again (up to ``retries`` times) while other processes took more
+    than CONTENDED of the cores; returns the least disturbed attempt, its contention and the
+    number of attempts."""
+    best = None
+    for attempt in range(1, retries + 2):
+        progress(f"table 2: {width}x{height}, {repeats} repeats (attempt {attempt})")
         watch = CpuWatch()
         samples = time_size(width, height, repeats)
         contention = watch.other()
-        others = f"{contention[1]:.0%}" if contention else "?"
+        share = contention[1] if contention else None
+        if best is None or (share is not None and (best[1] is None or share < best[1])):
+            best = (samples, share)
+        if share is None or share <= CONTENDED:
+            break
+        progress(f"  other processes took {share:.0%} of the cores: measuring again")
+    return best[0], best[1], attempt
+
+
+def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> str:
+    rows = []
+    for width, height in sizes:
+        samples, share, attempts = measure_size(width, height, repeats, retries)
+        others = "?" if share is None else f"{share:.0%}"
         depth_ms = median_s(samples["depth"]["render"]) * 1e3
         for name in (*MODES, "depth", "color"):
             s = samples[name]
@@ -425,7 +443,7 @@ def cost_table(sizes: Sequence[tuple[int, int]], repeats: int) -> str:
                     f" (≤ {TARGET_FRAME_S * 1e3:.0f})"
             rows.append([f"{width}x{height}", what, *parts, f"{total_ms:.1f}",
                          f"{min(s['total']) * 1e3:.1f}", f"{1e3 / total_ms:.1f}",
-                         f"{total_ms / depth_ms:.1f}", target, others])
+                         f"{total_ms / depth_ms:.1f}", target, others, f"{attempts}"])
     cfg = StereoConfig()
     return "\n".join([
         f"Table 2. Cost per stereo frame (ms, median of {repeats} repeats after 2 warm-up "
@@ -439,9 +457,12 @@ def cost_table(sizes: Sequence[tuple[int, int]], repeats: int) -> str:
         "total; x depth = total / one",
         "  Drake depth render (the price of real stereo);",
         "  others = share of the cores other processes took while this size was measured "
-        "(above ~10%: timings inflated).",
+        f"(above {CONTENDED:.0%}: timings inflated;",
+        f"  then the size is measured again, at most {retries} extra attempt(s), and the least "
+        "disturbed attempt is shown; tries = attempts made).",
         format_table(["size", "pipeline", "render", "noise", "match", "triang.", "total",
-                      "min total", "Hz", "x depth", "target", "others"], rows, left=2),
+                      "min total", "Hz", "x depth", "target", "others", "tries"], rows,
+                     left=2),
     ])
 
 
@@ -453,10 +474,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="3 repeats, no 2048x1088 (about a quarter of the full run)")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timing repeats per size (default 15, --quick 3)")
+    parser.add_argument("--retries", type=int, default=None,
+                        help="re-measure a size this many times at most while other processes "
+                        f"take more than {CONTENDED:.0%} of the cores (default 2, --quick 0)")
     args = parser.parse_args(argv)
-    repeats = args.repeats or (3 if args.quick else 15)
+    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 15)
     if repeats < 1:
         parser.error(f"--repeats={repeats} must be >= 1")
+    retries = args.retries if args.retries is not None else (0 if args.quick else 2)
+    if retries < 0:
+        parser.error(f"--retries={retries} must be >= 0")
     sizes = SIZES[:2] if args.quick else SIZES
 
     start = time.perf_counter()
@@ -470,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
     print(accuracy_tables((StereoConfig().noise_std, 0.0)))
     print()
     sys.stdout.flush()
-    print(cost_table(sizes, repeats))
+    print(cost_table(sizes, repeats, retries))
     print()
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
     return 0
