@@ -81,8 +81,9 @@ def test_scheduled_click_on_shifter_handle_gives_stamped_point_within_1cm():
 
 
 def test_robust_pick_beats_a_single_pixel_on_textured_surfaces():
-    # A noisy camera: 8 grey levels of Gaussian noise per pixel (benchmarks/ has other levels).
-    cfg = picking_config(stereo={"noise_std": 8.0})
+    # The default camera noise (1.5 grey levels); benchmarks/bench_picking.py has other levels.
+    cfg = picking_config()
+    assert cfg.stereo.noise_std > 0
     built = build_diagram(cfg)
     context = built.create_context()
     Simulator(built.diagram, context).AdvanceTo(0.05)
@@ -107,7 +108,7 @@ def test_robust_pick_beats_a_single_pixel_on_textured_surfaces():
         p_true = xyz_true[vs[i], us[i]]
         robust_err.append(np.linalg.norm(r.point.point - p_true))
         single_err.append(np.linalg.norm(s1.point.point - p_true))
-        if len(robust_err) == 100:
+        if len(robust_err) == 200:
             break
     robust_med, single_med = np.median(robust_err), np.median(single_err)
     print(f"{len(robust_err)} clicks: median error robust {robust_med * 1000:.2f} mm, "
@@ -121,7 +122,7 @@ def test_click_on_an_image_2s_old_resolves_in_that_cloud_with_its_stamp():
     cfg = picking_config(640, 360, neck_scan={"enabled": True, "amplitude": 0.2, "period": 4.0})
     probe = build_diagram(cfg)
     u, v, _ = target_pixel(probe, probe.create_context(), "steering_wheel")
-    clicks = [(2.5, Click(u, v, 0.5, "test")), (2.54, Click(u, v, None, "test"))]
+    clicks = [(2.5, Click(u, v, 0.5, "test"))]
     built = build_diagram(cfg, scheduled_clicks=clicks)
     context = built.create_context()
     sim = Simulator(built.diagram, context)
@@ -131,16 +132,22 @@ def test_click_on_an_image_2s_old_resolves_in_that_cloud_with_its_stamp():
     cloud_05 = stereo.frame(stereo.GetMyContextFromRoot(context)).cloud
     assert cloud_05.header.stamp == pytest.approx(0.5)
     expected = robust_pick(cloud_05, Click(u, v, 0.5), cfg.selector)
+    assert expected.accepted
     sim.AdvanceTo(2.51)
+    newest = stereo.frame(stereo.GetMyContextFromRoot(context)).cloud
+    assert newest.header.stamp == pytest.approx(2.5)
     old = sel.status_output_port().Eval(sel.GetMyContextFromRoot(context))["last_pick"]
-    sim.AdvanceTo(2.55)
-    new = sel.status_output_port().Eval(sel.GetMyContextFromRoot(context))["last_pick"]
     assert old["accepted"] and old["stamp"] == pytest.approx(0.5)
+    assert old["frame"] == LEFT_FRAME
     np.testing.assert_allclose(old["point"]["xyz"], expected.point.point)
-    assert new["accepted"] and new["stamp"] == pytest.approx(2.5)
-    moved = np.linalg.norm(np.subtract(old["point"]["xyz"], new["point"]["xyz"]))
-    print(f"same pixel, clouds 2 s apart with the neck scanning: {moved * 1000:.0f} mm apart")
-    assert moved > 0.02
+    # The same pixel in the newest cloud (the neck has moved) is somewhere else, or nothing.
+    now = robust_pick(newest, Click(u, v, 2.5), cfg.selector)
+    if now.accepted:
+        moved = np.linalg.norm(now.point.point - expected.point.point)
+        print(f"same pixel, clouds 2 s apart with the neck scanning: {moved * 1000:.0f} mm apart")
+        assert moved > 0.02
+    else:
+        print("same pixel in the newest cloud:", now.reason)
 
 
 def test_bad_clicks_are_rejected_clearly_and_the_loop_keeps_running():

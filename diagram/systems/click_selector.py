@@ -21,6 +21,11 @@ from diagram.systems.stereo_depth import LEFT_FRAME
 from diagram.types import Click, Header, OrganizedCloud, PointStamped
 
 STAMP_TOLERANCE = 1e-6   # s: stamps are simulation times, compared exactly up to rounding
+# Neighbouring disparities share SGBM's window and its smoothness term: errors stay correlated
+# over about 1.5 block widths, so a window of N points holds N / (1.5·block)² independent ones
+# (calibrated with benchmarks/bench_picking.py: median |error_z| / σz ≈ 0.67 at the default
+# noise, as it should be for a Gaussian σ).
+CORRELATION = 1.5
 
 
 @dataclass(frozen=True)
@@ -101,8 +106,8 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
        the pixel the operator clicked, with the noise of many points averaged out (a plain
        mean of the window would slide sideways where holes make the window lopsided).
     5. Support is the inlier count; σz = z²·σd/(f·B) shrunk by the square root of the number of
-       independent matches (support / block_size², as neighbouring SGBM disparities share
-       their matching window).
+       independent matches (support / (1.5·block_size)², see CORRELATION).
+    A click on a red pixel is filled from its neighbours only if they surround it.
     """
     pixel = _check_pixel(cloud, click.u, click.v)
     if isinstance(pixel, str):
@@ -120,13 +125,15 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
         return _reject(f"pixel ({iu}, {iv}) is invalid (red) and has no stereo point within "
                        f"{r} px", click)
     xyz, rgb, dist2 = xyz[valid], rgb[valid], dist2[valid]
+    du = (uu.reshape(-1) - iu)[valid]
+    dv = (vv.reshape(-1) - iv)[valid]
     nearest = np.argsort(dist2, kind="stable")[: min(5, len(dist2))]
     z_seed = float(np.median(xyz[nearest, 2]))
     keep = np.abs(xyz[:, 2] - z_seed) <= cfg.depth_gate
     if cfg.color_gate is not None:
         rgb_seed = np.median(rgb[nearest], axis=0)
         keep &= np.linalg.norm(rgb - rgb_seed, axis=1) <= cfg.color_gate
-    pts = xyz[keep]
+    pts, du, dv = xyz[keep], du[keep], dv[keep]
     for _ in range(2):
         if len(pts) < 3:
             break
@@ -136,14 +143,26 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
         inl = np.all(np.abs(pts - med) <= cfg.mad_k * mad, axis=1)
         if inl.all():
             break
-        pts = pts[inl]
+        pts, du, dv = pts[inl], du[inl], dv[inl]
     support = int(len(pts))
     if support < cfg.min_support:
         return _reject(f"only {support} stereo points support pixel ({iu}, {iv}) within {r} px "
                        f"and {cfg.depth_gate * 1000:.0f} mm of its surface; need "
                        f"min_support={cfg.min_support}", click)
+    if not np.isfinite(cloud.xyz[iv, iu, 2]):
+        # A red pixel is filled from its surroundings only when it sits inside the supporting
+        # surface (points on all four sides), not beside it: next to an edge the neighbours
+        # may belong to another surface than the one under the click.
+        sides = int(np.any(du > 0)) + int(np.any(du < 0)) + int(np.any(dv > 0)) + int(
+            np.any(dv < 0))
+        quadrants = len({(int(np.sign(a)), int(np.sign(b))) for a, b in zip(du, dv, strict=True)
+                         if a != 0 and b != 0})
+        if sides < 4 or quadrants < 4:
+            return _reject(f"pixel ({iu}, {iv}) is invalid (red) and at the edge of the stereo "
+                           f"points around it (support in {quadrants} of 4 quadrants within "
+                           f"{r} px); click on the surface itself", click)
     centre = _ray_plane_point(pts, cloud, float(click.u), float(click.v), cfg.mad_k)
-    sigma = _sigma_z(cloud, float(centre[2]), support / float(block_size * block_size))
+    sigma = _sigma_z(cloud, float(centre[2]), support / float(CORRELATION * block_size) ** 2)
     return PickResult(True, "", (click.u, click.v), cloud.header.stamp,
                       PointStamped(cloud.header, centre), support, sigma, click.source)
 
