@@ -23,7 +23,6 @@ import urllib.request
 
 import cv2
 import numpy as np
-import pydrake
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
@@ -43,8 +42,10 @@ def machine() -> str:
                 break
     except OSError:
         pass
+    from importlib.metadata import version
+
     return (f"{os.cpu_count()} cores, {cpu}; Python {platform.python_version()}, drake "
-            f"{getattr(pydrake, '__version__', '?')}, OpenCV {cv2.__version__}")
+            f"{version('drake')}, OpenCV {cv2.__version__}")
 
 
 def _run(cfg: Config, seconds: float, *, pipelined: bool, meshcat: Meshcat | None) -> dict:
@@ -120,10 +121,11 @@ def latency_table(clicks: int, resolution) -> None:
         plant.GetMyContextFromRoot(context))
     k = camera_intrinsics(cfg.stereo)
     pixels = []
-    for name in ("shifter_handle", "steering_wheel", "steering_wheel_hub"):
+    for name in ("shifter_handle", "steering_wheel", "dashboard"):
         u, v, _ = project_to_pixel(X_WC, visible_surface_point(name, X_WC.translation()), k)
         pixels.append((u, v))
     posted: list[float] = []
+    rejected: list[str] = []
     answered: list[float] = []
     goal_seen: dict[int, float] = {}
     done = threading.Event()
@@ -140,8 +142,13 @@ def latency_table(clicks: int, resolution) -> None:
                                          headers={"Content-Type": "application/json"})
             posted.append(time.perf_counter())
             with urllib.request.urlopen(req, timeout=10) as r:
-                json.loads(r.read())
+                result = json.loads(r.read())
             answered.append(time.perf_counter())
+            if not result.get("accepted"):
+                rejected.append(result.get("reason"))
+                posted.pop()
+                answered.pop()
+                continue
             target = len(posted)
             while target not in goal_seen:          # wait for the goal before the next click
                 time.sleep(0.01)
@@ -167,7 +174,8 @@ def latency_table(clicks: int, resolution) -> None:
     print(f"{w}x{h}, real time, {len(lat)} clicks: POST answered in median "
           f"{np.median(ans) * 1000:.0f} ms; click to goal median {np.median(lat) * 1000:.0f} ms, "
           f"worst {np.max(lat) * 1000:.0f} ms (target <= one stereo period, "
-          f"{period * 1000:.0f} ms)")
+          f"{period * 1000:.0f} ms)" + (f"; {len(rejected)} clicks rejected: {rejected}"
+                                        if rejected else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,14 +186,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-meshcat", action="store_true",
                         help="leave Meshcat out of the timed diagram (default: included)")
     parser.add_argument("--clicks", type=int, default=6, help="clicks for the latency table")
+    parser.add_argument("--latency-only", action="store_true", help="only the latency table")
     args = parser.parse_args(argv)
     seconds = args.seconds or (2.0 if args.quick else 4.0)
     print("pickreach whole-diagram speed")
     print(machine())
     print()
     resolutions = ((1024, 544),) if args.quick else RESOLUTIONS
-    realtime_table(seconds, resolutions, not args.no_meshcat)
-    print()
+    if not args.latency_only:
+        realtime_table(seconds, resolutions, not args.no_meshcat)
+        print()
     print("click-to-goal latency (wall time, POST /api/click -> integrator goal changes)")
     for res in ((640, 360), (1024, 544)):
         latency_table(args.clicks if not args.quick else 3, res)

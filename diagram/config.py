@@ -100,6 +100,7 @@ class TransformConfig:
 class ReachConfig:
     joints: tuple = RIGHT_ARM_JOINTS    # the joint mask: only these joints move
     period: float = 0.1                 # s, one Jacobian-transpose step (seed: 10 Hz)
+    goal_check_period: float = 0.02     # s, how often a new goal is looked for between steps
     gain: float | None = None           # α of dq = α·Jᵀ·dp (rad/m²); None: Buss's adaptive α
     max_step: float = 0.05              # rad, max |dq| per step (the seed's 0.05)
     move_duration: float = 0.1          # s, smooth move from one command to the next (<= period)

@@ -148,6 +148,11 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(_Goal()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0, self._update)
+        if config.goal_check_period > 0:
+            # Accept (or reject) a new goal between steps, so a click becomes the goal within
+            # milliseconds; offset by half a check period so it never coincides with a step.
+            self.DeclarePeriodicUnrestrictedUpdateEvent(
+                config.goal_check_period, config.goal_check_period / 2, self._check_goal)
         self._desired_port = self.DeclareVectorOutputPort(
             "desired_state", BasicVector(2 * n), self._calc_desired,
             {self.time_ticket(), self.discrete_state_ticket(self._xd)})
@@ -225,6 +230,12 @@ class JacobianTransposeIntegrator(LeafSystem):
                         goal_stamp=msg.header.stamp, rejected=False, reason="", last_error=None,
                         stalled_steps=0, paused=False, arrived=False,
                         num_goals=goal_state.num_goals + 1)
+
+    def _check_goal(self, context, state) -> None:
+        old = context.get_abstract_state(self._goal_state).get_value()
+        new = self._new_goal(context, old)
+        if new is not old:
+            state.get_mutable_abstract_state(self._goal_state).set_value(new)
 
     def _update(self, context, state) -> None:
         cfg, n = self._cfg, self._n
