@@ -13,6 +13,7 @@ import urllib.request
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from diagram.build import build_diagram
@@ -151,6 +152,60 @@ def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint
     assert code == 0, output
     assert "interrupted; stopping" in output
     assert "pick accepted" in output and "new goal in pelvis" in output
+
+
+def _malformed_requests(n: int, seed: int = 7):
+    """Seeded random bad requests: methods, paths, headers and bodies the page never sends."""
+    rng = np.random.default_rng(seed)
+    paths = ["/api/click", "/api/frame", "/../etc/passwd", "/static/../pick_server.py",
+             "/static/%2e%2e/%2e%2e/etc/passwd", "/api/nope", "/static/",
+             "/api/click?u=1", "/%00", "/static/..%5c..%5cx"]
+    bodies = [b"", b"{", b"[]", b"null", b'{"u": 1}', b'{"u": "a", "v": 2, "stamp": 0}',
+              b'{"u": NaN, "v": 1, "stamp": 0}', b'{"u": true, "v": 1, "stamp": 0}',
+              b'{"u": 1e999, "v": 1, "stamp": 0}', b"\xff\xfe", b"x" * 9000]
+    for _ in range(n):
+        method = str(rng.choice(["POST", "GET", "PUT", "DELETE", "PATCH", "POST"]))
+        path = str(rng.choice(paths))
+        body = bodies[int(rng.integers(len(bodies)))]
+        if method == "GET" and path == "/api/frame":
+            path = "/api/frame/../../x"
+        if method == "POST" and path == "/api/click" and body == b'{"u": 1}':
+            body = b'{"v": 1}'
+        ctype = str(rng.choice(["application/json", "text/plain", ""]))
+        yield method, path, body, ctype
+
+
+@pytest.mark.timeout(300)
+def test_hundreds_of_malformed_requests_to_the_running_app_get_4xx_and_it_keeps_stepping():
+    import http.client
+    from urllib.parse import urlsplit
+
+    app = App()
+    try:
+        app.wait_for_frame()
+        with app.get("/api/status") as r:
+            t0 = json.loads(r.read())["sim_time"]
+        host = urlsplit(app.page)
+        codes = []
+        for method, path, body, ctype in _malformed_requests(300):
+            conn = http.client.HTTPConnection(host.hostname, host.port, timeout=10)
+            headers = {"Content-Type": ctype} if ctype else {}
+            conn.request(method, path, body=body, headers=headers)
+            response = conn.getresponse()
+            payload = response.read()
+            conn.close()
+            codes.append(response.status)
+            assert 400 <= response.status < 500, (method, path, body[:40], response.status)
+            assert "error" in json.loads(payload), payload[:200]
+            assert b"import" not in payload and b"root:" not in payload
+        with app.get("/api/status") as r:
+            t1 = json.loads(r.read())["sim_time"]
+        print(f"{len(codes)} bad requests, codes {sorted(set(codes))}; sim time {t0:.2f} -> "
+              f"{t1:.2f} s")
+        assert t1 > t0
+    finally:
+        code, output = app.stop()
+    assert code == 0, output
 
 
 @pytest.mark.timeout(300)

@@ -234,8 +234,14 @@ class JacobianTransposeIntegrator(LeafSystem):
     def _check_goal(self, context, state) -> None:
         old = context.get_abstract_state(self._goal_state).get_value()
         new = self._new_goal(context, old)
-        if new is not old:
-            state.get_mutable_abstract_state(self._goal_state).set_value(new)
+        if new is old:
+            return
+        if new.p_goal is not None and new.goal_seq != old.goal_seq and not new.rejected:
+            # The status must describe the new goal at once: the hand's error to it, now.
+            q_full, _ = self._measured(context)
+            p_hand, _ = self.hand_and_jacobian(context, q_full)
+            new = _replace(new, p_hand=p_hand, error=new.p_goal - p_hand)
+        state.get_mutable_abstract_state(self._goal_state).set_value(new)
 
     def _update(self, context, state) -> None:
         cfg, n = self._cfg, self._n
