@@ -112,10 +112,10 @@ def sample_errors(simulator: Simulator, plant, plant_context, goal: np.ndarray,
 
 
 # ------------------------------------------------------------------------------ ours
-def run_ours(offset, mode: str, duration: float) -> Run:
+def run_ours(offset, mode: str, duration: float, gravity_ff: bool = False) -> Run:
     """The tests' Rig: bare scene, StampedTransformStore and JacobianTransposeIntegrator, the
     goal fixed on the integrator's input as a PointStamped in pelvis."""
-    rig = Rig(mode=mode)
+    rig = Rig(plant={"gravity_feedforward": True} if gravity_ff else None, mode=mode)
     plant = rig.built.plant
     goal = hand_in_pelvis(plant, rig.pc) + np.asarray(offset, float)
     rig.goal(goal)
@@ -401,6 +401,8 @@ def main(argv=None) -> int:
                    lambda o: run_diffik(o, config, period, vel, T)),
         Controller("diffik_nodroop", f"Drake DiffIK, h={h:g} s, gravity ff, no droop (ref.)",
                    lambda o: run_diffik(o, no_droop, h, vel, T)),
+        Controller("ours_nodroop", "ours, commanded, gravity ff, no droop (ref.)",
+                   lambda o: run_ours(o, "commanded", T, gravity_ff=True)),
     ]
     if math.isclose(h, period):
         controllers = [c for c in controllers if c.key != "diffik_period"]
@@ -455,6 +457,9 @@ def main(argv=None) -> int:
                      args.target_ratio))
     print(ratio_line("Drake DiffIK without droop (reference)", summaries["ours"],
                      summaries["diffik_nodroop"], args.target_ratio))
+    print(ratio_line("Drake DiffIK, both without droop", summaries["ours_nodroop"],
+                     summaries["diffik_nodroop"], args.target_ratio).replace(
+                         "ours /", "ours without droop /"))
     print(f"total wall time: {time.perf_counter() - wall_start:.0f} s")
     return 0
 

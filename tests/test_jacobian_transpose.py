@@ -32,16 +32,18 @@ DASH_GOAL = np.array([0.68, -0.30, 0.25])     # 10 cm inside the dashboard (pelv
 FREE_GOAL = np.array([0.45, -0.29, 0.29])     # straight back from the dashboard, in free space
 
 
-def reach_config(**reach):
+def reach_config(plant: dict | None = None, **reach):
     cfg = dataclasses.replace(bare_config(), with_reach=True)
+    if plant:
+        cfg = cfg.with_overrides(plant=plant)
     return cfg.with_overrides(reach=reach) if reach else cfg
 
 
 class Rig:
     """The plant, the store and the integrator, with the goal fixed on the input port."""
 
-    def __init__(self, **reach) -> None:
-        self.built = build_diagram(reach_config(**reach))
+    def __init__(self, plant: dict | None = None, **reach) -> None:
+        self.built = build_diagram(reach_config(plant, **reach))
         self.context = self.built.create_context()
         self.sim = Simulator(self.built.diagram, self.context)
         self.reach = self.built.systems["reach"]
