@@ -190,7 +190,7 @@ def test_ring_stops_growing_at_what_cache_duration_needs():
         buf.set_transform("world", "a", 0.01 * k, rz(0.001 * k, (k, 0, 0)))
     cache = buf._cache["a"]
     assert len(cache) in (100, 101)
-    assert cache.capacity == 128
+    assert cache.capacity <= len(cache) + 2 * cache.CHUNK
     t = 0.01 * 4950 + 0.003
     expected = rz(0.001 * (4950 + 0.3), (4950.3, 0, 0))
     assert_same_pose(buf.lookup("world", "a", t), expected, tol=1e-9)

@@ -8,6 +8,7 @@ held in the store's abstract state and published on its ``transforms`` port.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Iterable, Mapping
 from typing import NamedTuple
@@ -200,24 +201,32 @@ _PRUNE_SLACK = 1e-9
 
 
 class _TimeCache:
-    """One edge's pose history, oldest first, in numpy ring arrays.
+    """One edge's pose history, oldest first, in fixed-size numpy chunks.
 
-    Holds times (N,), unit quaternions wxyz (N, 4) and translations (N, 3). Inserting drops the
-    samples older than ``newest - max_age`` (with 1 ns slack); the ring doubles only when it is
-    full of samples that are still young enough, so its size settles at what ``max_age`` needs.
+    Each chunk holds CHUNK times (N,), unit quaternions wxyz (N, 4) and translations (N, 3).
+    Inserting appends to the last chunk and drops samples older than ``newest - max_age``
+    (with 1 ns slack), whole chunks at a time once they are empty. A copy shares the chunks:
+    full ones are never written again, and the last one is copied on the first write after a
+    copy (copy-on-write), so copying an edge costs a list copy, not its whole history; Drake
+    copies abstract state twice per unrestricted update, so this is the store's main cost.
     """
 
-    __slots__ = ("_max_age", "_n", "_p", "_q", "_start", "_t", "newest", "oldest")
+    CHUNK = 32
+    __slots__ = ("_max_age", "_t", "_q", "_p", "_firsts", "_start", "_n", "_tail_n",
+                 "_tail_shared", "newest", "oldest")
     is_static = False
 
-    def __init__(self, max_age: float, capacity: int) -> None:
-        capacity = max(2, int(capacity))
+    def __init__(self, max_age: float, capacity: int = 0) -> None:
+        del capacity  # chunks grow and shrink with what max_age needs
         self._max_age = max_age
-        self._t = np.empty(capacity)
-        self._q = np.empty((capacity, 4))
-        self._p = np.empty((capacity, 3))
-        self._start = 0
+        self._t: list[np.ndarray] = []
+        self._q: list[np.ndarray] = []
+        self._p: list[np.ndarray] = []
+        self._firsts: list[float] = []   # stamp of each chunk's slot 0
+        self._start = 0                  # first valid slot in chunk 0
         self._n = 0
+        self._tail_n = 0                 # filled slots of the last chunk
+        self._tail_shared = False
         self.oldest = math.inf
         self.newest = -math.inf
 
@@ -226,78 +235,88 @@ class _TimeCache:
 
     @property
     def capacity(self) -> int:
-        return self._t.shape[0]
+        return len(self._t) * self.CHUNK
 
     def covers(self, stamp: float) -> bool:
         return self.oldest <= stamp <= self.newest
 
+    def _at(self, k: int) -> tuple[int, int]:
+        """Chunk and slot of the k-th held sample (0 = oldest)."""
+        return divmod(self._start + k, self.CHUNK)
+
     def _count_before(self, stamp: float) -> int:
         """How many held samples are strictly older than ``stamp``."""
-        t, start = self._t, self._start
-        end = start + self._n
-        cap = t.shape[0]
-        if end <= cap:
-            return int(t[start:end].searchsorted(stamp))
-        if stamp <= t[cap - 1]:
-            return int(t[start:].searchsorted(stamp))
-        return cap - start + int(t[: end - cap].searchsorted(stamp))
+        c = max(bisect.bisect_left(self._firsts, stamp) - 1, 0)
+        lo = self._start if c == 0 else 0
+        hi = self._tail_n if c == len(self._t) - 1 else self.CHUNK
+        i = lo + int(self._t[c][lo:hi].searchsorted(stamp))
+        if i == hi and c + 1 < len(self._t):     # all of chunk c is older: next chunk's 0
+            c, i = c + 1, 0
+        return c * self.CHUNK + i - self._start
+
+    def _own_tail(self) -> None:
+        if self._tail_shared:
+            self._t[-1] = self._t[-1].copy()
+            self._q[-1] = self._q[-1].copy()
+            self._p[-1] = self._p[-1].copy()
+            self._tail_shared = False
 
     def insert(self, stamp: float, q: Iterable[float], p: Iterable[float]) -> None:
         """Append a sample; an equal stamp replaces the newest, an older one is refused."""
-        cap = self._t.shape[0]
         if self._n:
             if stamp < self.newest:
                 raise ValueError(f"stamp {stamp!r} is older than the newest held ({self.newest!r})")
             if stamp == self.newest:
-                i = (self._start + self._n - 1) % cap
-                self._q[i] = q
-                self._p[i] = p
+                c, i = self._at(self._n - 1)
+                if c == len(self._t) - 1:
+                    self._own_tail()
+                else:  # the newest sits at the end of a full (shared) chunk: copy that one
+                    self._t[c], self._q[c], self._p[c] = (
+                        self._t[c].copy(), self._q[c].copy(), self._p[c].copy())
+                self._q[c][i] = q
+                self._p[c][i] = p
                 return
-            cutoff = stamp - self._max_age - _PRUNE_SLACK
-            if self.oldest < cutoff:
-                if self._n > 1 and self._t[(self._start + 1) % cap] >= cutoff:
-                    drop = 1  # the steady state of periodic sampling
-                else:
-                    drop = self._count_before(cutoff)  # may be all: the new sample stays
-                self._start = (self._start + drop) % cap
-                self._n -= drop
-            if self._n == cap:
-                self._grow()
-                cap = self._t.shape[0]
-        i = (self._start + self._n) % cap
-        self._t[i] = stamp
-        self._q[i] = q
-        self._p[i] = p
+        if not self._t or self._tail_n == self.CHUNK:
+            self._t.append(np.empty(self.CHUNK))
+            self._q.append(np.empty((self.CHUNK, 4)))
+            self._p.append(np.empty((self.CHUNK, 3)))
+            self._firsts.append(stamp)
+            self._tail_n = 0
+            self._tail_shared = False
+        else:
+            self._own_tail()
+        i = self._tail_n
+        self._t[-1][i] = stamp
+        self._q[-1][i] = q
+        self._p[-1][i] = p
+        self._tail_n += 1
         self._n += 1
         self.newest = stamp
-        self.oldest = float(self._t[self._start])
+        if self._n == 1:
+            self.oldest = stamp
+        cutoff = stamp - self._max_age - _PRUNE_SLACK
+        if self.oldest < cutoff:
+            drop = min(self._count_before(cutoff), self._n - 1)  # the new sample stays
+            self._start += drop
+            self._n -= drop
+            whole = self._start // self.CHUNK
+            if whole:
+                del self._t[:whole], self._q[:whole], self._p[:whole], self._firsts[:whole]
+                self._start -= whole * self.CHUNK
+            self.oldest = float(self._t[0][self._start])
 
-    def _grow(self) -> None:
-        order = (np.arange(self._n) + self._start) % self._t.shape[0]
-        cap = 2 * self._t.shape[0]
-        for name in ("_t", "_q", "_p"):
-            old = getattr(self, name)
-            new = np.empty((cap,) + old.shape[1:])
-            new[: self._n] = old[order]
-            setattr(self, name, new)
-        self._start = 0
+    def _sample(self, k: int) -> tuple[float, list, list]:
+        c, i = self._at(k)
+        return float(self._t[c][i]), self._q[c][i].tolist(), self._p[c][i].tolist()
 
     def value_at(self, stamp: float) -> _Pose:
         """The pose at ``stamp``, which must lie in [oldest, newest]: a held sample exactly, or
         linear interpolation of translation and slerp of rotation between its two neighbours."""
-        cap = self._t.shape[0]
-        j = (self._start + self._count_before(stamp)) % cap
-        if self._t[j] == stamp:
-            return tuple(self._q[j].tolist()), tuple(self._p[j].tolist())
-        if j:  # neighbours j-1, j side by side: one slice each
-            t0, t1 = self._t[j - 1 : j + 1].tolist()
-            q0, q1 = self._q[j - 1 : j + 1].tolist()
-            p0, p1 = self._p[j - 1 : j + 1].tolist()
-        else:  # the ring wraps between them
-            i = cap - 1
-            t0, t1 = float(self._t[i]), float(self._t[j])
-            q0, q1 = self._q[i].tolist(), self._q[j].tolist()
-            p0, p1 = self._p[i].tolist(), self._p[j].tolist()
+        j = min(self._count_before(stamp), self._n - 1)
+        t1, q1, p1 = self._sample(j)
+        if t1 == stamp or j == 0:
+            return tuple(q1), tuple(p1)
+        t0, q0, p0 = self._sample(j - 1)
         s = (stamp - t0) / (t1 - t0)
         return _slerp(q0, q1, s), (
             p0[0] + s * (p1[0] - p0[0]),
@@ -307,19 +326,20 @@ class _TimeCache:
 
     def stamps(self) -> np.ndarray:
         """The held stamps, oldest first (a copy)."""
-        order = (np.arange(self._n) + self._start) % self._t.shape[0]
-        return self._t[order]
+        if not self._n:
+            return np.empty(0)
+        flat = np.concatenate(self._t)
+        return flat[self._start:self._start + self._n].copy()
 
     def __deepcopy__(self, memo: dict) -> _TimeCache:
         new = _TimeCache.__new__(_TimeCache)
         new._max_age = self._max_age
-        new._t = self._t.copy()
-        new._q = self._q.copy()
-        new._p = self._p.copy()
-        new._start = self._start
-        new._n = self._n
-        new.oldest = self.oldest
-        new.newest = self.newest
+        new._t, new._q, new._p = list(self._t), list(self._q), list(self._p)
+        new._firsts = list(self._firsts)
+        new._start, new._n, new._tail_n = self._start, self._n, self._tail_n
+        new.oldest, new.newest = self.oldest, self.newest
+        # Both now share the last chunk: whichever writes first copies it.
+        new._tail_shared = self._tail_shared = bool(self._t)
         return new
 
 
