@@ -262,6 +262,25 @@ def project_to_pixel(X_WC: RigidTransform, p_W, intrinsics: CameraIntrinsics
     return k.fx * p_C[0] / p_C[2] + k.cx, k.fy * p_C[1] / p_C[2] + k.cy, float(p_C[2])
 
 
+def ground_truth(scene_graph, context, stereo: StereoConfig, X_WC: RigidTransform
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Drake's depth (m, inf where nothing) and label images of a camera at world pose X_WC,
+    with the stereo camera's intrinsics: the truth stereo is measured against."""
+    query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
+    color, depth = render_cameras(stereo)
+    world = scene_graph.world_frame_id()
+    z = np.array(query.RenderDepthImage(depth, world, X_WC).data)[:, :, 0]
+    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0]
+    return z, labels
+
+
+def pixel_points(z: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """(H, W, 3) points of a depth image in its optical frame."""
+    k = intrinsics
+    v, u = np.mgrid[0:k.height, 0:k.width]
+    return np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
+
+
 def robot_geometry_role_check(scene: Scene) -> int:
     """Number of perception geometries (for sanity checks in tests)."""
     inspector = scene.scene_graph.model_inspector()

@@ -22,9 +22,10 @@ from pydrake.systems.analysis import Simulator
 from diagram.build import BuiltDiagram, build_diagram
 from diagram.click_queue import ClickQueue
 from diagram.scene import (
+    ground_truth,
     named_target_points,
+    pixel_points,
     project_to_pixel,
-    render_cameras,
     visible_surface_point,
 )
 from diagram.types import Click
@@ -158,16 +159,12 @@ def _latest_frame(built: BuiltDiagram, context):
 def _truth_at_pixel(built: BuiltDiagram, context, frame, u: float, v: float):
     """The true surface point under pixel (u, v) of ``frame`` (its optical frame), from a Drake
     depth render at the frame's capture pose."""
-    sg = built.scene_graph
-    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
-    _, depth = render_cameras(built.config.stereo)
-    z = np.array(query.RenderDepthImage(depth, sg.world_frame_id(), frame.X_WC).data)[:, :, 0]
+    z, _ = ground_truth(built.scene_graph, context, built.config.stereo, frame.X_WC)
     iu, iv = int(round(u)), int(round(v))
     k = frame.cloud.intrinsics
     if not (0 <= iu < k.width and 0 <= iv < k.height) or not np.isfinite(z[iv, iu]):
         return None
-    zz = float(z[iv, iu])
-    return np.array([(iu - k.cx) * zz / k.fx, (iv - k.cy) * zz / k.fy, zz])
+    return pixel_points(z, k)[iv, iu]
 
 
 def run(args) -> dict:

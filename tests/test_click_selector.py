@@ -15,8 +15,9 @@ from diagram.click_queue import ClickQueue
 from diagram.config import Config, SelectorConfig
 from diagram.scene import (
     camera_intrinsics,
+    ground_truth,
+    pixel_points,
     project_to_pixel,
-    render_cameras,
     visible_surface_point,
 )
 from diagram.systems.click_selector import robust_pick, single_pixel_pick
@@ -43,17 +44,9 @@ def target_pixel(built, context, name: str) -> tuple[float, float, np.ndarray]:
 
 def true_points(built, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth for a cloud captured at camera pose X_WC: every left pixel's point (left
-    optical frame) and the label image, rendered by Drake's depth and label cameras."""
-    sg = built.scene_graph
-    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
-    color, depth = render_cameras(built.config.stereo)
-    world = sg.world_frame_id()
-    z = np.array(query.RenderDepthImage(depth, world, X_WC).data)[:, :, 0]
-    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0]
-    k = camera_intrinsics(built.config.stereo)
-    v, u = np.mgrid[0:k.height, 0:k.width]
-    xyz = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
-    return xyz, labels
+    optical frame) and the label image."""
+    z, labels = ground_truth(built.scene_graph, context, built.config.stereo, X_WC)
+    return pixel_points(z, camera_intrinsics(built.config.stereo)), labels
 
 
 def test_scheduled_click_on_shifter_handle_gives_stamped_point_within_1cm():

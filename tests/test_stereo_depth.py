@@ -8,7 +8,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
-from diagram.scene import camera_intrinsics, render_cameras
+from diagram.scene import camera_intrinsics, ground_truth
 from diagram.systems.stereo_depth import (
     LEFT_FRAME,
     cloud_image,
@@ -94,13 +94,7 @@ def _stereo_diagram(neck: float | None = None):
 
 def _truth(built, context, X_WC):
     """Ground-truth depth and labels of a camera at X_WC (the cloud's capture pose)."""
-    sg = built.scene_graph
-    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
-    color, depth = render_cameras(built.config.stereo)
-    world = sg.world_frame_id()
-    z = np.array(query.RenderDepthImage(depth, world, X_WC).data)[:, :, 0]
-    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0]
-    return z, labels
+    return ground_truth(built.scene_graph, context, built.config.stereo, X_WC)
 
 
 def test_wheel_and_shifter_handle_points_lie_within_1cm_of_ground_truth_and_cloud_is_stamped():
