@@ -5,12 +5,19 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
-from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role
+from pydrake.geometry import (
+    Meshcat,
+    MeshcatPointCloudVisualizer,
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    Role,
+)
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from diagram.click_queue import ClickQueue
 from diagram.config import Config
+from diagram.markers import MeshcatMarkers
 from diagram.scene import (
     FRAME_TREE,
     GravityFeedForward,
@@ -23,8 +30,11 @@ from diagram.scene import (
     start_positions,
     welded_edges,
 )
+from diagram.systems.click_selector import ClickToPointSelector
+from diagram.systems.jacobian_transpose import JacobianTransposeIntegrator
 from diagram.systems.joint_command import JointCommandMux
 from diagram.systems.stereo_depth import StereoDepthRenderer
+from diagram.systems.transform_store import StampedTransformStore
 
 
 @dataclass
@@ -98,8 +108,6 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
 
     # Stamped transforms of the named frames.
-    from diagram.systems.transform_store import StampedTransformStore
-
     store = builder.AddNamedSystem("transforms", StampedTransformStore(
         plant=plant, tree=FRAME_TREE, period=config.transforms.period,
         cache_duration=config.transforms.cache_duration, static=welded_edges(plant)))
@@ -121,8 +129,6 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     if click_queue is None:
         click_queue = ClickQueue()
     if stereo is not None and config.with_selector:
-        from diagram.systems.click_selector import ClickToPointSelector
-
         selector = builder.AddNamedSystem("selector", ClickToPointSelector(
             config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
             block_size=config.stereo.block_size))
@@ -130,8 +136,6 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         systems["selector"] = selector
 
     if config.with_reach:
-        from diagram.systems.jacobian_transpose import JacobianTransposeIntegrator
-
         reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
             plant=plant, config=config.reach))
         builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
@@ -154,8 +158,6 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
 
 
 def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: Meshcat) -> None:
-    from pydrake.geometry import MeshcatPointCloudVisualizer
-
     params = MeshcatVisualizerParams(role=Role.kIllustration,
                                      publish_period=config.meshcat.publish_period)
     systems["meshcat_visualizer"] = MeshcatVisualizer.AddToBuilder(
@@ -168,8 +170,6 @@ def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: 
         builder.Connect(stereo.drake_point_cloud_output_port(), cloud_viz.cloud_input_port())
         builder.Connect(stereo.camera_pose_output_port(), cloud_viz.pose_input_port())
         systems["stereo.cloud_visualizer"] = cloud_viz
-    from diagram.markers import MeshcatMarkers
-
     markers = builder.AddNamedSystem("markers", MeshcatMarkers(
         meshcat=meshcat, plant=scene.plant, publish_period=config.meshcat.publish_period))
     builder.Connect(scene.plant.get_state_output_port(), markers.robot_state_input_port())

@@ -9,6 +9,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from diagram.scene import declare_scratch_plant_context, scratch_context
+from diagram.systems.transform_store import TransformBuffer
 from diagram.types import Header, PointStamped
 
 TRAIL_POINTS = 400
@@ -42,8 +43,6 @@ class MeshcatMarkers(LeafSystem):
                                                        plant.num_multibody_states())
         self._picked_port = self.DeclareAbstractInputPort(
             "picked_point", AbstractValue.Make(PointStamped(Header(-1.0, ""), np.zeros(3), 0)))
-        from diagram.systems.transform_store import TransformBuffer
-
         self._transforms_port = self.DeclareAbstractInputPort(
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._status_port = self.DeclareAbstractInputPort("reach_status",

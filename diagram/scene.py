@@ -20,7 +20,6 @@ from pydrake.geometry import (
     MakeRenderEngineVtk,
     RenderCameraCore,
     RenderEngineVtkParams,
-    Role,
 )
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
@@ -137,12 +136,6 @@ def start_positions(scene: Scene, config: Config) -> np.ndarray:
     return np.array([config.pose.joints[n] for n in scene.actuated_joints])
 
 
-def joint_limits(plant: MultibodyPlant, names) -> tuple[np.ndarray, np.ndarray]:
-    lo = np.array([plant.GetJointByName(n).position_lower_limits()[0] for n in names])
-    hi = np.array([plant.GetJointByName(n).position_upper_limits()[0] for n in names])
-    return lo, hi
-
-
 def declare_scratch_plant_context(system: LeafSystem, plant: MultibodyPlant):
     """A cache entry holding a plant Context for scratch computations (Drake's idiom: scratch
     data lives in the system's Context, not in a Python member)."""
@@ -176,11 +169,9 @@ class GravityFeedForward(LeafSystem):
         self._plant = plant
         self._robot = robot
         nu = plant.num_actuated_dofs(robot)
-        self._b = plant.MakeActuationMatrix()
-        self._rows = [plant.get_joint_actuator(JointActuatorIndex(int(i)))
-                      for i in plant.GetJointActuatorIndices(robot)]
-        self._u_rows = [a.input_start() for a in self._rows]
-        self._v_rows = [a.joint().velocity_start() for a in self._rows]
+        # Gravity torque of each actuator's joint, in the robot's actuator order.
+        self._v_rows = [plant.get_joint_actuator(JointActuatorIndex(int(i))).joint()
+                        .velocity_start() for i in plant.GetJointActuatorIndices(robot)]
         self._state_port = self.DeclareVectorInputPort("robot_state",
                                                        plant.num_multibody_states())
         self._scratch = declare_scratch_plant_context(self, plant)
@@ -237,7 +228,7 @@ def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
     return {
         "shifter_handle": (np.asarray(m.shifter_handle_center()), 0.035),
         "steering_wheel": (rim(-math.pi / 2), 0.016),          # right side of the rim
-        "steering_wheel_bottom": (rim(0.0) if c * 0.17 < 0 else rim(math.pi), 0.016),
+        "steering_wheel_bottom": (rim(0.0 if s > 0 else math.pi), 0.016),   # lowest rim point
         "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), 0.016),
         "steering_wheel_hub": (np.asarray(m.WHEEL_CENTER, float), 0.025),
         "dashboard": (np.array([m.DASH_FACE_X, -0.30, 0.75]), 0.0),
@@ -279,9 +270,3 @@ def pixel_points(z: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
     k = intrinsics
     v, u = np.mgrid[0:k.height, 0:k.width]
     return np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
-
-
-def robot_geometry_role_check(scene: Scene) -> int:
-    """Number of perception geometries (for sanity checks in tests)."""
-    inspector = scene.scene_graph.model_inspector()
-    return inspector.NumGeometriesWithRole(Role.kPerception)

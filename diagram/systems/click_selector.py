@@ -17,8 +17,8 @@ from pydrake.systems.framework import LeafSystem
 
 from diagram.click_queue import ClickQueue
 from diagram.config import SelectorConfig
-from diagram.systems.stereo_depth import LEFT_FRAME
-from diagram.types import Click, Header, OrganizedCloud, PointStamped
+from diagram.systems.stereo_depth import LEFT_FRAME, depth_sigma
+from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud, PointStamped
 
 STAMP_TOLERANCE = 1e-6   # s: stamps are simulation times, compared exactly up to rounding
 # Neighbouring disparities share SGBM's window and its smoothness term: errors stay correlated
@@ -88,8 +88,8 @@ def single_pixel_pick(cloud: OrganizedCloud, click: Click) -> PickResult:
 
 
 def _sigma_z(cloud: OrganizedCloud, z: float, n_effective: float) -> float:
-    f = cloud.intrinsics.fx
-    return z * z * cloud.disparity_sigma / (f * cloud.baseline) / math.sqrt(max(n_effective, 1.0))
+    limit = float(depth_sigma(z, cloud.intrinsics.fx, cloud.baseline, cloud.disparity_sigma))
+    return limit / math.sqrt(max(n_effective, 1.0))
 
 
 def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
@@ -287,10 +287,6 @@ class ClickToPointSelector(LeafSystem):
     def status_output_port(self):
         return self._status_port
 
-    def history_stamps(self, context) -> list[float]:
-        return [c.header.stamp for c in context.get_abstract_state(self._history)
-                .get_value().clouds]
-
     def _get_status(self, context) -> _Status:
         return context.get_abstract_state(self._status).get_value()
 
@@ -358,8 +354,6 @@ class ClickToPointSelector(LeafSystem):
 
 
 def _placeholder_cloud() -> OrganizedCloud:
-    from diagram.types import CameraIntrinsics
-
     k = CameraIntrinsics(1, 1, 1.0, 1.0, 0.0, 0.0)
     return OrganizedCloud(Header(-1.0, LEFT_FRAME), np.full((1, 1, 3), np.nan, np.float32),
                           np.zeros((1, 1, 3), np.uint8), k)

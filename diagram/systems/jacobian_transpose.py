@@ -7,6 +7,7 @@ step-clamped, limit-clamped, and without integrator wind-up.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from diagram.config import ReachConfig
 from diagram.scene import declare_scratch_plant_context, scratch_context
+from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import Header, PointStamped
 
 PELVIS = "pelvis"
@@ -71,7 +73,6 @@ class _Goal:
     arrived: bool = False
     p_hand: np.ndarray = field(default_factory=lambda: np.zeros(3))
     error: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    num_updates: int = 0
     num_goals: int = 0
     num_rejected: int = 0
 
@@ -137,8 +138,6 @@ class JacobianTransposeIntegrator(LeafSystem):
 
         self._goal_port = self.DeclareAbstractInputPort(
             "goal", AbstractValue.Make(PointStamped(Header(-1.0, PELVIS), np.zeros(3), 0)))
-        from diagram.systems.transform_store import TransformBuffer
-
         self._transforms_port = self.DeclareAbstractInputPort(
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._state_port = self.DeclareVectorInputPort("robot_state",
@@ -217,8 +216,6 @@ class JacobianTransposeIntegrator(LeafSystem):
         if msg.seq <= 0 or msg.seq == goal_state.goal_seq:
             return goal_state
         buffer = self._transforms_port.Eval(context)
-        from diagram.systems.transform_store import TransformError
-
         try:
             p = buffer.transform_point(msg, self._base_name).point
         except TransformError as e:
@@ -253,7 +250,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                                     .get_value())
         q_full, q_meas = self._measured(context)
         p_hand, J = self.hand_and_jacobian(context, q_full)
-        goal_state = _replace(goal_state, p_hand=p_hand, num_updates=goal_state.num_updates + 1)
+        goal_state = _replace(goal_state, p_hand=p_hand)
         if goal_state.p_goal is None:
             state.get_mutable_abstract_state(self._goal_state).set_value(goal_state)
             return
@@ -329,8 +326,6 @@ class JacobianTransposeIntegrator(LeafSystem):
 
 
 def _replace(goal: _Goal, **changes) -> _Goal:
-    import dataclasses
-
     return dataclasses.replace(goal, **changes)
 
 
