@@ -147,7 +147,7 @@ def faults_per_call(fn: Callable[[], object], calls: int) -> float:
 def filled_buffer(n_edges: int, n_samples: int, chain: bool) -> TransformBuffer:
     """``n_edges`` edges (one chain, or all children of world) with ``n_samples`` samples each
     at 100 Hz."""
-    buf = TransformBuffer(cache_duration=n_samples * STORE_PERIOD, capacity_hint=n_samples + 2)
+    buf = TransformBuffer(cache_duration=n_samples * STORE_PERIOD)
     rng = np.random.default_rng(0)
     names = ["world"] + [f"f{i}" for i in range(n_edges)]
     for k in range(n_samples + 5):  # a few extra so that the rings have wrapped

@@ -171,7 +171,7 @@ def test_static_frame_is_valid_at_every_stamp():
 
 @pytest.mark.timeout(60)
 def test_samples_older_than_cache_duration_are_dropped():
-    buf = TransformBuffer(cache_duration=1.0, capacity_hint=2)
+    buf = TransformBuffer(cache_duration=1.0)
     for k in range(7):
         buf.set_transform("world", "a", 0.5 * k, rz(0.0, (k, 0, 0)))
     assert buf.time_range("world", "a") == (2.0, 3.0)
@@ -185,7 +185,7 @@ def test_samples_older_than_cache_duration_are_dropped():
 
 @pytest.mark.timeout(60)
 def test_ring_stops_growing_at_what_cache_duration_needs():
-    buf = TransformBuffer(cache_duration=1.0, capacity_hint=4)
+    buf = TransformBuffer(cache_duration=1.0)
     for k in range(5000):
         buf.set_transform("world", "a", 0.01 * k, rz(0.001 * k, (k, 0, 0)))
     cache = buf._cache["a"]
@@ -340,7 +340,7 @@ def random_pose(draw) -> RigidTransform:
 def random_trees(draw):
     """A connected tree over frames f0..fn, every dynamic edge holding samples covering [0, 10]."""
     n = draw(st.integers(2, 7))
-    buf = TransformBuffer(cache_duration=100.0, capacity_hint=draw(st.integers(1, 4)))
+    buf = TransformBuffer(cache_duration=100.0)
     for i in range(1, n):
         parent = f"f{draw(st.integers(0, i - 1))}"
         if draw(st.booleans()) and draw(st.booleans()):
@@ -374,11 +374,10 @@ def test_lookups_compose_through_any_middle_frame(case):
 @given(
     steps=st.lists(st.sampled_from([0.0, 0.1, 0.25, 0.7, 3.0]), min_size=1, max_size=60),
     duration=st.sampled_from([0.5, 1.0, 2.0]),
-    hint=st.integers(1, 8),
 )
-def test_ring_holds_what_a_plain_list_model_holds(steps, duration, hint):
+def test_ring_holds_what_a_plain_list_model_holds(steps, duration):
     """Random stamp sequences (repeats, jumps, wraps, growth) against a list reference."""
-    buf = TransformBuffer(cache_duration=duration, capacity_hint=hint)
+    buf = TransformBuffer(cache_duration=duration)
     model: list[tuple[float, float]] = []  # (stamp, x)
     t = 0.0
     for k, dt in enumerate(steps):

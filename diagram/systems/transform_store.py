@@ -216,8 +216,7 @@ class _TimeCache:
                  "_tail_shared", "newest", "oldest")
     is_static = False
 
-    def __init__(self, max_age: float, capacity: int = 0) -> None:
-        del capacity  # chunks grow and shrink with what max_age needs
+    def __init__(self, max_age: float) -> None:
         self._max_age = max_age
         self._t: list[np.ndarray] = []
         self._q: list[np.ndarray] = []
@@ -396,19 +395,16 @@ class TransformBuffer:
     ``lookup(target, source, stamp)`` returns X_target_source, chaining through the nearest
     common ancestor and interpolating each edge at ``stamp`` (never extrapolating); ``stamp=None``
     means the latest time every non-static edge of the chain knows. Samples older than
-    ``newest - cache_duration`` on an edge are dropped. ``capacity_hint`` is the number of
-    samples each edge's ring starts with; it grows only if ``cache_duration`` needs more.
+    ``newest - cache_duration`` on an edge are dropped; each edge's storage grows and shrinks
+    in chunks with what ``cache_duration`` needs.
 
-    Copying is cheap (a few numpy copies per edge), as a Drake abstract state needs.
+    Copying is cheap (copy-on-write chunks), as a Drake abstract state needs.
     """
 
-    def __init__(self, cache_duration: float = 10.0, capacity_hint: int = 1100) -> None:
+    def __init__(self, cache_duration: float = 10.0) -> None:
         if not cache_duration > 0.0:
             raise ValueError(f"cache_duration={cache_duration!r} must be > 0 s")
-        if int(capacity_hint) < 1:
-            raise ValueError(f"capacity_hint={capacity_hint!r} must be >= 1")
         self._cache_duration = float(cache_duration)
-        self._capacity_hint = int(capacity_hint)
         self._parent: dict[str, str] = {}  # child -> parent
         self._cache: dict[str, _Cache] = {}  # child -> history of X_parent_child
         self._frames: set[str] = set()
@@ -471,7 +467,7 @@ class TransformBuffer:
                     f"edge {parent}->{child} would close a loop: {child!r} is an ancestor of "
                     f"{parent!r}"
                 )
-        cache = _StaticCache() if static else _TimeCache(self._cache_duration, self._capacity_hint)
+        cache = _StaticCache() if static else _TimeCache(self._cache_duration)
         self._parent[child] = parent
         self._cache[child] = cache
         self._frames.add(parent)
@@ -628,7 +624,6 @@ class TransformBuffer:
     def __deepcopy__(self, memo: dict) -> TransformBuffer:
         new = type(self).__new__(type(self))
         new._cache_duration = self._cache_duration
-        new._capacity_hint = self._capacity_hint
         new._parent = dict(self._parent)  # str -> str, immutable values
         new._cache = {child: cache.__deepcopy__(memo) for child, cache in self._cache.items()}
         new._frames = set(self._frames)
@@ -726,12 +721,8 @@ class StampedTransformStore(LeafSystem):
             ),
             prerequisites_of_calc={self.input_port_ticket(self._robot_state_port.get_index())},
         )
-        if math.isfinite(cache_duration):
-            capacity = math.ceil(cache_duration / period) + 2
-        else:
-            capacity = 1100
         self._buffer_index = self.DeclareAbstractState(
-            Value[object](TransformBuffer(cache_duration, capacity))
+            Value[object](TransformBuffer(cache_duration))
         )
         self._transforms_port = self.DeclareAbstractOutputPort(
             "transforms",
