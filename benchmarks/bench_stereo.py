@@ -35,7 +35,12 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from diagram.build import BuiltDiagram, build_diagram  # noqa: E402
 from diagram.config import Config, StereoConfig  # noqa: E402
 from diagram.scene import camera_intrinsics, render_cameras  # noqa: E402
-from diagram.systems.stereo_depth import StereoFrame, compute_frame, depth_sigma  # noqa: E402
+from diagram.systems.stereo_depth import (  # noqa: E402
+    NoiseBank,
+    StereoFrame,
+    compute_frame,
+    depth_sigma,
+)
 
 TEXTURED_BODIES = ("dashboard", "steering_wheel")
 TEXTURELESS_BODIES = ("cabin",)
@@ -347,6 +352,8 @@ def time_size(width: int, height: int, repeats: int) -> dict[str, dict[str, list
     X_WC = frame.X_WC
     k = stereo.intrinsics
     mode_cfgs = {m: dataclasses.replace(cfg.stereo, mode=m) for m in MODES}
+    # The camera noise exactly as the system adds it (a bank drawn once, offset per frame).
+    noise = NoiseBank(k.height, k.width, 3, cfg.stereo.noise_std, cfg.stereo.seed)
     samples: dict[str, dict[str, list[float]]] = {
         name: {"render": [], "noise": [], "match": [], "triangulate": [], "total": []}
         for name in (*MODES, "depth", "color")}
@@ -361,7 +368,7 @@ def time_size(width: int, height: int, repeats: int) -> dict[str, dict[str, list
         def run() -> None:
             left, right, X, render_s = pair
             t0 = time.perf_counter()
-            f = compute_frame(0, 0.0, left, right, X, k, mode_cfgs[mode], render_s)
+            f = compute_frame(0, 0.0, left, right, X, k, mode_cfgs[mode], render_s, noise)
             wall = time.perf_counter() - t0
             s = samples[mode]
             s["render"].append(render_s)

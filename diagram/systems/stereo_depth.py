@@ -186,21 +186,6 @@ def depth_sigma(z, focal: float, baseline: float, disparity_sigma: float):
     return np.asarray(z) ** 2 * disparity_sigma / (focal * baseline)
 
 
-def add_image_noise(image: np.ndarray, std: float, seed: int) -> np.ndarray:
-    """Gaussian sensor noise of ``std`` grey levels per channel, reproducible from ``seed``.
-
-    OpenCV's generator is used for speed; it is per-thread and seeded right before use, so the
-    result depends on the seed alone.
-    """
-    if std <= 0:
-        return image
-    cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
-    noise = np.empty(image.shape, np.int16)
-    channels = image.shape[2] if image.ndim == 3 else 1
-    cv2.randn(noise, (0.0,) * channels, (float(std),) * channels)
-    return cv2.add(image, noise, dtype=cv2.CV_8U)
-
-
 class NoiseBank:
     """Pre-drawn Gaussian noise, a margin larger than the image, sampled at a seeded offset per
     frame: as Gaussian per pixel as fresh noise, at the cost of one addition (drawing 1.7 M
@@ -256,14 +241,14 @@ def _freeze(*arrays: np.ndarray) -> None:
 def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.ndarray,
                   X_WC: RigidTransform, intrinsics: CameraIntrinsics, cfg: StereoConfig,
                   render_s: float = 0.0, noise: NoiseBank | None = None) -> StereoFrame:
-    """Noise, match, triangulate: the part of a stereo frame that needs no renderer."""
+    """Noise, match, triangulate: the part of a stereo frame that needs no renderer.
+
+    ``noise`` is the camera noise (the system passes the bank it drew from ``cfg``); None adds
+    none.
+    """
     if noise is not None:
         left_rgb = noise.apply(left_rgb, index, 0)
         right_rgb = noise.apply(right_rgb, index, 1)
-    else:
-        seed = (cfg.seed * 1_000_003 + index) * 2
-        left_rgb = add_image_noise(left_rgb, cfg.noise_std, seed)
-        right_rgb = add_image_noise(right_rgb, cfg.noise_std, seed + 1)
     t0 = time.perf_counter()
     disparity = match_stereo(
         left_rgb, right_rgb, cfg.num_disparities, block_size=cfg.block_size, mode=cfg.mode,
