@@ -173,11 +173,11 @@ def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: 
     markers = builder.AddNamedSystem("markers", MeshcatMarkers(
         meshcat=meshcat, plant=scene.plant, publish_period=config.meshcat.publish_period))
     builder.Connect(scene.plant.get_state_output_port(), markers.robot_state_input_port())
-    if "transforms" in systems and "selector" in systems:
+    builder.Connect(systems["transforms"].transforms_output_port(),
+                    markers.transforms_input_port())
+    if "selector" in systems:
         builder.Connect(systems["selector"].picked_point_output_port(),
                         markers.picked_point_input_port())
-        builder.Connect(systems["transforms"].transforms_output_port(),
-                        markers.transforms_input_port())
     if "reach" in systems:
         builder.Connect(systems["reach"].status_output_port(), markers.reach_status_input_port())
     systems["markers"] = markers

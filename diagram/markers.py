@@ -50,10 +50,7 @@ class MeshcatMarkers(LeafSystem):
         self._trail = self.DeclareAbstractState(AbstractValue.Make(np.zeros((0, 3))))
         self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, 0.0, self._sample)
         self.DeclarePeriodicPublishEvent(publish_period, 0.0, self._draw)
-        meshcat.SetObject(f"{prefix}/picked_point", Sphere(0.012), Rgba(1.0, 0.5, 0.0, 0.9))
-        meshcat.SetObject(f"{prefix}/goal", Sphere(0.016), Rgba(0.1, 0.9, 0.2, 0.5))
-        meshcat.SetProperty(f"{prefix}/picked_point", "visible", False)
-        meshcat.SetProperty(f"{prefix}/goal", "visible", False)
+        self.DeclareInitializationPublishEvent(self._create)
 
     def robot_state_input_port(self):
         return self._state_port
@@ -80,26 +77,44 @@ class MeshcatMarkers(LeafSystem):
         state.get_mutable_abstract_state(self._trail).set_value(
             np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]]))
 
+    def _create(self, context) -> None:
+        m, pre = self._meshcat, self._prefix
+        m.Delete(pre)
+        m.SetObject(f"{pre}/picked_point", Sphere(0.012), Rgba(1.0, 0.5, 0.0, 0.9))
+        m.SetObject(f"{pre}/goal", Sphere(0.016), Rgba(0.1, 0.9, 0.2, 0.5))
+        m.SetProperty(f"{pre}/picked_point", "visible", False)
+        m.SetProperty(f"{pre}/goal", "visible", False)
+
     def _draw(self, context) -> None:
         m, pre = self._meshcat, self._prefix
         trail = context.get_abstract_state(self._trail).get_value()
         if len(trail) >= 2:
             m.SetLine(f"{pre}/hand_trail", trail.T, 2.0, Rgba(0.2, 0.4, 1.0, 1.0))
-        if self._picked_port.HasValue(context) and self._transforms_port.HasValue(context):
+        if not self._transforms_port.HasValue(context):
+            return
+        buffer = self._transforms_port.Eval(context)
+        if self._picked_port.HasValue(context):
             picked = self._picked_port.Eval(context)
             if picked.seq > 0:
-                try:
-                    p_W = self._transforms_port.Eval(context).transform_point(picked, "world").point
-                except LookupError:
-                    p_W = None
-                if p_W is not None:
-                    m.SetTransform(f"{pre}/picked_point", RigidTransform(p_W))
-                    m.SetProperty(f"{pre}/picked_point", "visible", True)
+                self._place(f"{pre}/picked_point", buffer, picked)
         if self._status_port.HasValue(context):
             status = self._status_port.Eval(context)
             goal = status.get("goal_pelvis")
             if goal is not None:
-                pc = scratch_context(self._scratch, context)
-                X_WP = self._plant.GetFrameByName("pelvis").CalcPoseInWorld(pc)
-                m.SetTransform(f"{pre}/goal", RigidTransform(X_WP @ np.asarray(goal)))
-                m.SetProperty(f"{pre}/goal", "visible", True)
+                # The goal lives in pelvis; place it with the newest pelvis pose tf holds
+                # (None: a static chain, valid at any stamp).
+                try:
+                    stamp = buffer.latest_common_time("world", "pelvis")
+                except LookupError:
+                    return
+                self._place(f"{pre}/goal", buffer,
+                            PointStamped(Header(stamp or 0.0, "pelvis"), goal, 1))
+
+    def _place(self, path: str, buffer: TransformBuffer, point: PointStamped) -> None:
+        """Puts a marker at ``point`` (any frame, its own stamp) in the world, if tf can."""
+        try:
+            p_W = buffer.transform_point(point, "world").point
+        except LookupError:
+            return
+        self._meshcat.SetTransform(path, RigidTransform(p_W))
+        self._meshcat.SetProperty(path, "visible", True)
