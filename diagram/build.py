@@ -66,9 +66,19 @@ class BuiltDiagram:
         return self.systems[name].GetMyContextFromRoot(root_context)
 
 
+class _DropDiffuseMapNotice(logging.Filter):
+    """Drake says once that illustration ignores ``drake:diffuse_map``: by design here, as the
+    textures are for the cameras (Meshcat draws primitives untextured). Every other Drake
+    message still gets through."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "diffuse_map" not in record.getMessage()
+
+
 def _quiet_drake_texture_warning() -> None:
-    # Meshcat draws primitives untextured; Drake warns once about that. We know.
-    logging.getLogger("drake").setLevel(logging.ERROR)
+    logger = logging.getLogger("drake")
+    if not any(isinstance(f, _DropDiffuseMapNotice) for f in logger.filters):
+        logger.addFilter(_DropDiffuseMapNotice())
 
 
 def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,

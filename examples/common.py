@@ -81,6 +81,7 @@ class EventLog:
         self._rejected = 0
         self._arrived = False
         self._goal_time = None
+        self._paused = False
         self.lines: list[str] = []
 
     def _say(self, t: float, text: str) -> None:
@@ -115,8 +116,7 @@ class EventLog:
                 self._arrived = True
                 self._say(t, f"arrived: hand error {reach_status['hand_error_norm'] * 1000:.1f}"
                              f" mm, {t - self._goal_time:.1f} s after the goal")
-            if reach_status["paused"] and self._arrived is not None and not getattr(
-                    self, "_paused", False):
+            if reach_status["paused"] and not self._paused:
                 self._say(t, "hand blocked: integration paused (anti-windup), pressing with "
                              "bounded force")
             self._paused = reach_status["paused"]
