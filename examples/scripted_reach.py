@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -53,7 +53,6 @@ class PickRecord:
     goal_pelvis: list | None = None
     arrived_at: float | None = None
     final_hand_error: float | None = None
-    errors: list = field(default_factory=list)     # (t, hand error) samples while active
     done_at: float | None = None
 
     def report(self) -> dict:
@@ -243,11 +242,10 @@ def run(args) -> dict:
             if not rec.result.get("accepted"):
                 rec.done_at = t
                 next_target_time = t
-        accepted_seq = (rec.result or {}).get("point", {}) or {}
-        if accepted_seq and status["goal_seq"] == accepted_seq.get("seq"):
+        point = (rec.result or {}).get("point") or {}
+        if point and status["goal_seq"] == point.get("seq"):   # the integrator has this pick
             rec.goal_pelvis = status["goal_pelvis"]
             err = status["hand_error_norm"]
-            rec.errors.append((t, err))
             rec.final_hand_error = err
             if rec.arrived_at is None and err is not None and err < tol:
                 rec.arrived_at = t
