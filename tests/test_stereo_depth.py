@@ -147,3 +147,19 @@ def test_moving_the_neck_moves_the_cameras_and_the_cloud():
     print("shifter in camera:", c0, c1, "in world:", w0, w1)
     assert np.linalg.norm(c0 - c1) > 0.03, "the cloud did not move in the camera frame"
     assert np.linalg.norm(w0 - w1) < 0.01, "the shifter moved in the world frame"
+
+
+def test_pipelined_matching_is_deterministic_and_keeps_the_capture_stamp():
+    cfg = bare_config(stereo={"width": 640, "height": 360})
+    cfg = cfg.__class__(**{**cfg.__dict__, "with_stereo": True})
+    clouds = []
+    for pipelined in (True, True, False):
+        built = build_diagram(cfg, pipelined_stereo=pipelined)
+        context = built.create_context()
+        Simulator(built.diagram, context).AdvanceTo(0.55)
+        stereo = built.systems["stereo"]
+        clouds.append(stereo.frame(stereo.GetMyContextFromRoot(context)).cloud)
+    first, second, synchronous = clouds
+    np.testing.assert_array_equal(first.xyz, second.xyz)      # NaNs in the same places too
+    assert first.header.stamp == pytest.approx(0.4)           # published one period late
+    assert synchronous.header.stamp == pytest.approx(0.5)

@@ -420,11 +420,8 @@ class StereoDepthRenderer(LeafSystem):
 
     def _update(self, context, state) -> None:
         query_object = self._query_port.Eval(context)
-        previous = self._frame(context)
-        index = previous.index + 1
-        pending = context.get_abstract_state(self._pending_index).get_value()
-        if self._pipelined and pending is not None:
-            index = pending.index + 1
+        pending = context.get_abstract_state(self._pending_index).get_value()  # pipelined only
+        index = (pending.index if pending is not None else self._frame(context).index) + 1
         left, right, X_WC, render_s = self.render_pair(query_object)
         stamp = context.get_time()
         if not self._pipelined:
