@@ -483,7 +483,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="timing repeats per size (default 15, --quick 3)")
     parser.add_argument("--retries", type=int, default=None,
                         help="re-measure a size this many times at most while other processes "
-                        f"take more than {CONTENDED:.0%} of the cores (default 2, --quick 0)")
+                        f"take more than {CONTENDED * 100:.0f}%% of the cores (default 2, "
+                        "--quick 0)")
     args = parser.parse_args(argv)
     repeats = args.repeats if args.repeats is not None else (3 if args.quick else 15)
     if repeats < 1:
