@@ -26,7 +26,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
 
 models: $(STAMP)
-	$(PY) models/make_models.py
+	$(PY) -m models.make_models
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -30,8 +29,9 @@ from pydrake.systems.sensors import CameraInfo
 
 from diagram.config import Config, StereoConfig
 from diagram.types import CameraIntrinsics
+from models import MODELS_DIR
+from models import geometry as g
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 RENDERER = "vtk"
 ROBOT_MODEL = "pickreach_robot"
 
@@ -215,10 +215,8 @@ def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
 
     The visible surface point of a target is ``centre + radius·unit(camera − centre)``.
     """
-    from models import make_models as m
-
-    wx, wy, wz = m.WHEEL_CENTER
-    pitch = m.WHEEL_TILT - math.pi / 2 + math.pi
+    wx, wy, wz = g.WHEEL_CENTER
+    pitch = g.WHEEL_TILT - math.pi / 2 + math.pi
     c, s = math.cos(pitch), math.sin(pitch)
 
     def rim(angle: float) -> np.ndarray:
@@ -226,13 +224,13 @@ def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
         return np.array([wx + c * lx, wy + ly, wz - s * lx])
 
     return {
-        "shifter_handle": (np.asarray(m.shifter_handle_center()), 0.035),
+        "shifter_handle": (np.asarray(g.shifter_handle_center()), 0.035),
         "steering_wheel": (rim(-math.pi / 2), 0.016),          # right side of the rim
         "steering_wheel_bottom": (rim(0.0 if s > 0 else math.pi), 0.016),   # lowest rim point
         "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), 0.016),
-        "steering_wheel_hub": (np.asarray(m.WHEEL_CENTER, float), 0.025),
-        "dashboard": (np.array([m.DASH_FACE_X, -0.30, 0.75]), 0.0),
-        "right_knee": (np.array([0.44, -0.11, m.SEAT_TOP_Z + m.PELVIS_ON_SEAT[2] + 0.045]), 0.0),
+        "steering_wheel_hub": (np.asarray(g.WHEEL_CENTER, float), 0.025),
+        "dashboard": (np.array([g.DASH_FACE_X, -0.30, 0.75]), 0.0),
+        "right_knee": (np.array([0.44, -0.11, g.SEAT_TOP_Z + g.PELVIS_ON_SEAT[2] + 0.045]), 0.0),
     }
 
 

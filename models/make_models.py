@@ -1,7 +1,7 @@
 """Generates every model file under models/: the robot and vehicle SDFs, the steering-wheel
-mesh and the camera textures. Run from the repository root:
+mesh and the camera textures. Run from the repository root (or `make models`):
 
-    python models/make_models.py
+    python -m models.make_models
 
 The output is deterministic (fixed seeds) and committed, so users need not run this; rerun it
 after changing a dimension here. Dimensions are Atlas-inspired round numbers (pelvis to
@@ -19,16 +19,23 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from models.geometry import (
+    DASH_FACE_X,
+    PELVIS_ON_SEAT,
+    SEAT_TOP_Z,
+    SHIFTER_BASE,
+    SHIFTER_LENGTH,
+    SHIFTER_TILT,
+    WHEEL_CENTER,
+    WHEEL_TILT,
+    shifter_handle_center,
+)
+
 HERE = Path(__file__).resolve().parent
 TEXTURES = HERE / "textures"
 # Texture side (px). 256 renders ~25% faster than 512 in VTK here, with the same stereo yield.
 TEXTURE_SIZE = 256
 MESHES = HERE / "meshes"
-
-# Seat top height and the pelvis pose on it, in the vehicle frame (also used by diagram/scene.py
-# through the "seat" frame of vehicle.sdf).
-SEAT_TOP_Z = 0.50
-PELVIS_ON_SEAT = (0.0, 0.0, 0.08)
 
 # Robot dimensions (m, kg).
 SHOULDER = (0.0, -0.22, 0.50)       # right shoulder in the torso frame
@@ -298,21 +305,8 @@ def make_robot(tex: dict[str, str]) -> str:
 
 
 # ----------------------------------------------------------------------------------- vehicle
-# Positions of the controls in the vehicle frame, shared with diagram/scene.py's named targets.
-WHEEL_CENTER = (0.47, 0.0, 0.93)
-WHEEL_TILT = 1.05          # rad of the wheel plane from horizontal (its axis points up-back)
-SHIFTER_BASE = (0.52, -0.30, 0.55)
-SHIFTER_LENGTH = 0.20
-SHIFTER_TILT = -0.35       # lever leans back towards the driver (rotation about y)
-DASH_FACE_X = 0.58
-
-
-def shifter_handle_center() -> tuple[float, float, float]:
-    x, y, z = SHIFTER_BASE
-    return (x - SHIFTER_LENGTH * math.sin(-SHIFTER_TILT), y,
-            z + SHIFTER_LENGTH * math.cos(SHIFTER_TILT))
-
-
+# The controls' positions (WHEEL_CENTER, SHIFTER_BASE, ...) are in models/geometry.py, shared
+# with the scene's named targets.
 def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
     uniform = (0.62, 0.62, 0.6, 1)      # untextured: stereo fails here, as in the seed
     roof = (0.85, 0.85, 0.83, 1)

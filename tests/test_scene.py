@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from pydrake.multibody.parsing import Parser
@@ -28,6 +32,28 @@ def test_models_parse_on_their_own():
         assert len(models) == 1
         plant.Finalize()
         assert plant.num_bodies() > 1
+
+
+def test_package_data_covers_the_models_and_the_page():
+    """Every non-Python file under models/ and diagram/web/ is shipped by pyproject.toml's
+    package-data (a wheel has nothing else)."""
+    tomllib = pytest.importorskip("tomllib")      # Python >= 3.11
+    root = Path(__file__).resolve().parent.parent
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]
+    for package, folder in (("models", root / "models"), ("diagram", root / "diagram" / "web")):
+        files = {f for f in folder.rglob("*") if f.is_file() and f.suffix not in (".py", ".pyc")}
+        shipped = {f for pattern in data[package] for f in (root / package).glob(pattern)}
+        assert files, folder
+        assert files <= shipped, sorted(str(f) for f in files - shipped)
+
+
+def test_building_the_scene_does_not_import_the_model_generator():
+    code = ("import sys; from diagram.build import build_diagram; from tests.conftest import "
+            "bare_config; build_diagram(bare_config()); "
+            "assert 'models.make_models' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True,
+                   cwd=Path(__file__).resolve().parent.parent)
 
 
 def test_every_named_frame_exists_and_cameras_are_a_multisense_baseline_apart(bare):
