@@ -30,11 +30,9 @@ from benchmarks.bench_stereo import (  # noqa: E402
     bench_config,
     body_masks,
     capture,
-    format_table,
     ground_truth,
-    machine_lines,
-    progress,
 )
+from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import SelectorConfig  # noqa: E402
 from diagram.systems.click_selector import PickResult, robust_pick, single_pixel_pick  # noqa: E402
 from diagram.types import Click, OrganizedCloud  # noqa: E402
@@ -153,12 +151,8 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     watch = CpuWatch()
-    print("Picking benchmark: robust_pick vs single_pixel_pick on the stereo cloud"
-          + (" (--quick)" if args.quick else ""))
-    for line in machine_lines():
-        print(line)
-    print()
-    sys.stdout.flush()
+    print_header("Picking benchmark: robust_pick vs single_pixel_pick on the stereo cloud"
+                 + (" (--quick)" if args.quick else ""))
 
     own_rows: list[list[str]] = []
     paired_rows: list[list[str]] = []
@@ -196,24 +190,24 @@ def main(argv: list[str] | None = None) -> int:
     print("  error = |p - p_true| (mm), p_true = the clicked pixel's point in the Drake depth "
           "render at the capture pose.")
     print()
-    print("Table 1. Each picker on the clicks it accepted")
-    print(f"  acc = accepted, of all clicks (of clicks with u >= {band}); ratio = single median "
-          f"/ robust median; gross = error > {GROSS * 1e3:g} mm;")
-    print(f"  calib = median |error_z| / reported σz: {GAUSSIAN_MEDIAN_ABS:.2f} if σz is right, "
-          "larger = σz too optimistic, smaller = too pessimistic.")
-    print(format_table(
+    print_table(
+        "Table 1. Each picker on the clicks it accepted",
         ["noise", "window", "clicks", "acc robust", "acc single", "robust med", "robust p90",
          "single med", "single p90", "ratio", "gross robust", "gross single", "calib robust",
-         "calib single"], own_rows, left=1))
-    print()
-    print("Table 2. Paired: the clicks both accepted; and the clicks only robust_pick accepted "
-          "(single pixel NaN)")
-    print("  ratio = single / robust at the median and at p90; µs = median wall time per pick.")
-    print(format_table(
+         "calib single"], own_rows, notes=[
+            f"acc = accepted, of all clicks (of clicks with u >= {band}); ratio = single median "
+            f"/ robust median; gross = error > {GROSS * 1e3:g} mm;",
+            f"calib = median |error_z| / reported σz: {GAUSSIAN_MEDIAN_ABS:.2f} if σz is "
+            "right, larger = σz too optimistic, smaller = too pessimistic.",
+        ])
+    print_table(
+        "Table 2. Paired: the clicks both accepted; and the clicks only robust_pick accepted "
+        "(single pixel NaN)",
         ["noise", "window", "both", "robust med", "robust p90", "single med", "single p90",
          "ratio med", "ratio p90", "robust only", "only med", "only p90", "only gross",
-         "µs robust", "µs single"], paired_rows, left=1))
-    print()
+         "µs robust", "µs single"], paired_rows, notes=[
+            "ratio = single / robust at the median and at p90; µs = median wall time per pick.",
+        ])
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
     return 0
 

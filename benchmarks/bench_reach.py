@@ -26,11 +26,8 @@ velocity is the finite difference of its successive joint positions.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import logging
 import math
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -40,7 +37,6 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-import pydrake  # noqa: E402
 from pydrake.math import RigidTransform  # noqa: E402
 from pydrake.multibody.inverse_kinematics import (  # noqa: E402
     DifferentialInverseKinematicsIntegrator,
@@ -52,6 +48,7 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem  # noqa: E402
 from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa: E402
 
+from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config  # noqa: E402
 from diagram.scene import (  # noqa: E402
     MODELS_DIR,
@@ -295,41 +292,6 @@ def fmt_mm(e: float | None) -> str:
     return DASH if e is None else f"{e * 1000:.1f}"
 
 
-def table(headers: list[str], rows: list[list[str]], right: set[int] | None = None) -> str:
-    right = set(range(1, len(headers))) if right is None else right
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
-
-    def line(cells):
-        return "| " + " | ".join(c.rjust(w) if i in right else c.ljust(w)
-                                 for i, (c, w) in enumerate(zip(cells, widths, strict=True))) + " |"
-
-    rule = "|" + "|".join(("-" * (w + 1) + ":") if i in right else (":" + "-" * (w + 1))
-                          for i, w in enumerate(widths)) + "|"
-    return "\n".join([line(headers), rule, *(line(r) for r in rows)])
-
-
-def machine_info() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for text in Path("/proc/cpuinfo").read_text().splitlines():
-            if text.lower().startswith("model name"):
-                model = text.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    try:
-        version = importlib.metadata.version("drake")
-    except importlib.metadata.PackageNotFoundError:
-        version = getattr(pydrake, "__version__", "?")
-    return (f"machine: nproc={usable} (os.cpu_count={os.cpu_count()}), CPU: {model}, "
-            f"Python {platform.python_version()}, drake {version}, {platform.system()} "
-            f"{platform.release()}")
-
-
 def summarize(runs: list[Run]) -> dict:
     times = np.array([r.converge_time for r in runs])
     finals = np.array([r.final_error for r in runs])
@@ -407,7 +369,8 @@ def main(argv=None) -> int:
     if math.isclose(h, period):
         controllers = [c for c in controllers if c.key != "diffik_period"]
 
-    print(machine_info())
+    print_header("Reach benchmark: JacobianTransposeIntegrator against Drake's "
+                 "DifferentialInverseKinematicsIntegrator" + (" (--quick)" if args.quick else ""))
     print(f"targets: {len(offsets)} offsets (m, pelvis) from the hand's start position; "
           f"{T:g} s simulated each, error sampled every {SAMPLE:g} s; converged = below "
           f"{THRESHOLD * 100:g} cm from then on; joint velocity limit {v_max:g} rad/s "
@@ -421,11 +384,9 @@ def main(argv=None) -> int:
         for c in controllers:
             run = c.run(offset)
             results[c.key].append(run)
-            print(f"[{i + 1}/{len(offsets)}] {tuple(offset)} {c.key}: "
-                  f"t(1 cm) {fmt_time(run.converge_time)} s, final "
-                  f"{fmt_mm(run.final_error)} mm, {run.wall:.1f} s wall "
-                  f"(total {time.perf_counter() - wall_start:.0f} s)", file=sys.stderr,
-                  flush=True)
+            progress(f"[{i + 1}/{len(offsets)}] {tuple(offset)} {c.key}: "
+                     f"t(1 cm) {fmt_time(run.converge_time)} s, final "
+                     f"{fmt_mm(run.final_error)} mm, {run.wall:.1f} s wall")
 
     rows = []
     for i, offset in enumerate(offsets):
@@ -436,11 +397,10 @@ def main(argv=None) -> int:
             fmt_time(ours.converge_time), fmt_mm(ours.final_error),
             fmt_time(dik.converge_time), fmt_mm(dik.final_error), fmt_mm(dik.command_error),
         ])
-    print(f"Per target (ours: commanded mode; Drake: DiffIK h={h:g} s, velocities {vel}):")
-    print(table(["#", "offset (m)", "dist (m)", "ours t 1cm (s)", "ours final (mm)",
+    print_table(f"Per target (ours: commanded mode; Drake: DiffIK h={h:g} s, velocities {vel})",
+                ["#", "offset (m)", "dist (m)", "ours t 1cm (s)", "ours final (mm)",
                  "DiffIK t 1cm (s)", "DiffIK final (mm)", "DiffIK cmd FK err (mm)"], rows,
-                right={0, 2, 3, 4, 5, 6, 7}))
-    print()
+                left=2)
 
     summaries = {c.key: summarize(results[c.key]) for c in controllers}
     rows = []
@@ -449,10 +409,9 @@ def main(argv=None) -> int:
         rows.append([c.label, f"{s['converged']}/{s['n']}", fmt_time(s["median_t"]),
                      fmt_time(s["worst_t"]), fmt_mm(s["median_e"]), fmt_mm(s["worst_e"]),
                      f"{s['wall']:.1f}"])
-    print("Summary (time to converge below 1 cm and stay; final error at the end of the run):")
-    print(table(["controller", "converged", "median t (s)", "worst t (s)",
-                 "median final (mm)", "worst final (mm)", "wall/run (s)"], rows))
-    print()
+    print_table("Summary (time to converge below 1 cm and stay; final error at the end of the "
+                "run)", ["controller", "converged", "median t (s)", "worst t (s)",
+                         "median final (mm)", "worst final (mm)", "wall/run (s)"], rows)
     print(ratio_line(f"Drake DiffIK h={h:g} s", summaries["ours"], summaries["diffik"],
                      args.target_ratio))
     print(ratio_line("Drake DiffIK without droop (reference)", summaries["ours"],

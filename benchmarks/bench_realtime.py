@@ -14,38 +14,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import sys
 import threading
 import time
 import urllib.request
 
-import cv2
 import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
+from benchmarks.report import print_header, print_table, progress
 from diagram.build import build_diagram
 from diagram.config import Config
 from diagram.scene import camera_intrinsics, project_to_pixel, visible_surface_point
 
 RESOLUTIONS = ((640, 360), (1024, 544), (2048, 1088))
-
-
-def machine() -> str:
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    from importlib.metadata import version
-
-    return (f"{os.cpu_count()} cores, {cpu}; Python {platform.python_version()}, drake "
-            f"{version('drake')}, OpenCV {cv2.__version__}")
 
 
 def _run(cfg: Config, seconds: float, *, pipelined: bool, meshcat: Meshcat | None) -> dict:
@@ -75,32 +58,35 @@ def realtime_table(seconds: float, resolutions, with_meshcat: bool) -> None:
     base = Config().with_overrides(meshcat={"enabled": False}, server={"enabled": False})
     meshcat = Meshcat() if with_meshcat else None
     bare = dataclasses.replace(base, with_stereo=False, with_selector=False, with_reach=False)
+    progress(f"bare plant alone, {seconds:g} simulated s")
     physics = _run(bare, seconds, pipelined=False, meshcat=None)
     phys_per_s = physics["wall"] / seconds
-    print(f"bare plant alone (physics, {base.plant.time_step * 1000:.0f} ms SAP step): "
-          f"realtime factor {physics['rtf']:.2f} ({phys_per_s * 1000:.0f} ms per simulated s)")
-    print()
-    header = (f"{'resolution':>11} {'stereo':>11} {'RTF':>6} {'wall/s':>8} {'physics':>8} "
-              f"{'render':>8} {'match':>8} {'rest':>8}  frames")
-    print(header)
-    print("-" * len(header))
+    rows = []
     for w, h in resolutions:
         cfg = base.with_overrides(stereo={"width": w, "height": h})
         for pipelined in (False, True):
+            mode = "pipelined" if pipelined else "synchronous"
+            progress(f"{w}x{h} {mode}, {seconds:g} simulated s")
             r = _run(cfg, seconds, pipelined=pipelined, meshcat=meshcat)
             per_s = r["wall"] / seconds
             on_main = phys_per_s + r["render"] + (0.0 if pipelined else r["match"])
-            rest = per_s - on_main
-            mode = "pipelined" if pipelined else "synchronous"
-            print(f"{w}x{h:<6} {mode:>11} {r['rtf']:6.2f} {per_s * 1000:7.0f}ms "
-                  f"{phys_per_s * 1000:7.0f}ms {r['render'] * 1000:7.0f}ms "
-                  f"{r['match'] * 1000:7.0f}ms{'*' if pipelined else ' '}"
-                  f"{rest * 1000:7.0f}ms  {r['frames']}", flush=True)
-    print("(ms per simulated second; * = in the worker thread, overlapping the simulation; "
-          "target: RTF >= 1.0 at 1024x544, 10 Hz)")
+            rows.append([f"{w}x{h}", mode, f"{r['rtf']:.2f}", f"{per_s * 1000:.0f}",
+                         f"{phys_per_s * 1000:.0f}", f"{r['render'] * 1000:.0f}",
+                         f"{r['match'] * 1000:.0f}" + ("*" if pipelined else ""),
+                         f"{(per_s - on_main) * 1000:.0f}", f"{r['frames']}"])
+    print_table(
+        f"Realtime factor (RTF) and ms of wall time per simulated second, {seconds:g} simulated "
+        "s per row" + ("" if with_meshcat else ", without Meshcat"),
+        ["resolution", "stereo", "RTF", "wall", "physics", "render", "match", "rest", "frames"],
+        rows, left=2, notes=[
+            f"physics = the bare plant alone ({base.plant.time_step * 1000:.0f} ms SAP step, "
+            f"realtime factor {physics['rtf']:.2f} by itself); * = in the worker thread, "
+            "overlapping the simulation;",
+            "target: RTF >= 1.0 at 1024x544, 10 Hz.",
+        ])
 
 
-def latency_table(clicks: int, resolution) -> None:
+def latency_row(clicks: int, resolution) -> list[str]:
     """Wall time from POST /api/click to the integrator's goal changing, running in real time."""
     from diagram.pick_server import PickServer
     from examples.hmi_reach import PagePublisher
@@ -171,34 +157,45 @@ def latency_table(clicks: int, resolution) -> None:
     lat = [goal_seen[i + 1] - posted[i] for i in range(len(posted)) if i + 1 in goal_seen]
     ans = [answered[i] - posted[i] for i in range(len(answered))]
     period = 1.0 / cfg.stereo.rate_hz
-    print(f"{w}x{h}, real time, {len(lat)} clicks: POST answered in median "
-          f"{np.median(ans) * 1000:.0f} ms; click to goal median {np.median(lat) * 1000:.0f} ms, "
-          f"worst {np.max(lat) * 1000:.0f} ms (target <= one stereo period, "
-          f"{period * 1000:.0f} ms)" + (f"; {len(rejected)} clicks rejected: {rejected}"
-                                        if rejected else ""))
+
+    def ms(values: list[float], stat) -> str:
+        return f"{stat(values) * 1000:.0f}" if values else "-"
+
+    return [f"{w}x{h}", f"{len(lat)}", ms(ans, np.median), ms(lat, np.median), ms(lat, np.max),
+            f"{period * 1000:.0f}", f"{len(rejected)}" + (f" {rejected}" if rejected else "")]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_realtime",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="1024x544 only, shorter runs")
-    parser.add_argument("--seconds", type=float, default=None, help="simulated s per run")
+    parser.add_argument("--seconds", type=float, default=None,
+                        help="simulated s per run (default 4, --quick 2)")
     parser.add_argument("--no-meshcat", action="store_true",
                         help="leave Meshcat out of the timed diagram (default: included)")
-    parser.add_argument("--clicks", type=int, default=6, help="clicks for the latency table")
+    parser.add_argument("--clicks", type=int, default=None,
+                        help="clicks per resolution for the latency table (default 6, --quick 3)")
     parser.add_argument("--latency-only", action="store_true", help="only the latency table")
     args = parser.parse_args(argv)
-    seconds = args.seconds or (2.0 if args.quick else 4.0)
-    print("pickreach whole-diagram speed")
-    print(machine())
-    print()
+    seconds = args.seconds if args.seconds is not None else (2.0 if args.quick else 4.0)
+    clicks = args.clicks if args.clicks is not None else (3 if args.quick else 6)
+    if seconds <= 0 or clicks < 1:
+        parser.error("--seconds must be positive and --clicks at least 1")
+    print_header("pickreach whole-diagram speed" + (" (--quick)" if args.quick else ""))
     resolutions = ((1024, 544),) if args.quick else RESOLUTIONS
     if not args.latency_only:
         realtime_table(seconds, resolutions, not args.no_meshcat)
-        print()
-    print("click-to-goal latency (wall time, POST /api/click -> integrator goal changes)")
-    for res in ((640, 360), (1024, 544)):
-        latency_table(args.clicks if not args.quick else 3, res)
+    rows = []
+    for w, h in ((640, 360), (1024, 544)):
+        progress(f"latency: {w}x{h}, {clicks} clicks in real time")
+        rows.append(latency_row(clicks, (w, h)))
+    print_table(
+        "Click-to-goal latency (wall time, ms; real time, pipelined stereo)",
+        ["resolution", "clicks", "POST answered", "to goal median", "to goal worst",
+         "target", "rejected"], rows, notes=[
+            "POST answered = POST /api/click to its answer; to goal = POST to the integrator's "
+            "goal changing; target = one stereo period.",
+        ])
     return 0
 
 

@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -32,6 +31,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from pydrake.systems.analysis import Simulator  # noqa: E402
 
+from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.build import BuiltDiagram, build_diagram  # noqa: E402
 from diagram.config import Config, StereoConfig  # noqa: E402
 from diagram.scene import camera_intrinsics, render_cameras  # noqa: E402
@@ -58,71 +58,8 @@ CONTENDED = 0.10                   # share of the cores taken by others that spo
 SIZES = ((640, 360), (1024, 544), (2048, 1088))
 MODES = ("sgbm3way", "sgbm")
 
-_T0 = time.perf_counter()
-
 
 # ------------------------------------------------------------------------------ shared helpers
-def progress(message: str) -> None:
-    """A progress line on stderr (stdout carries only the tables)."""
-    print(f"[{time.perf_counter() - _T0:6.1f} s] {message}", file=sys.stderr, flush=True)
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def package_version(name: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def machine_lines() -> list[str]:
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count() or 0
-    return [
-        f"machine: nproc {usable} (os.cpu_count {os.cpu_count()}), CPU {cpu_model()}",
-        f"         python {platform.python_version()}, drake {package_version('drake')}, "
-        f"cv2 {cv2.__version__} ({cv2.getNumThreads()} threads), numpy {np.__version__}",
-        f"         {load_note()} at start",
-    ]
-
-
-def load_note() -> str:
-    """The 1-minute load average (lags: the per-size 'others' column of table 2 is exact)."""
-    try:
-        return f"load average {os.getloadavg()[0]:.2f}"
-    except OSError:
-        return "load average unknown"
-
-
-def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]],
-                 left: int = 1) -> str:
-    """Plain-text table: the first ``left`` columns left-aligned, the others right-aligned."""
-    cells = [[str(h) for h in headers]] + [[str(c) for c in row] for row in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-
-    def line(row: Sequence[str]) -> str:
-        return "  ".join(c.ljust(w) if i < left else c.rjust(w)
-                         for i, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
-
-    out = [line(cells[0]), "  ".join("-" * w for w in widths)]
-    out += [line(r) for r in cells[1:]]
-    return "\n".join(out)
-
-
 def bench_config(**stereo) -> Config:
     """The benchmark diagram: plant and stereo only, no selector, reach, Meshcat or page."""
     return Config(with_selector=False, with_reach=False).with_overrides(
@@ -300,7 +237,7 @@ def error_rows(built: BuiltDiagram, frame: StereoFrame, xyz_true, labels, noise:
     return rows
 
 
-def accuracy_tables(noises: Sequence[float]) -> str:
+def accuracy_tables(noises: Sequence[float]) -> None:
     coverage, errors = [], []
     cfg = None
     for noise in noises:
@@ -312,31 +249,31 @@ def accuracy_tables(noises: Sequence[float]) -> str:
         errors += error_rows(built, frame, xyz_true, labels, noise)
     band = cfg.min_disparity + cfg.num_disparities
     k = camera_intrinsics(cfg)
-    out = [
+    print_table(
         f"Table 1a. Valid stereo pixels per surface, {cfg.width}x{cfg.height}, "
         f"{cfg.mode}, block {cfg.block_size}, disparities {cfg.min_disparity}.."
         f"{band - 1}, texture threshold {cfg.texture_threshold:g}",
-        "  'all': every pixel with the label; 'inner': the label eroded "
-        f"{ERODE_PX} px (11x11 square, per body)",
-        f"  and u >= {band} (SGBM cannot search the left {band} columns, so they are never "
-        "valid). ok = all/inner.",
-        "  Shifter handle/lever split by the true point's distance to the handle sphere "
-        "(no target).",
-        format_table(["noise", "surface", "px all", "valid all", "px inner", "valid inner",
-                      "target", "ok"], coverage, left=2),
-        "",
+        ["noise", "surface", "px all", "valid all", "px inner", "valid inner", "target", "ok"],
+        coverage, left=2, notes=[
+            "'all': every pixel with the label; 'inner': the label eroded "
+            f"{ERODE_PX} px (11x11 square, per body)",
+            f"and u >= {band} (SGBM cannot search the left {band} columns, so they are never "
+            "valid). ok = all/inner.",
+            "Shifter handle/lever split by the true point's distance to the handle sphere "
+            "(no target).",
+        ])
+    print_table(
         f"Table 1b. |Δz| = |z_stereo - z_true| on valid textured pixels (dashboard+wheel, each "
         f"eroded {ERODE_PX} px), by true depth",
-        f"  limit = z²·Δd/(f·B) at the bin's median z, Δd = {DISPARITY_ERROR:g} px, "
-        f"f = {k.fx:.1f} px, B = {cfg.baseline * 1e3:g} mm; rel = |Δz|/z per pixel; "
-        "bias = median signed Δz",
-        "  px textured = eroded textured pixels with true z in the bin; px valid = those with "
-        "a stereo point (the statistics' sample).",
-        format_table(["noise", "z bin (m)", "px textured", "px valid", "median z",
-                      "med |Δz| mm", "med rel", "p95 |Δz| mm", "p95 rel", "bias mm",
-                      "limit mm", "limit rel", "target", "ok"], errors, left=2),
-    ]
-    return "\n".join(out)
+        ["noise", "z bin (m)", "px textured", "px valid", "median z", "med |Δz| mm", "med rel",
+         "p95 |Δz| mm", "p95 rel", "bias mm", "limit mm", "limit rel", "target", "ok"],
+        errors, left=2, notes=[
+            f"limit = z²·Δd/(f·B) at the bin's median z, Δd = {DISPARITY_ERROR:g} px, "
+            f"f = {k.fx:.1f} px, B = {cfg.baseline * 1e3:g} mm; rel = |Δz|/z per pixel; "
+            "bias = median signed Δz",
+            "px textured = eroded textured pixels with true z in the bin; px valid = those "
+            "with a stereo point (the statistics' sample).",
+        ])
 
 
 # ------------------------------------------------------------------------------ table 2
@@ -427,7 +364,7 @@ def measure_size(width: int, height: int, repeats: int, retries: int
     return best[0], best[1], attempt
 
 
-def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> str:
+def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> None:
     rows = []
     for width, height in sizes:
         samples, share, attempts = measure_size(width, height, repeats, retries)
@@ -452,25 +389,25 @@ def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> 
                          f"{min(s['total']) * 1e3:.1f}", f"{1e3 / total_ms:.1f}",
                          f"{total_ms / depth_ms:.1f}", target, others, f"{attempts}"])
     cfg = StereoConfig()
-    return "\n".join([
+    print_table(
         f"Table 2. Cost per stereo frame (ms, median of {repeats} repeats after 2 warm-up "
         f"rounds; {cfg.num_disparities} disparities, block {cfg.block_size}, noise "
         f"{cfg.noise_std:g})",
-        "  render = both cameras (StereoDepthRenderer.render_pair); noise = image noise and "
-        "the rest of compute_frame outside",
-        "  match/triangulate; match = SGBM + texture mask + sub-pixel refinement; triangulate "
-        "= xyz + cloud image;",
-        "  total = median of per-frame sums (min total: the least disturbed frame); Hz = 1 / "
-        "total; x depth = total / one",
-        "  Drake depth render (the price of real stereo);",
-        "  others = share of the cores other processes took while this size was measured "
-        f"(above {CONTENDED:.0%}: timings inflated;",
-        f"  then the size is measured again, at most {retries} extra attempt(s), and the least "
-        "disturbed attempt is shown; tries = attempts made).",
-        format_table(["size", "pipeline", "render", "noise", "match", "triang.", "total",
-                      "min total", "Hz", "x depth", "target", "others", "tries"], rows,
-                     left=2),
-    ])
+        ["size", "pipeline", "render", "noise", "match", "triang.", "total", "min total", "Hz",
+         "x depth", "target", "others", "tries"],
+        rows, left=2, notes=[
+            "render = both cameras (StereoDepthRenderer.render_pair); noise = image noise and "
+            "the rest of compute_frame outside",
+            "match/triangulate; match = SGBM + texture mask + sub-pixel refinement; "
+            "triangulate = xyz + cloud image;",
+            "total = median of per-frame sums (min total: the least disturbed frame); Hz = 1 / "
+            "total; x depth = total / one",
+            "Drake depth render (the price of real stereo);",
+            "others = share of the cores other processes took while this size was measured "
+            f"(above {CONTENDED:.0%}: timings inflated;",
+            f"then the size is measured again, at most {retries} extra attempt(s), and the "
+            "least disturbed attempt is shown; tries = attempts made).",
+        ])
 
 
 # ------------------------------------------------------------------------------ main
@@ -496,17 +433,10 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     watch = CpuWatch()
-    print("Stereo head benchmark: StereoDepthRenderer accuracy and cost"
-          + (" (--quick)" if args.quick else ""))
-    for line in machine_lines():
-        print(line)
-    print()
-    sys.stdout.flush()
-    print(accuracy_tables((StereoConfig().noise_std, 0.0)))
-    print()
-    sys.stdout.flush()
-    print(cost_table(sizes, repeats, retries))
-    print()
+    print_header("Stereo head benchmark: StereoDepthRenderer accuracy and cost"
+                 + (" (--quick)" if args.quick else ""))
+    accuracy_tables((StereoConfig().noise_std, 0.0))
+    cost_table(sizes, repeats, retries)
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
     return 0
 
