@@ -9,9 +9,10 @@ table; progress goes to stderr. ``--quick`` runs 3 targets.
 Both controllers feed the right arm's part of the plant's desired state through the same
 JointCommandMux, into MultibodyPlant's built-in joint PD with the same gains and no gravity
 feed-forward, so both fight the same droop. For every target (the hand's start position in
-``pelvis`` plus one of the tests' TARGET_OFFSETS) the diagram runs ``--duration`` s of simulated
-time and the hand error is sampled every 0.05 s; time to converge is the first sample from which
-the error stays below 1 cm to the end of the run, the final error is the last sample.
+``pelvis`` plus one of reach_rig.TARGET_OFFSETS, the tests' target set) the diagram runs
+``--duration`` s of simulated time and the hand error is sampled every 0.05 s; time to converge
+is the first sample from which the error stays below 1 cm to the end of the run, the final
+error is the last sample.
 
 Drake's DiffIK: a separate control plant parsed from models/robot.sdf, the pelvis welded to the
 world at the simulated pelvis pose, the end effector the ``r_hand`` frame measured in ``pelvis``
@@ -48,6 +49,7 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem  # noqa: E402
 from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa: E402
 
+from benchmarks.reach_rig import TARGET_OFFSETS, Rig, reach_config  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config  # noqa: E402
 from diagram.scene import (  # noqa: E402
@@ -58,7 +60,6 @@ from diagram.scene import (  # noqa: E402
     start_positions,
 )
 from diagram.systems.joint_command import JointCommandMux  # noqa: E402
-from tests.test_jacobian_transpose import TARGET_OFFSETS, Rig, reach_config  # noqa: E402
 
 SAMPLE = 0.05          # s between hand-error samples
 THRESHOLD = 0.01       # m, "converged" below this
@@ -110,8 +111,9 @@ def sample_errors(simulator: Simulator, plant, plant_context, goal: np.ndarray,
 
 # ------------------------------------------------------------------------------ ours
 def run_ours(offset, mode: str, duration: float, gravity_ff: bool = False) -> Run:
-    """The tests' Rig: bare scene, StampedTransformStore and JacobianTransposeIntegrator, the
-    goal fixed on the integrator's input as a PointStamped in pelvis."""
+    """reach_rig.Rig, as the tests use it: bare scene, StampedTransformStore and
+    JacobianTransposeIntegrator, the goal fixed on the integrator's input as a PointStamped in
+    pelvis."""
     rig = Rig(plant={"gravity_feedforward": True} if gravity_ff else None, mode=mode)
     plant = rig.built.plant
     goal = hand_in_pelvis(plant, rig.pc) + np.asarray(offset, float)

@@ -1,0 +1,72 @@
+"""The reach rig shared by bench_reach and tests/test_jacobian_transpose.py: the robot in the
+cabin with the transform store and the JacobianTransposeIntegrator, the goal fixed on the
+integrator's input, and the reach target set."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+
+from diagram.build import build_diagram
+from diagram.config import Config
+from diagram.types import Header, PointStamped
+
+# Reachable, collision-free targets in the cabin: offsets (m, pelvis frame) from the hand's
+# start position, 0.10-0.39 m away, down towards the controls and back towards the body.
+TARGET_OFFSETS = [
+    (0.0, 0.0, -0.10), (0.0, 0.0, -0.20), (-0.10, 0.0, -0.25), (-0.15, 0.0, -0.10),
+    (-0.10, -0.10, -0.20), (-0.20, 0.05, -0.20), (0.0, -0.10, -0.10), (-0.25, 0.0, -0.30),
+    (0.05, -0.05, -0.10), (-0.10, -0.05, -0.30), (0.0, 0.05, -0.25), (-0.20, -0.10, -0.10),
+]
+
+
+def reach_config(plant: dict | None = None, **reach) -> Config:
+    """The robot in the cabin, the store and the integrator; no stereo, selector, Meshcat or
+    page. ``plant`` and ``reach`` override those sections."""
+    return Config(with_stereo=False, with_selector=False).with_overrides(
+        meshcat={"enabled": False}, server={"enabled": False}, plant=plant or {}, reach=reach)
+
+
+class Rig:
+    """The plant, the store and the integrator, with the goal fixed on the input port."""
+
+    def __init__(self, plant: dict | None = None, **reach) -> None:
+        self.built = build_diagram(reach_config(plant, **reach))
+        self.context = self.built.create_context()
+        self.sim = Simulator(self.built.diagram, self.context)
+        self.reach = self.built.systems["reach"]
+        self.rc = self.reach.GetMyContextFromRoot(self.context)
+        self.pc = self.built.plant.GetMyContextFromRoot(self.context)
+        self.sim.Initialize()
+        self.seq = 0
+
+    def status(self) -> dict:
+        return self.reach.status_output_port().Eval(self.rc)
+
+    def hand(self) -> np.ndarray:
+        return np.array(self.status()["hand_pelvis"])
+
+    def goal(self, p, frame: str = "pelvis", stamp: float | None = None) -> None:
+        self.seq += 1
+        t = self.context.get_time() if stamp is None else stamp
+        self.reach.goal_input_port().FixValue(
+            self.rc, PointStamped(Header(t, frame), np.asarray(p, float), self.seq))
+
+    def angles(self, names) -> np.ndarray:
+        plant = self.built.plant
+        return np.array([plant.GetJointByName(n).get_angle(self.pc) for n in names])
+
+    def contact_force(self, body: str = "dashboard") -> float:
+        """Total contact force (N) between the right arm and ``body``."""
+        plant = self.built.plant
+        results = plant.get_contact_results_output_port().Eval(self.pc)
+        other = plant.GetBodyByName(body).index()
+        arm = {plant.GetBodyByName(n).index() for n in
+               ("r_hand_link", "r_wrist", "r_larm", "r_uarm")}
+        total = 0.0
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            pair = {info.bodyA_index(), info.bodyB_index()}
+            if other in pair and pair & arm:
+                total += float(np.linalg.norm(info.contact_force()))
+        return total
