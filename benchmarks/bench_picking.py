@@ -30,7 +30,7 @@ from benchmarks.bench_stereo import (  # noqa: E402
     bench_config,
     body_masks,
     capture,
-    ground_truth,
+    true_points,
 )
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import SelectorConfig  # noqa: E402
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     for noise in NOISES:
         progress(f"noise {noise:g}: capture and ground truth")
         built, context, frame = capture(bench_config(noise_std=float(noise)))
-        xyz_true, labels = ground_truth(built, context, frame.X_WC)
+        xyz_true, labels = true_points(built, context, frame.X_WC)
         stereo_cfg = built.config.stereo
         default_sel = built.config.selector
         block = stereo_cfg.block_size

@@ -34,13 +34,19 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.build import BuiltDiagram, build_diagram  # noqa: E402
 from diagram.config import Config, StereoConfig  # noqa: E402
-from diagram.scene import camera_intrinsics, render_cameras  # noqa: E402
+from diagram.scene import (  # noqa: E402
+    camera_intrinsics,
+    ground_truth,
+    pixel_points,
+    render_cameras,
+)
 from diagram.systems.stereo_depth import (  # noqa: E402
     NoiseBank,
     StereoFrame,
     compute_frame,
     depth_sigma,
 )
+from models.geometry import shifter_handle_center  # noqa: E402
 
 TEXTURED_BODIES = ("dashboard", "steering_wheel")
 TEXTURELESS_BODIES = ("cabin",)
@@ -81,19 +87,13 @@ def query_object(built: BuiltDiagram, context):
     return sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
 
 
-def ground_truth(built: BuiltDiagram, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
+def true_points(built: BuiltDiagram, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
     """Every left pixel's true point (left optical frame, NaN where the depth render has none)
     and the label image (body index), rendered by Drake at the capture pose X_WC."""
-    query = query_object(built, context)
-    color, depth = render_cameras(built.config.stereo)
-    world = built.scene_graph.world_frame_id()
-    z = np.array(query.RenderDepthImage(depth, world, X_WC).data, np.float64)[:, :, 0]
-    labels = np.array(query.RenderLabelImage(color, world, X_WC).data)[:, :, 0].astype(np.int64)
+    z, labels = ground_truth(built.scene_graph, context, built.config.stereo, X_WC)
+    z = z.astype(np.float64)
     z[~(np.isfinite(z) & (z > 0))] = np.nan
-    k = camera_intrinsics(built.config.stereo)
-    v, u = np.mgrid[0:k.height, 0:k.width]
-    xyz = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
-    return xyz, labels
+    return pixel_points(z, camera_intrinsics(built.config.stereo)), labels.astype(np.int64)
 
 
 def body_masks(built: BuiltDiagram, labels: np.ndarray, names: Sequence[str],
@@ -156,8 +156,6 @@ def shifter_parts(built: BuiltDiagram, xyz_true: np.ndarray, X_WC, shifter: np.n
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Splits shifter pixels into the textured handle (true point on the handle sphere) and the
     untextured lever (the rest)."""
-    from models.make_models import shifter_handle_center
-
     p_C = X_WC.inverse().multiply(np.asarray(shifter_handle_center(), float))
     dist = np.linalg.norm(xyz_true - p_C[None, None, :], axis=2)
     handle = shifter & (dist <= SHIFTER_HANDLE_RADIUS * 1.05)
@@ -244,7 +242,7 @@ def accuracy_tables(noises: Sequence[float]) -> None:
         progress(f"table 1: capture at 1024x544, noise {noise:g}")
         built, context, frame = capture(bench_config(noise_std=float(noise)))
         cfg = built.config.stereo
-        xyz_true, labels = ground_truth(built, context, frame.X_WC)
+        xyz_true, labels = true_points(built, context, frame.X_WC)
         coverage += coverage_rows(built, frame, xyz_true, labels, noise)
         errors += error_rows(built, frame, xyz_true, labels, noise)
     band = cfg.min_disparity + cfg.num_disparities
