@@ -1,4 +1,5 @@
-"""Runs every benchmark in turn (``make bench``); pass --quick for shorter runs."""
+"""Runs every benchmark in turn (``make bench``). The arguments go to each of them, so only the
+flag they all take is useful here: ``--quick`` for the short runs. Progress goes to stderr."""
 
 from __future__ import annotations
 
