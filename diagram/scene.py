@@ -215,22 +215,27 @@ def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
 
     The visible surface point of a target is ``centre + radius·unit(camera − centre)``.
     """
-    wx, wy, wz = g.WHEEL_CENTER
-    pitch = g.WHEEL_TILT - math.pi / 2 + math.pi
-    c, s = math.cos(pitch), math.sin(pitch)
-
     def rim(angle: float) -> np.ndarray:
-        lx, ly = 0.17 * math.cos(angle), 0.17 * math.sin(angle)
-        return np.array([wx + c * lx, wy + ly, wz - s * lx])
+        return np.array(g.wheel_point(angle))
 
+    # The lowest rim point: the wheel frame's +x or -x, whichever the pitch turns down.
+    bottom = 0.0 if math.sin(g.WHEEL_PITCH) > 0 else math.pi
+    pelvis_z = g.SEAT_TOP_Z + g.PELVIS_ON_SEAT[2]
+    thigh_x, thigh_y, thigh_z = g.THIGH_CENTER
     return {
-        "shifter_handle": (np.asarray(g.shifter_handle_center()), 0.035),
-        "steering_wheel": (rim(-math.pi / 2), 0.016),          # right side of the rim
-        "steering_wheel_bottom": (rim(0.0 if s > 0 else math.pi), 0.016),   # lowest rim point
-        "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), 0.016),
-        "steering_wheel_hub": (np.asarray(g.WHEEL_CENTER, float), 0.025),
-        "dashboard": (np.array([g.DASH_FACE_X, -0.30, 0.75]), 0.0),
-        "right_knee": (np.array([0.44, -0.11, g.SEAT_TOP_Z + g.PELVIS_ON_SEAT[2] + 0.045]), 0.0),
+        "shifter_handle": (np.asarray(g.shifter_handle_center()), g.SHIFTER_HANDLE_RADIUS),
+        "steering_wheel": (rim(-math.pi / 2), g.WHEEL_TUBE_RADIUS),    # right side of the rim
+        "steering_wheel_bottom": (rim(bottom), g.WHEEL_TUBE_RADIUS),
+        "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), g.WHEEL_TUBE_RADIUS),
+        # The hub's face towards the driver is half its length from the centre.
+        "steering_wheel_hub": (np.asarray(g.WHEEL_CENTER, float), g.WHEEL_HUB_LENGTH / 2),
+        # On the dashboard's face, half-way up, right of the wheel.
+        "dashboard": (np.array([g.DASH_FACE_X, -0.30, (g.DASH_BOTTOM_Z + g.DASH_TOP_Z) / 2]),
+                      0.0),
+        # On the right thigh's top face, 3 cm behind its front end.
+        "right_knee": (np.array([g.PELVIS_ON_SEAT[0] + thigh_x + g.THIGH_SIZE[0] / 2 - 0.03,
+                                 g.PELVIS_ON_SEAT[1] - thigh_y,
+                                 pelvis_z + thigh_z + g.THIGH_SIZE[2] / 2]), 0.0),
     }
 
 

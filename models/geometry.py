@@ -1,6 +1,6 @@
-"""Dimensions shared by the model generator (make_models.py) and the scene's named targets:
-the one place these numbers are typed. Vehicle frame: x forward, y left, z up, origin on the
-cabin floor under the seat.
+"""Dimensions shared by the model generator (make_models.py) and the scene's ground truth (the
+named targets): the one place these numbers are typed. Metres and radians; vehicle frame: x
+forward, y left, z up, origin on the cabin floor under the seat.
 
 Importing this module is cheap (no OpenCV, no file writing): the scene reads it at run time,
 the generator only when the files are regenerated.
@@ -14,16 +14,42 @@ import math
 SEAT_TOP_Z = 0.50
 PELVIS_ON_SEAT = (0.0, 0.0, 0.08)
 
-# Steering wheel: rim centre, and the tilt of its plane from horizontal (axis up-back).
-WHEEL_CENTER = (0.47, 0.0, 0.93)
-WHEEL_TILT = 1.05          # rad
+# The robot's thighs (the "knees" the head sees), boxes on the pelvis: the left one's centre in
+# the pelvis frame (the right one's is mirrored in y) and their size.
+THIGH_CENTER = (0.24, 0.11, -0.02)
+THIGH_SIZE = (0.46, 0.13, 0.13)
 
-# Gear-shift lever on the centre console.
+# Steering wheel: a torus rim around WHEEL_CENTER in a plane tilted WHEEL_TILT from horizontal
+# (its axis points up and back, at the driver), with a cylindrical hub on the axis.
+WHEEL_CENTER = (0.47, 0.0, 0.93)
+WHEEL_TILT = 1.05
+WHEEL_RIM_RADIUS = 0.17           # centre to the rim's centre line
+WHEEL_TUBE_RADIUS = 0.016         # the rim's cross-section
+WHEEL_HUB_RADIUS = 0.05
+WHEEL_HUB_LENGTH = 0.05
+# Pitch (rotation about y) of the wheel frame in the vehicle frame; the wheel frame's x-y plane
+# is the wheel's plane, its z the wheel's axis.
+WHEEL_PITCH = WHEEL_TILT - math.pi / 2 + math.pi
+
+# Gear-shift lever on the centre console, with a sphere for a handle on its top end.
 SHIFTER_BASE = (0.52, -0.30, 0.55)
 SHIFTER_LENGTH = 0.20
-SHIFTER_TILT = -0.35       # lever leans back towards the driver (rotation about y)
+SHIFTER_TILT = -0.35              # lever leans back towards the driver (rotation about y)
+SHIFTER_HANDLE_RADIUS = 0.035
 
-DASH_FACE_X = 0.58         # the dashboard's rear face
+# The dashboard's rear face (towards the driver): its x and its bottom and top edges.
+DASH_FACE_X = 0.58
+DASH_BOTTOM_Z = 0.58
+DASH_TOP_Z = 0.92
+
+
+def wheel_point(angle: float, radius: float = WHEEL_RIM_RADIUS) -> tuple[float, float, float]:
+    """The point at ``angle`` (about the wheel's axis, from the wheel frame's x) on the circle
+    of ``radius`` around the wheel centre in the wheel's plane, in the vehicle frame."""
+    c, s = math.cos(WHEEL_PITCH), math.sin(WHEEL_PITCH)
+    lx, ly = radius * math.cos(angle), radius * math.sin(angle)
+    wx, wy, wz = WHEEL_CENTER
+    return (wx + c * lx, wy + ly, wz - s * lx)
 
 
 def shifter_handle_center() -> tuple[float, float, float]:

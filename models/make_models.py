@@ -20,15 +20,25 @@ import cv2
 import numpy as np
 
 from models.geometry import (
+    DASH_BOTTOM_Z,
     DASH_FACE_X,
+    DASH_TOP_Z,
     PELVIS_ON_SEAT,
     SEAT_TOP_Z,
     SHIFTER_BASE,
+    SHIFTER_HANDLE_RADIUS,
     SHIFTER_LENGTH,
     SHIFTER_TILT,
+    THIGH_CENTER,
+    THIGH_SIZE,
     WHEEL_CENTER,
-    WHEEL_TILT,
+    WHEEL_HUB_LENGTH,
+    WHEEL_HUB_RADIUS,
+    WHEEL_PITCH,
+    WHEEL_RIM_RADIUS,
+    WHEEL_TUBE_RADIUS,
     shifter_handle_center,
+    wheel_point,
 )
 
 HERE = Path(__file__).resolve().parent
@@ -87,7 +97,8 @@ def make_textures() -> dict[str, str]:
 
 
 # ----------------------------------------------------------------------------------- meshes
-def make_steering_wheel_mesh(ring_radius: float = 0.17, tube_radius: float = 0.016,
+def make_steering_wheel_mesh(ring_radius: float = WHEEL_RIM_RADIUS,
+                             tube_radius: float = WHEEL_TUBE_RADIUS,
                              n_major: int = 48, n_minor: int = 12) -> str:
     """A torus in the x-y plane (axis z) with UVs, written as OBJ."""
     MESHES.mkdir(exist_ok=True)
@@ -222,8 +233,9 @@ def make_robot(tex: dict[str, str]) -> str:
 
     # Pelvis with the thighs (the "knees" the head sees in the seed's picture).
     pelvis = _geom("pelvis", "box", (0.22, 0.32, 0.16), ((0, 0, 0), (0, 0, 0)), grey)
-    for side, y in (("l", 0.11), ("r", -0.11)):
-        pelvis += _geom(f"{side}_thigh", "box", (0.46, 0.13, 0.13), ((0.24, y, -0.02), (0, 0, 0)),
+    tx, ty, tz = THIGH_CENTER
+    for side, y in (("l", ty), ("r", -ty)):
+        pelvis += _geom(f"{side}_thigh", "box", THIGH_SIZE, ((tx, y, tz), (0, 0, 0)),
                         (0.8, 0.75, 0.7, 1), tex["robot_knee"])
     links.append(f"<link name='pelvis'>{_inertia(10.0, 'box', (0.22, 0.32, 0.16))}{pelvis}</link>")
 
@@ -317,7 +329,7 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
             uniform))
     g(_geom("seat_back", "box", (0.08, 0.5, 0.6), ((-0.30, 0, SEAT_TOP_Z + 0.3), (0, 0, 0)),
             uniform))
-    dash_depth, dash_z0, dash_z1 = 0.30, 0.58, 0.92
+    dash_depth, dash_z0, dash_z1 = 0.30, DASH_BOTTOM_Z, DASH_TOP_Z
     g(_geom("dash_top", "box", (0.45, 1.4, 0.03),
             ((DASH_FACE_X + 0.2, 0, dash_z1 + 0.015), (0, 0, 0)), uniform))
     g(_geom("firewall", "box", (0.04, 1.4, 0.58), ((DASH_FACE_X + 0.32, 0, 0.29), (0, 0, 0)),
@@ -339,36 +351,29 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
             (0.5, 0.5, 0.52, 1), tex["console"]))
     parts = []
     g = parts.append
-    parts = []
-    g = parts.append
     links["steering_wheel"] = parts
     # Steering wheel: a ring (mesh) on a column, axis pointing up and back at the driver.
     wx, wy, wz = WHEEL_CENTER
-    wheel_rpy = (0, WHEEL_TILT - math.pi / 2 + math.pi, 0)
+    wheel_rpy = (0, WHEEL_PITCH, 0)
     g(f"<visual name='steering_wheel_visual'>{_pose(WHEEL_CENTER, wheel_rpy)}"
       f"<geometry>{_shape('mesh', wheel_mesh)}</geometry>"
       f"{_material((0.32, 0.32, 0.34, 1), tex['wheel_grip'])}</visual>")
     # Rim collision: spheres around the ring (a mesh would collide as its convex hull, a disc).
-    r_ring = 0.17
-    c, s = math.cos(wheel_rpy[1]), math.sin(wheel_rpy[1])
     for k in range(16):
-        a = 2 * math.pi * k / 16
-        lx, ly = r_ring * math.cos(a), r_ring * math.sin(a)
-        px, py, pz = wx + c * lx, wy + ly, wz - s * lx
-        g(f"<collision name='steering_wheel_rim{k}_collision'>{_pose((px, py, pz))}"
+        g(f"<collision name='steering_wheel_rim{k}_collision'>"
+          f"{_pose(wheel_point(2 * math.pi * k / 16))}"
           f"<geometry>{_shape('sphere', (0.02,))}</geometry>{CONTACT}</collision>")
     # Column from the hub into the dashboard, along the wheel's axis.
-    axis = (s, 0.0, c)    # wheel-frame z in the vehicle frame
+    axis = (math.sin(WHEEL_PITCH), 0.0, math.cos(WHEEL_PITCH))    # wheel-frame z, vehicle frame
     col_len = 0.32
     col_center = (wx + axis[0] * col_len / 2, wy, wz + axis[2] * col_len / 2)
     g(_geom("steering_column", "cylinder", (0.03, col_len), (col_center, wheel_rpy),
             (0.3, 0.3, 0.32, 1), tex["console"]))
-    g(_geom("wheel_hub", "cylinder", (0.05, 0.05), (WHEEL_CENTER, wheel_rpy),
-            (0.35, 0.35, 0.37, 1), tex["wheel_grip"]))
+    g(_geom("wheel_hub", "cylinder", (WHEEL_HUB_RADIUS, WHEEL_HUB_LENGTH),
+            (WHEEL_CENTER, wheel_rpy), (0.35, 0.35, 0.37, 1), tex["wheel_grip"]))
     for k, ang in enumerate((0.0, 2.2, 4.1)):
-        sx, sy = 0.085 * math.cos(ang), 0.085 * math.sin(ang)
         g(_geom(f"wheel_spoke{k}", "box", (0.17, 0.025, 0.012),
-                ((wx + c * sx, wy + sy, wz - s * sx), _rpy_of_ry_rz(wheel_rpy[1], ang)),
+                (wheel_point(ang, 0.085), _rpy_of_ry_rz(WHEEL_PITCH, ang)),
                 (0.32, 0.32, 0.34, 1), tex["wheel_grip"], collision=False))
     parts = []
     g = parts.append
@@ -379,7 +384,8 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
                  bz + SHIFTER_LENGTH / 2 * math.cos(SHIFTER_TILT))
     g(_geom("shifter_lever", "cylinder", (0.012, SHIFTER_LENGTH), (lever_mid, (0, SHIFTER_TILT, 0)),
             (0.15, 0.15, 0.15, 1)))
-    g(_geom("shifter_handle", "sphere", (0.035,), (shifter_handle_center(), (0, 0, 0)),
+    g(_geom("shifter_handle", "sphere", (SHIFTER_HANDLE_RADIUS,),
+            (shifter_handle_center(), (0, 0, 0)),
             (0.55, 0.32, 0.14, 1), tex["shifter_brown"]))
     # Two pedals on the floor under the dashboard.
     g = links["dashboard"].append

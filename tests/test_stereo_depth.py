@@ -107,7 +107,7 @@ def test_wheel_and_shifter_handle_points_lie_within_1cm_of_ground_truth_and_clou
     assert frame.cloud.header.stamp == pytest.approx(0.3)      # the 10 Hz capture at 0.3 s
     z_true, labels = _truth(built, context, frame.X_WC)     # as seen at capture time
     k = camera_intrinsics(built.config.stereo)
-    from models.make_models import shifter_handle_center
+    from models.geometry import shifter_handle_center
 
     for body in ("steering_wheel", "shifter"):
         mask = labels == int(built.plant.GetBodyByName(body).index())
