@@ -52,14 +52,10 @@ from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa:
 from benchmarks.reach_rig import TARGET_OFFSETS, Rig, reach_config  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config  # noqa: E402
-from diagram.scene import (  # noqa: E402
-    MODELS_DIR,
-    GravityFeedForward,
-    add_scene,
-    set_start_pose,
-    start_positions,
-)
+from diagram.scene import add_scene, set_start_pose, start_positions  # noqa: E402
+from diagram.systems.gravity_feedforward import GravityFeedForward  # noqa: E402
 from diagram.systems.joint_command import JointCommandMux  # noqa: E402
+from models import MODELS_DIR  # noqa: E402
 
 SAMPLE = 0.05          # s between hand-error samples
 THRESHOLD = 0.01       # m, "converged" below this

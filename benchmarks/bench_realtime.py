@@ -25,8 +25,9 @@ from pydrake.systems.analysis import Simulator
 
 from benchmarks.report import print_header, print_table, progress
 from diagram.build import build_diagram
+from diagram.cameras import camera_intrinsics, project_to_pixel
 from diagram.config import Config
-from diagram.scene import camera_intrinsics, project_to_pixel, visible_surface_point
+from diagram.ground_truth import visible_surface_point
 
 RESOLUTIONS = ((640, 360), (1024, 544), (2048, 1088))
 

@@ -33,13 +33,9 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.build import BuiltDiagram, build_diagram  # noqa: E402
+from diagram.cameras import camera_intrinsics, pixel_points, render_cameras  # noqa: E402
 from diagram.config import Config, StereoConfig  # noqa: E402
-from diagram.scene import (  # noqa: E402
-    camera_intrinsics,
-    ground_truth,
-    pixel_points,
-    render_cameras,
-)
+from diagram.ground_truth import ground_truth  # noqa: E402
 from diagram.systems.stereo_depth import (  # noqa: E402
     NoiseBank,
     StereoFrame,

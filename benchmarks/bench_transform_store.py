@@ -163,13 +163,7 @@ def _robot_scene(with_store: bool):
     from pydrake.systems.primitives import ConstantVectorSource
 
     from diagram.config import Config
-    from diagram.scene import (
-        FRAME_TREE,
-        add_scene,
-        set_start_pose,
-        start_positions,
-        welded_edges,
-    )
+    from diagram.scene import FRAME_TREE, add_scene, set_start_pose, start_positions, welded_edges
     from diagram.systems.joint_command import JointCommandMux
 
     cfg = Config()

@@ -15,24 +15,22 @@ from pydrake.geometry import (
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
+from diagram.cameras import camera_intrinsics, camera_poses_in_head, render_cameras
 from diagram.click_queue import ClickQueue
 from diagram.config import Config
-from diagram.markers import MeshcatMarkers
 from diagram.scene import (
     FRAME_TREE,
-    GravityFeedForward,
     Scene,
     add_scene,
-    camera_intrinsics,
-    camera_poses_in_head,
-    render_cameras,
     set_start_pose,
     start_positions,
     welded_edges,
 )
 from diagram.systems.click_selector import ClickToPointSelector
+from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.jacobian_transpose import JacobianTransposeIntegrator
 from diagram.systems.joint_command import JointCommandMux
+from diagram.systems.markers import MeshcatMarkers
 from diagram.systems.stereo_depth import StereoDepthRenderer
 from diagram.systems.transform_store import StampedTransformStore
 

@@ -20,14 +20,9 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import BuiltDiagram, build_diagram
+from diagram.cameras import pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
-from diagram.scene import (
-    ground_truth,
-    named_target_points,
-    pixel_points,
-    project_to_pixel,
-    visible_surface_point,
-)
+from diagram.ground_truth import ground_truth, named_target_points, visible_surface_point
 from diagram.types import Click
 from examples.common import EventLog, add_config_flags, config_from_flags
 

@@ -1,9 +1,9 @@
-"""Dimensions shared by the model generator (make_models.py) and the scene's ground truth (the
-named targets): the one place these numbers are typed. Metres and radians; vehicle frame: x
-forward, y left, z up, origin on the cabin floor under the seat.
+"""Dimensions shared by the model generator (make_models.py) and the ground truth (the named
+targets of diagram/ground_truth.py): the one place these numbers are typed. Metres and radians;
+vehicle frame: x forward, y left, z up, origin on the cabin floor under the seat.
 
-Importing this module is cheap (no OpenCV, no file writing): the scene reads it at run time,
-the generator only when the files are regenerated.
+Importing this module is cheap (no OpenCV, no file writing): the ground truth reads it at run
+time; the generator, which imports OpenCV, only runs to rewrite the files.
 """
 
 from __future__ import annotations

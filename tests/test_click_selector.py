@@ -11,15 +11,10 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
+from diagram.cameras import camera_intrinsics, pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
 from diagram.config import Config, SelectorConfig
-from diagram.scene import (
-    camera_intrinsics,
-    ground_truth,
-    pixel_points,
-    project_to_pixel,
-    visible_surface_point,
-)
+from diagram.ground_truth import ground_truth, visible_surface_point
 from diagram.systems.click_selector import robust_pick, single_pixel_pick
 from diagram.systems.stereo_depth import LEFT_FRAME
 from diagram.types import Click

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from diagram.build import build_diagram
+from diagram.cameras import camera_intrinsics, project_to_pixel
 from diagram.config import Config
-from diagram.scene import camera_intrinsics, project_to_pixel, visible_surface_point
+from diagram.ground_truth import visible_surface_point
 from examples import scripted_reach
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,8 +13,10 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
+from diagram.cameras import camera_poses_in_head, render_cameras
 from diagram.config import RIGHT_ARM_JOINTS
-from diagram.scene import MODELS_DIR, NAMED_FRAMES, camera_poses_in_head, render_cameras
+from diagram.scene import NAMED_FRAMES
+from models import MODELS_DIR
 from tests.conftest import bare_config
 
 pytestmark = pytest.mark.timeout(240)

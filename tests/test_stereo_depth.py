@@ -8,7 +8,8 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
-from diagram.scene import camera_intrinsics, ground_truth
+from diagram.cameras import camera_intrinsics
+from diagram.ground_truth import ground_truth
 from diagram.systems.stereo_depth import (
     LEFT_FRAME,
     cloud_image,

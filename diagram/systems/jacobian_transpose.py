@@ -16,7 +16,7 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from diagram.config import ReachConfig
-from diagram.scene import declare_scratch_plant_context, scratch_context
+from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import Header, PointStamped
 

@@ -8,7 +8,7 @@ from pydrake.geometry import Meshcat, Rgba, Sphere
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from diagram.scene import declare_scratch_plant_context, scratch_context
+from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer
 from diagram.types import Header, PointStamped
 

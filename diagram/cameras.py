@@ -1,0 +1,59 @@
+"""The stereo head's cameras: pinhole intrinsics, Drake render cameras, the optical frames'
+poses in the head, and projection between the world and pixels."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.geometry import (
+    ClippingRange,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    RenderCameraCore,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.sensors import CameraInfo
+
+from diagram.config import StereoConfig
+from diagram.scene import RENDERER
+from diagram.types import CameraIntrinsics
+
+
+def camera_intrinsics(stereo: StereoConfig) -> CameraIntrinsics:
+    fx = (stereo.width / 2.0) / math.tan(math.radians(stereo.horizontal_fov_deg) / 2.0)
+    return CameraIntrinsics(width=stereo.width, height=stereo.height, fx=fx, fy=fx,
+                            cx=(stereo.width - 1) / 2.0, cy=(stereo.height - 1) / 2.0)
+
+
+def render_cameras(stereo: StereoConfig) -> tuple[ColorRenderCamera, DepthRenderCamera]:
+    k = camera_intrinsics(stereo)
+    info = CameraInfo(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+    core = RenderCameraCore(RENDERER, info, ClippingRange(stereo.near, stereo.far),
+                            RigidTransform())
+    return (ColorRenderCamera(core, False),
+            DepthRenderCamera(core, DepthRange(stereo.near * 1.01, stereo.far * 0.99)))
+
+
+def camera_poses_in_head(plant: MultibodyPlant) -> tuple[RigidTransform, RigidTransform]:
+    """X_HeadLeft, X_HeadRight: the optical frames in the head body's frame (fixed offsets)."""
+    left = plant.GetFrameByName("left_camera_optical_frame")
+    right = plant.GetFrameByName("right_camera_optical_frame")
+    return left.GetFixedPoseInBodyFrame(), right.GetFixedPoseInBodyFrame()
+
+
+def project_to_pixel(X_WC: RigidTransform, p_W, intrinsics: CameraIntrinsics
+                     ) -> tuple[float, float, float]:
+    """(u, v, z) of a world point in a camera at X_WC (u column, v row, z depth)."""
+    p_C = X_WC.inverse().multiply(np.asarray(p_W, float))
+    k = intrinsics
+    return k.fx * p_C[0] / p_C[2] + k.cx, k.fy * p_C[1] / p_C[2] + k.cy, float(p_C[2])
+
+
+def pixel_points(z: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """(H, W, 3) points of a depth image in its optical frame."""
+    k = intrinsics
+    v, u = np.mgrid[0:k.height, 0:k.width]
+    return np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=2)
