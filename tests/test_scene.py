@@ -16,6 +16,7 @@ from diagram.build import build_diagram
 from diagram.cameras import camera_poses_in_head, render_cameras
 from diagram.config import RIGHT_ARM_JOINTS
 from diagram.scene import NAMED_FRAMES
+from diagram.systems.gravity_feedforward import GravityFeedForward
 from models import MODELS_DIR
 from tests.conftest import bare_config
 
@@ -94,10 +95,29 @@ def _hold_error_deg(gravity_feedforward: bool) -> np.ndarray:
     return np.degrees(np.abs(_arm_angles(built, context) - q_cmd))
 
 
-def test_arm_holds_commanded_pose_within_2_degrees_with_gravity_feedforward():
+def test_gravity_feedforward_is_minus_the_gravity_torque_of_each_actuated_joint(bare):
+    built = build_diagram(bare)
+    plant, robot = built.plant, built.scene.robot
+    gff = GravityFeedForward(plant=plant, robot=robot)
+    gff_context = gff.CreateDefaultContext()
+    plant_context = plant.CreateDefaultContext()
+    rng = np.random.default_rng(7)
+    actuated = [plant.get_joint_actuator(i).joint() for i in plant.GetJointActuatorIndices(robot)]
+    for _ in range(5):
+        q = rng.uniform(plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits())
+        v = rng.normal(size=plant.num_velocities())
+        plant.SetPositionsAndVelocities(plant_context, np.concatenate([q, v]))
+        tau_g = plant.CalcGravityGeneralizedForces(plant_context)
+        gff.get_input_port(0).FixValue(gff_context, np.concatenate([q, v]))
+        expected = [-tau_g[joint.velocity_start()] for joint in actuated]
+        np.testing.assert_allclose(gff.get_output_port(0).Eval(gff_context), expected,
+                                   rtol=0, atol=1e-9)
+
+
+def test_arm_holds_commanded_pose_with_gravity_feedforward():
     err = _hold_error_deg(True)
-    print("hold error with feed-forward (deg):", np.round(err, 3))
-    assert err.max() < 2.0
+    print("hold error with feed-forward (deg):", err)
+    assert err.max() < 0.001
 
 
 def test_arm_droops_measurably_without_gravity_feedforward():

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import JointActuatorIndex
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.controllers import InverseDynamics
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import MatrixGain
 
-from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 
-
-class GravityFeedForward(LeafSystem):
-    """Gravity torques of the robot's actuated joints, added to the PD actuation.
+class GravityFeedForward(Diagram):
+    """Gravity torques of the robot's actuated joints, added to the PD actuation: Drake's
+    InverseDynamics in gravity-compensation mode (τ = −τ_g(q) for every dof of the plant),
+    then Bᵀ with the columns of the robot's actuators of the actuation matrix B, which picks
+    each actuator's joint (the robot's actuators drive one joint each).
 
     .. pydrake_system::
 
@@ -23,21 +25,14 @@ class GravityFeedForward(LeafSystem):
 
     def __init__(self, *, plant: MultibodyPlant, robot) -> None:
         super().__init__()
-        self._plant = plant
-        self._robot = robot
-        nu = plant.num_actuated_dofs(robot)
-        # Gravity torque of each actuator's joint, in the robot's actuator order.
-        self._v_rows = [plant.get_joint_actuator(JointActuatorIndex(int(i))).joint()
-                        .velocity_start() for i in plant.GetJointActuatorIndices(robot)]
-        self._state_port = self.DeclareVectorInputPort("robot_state",
-                                                       plant.num_multibody_states())
-        self._scratch = declare_scratch_plant_context(self, plant)
-        self.DeclareVectorOutputPort("actuation", BasicVector(nu), self._calc,
-                                     {self.input_port_ticket(self._state_port.get_index())})
-
-    def _calc(self, context, output) -> None:
-        plant_context = scratch_context(self._scratch, context)
-        self._plant.SetPositionsAndVelocities(plant_context,
-                                              self._state_port.Eval(context))
-        tau_g = self._plant.CalcGravityGeneralizedForces(plant_context)
-        output.SetFromVector(-tau_g[self._v_rows])
+        builder = DiagramBuilder()
+        gravity = builder.AddNamedSystem("inverse_dynamics", InverseDynamics(
+            plant, InverseDynamics.InverseDynamicsMode.kGravityCompensation))
+        columns = [plant.get_joint_actuator(i).input_start()
+                   for i in plant.GetJointActuatorIndices(robot)]
+        select = builder.AddNamedSystem("robot_actuators", MatrixGain(
+            plant.MakeActuationMatrix()[:, columns].T))
+        builder.Connect(gravity.get_output_port(), select.get_input_port())
+        builder.ExportInput(gravity.get_input_port(), "robot_state")
+        builder.ExportOutput(select.get_output_port(), "actuation")
+        builder.BuildInto(self)
