@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from pydrake.geometry import (
     Meshcat,
+    MeshcatParams,
     MeshcatPointCloudVisualizer,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
@@ -17,7 +18,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from diagram.cameras import camera_intrinsics, camera_poses_in_head, render_cameras
 from diagram.click_queue import ClickQueue
-from diagram.config import Config
+from diagram.config import Config, MeshcatConfig
 from diagram.scene import (
     FRAME_TREE,
     Scene,
@@ -77,6 +78,16 @@ def _quiet_drake_texture_warning() -> None:
     logger = logging.getLogger("drake")
     if not any(isinstance(f, _DropDiffuseMapNotice) for f in logger.filters):
         logger.addFilter(_DropDiffuseMapNotice())
+
+
+def start_meshcat(config: MeshcatConfig) -> Meshcat:
+    """A Meshcat server listening on localhost only, on ``config.port`` (None: the first free
+    port from 7000; 0: any free port)."""
+    params = MeshcatParams()
+    params.host = "localhost"
+    if config.port is not None:
+        params.port = config.port
+    return Meshcat(params)
 
 
 def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,
@@ -155,7 +166,7 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         systems["reach"] = reach
 
     if meshcat is None and config.meshcat.enabled:
-        meshcat = Meshcat(config.meshcat.port) if config.meshcat.port else Meshcat()
+        meshcat = start_meshcat(config.meshcat)
     if meshcat is not None:
         _add_meshcat(builder, config, scene, systems, meshcat)
 
