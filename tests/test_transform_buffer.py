@@ -14,10 +14,11 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, RevoluteJoint, SpatialInertia
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, EventStatus
 from pydrake.systems.primitives import LogVectorOutput
 
 from diagram.systems.transform_store import (
+    STAMP_TOLERANCE,
     ConnectivityError,
     ExtrapolationError,
     FrameNotFoundError,
@@ -109,6 +110,39 @@ def test_equal_stamp_replaces_the_sample():
 
 
 @pytest.mark.timeout(60)
+def test_a_stamp_within_the_tolerance_of_a_sample_is_that_sample():
+    buf = TransformBuffer()
+    X1 = axis_angle((0.3, -1, 2), 0.7, (0.1, -0.2, 0.3))
+    buf.set_transform("world", "a", 0.1, rz(0.2, (1, 0, 0)))
+    buf.set_transform("world", "a", 0.3, X1)
+    half = STAMP_TOLERANCE / 2
+    for t in (0.3 - half, 0.1 + 0.2, 0.3 + half):  # 0.1 + 0.2 == 0.30000000000000004
+        got = buf.lookup("world", "a", t)
+        np.testing.assert_array_equal(got.translation(), X1.translation())
+        np.testing.assert_array_equal(got.rotation().matrix(), X1.rotation().matrix())
+    assert buf.can_transform("world", "a", 0.1 - half)
+    assert not buf.can_transform("world", "a", 0.3 + 3 * STAMP_TOLERANCE)
+    X2 = rz(-0.4, (5, 6, 7))
+    buf.set_transform("world", "a", 0.1 + 0.2, X2)  # the same instant: replaces the pose
+    assert list(buf.stamps("world", "a")) == [0.1, 0.3]  # and keeps the stamp held
+    np.testing.assert_array_equal(buf.lookup("world", "a", 0.3).translation(), X2.translation())
+
+
+@pytest.mark.timeout(60)
+def test_a_late_sample_is_inserted_in_time_order_and_interpolated_around():
+    buf = TransformBuffer()
+    buf.set_transform("world", "a", 0.0, axis_angle((1, 2, 3), 0.0, (0.0, 0.0, 0.0)))
+    buf.set_transform("world", "a", 2.0, axis_angle((1, 2, 3), 1.2, (2.0, 4.0, -6.0)))
+    buf.set_transform("world", "a", 1.0, axis_angle((1, 2, 3), 0.2, (10.0, 0.0, 0.0)))  # late
+    assert list(buf.stamps("world", "a")) == [0.0, 1.0, 2.0]
+    assert buf.time_range("world", "a") == (0.0, 2.0)
+    assert_same_pose(buf.lookup("world", "a", 1.0), axis_angle((1, 2, 3), 0.2, (10.0, 0, 0)))
+    assert_same_pose(buf.lookup("world", "a", 0.5), axis_angle((1, 2, 3), 0.1, (5.0, 0, 0)))
+    assert_same_pose(buf.lookup("world", "a", 1.5), axis_angle((1, 2, 3), 0.7, (6.0, 2.0, -3.0)))
+    assert_same_pose(buf.lookup("world", "a"), axis_angle((1, 2, 3), 1.2, (2.0, 4.0, -6.0)))
+
+
+@pytest.mark.timeout(60)
 def test_latest_lookup_uses_the_oldest_newest_stamp_of_the_chain():
     buf = TransformBuffer()
     for t in (0.0, 1.0, 2.0, 3.0, 4.0, 5.0):
@@ -190,7 +224,7 @@ def test_ring_stops_growing_at_what_cache_duration_needs():
         buf.set_transform("world", "a", 0.01 * k, rz(0.001 * k, (k, 0, 0)))
     cache = buf._cache["a"]
     assert len(cache) in (100, 101)
-    assert cache.capacity <= len(cache) + 2 * cache.CHUNK
+    assert len(cache.chunks) <= len(cache) // cache.CHUNK + 2
     t = 0.01 * 4950 + 0.003
     expected = rz(0.001 * (4950 + 0.3), (4950.3, 0, 0))
     assert_same_pose(buf.lookup("world", "a", t), expected, tol=1e-9)
@@ -201,6 +235,7 @@ def test_deepcopy_is_independent_of_the_original():
     buf = chain_buffer()
     buf.set_static_transform("b", "cam", rz(0.2))
     clone = copy.deepcopy(buf)
+    assert clone._cache["a"] is buf._cache["a"]  # the immutable histories are shared, not copied
     assert clone.frames() == buf.frames()
     assert_same_pose(clone.lookup("c", "cam", 1.5), buf.lookup("c", "cam", 1.5))
     buf.set_transform("world", "a", 3.0, rz(1.0))
@@ -276,12 +311,14 @@ def test_frames_in_disconnected_trees_are_a_connectivity_error():
 
 
 @pytest.mark.timeout(60)
-def test_older_stamp_on_an_edge_is_refused_naming_both_stamps():
-    buf = TransformBuffer()
+def test_a_stamp_older_than_the_cache_keeps_is_refused_naming_both_stamps():
+    buf = TransformBuffer(cache_duration=1.0)
     buf.set_transform("world", "a", 2.5, rz(0.0))
-    expected = r"stamp=1\.5 s on edge world->a .* newest held \(2\.5 s\)"
+    buf.set_transform("world", "a", 1.5, rz(0.0))  # late but still inside the cache: kept
+    expected = r"stamp=1\.4 s on edge world->a .* newest held \(2\.5 s\) .*cache_duration=1\.0"
     with pytest.raises(ValueError, match=expected):
-        buf.set_transform("world", "a", 1.5, rz(0.0))
+        buf.set_transform("world", "a", 1.4, rz(0.0))
+    assert list(buf.stamps("world", "a")) == [1.5, 2.5]
 
 
 @pytest.mark.timeout(60)
@@ -387,10 +424,43 @@ def test_ring_holds_what_a_plain_list_model_holds(steps, duration):
             model[-1] = (t, k)
         else:
             model.append((t, k))
-        model = [(s, x) for s, x in model if s >= t - duration - 1e-9]
+        model = [(s, x) for s, x in model if s >= t - duration - STAMP_TOLERANCE]
         assert list(buf.stamps("world", "a")) == [s for s, _ in model]
     for s, x in model:
         assert buf.lookup("world", "a", s).translation()[0] == x
+
+
+@pytest.mark.timeout(60)
+@settings(derandomize=True, database=None, deadline=None, max_examples=200)
+@given(
+    order=st.lists(st.integers(0, 400), min_size=1, max_size=200, unique=True).flatmap(
+        st.permutations),
+    duration=st.sampled_from([2.0, 8.0, 100.0]),
+)
+def test_samples_in_any_order_are_held_as_a_sorted_list_model_holds_them(order, duration):
+    """Stamps k / 10 arriving shuffled (many landing in full chunks) against a sorted model."""
+    buf = TransformBuffer(cache_duration=duration)
+    model: dict[float, int] = {}  # stamp -> x
+    for k in order:
+        t = k / 10
+        newest = max(model, default=-math.inf)
+        if t < newest - duration - STAMP_TOLERANCE:
+            with pytest.raises(ValueError, match="older than the edge keeps"):
+                buf.set_transform("world", "a", t, rz(0.0, (k, 0, 0)))
+            continue
+        buf.set_transform("world", "a", t, rz(0.0, (k, 0, 0)))
+        model[t] = k
+        newest = max(model)
+        model = {s: x for s, x in model.items() if s >= newest - duration - STAMP_TOLERANCE}
+        assert list(buf.stamps("world", "a")) == sorted(model)
+    chunks = buf._cache["a"].chunks
+    assert all(0 < len(chunk) <= 2 * buf._cache["a"].CHUNK for chunk in chunks)
+    held = sorted(model.items())
+    for s, x in held:
+        assert buf.lookup("world", "a", s).translation()[0] == x
+    for (s0, x0), (s1, x1) in zip(held, held[1:], strict=False):
+        mid = buf.lookup("world", "a", (s0 + s1) / 2).translation()[0]
+        assert mid == pytest.approx((x0 + x1) / 2, abs=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -486,6 +556,34 @@ def test_every_recorded_sample_matches_the_logged_plant_state_at_its_stamp():
             truth_context, plant.world_frame(), plant.GetFrameByName("tool")
         )
         assert_same_pose(buf.lookup("world", "tool", stamp), X_WT, tol=1e-12)
+
+
+@pytest.mark.timeout(60)
+def test_the_initial_instant_is_recorded_once_by_initialization():
+    simulator, _, store = store_diagram()  # Simulator.Initialize() has run
+    assert list(transforms(simulator, store).stamps("link1", "link2")) == [0.0]
+    context = store.GetMyMutableContextFromRoot(simulator.get_mutable_context())
+    status = store._record(context, context.get_mutable_state())  # the t=0 periodic update
+    assert status.severity() == EventStatus.Severity.kDidNothing
+    simulator.AdvanceTo(0.025)
+    stamps = transforms(simulator, store).stamps("link1", "link2")
+    np.testing.assert_allclose(stamps, [0.0, 0.01, 0.02], rtol=0, atol=1e-15)
+
+
+@pytest.mark.timeout(60)
+def test_a_store_of_static_edges_records_them_at_initialization():
+    builder = DiagramBuilder()
+    plant, tree = two_link_plant()
+    builder.AddSystem(plant)
+    store = StampedTransformStore.AddToBuilder(builder, plant=plant, tree=tree, static=tree)
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(0.05)
+    buf = transforms(simulator, store)
+    assert all(buf.is_static(parent, child) for parent, child in buf.edges())
+    assert buf.latest_common_time("world", "tool") is None
+    X_WT = plant.CalcRelativeTransform(plant.CreateDefaultContext(), plant.world_frame(),
+                                       plant.GetFrameByName("tool"))  # the initial pose
+    assert_same_pose(buf.lookup("world", "tool", 123.0), X_WT)
 
 
 @pytest.mark.timeout(60)
