@@ -245,7 +245,7 @@ def make_robot(tex: dict[str, str]) -> str:
          _inertia(2.0, "cylinder", (0.06, 0.08)))
     joints.append(_joint("back_bkz", "pelvis", "ltorso", (0, 0, 1), -0.66, 0.66, 120, 12))
     torso = _geom("utorso", "box", (0.26, 0.40, 0.46), ((0, 0, 0.30), (0, 0, 0)), grey,
-                  collision_shape=("box", (0.22, 0.34, 0.44)))
+                  collision_shape=("box", (0.22, 0.30, 0.44)))
     torso += _geom("neck", "cylinder", (0.04, 0.12), ((NECK[0], 0, NECK[2] - 0.05), (0, 0, 0)),
                    dark, collision=False)
     link("utorso", "ltorso", (0, 0, 0.0), torso, _inertia(25.0, "box", (0.26, 0.40, 0.46),
