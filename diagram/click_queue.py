@@ -1,14 +1,18 @@
 """The one thread-safe door from outside the diagram (browser, scripts) into it.
 
-A producer (the PickServer's HTTP thread) calls ``put`` and may wait on the returned ticket;
-the ClickToPointSelector drains the queue inside a declared event on the simulation thread and
-resolves each ticket with the pick's result (a plain JSON-able dict).
+A producer (the PickServer's HTTP thread) calls ``put`` and may wait on the returned ticket.
+Every click gets a number (1, 2, 3, ... in arrival order), as ``LcmSubscriberSystem`` counts
+received messages. The ClickToPointSelector reads the clicks after the number it has in its
+Context (``pending``), without removing them, so that an update that is computed but not
+committed (a test calling ``CalcUnrestrictedUpdate``, a cloned Context) loses nothing; once the
+simulator has committed the update, a publish event hands the results back (``commit``), which
+resolves the tickets and lets the clicks leave the queue.
 """
 
 from __future__ import annotations
 
-import collections
 import threading
+from collections.abc import Mapping
 
 from diagram.types import Click
 
@@ -16,14 +20,16 @@ from diagram.types import Click
 class ClickTicket:
     """A one-shot result slot that the simulation thread fills and an HTTP thread waits on."""
 
-    def __init__(self, click: Click) -> None:
+    def __init__(self, click: Click, index: int) -> None:
         self.click = click
+        self.index = index
         self._done = threading.Event()
         self._result: dict | None = None
 
     def resolve(self, result: dict) -> None:
-        self._result = result
-        self._done.set()
+        if not self._done.is_set():
+            self._result = result
+            self._done.set()
 
     def done(self) -> bool:
         return self._done.is_set()
@@ -36,32 +42,59 @@ class ClickTicket:
 
 
 class ClickQueue:
-    """A bounded, thread-safe FIFO of clicks; the oldest is dropped (and told so) when full."""
+    """A bounded, thread-safe FIFO of numbered clicks; when it is full the oldest waiting click
+    is dropped, and its ticket says so."""
 
     def __init__(self, maxlen: int = 64) -> None:
         if maxlen < 1:
             raise ValueError(f"maxlen={maxlen!r} must be >= 1")
         self._lock = threading.Lock()
-        self._items: collections.deque[ClickTicket] = collections.deque()
+        self._items: list[ClickTicket] = []
+        self._received = 0
         self._maxlen = maxlen
 
+    @property
+    def maxlen(self) -> int:
+        return self._maxlen
+
     def put(self, click: Click) -> ClickTicket:
-        ticket = ClickTicket(click)
-        dropped = None
         with self._lock:
-            if len(self._items) >= self._maxlen:
-                dropped = self._items.popleft()
+            self._received += 1
+            ticket = ClickTicket(click, self._received)
+            dropped = self._items.pop(0) if len(self._items) >= self._maxlen else None
             self._items.append(ticket)
         if dropped is not None:
-            dropped.resolve({"accepted": False,
-                             "reason": f"dropped: more than {self._maxlen} clicks waiting"})
+            dropped.resolve({"accepted": False, "seq": None,
+                             "reason": f"dropped: more than maxlen={self._maxlen} clicks "
+                                       f"waiting for the simulation"})
         return ticket
 
-    def drain(self) -> list[ClickTicket]:
+    def pending(self, after: int) -> list[tuple[int, Click]]:
+        """(number, click) of the clicks numbered above ``after`` that are still queued, oldest
+        first. Reading removes nothing."""
         with self._lock:
-            items = list(self._items)
-            self._items.clear()
-        return items
+            return [(t.index, t.click) for t in self._items if t.index > after]
+
+    def commit(self, upto: int, results: Mapping[int, dict]) -> None:
+        """The clicks numbered up to ``upto`` are handled: resolve their tickets with
+        ``results`` (by number) and take them out of the queue."""
+        with self._lock:
+            done = [t for t in self._items if t.index <= upto]
+            self._items = [t for t in self._items if t.index > upto]
+        for ticket in done:
+            ticket.resolve(results.get(ticket.index, {
+                "accepted": False, "seq": None,
+                "reason": "the selector's result for this click is no longer kept"}))
+
+    def first_index(self) -> int | None:
+        """The number of the oldest queued click, None when the queue is empty."""
+        with self._lock:
+            return self._items[0].index if self._items else None
+
+    @property
+    def received(self) -> int:
+        with self._lock:
+            return self._received
 
     def __len__(self) -> int:
         with self._lock:

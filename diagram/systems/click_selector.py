@@ -8,19 +8,23 @@ clicks from a ClickQueue (the page) or from a schedule (tests, scripts).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.click_queue import ClickQueue
 from diagram.config import SelectorConfig
 from diagram.systems.stereo_depth import LEFT_FRAME, depth_sigma
 from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud, PointStamped
 
-STAMP_TOLERANCE = 1e-6   # s: stamps are simulation times, compared exactly up to rounding
+# A click's image stamp matches a kept cloud's capture stamp within this (s): far below any
+# stereo period, far above the rounding of a stamp that went through JSON or a text field.
+STAMP_TOLERANCE = 1e-3
+RECENT_RESULTS = 256      # results kept in the status: more than a full ClickQueue
 # Neighbouring disparities share SGBM's window and its smoothness term: errors stay correlated
 # over about 1.5 block widths, so a window of N points holds N / (1.5·block)² independent ones
 # (calibrated with benchmarks/bench_picking.py: median |error_z| / σz ≈ 0.67 at the default
@@ -40,9 +44,12 @@ class PickResult:
     support: int = 0
     uncertainty: float | None = None     # m, expected 1-σ depth error of the estimate
     source: str = "page"
+    seq: int = 0                         # the selector's number for this click (1, 2, ...)
+    click_index: int | None = None       # the ClickQueue's number, None for scheduled clicks
 
     def to_dict(self) -> dict:
         return {
+            "seq": self.seq,
             "accepted": self.accepted,
             "reason": self.reason,
             "pixel": [float(p) for p in self.pixel],
@@ -66,7 +73,8 @@ def _check_pixel(cloud: OrganizedCloud, u, v) -> tuple[int, int] | str:
             return f"{name}={value!r} must be a number"
         if not math.isfinite(float(value)):
             return f"{name}={value!r} must be finite"
-    iu, iv = int(round(float(u))), int(round(float(v)))
+    # Pixel k spans [k - 0.5, k + 0.5): floor(x + 0.5), not round(), which rounds half to even.
+    iu, iv = math.floor(float(u) + 0.5), math.floor(float(v) + 0.5)
     if not (0 <= iu < cloud.width and 0 <= iv < cloud.height):
         return (f"pixel ({float(u):.1f}, {float(v):.1f}) is outside the {cloud.width}x"
                 f"{cloud.height} image (u in [0, {cloud.width - 1}], v in [0, {cloud.height - 1}])")
@@ -74,7 +82,7 @@ def _check_pixel(cloud: OrganizedCloud, u, v) -> tuple[int, int] | str:
 
 
 def single_pixel_pick(cloud: OrganizedCloud, click: Click) -> PickResult:
-    """The seed's pick: the one cloud point under the pixel, or a rejection if it is NaN."""
+    """The 2013 notes' pick: the one cloud point under the pixel, or a rejection if it is NaN."""
     pixel = _check_pixel(cloud, click.u, click.v)
     if isinstance(pixel, str):
         return _reject(pixel, click)
@@ -94,7 +102,7 @@ def _sigma_z(cloud: OrganizedCloud, z: float, n_effective: float) -> float:
 
 def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
                 block_size: int = 5) -> PickResult:
-    """The seed's proposed improvement: a coherent constellation of points around the click.
+    """The improvement the 2013 notes propose: a coherent constellation of points around the click.
 
     1. Take the valid points in a (2r+1)² window around the pixel.
     2. Seed the clicked surface's depth from the valid points nearest the click (the pixel's
@@ -212,25 +220,44 @@ class _History:
         return self.clouds[-1].header.stamp if self.clouds else None
 
     def find(self, stamp: float | None) -> OrganizedCloud | None:
+        """The cloud captured at ``stamp`` (within STAMP_TOLERANCE), the newest for None."""
         if not self.clouds:
             return None
         if stamp is None:
             return self.clouds[-1]
-        for cloud in reversed(self.clouds):
-            if abs(cloud.header.stamp - stamp) <= STAMP_TOLERANCE:
-                return cloud
-        return None
+        best = min(self.clouds, key=lambda c: abs(c.header.stamp - stamp))
+        return best if abs(best.header.stamp - stamp) <= STAMP_TOLERANCE else None
 
 
-@dataclass(frozen=True)
-class _Status:
-    seq: int = 0
-    picked: PointStamped = field(default_factory=lambda: PointStamped(
-        Header(-1.0, LEFT_FRAME), np.zeros(3), 0))
-    last: PickResult | None = None
+@dataclass(frozen=True, eq=False)
+class SelectorStatus:
+    """What the selector's ``status`` port carries: the counts, the latest accepted point and
+    the most recent results (every resolved click, oldest first, numbered by ``seq``) so that
+    a log or a page that looks less often than clicks arrive still sees every one."""
+
+    seq: int = 0                          # clicks resolved so far (accepted or not)
     num_accepted: int = 0
     num_rejected: int = 0
-    next_scheduled: int = 0
+    picked: PointStamped = field(default_factory=lambda: PointStamped(
+        Header(-1.0, LEFT_FRAME), np.zeros(3), 0))
+    recent: tuple = ()                    # the last RECENT_RESULTS PickResults
+    clicks_taken: int = 0                 # ClickQueue number of the last click taken
+    next_scheduled: int = 0               # index of the next scheduled click
+
+    def __deepcopy__(self, memo):
+        return self
+
+    @property
+    def last(self) -> PickResult | None:
+        return self.recent[-1] if self.recent else None
+
+    def since(self, seq: int) -> tuple[PickResult, ...]:
+        """The results numbered above ``seq`` that are still kept, oldest first."""
+        return tuple(r for r in self.recent if r.seq > seq)
+
+    def to_dict(self) -> dict:
+        return {"seq": self.seq, "accepted": self.num_accepted, "rejected": self.num_rejected,
+                "last_pick": self.last.to_dict() if self.last else None}
 
 
 class ClickToPointSelector(LeafSystem):
@@ -247,10 +274,19 @@ class ClickToPointSelector(LeafSystem):
 
     Every ``config.period`` seconds an unrestricted update (1) files the input cloud by its
     stamp, keeping ``config.history`` seconds, (2) resolves the scheduled clicks that are due,
-    and (3) drains the ClickQueue. A click carries the stamp of the image the operator saw; it
-    is resolved in that cloud (not the newest one), so the point has that cloud's stamp and frame
-    and nobody has to click twice. ``picked_point`` is the latest accepted PointStamped (``seq``
-    counts accepted picks; 0 = none yet). ``status`` is a dict: the last PickResult and counts.
+    and (3) resolves the clicks that arrived in the ClickQueue since the last update. A click
+    carries the stamp of the image the operator saw; it is resolved in that cloud (not the
+    newest one), so the point has that cloud's stamp and frame and nobody has to click twice.
+
+    The update only reads the queue (clicks are numbered; the number of the last one taken is
+    in the Context), so computing it twice, or on a cloned Context, loses no click. A per-step
+    publish event answers the tickets of the clicks that the committed state has taken and
+    lets them leave the queue. Both are also forced events (``CalcForcedUnrestrictedUpdate``,
+    ``ForcedPublish``), so a test can fire them directly.
+
+    ``picked_point`` is the latest accepted PointStamped (``seq`` counts accepted picks; 0 =
+    none yet). ``status`` is a SelectorStatus: counts and the recent results, each numbered.
+    See docs/architecture.md.
     """
 
     def __init__(self, *, config: SelectorConfig, click_queue: ClickQueue | None = None,
@@ -260,6 +296,8 @@ class ClickToPointSelector(LeafSystem):
             raise ValueError(
                 f"window_radius={config.window_radius!r} must be >= 0, min_support="
                 f"{config.min_support!r} >= 1, depth_gate={config.depth_gate!r} > 0")
+        if not config.period > 0:
+            raise ValueError(f"period={config.period!r} must be positive")
         self._cfg = config
         self._queue = click_queue
         self._schedule = tuple(sorted(((float(t), c) for t, c in scheduled_clicks),
@@ -268,14 +306,20 @@ class ClickToPointSelector(LeafSystem):
         self._cloud_port = self.DeclareAbstractInputPort(
             "point_cloud", AbstractValue.Make(_placeholder_cloud()))
         self._history = self.DeclareAbstractState(AbstractValue.Make(_History()))
-        self._status = self.DeclareAbstractState(AbstractValue.Make(_Status()))
+        self._status = self.DeclareAbstractState(AbstractValue.Make(SelectorStatus()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0, self._update)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._update)
+        if click_queue is not None:
+            # After every step, so a ticket is answered in the step its click was taken in.
+            self.DeclarePerStepPublishEvent(self._answer_tickets)
+            self.DeclareForcedPublishEvent(self._answer_tickets)
         self._picked_port = self.DeclareAbstractOutputPort(
-            "picked_point", lambda: AbstractValue.Make(_Status().picked),
+            "picked_point", lambda: AbstractValue.Make(SelectorStatus().picked),
             lambda ctx, out: out.set_value(self._get_status(ctx).picked),
             {self.abstract_state_ticket(self._status)})
         self._status_port = self.DeclareAbstractOutputPort(
-            "status", lambda: AbstractValue.Make(dict()), self._calc_status,
+            "status", lambda: AbstractValue.Make(SelectorStatus()),
+            lambda ctx, out: out.set_value(self._get_status(ctx)),
             {self.abstract_state_ticket(self._status)})
 
     def point_cloud_input_port(self):
@@ -287,13 +331,8 @@ class ClickToPointSelector(LeafSystem):
     def status_output_port(self):
         return self._status_port
 
-    def _get_status(self, context) -> _Status:
+    def _get_status(self, context) -> SelectorStatus:
         return context.get_abstract_state(self._status).get_value()
-
-    def _calc_status(self, context, out) -> None:
-        st = self._get_status(context)
-        out.set_value({"last_pick": st.last.to_dict() if st.last else None,
-                       "seq": st.seq, "accepted": st.num_accepted, "rejected": st.num_rejected})
 
     def resolve(self, history: _History, click: Click) -> PickResult:
         """Looks the click's image up by stamp and picks in that cloud."""
@@ -307,50 +346,66 @@ class ClickToPointSelector(LeafSystem):
             if not history.clouds:
                 return _reject("no stereo cloud has arrived yet", click)
             oldest, newest = history.clouds[0].header.stamp, history.clouds[-1].header.stamp
-            return _reject(f"no cloud stamped {click.image_stamp:.3f} s: clouds kept cover "
-                           f"[{oldest:.3f}, {newest:.3f}] s (history={self._cfg.history} s)",
-                           click)
+            return _reject(f"no cloud stamped {click.image_stamp:.4f} s (within "
+                           f"{STAMP_TOLERANCE * 1000:g} ms): clouds kept cover [{oldest:.4f}, "
+                           f"{newest:.4f}] s (history={self._cfg.history} s)", click)
         return robust_pick(cloud, click, self._cfg, self._block)
 
-    def _update(self, context, state) -> None:
+    def _update(self, context, state):
         history = context.get_abstract_state(self._history).get_value()
         status = self._get_status(context)
         cloud = self._cloud_port.Eval(context)
         newest = history.newest_stamp()
-        if cloud.header.stamp >= 0 and (newest is None or cloud.header.stamp > newest + 1e-9):
-            horizon = cloud.header.stamp - self._cfg.history
-            kept = tuple(c for c in history.clouds if c.header.stamp >= horizon - 1e-9)
-            history = _History(kept + (cloud,))
+        changed = False
+        if cloud.header.stamp >= 0 and (newest is None
+                                        or cloud.header.stamp > newest + STAMP_TOLERANCE):
+            horizon = cloud.header.stamp - self._cfg.history - STAMP_TOLERANCE
+            history = _History(tuple(c for c in history.clouds if c.header.stamp >= horizon)
+                               + (cloud,))
             state.get_mutable_abstract_state(self._history).set_value(history)
+            changed = True
 
         now = context.get_time()
-        results = []
+        due: list[tuple[Click, int | None]] = []
         n = status.next_scheduled
-        while n < len(self._schedule) and self._schedule[n][0] <= now + 1e-9:
-            results.append((self.resolve(history, self._schedule[n][1]), None))
+        while n < len(self._schedule) and self._schedule[n][0] <= now + STAMP_TOLERANCE:
+            due.append((self._schedule[n][1], None))
             n += 1
+        taken = status.clicks_taken
         if self._queue is not None:
-            for ticket in self._queue.drain():
-                results.append((self.resolve(history, ticket.click), ticket))
-        if not results and n == status.next_scheduled:
-            return
-        seq, picked, acc, rej, last = (status.seq, status.picked, status.num_accepted,
-                                       status.num_rejected, status.last)
-        for result, ticket in results:
+            for index, click in self._queue.pending(taken):
+                due.append((click, index))
+                taken = index
+        if not due:
+            return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
+        seq, picked = status.seq, status.picked
+        acc, rej = status.num_accepted, status.num_rejected
+        results = []
+        for click, index in due:
+            result = self.resolve(history, click)
+            seq += 1
             if result.accepted:
-                seq += 1
                 acc += 1
-                picked = PointStamped(result.point.header, result.point.point, seq)
-                result = PickResult(True, "", result.pixel, result.image_stamp, picked,
-                                    result.support, result.uncertainty, result.source)
+                picked = PointStamped(result.point.header, result.point.point, acc)
+                result = dataclasses.replace(result, point=picked)
             else:
                 rej += 1
-            last = result
-            if ticket is not None:
-                ticket.resolve(result.to_dict())
-        state.get_mutable_abstract_state(self._status).set_value(
-            _Status(seq=seq, picked=picked, last=last, num_accepted=acc, num_rejected=rej,
-                    next_scheduled=n))
+            results.append(dataclasses.replace(result, seq=seq, click_index=index))
+        recent = (status.recent + tuple(results))[-RECENT_RESULTS:]
+        state.get_mutable_abstract_state(self._status).set_value(SelectorStatus(
+            seq=seq, num_accepted=acc, num_rejected=rej, picked=picked, recent=recent,
+            clicks_taken=taken, next_scheduled=n))
+        return EventStatus.Succeeded()
+
+    def _answer_tickets(self, context):
+        status = self._get_status(context)
+        first = self._queue.first_index()
+        if first is None or first > status.clicks_taken:
+            return EventStatus.DidNothing()
+        results = {r.click_index: r.to_dict() for r in status.recent
+                   if r.click_index is not None}
+        self._queue.commit(status.clicks_taken, results)
+        return EventStatus.Succeeded()
 
 
 def _placeholder_cloud() -> OrganizedCloud:
