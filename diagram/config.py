@@ -23,7 +23,7 @@ class PlantConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """The seated start pose: neck pitched down at the controls (the seed's one_shot_move)."""
+    """The seated start pose: neck pitched down at the controls (the 2013 notes' one_shot_move)."""
 
     joints: dict = field(default_factory=lambda: {
         "back_bkz": 0.0, "back_bky": 0.0, "neck_ry": 0.85,
@@ -99,15 +99,18 @@ class TransformConfig:
 @dataclass(frozen=True)
 class ReachConfig:
     joints: tuple = RIGHT_ARM_JOINTS    # the joint mask: only these joints move
-    period: float = 0.1                 # s, one Jacobian-transpose step (seed: 10 Hz)
+    period: float = 0.1                 # s, one Jacobian-transpose step (the 2013 notes: 10 Hz)
     goal_check_period: float = 0.02     # s, how often a new goal is looked for between steps
     gain: float | None = None           # α of dq = α·Jᵀ·dp (rad/m²); None: Buss's adaptive α
-    max_step: float = 0.05              # rad, max |dq| per step (the seed's 0.05)
+    max_step: float = 0.05              # rad, max |dq| per step (the 2013 notes' 0.05)
     move_duration: float = 0.1          # s, smooth move from one command to the next (<= period)
-    mode: str = "commanded"             # "commanded" (integral, seed) or "actual" (gentle)
+    mode: str = "commanded"             # "commanded" (integral, as in 2013) or "actual" (gentle)
     anti_windup: bool = True            # bound command lead and pause without progress
     max_lead: float = 0.12              # rad, command may lead the measured angle by this much
-    progress_eps: float = 0.002         # m per step: less progress than this counts as blocked
+    progress_eps: float = 0.002         # m per step: less progress while pinned at max_lead
+                                        # for 3 steps ends the goal "blocked"
+    stall_time: float = 1.5             # s; a hand error that falls by less than
+    stall_progress: float = 0.005       # m in stall_time ends the goal "blocked" (bounded time)
     arrive_tolerance: float = 0.01      # m, "arrived" when the hand error is below this
 
 

@@ -5,6 +5,7 @@ All are frozen dataclasses; arrays inside them are treated as read-only by every
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +60,8 @@ class CameraIntrinsics:
 
 @dataclass(frozen=True)
 class OrganizedCloud:
-    """An organized XYZRGB cloud: pixel (u, v) is column u, row v, as the seed's ``v * width + u``.
+    """An organized XYZRGB cloud: pixel (u, v) is column u, row v (index ``v * width + u``, as in
+    the 2013 notes).
 
     xyz is (H, W, 3) float32 in ``header.frame_id`` with NaN where stereo found no match;
     rgb is (H, W, 3) uint8. ``baseline`` (m) and ``disparity_sigma`` (px) let consumers
@@ -94,3 +96,35 @@ class Click:
     image_stamp: float | None = None
     source: str = "page"
     extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ReachStatus:
+    """What the integrator's ``status`` port carries (metres, seconds, pelvis frame).
+
+    ``mode`` is "idle" (no goal yet: holding the start pose), "reaching", "arrived" (the error
+    is within arrive_tolerance) or "blocked" (no progress: ``reason`` says why; the command
+    holds, pressing with at most max_lead, until a new goal). ``reason`` is the block's reason,
+    else the last rejected goal's, else "".
+    """
+
+    mode: str = "idle"
+    control_mode: str = "commanded"
+    anti_windup: bool = True
+    goal_pelvis: tuple | None = None
+    goal_seq: int = 0
+    goal_stamp: float | None = None
+    goal_time: float | None = None
+    hand_pelvis: tuple = (0.0, 0.0, 0.0)
+    hand_error: tuple | None = None
+    hand_error_norm: float | None = None
+    rejected: bool = False                  # the last goal message was rejected (goal kept)
+    reason: str = ""
+    arrived: bool = False
+    blocked: bool = False
+    num_goals: int = 0
+    num_rejected: int = 0
+    command: tuple = ()
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

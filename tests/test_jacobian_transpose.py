@@ -56,7 +56,7 @@ class Rig:
         return self.reach.status_output_port().Eval(self.rc)
 
     def hand(self) -> np.ndarray:
-        return np.array(self.status()["hand_pelvis"])
+        return np.array(self.status().hand_pelvis)
 
     def goal(self, p, frame: str = "pelvis", stamp: float | None = None) -> None:
         self.seq += 1
@@ -127,7 +127,7 @@ def _run_targets(mode: str) -> list[float]:
         rig = Rig(mode=mode)
         rig.goal(rig.hand() + np.array(offset))
         rig.sim.AdvanceTo(6.0)
-        errors.append(rig.status()["hand_error_norm"])
+        errors.append(rig.status().hand_error_norm)
     return errors
 
 
@@ -193,7 +193,7 @@ def _press_dashboard(anti_windup: bool) -> tuple[list[float], float, float]:
     for j in range(100):
         rig.sim.AdvanceTo(10.0 + (j + 1) * 0.05)
         overshoot = max(overshoot, float((rig.hand() - FREE_GOAL) @ direction))
-    return peaks, overshoot, rig.status()["hand_error_norm"]
+    return peaks, overshoot, rig.status().hand_error_norm
 
 
 def test_wind_up_against_the_dashboard_is_bounded_with_anti_windup_and_grows_without():
@@ -223,8 +223,51 @@ def test_stale_goal_is_rejected_and_the_previous_goal_kept():
     rig.goal(good + np.array([0.0, 0.0, -0.1]), frame="left_camera_optical_frame", stamp=0.5)
     rig.sim.AdvanceTo(11.5)
     status = rig.status()
-    assert status["rejected"]
-    assert "0.500" in status["reason"] and "pelvis" in status["reason"]
-    np.testing.assert_allclose(status["goal_pelvis"], good)
+    assert status.rejected
+    assert "0.500" in status.reason and "pelvis" in status.reason
+    np.testing.assert_allclose(status.goal_pelvis, good)
     rig.sim.AdvanceTo(12.0)                           # the loop keeps running
-    assert rig.status()["hand_error_norm"] < 0.01
+    assert rig.status().hand_error_norm < 0.01
+
+
+def _advance_until(rig, mode: str, limit: float, step: float = 0.1) -> float:
+    """Steps until the status reads ``mode``; the simulated seconds it took (inf if never)."""
+    t0 = rig.context.get_time()
+    while rig.context.get_time() - t0 < limit - 1e-9:
+        rig.sim.AdvanceTo(rig.context.get_time() + step)
+        if rig.status().mode == mode:
+            return rig.context.get_time() - t0
+    return float("inf")
+
+
+def test_reach_then_blocked_then_reach_again():
+    rig = Rig()
+    assert rig.status().mode == "idle"
+    rig.goal(rig.hand() + np.array([0.0, 0.0, -0.1]))
+    assert _advance_until(rig, "arrived", 4.0) < 4.0
+    # Into the dashboard: blocked, with a reason, within a bounded time.
+    rig.goal(DASH_GOAL)
+    took = _advance_until(rig, "blocked", 8.0)
+    status = rig.status()
+    print(f"blocked {took:.1f} s after the goal: {status.reason}")
+    assert took < 8.0 and status.blocked and "obstacle" in status.reason
+    # The next goal clears the block and its bookkeeping, and is reached.
+    rig.goal(FREE_GOAL)
+    rig.sim.AdvanceTo(rig.context.get_time() + 0.15)
+    assert rig.status().mode == "reaching" and rig.status().reason == ""
+    assert _advance_until(rig, "arrived", 6.0) < 6.0
+    assert rig.status().hand_error_norm < 0.01
+
+
+def test_an_unreachable_goal_in_free_space_ends_blocked_for_lack_of_progress():
+    rig = Rig()
+    rig.goal(rig.hand() + np.array([-0.1, -0.6, 0.5]))      # beyond the arm's reach
+    took = _advance_until(rig, "blocked", 12.0)
+    status = rig.status()
+    print(f"blocked {took:.1f} s after the goal at {status.hand_error_norm * 1000:.0f} mm: "
+          f"{status.reason}")
+    assert took < 12.0 and status.reason
+    # It then holds: the command stops changing.
+    command = rig.reach.command(rig.rc)
+    rig.sim.AdvanceTo(rig.context.get_time() + 1.0)
+    np.testing.assert_array_equal(rig.reach.command(rig.rc), command)

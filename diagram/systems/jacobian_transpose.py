@@ -1,6 +1,6 @@
-"""The seed's hand_follow_hmi as a Drake system: drive the r_hand point to a stamped goal with
-Jacobian-transpose steps integrated into a smooth joint-space command, arm joints only,
-step-clamped, limit-clamped, and without integrator wind-up.
+"""The hand_follow_hmi node of W. Newman's 2013 point-cloud HMI notes as a Drake system: drive
+the r_hand point to a stamped goal with Jacobian-transpose steps integrated into a smooth
+joint-space command, arm joints only, step-clamped, limit-clamped, and without wind-up.
 
 ``jacobian_transpose_step`` is the pure maths; ``JacobianTransposeIntegrator`` the system.
 """
@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.tree import JacobianWrtVariable
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
-from diagram.types import Header, PointStamped
+from diagram.types import Header, PointStamped, ReachStatus
 
 PELVIS = "pelvis"
 MODES = ("commanded", "actual")
@@ -26,7 +26,7 @@ MODES = ("commanded", "actual")
 
 def jacobian_transpose_step(J: np.ndarray, error: np.ndarray, gain: float | None,
                             max_step: float) -> np.ndarray:
-    """dq = α·Jᵀ·e, scaled down as a whole so that max|dq| ≤ max_step (the seed's clamp).
+    """dq = α·Jᵀ·e, scaled down as a whole so that max|dq| ≤ max_step (the 2013 notes' clamp).
 
     ``gain=None`` picks α = ⟨e, JJᵀe⟩ / |JJᵀe|², the step that minimises the linearised error
     along Jᵀe (Buss, "Introduction to inverse kinematics with Jacobian transpose, pseudoinverse
@@ -60,21 +60,26 @@ def smooth_move(q_from: np.ndarray, q_to: np.ndarray, t0: float, duration: float
 
 @dataclass(frozen=True)
 class _Goal:
-    """The integrator's non-vector state: the current goal and what happened to the last one."""
+    """The integrator's non-vector state: the current goal and what happened to it."""
 
     p_goal: np.ndarray | None = None        # goal in pelvis (m), None: hold where the hand is
     goal_seq: int = 0                        # seq of the last goal message handled
     goal_stamp: float | None = None
-    rejected: bool = False
-    reason: str = ""
-    last_error: float | None = None          # |e| at the previous update
-    stalled_steps: int = 0
-    paused: bool = False
+    goal_time: float | None = None           # simulation time the goal was accepted
+    rejected_reason: str = ""                # why the last goal message was rejected, or ""
+    blocked_reason: str = ""                 # why the current goal ended blocked, or ""
+    last_error: float | None = None          # |e| at the previous step
+    pinned_steps: int = 0                    # steps in a row pinned at the lead limit
+    window_error: float | None = None        # |e| at the start of the progress window
+    window_start: float | None = None        # s, start of the progress window
     arrived: bool = False
     p_hand: np.ndarray = field(default_factory=lambda: np.zeros(3))
     error: np.ndarray = field(default_factory=lambda: np.zeros(3))
     num_goals: int = 0
     num_rejected: int = 0
+
+    def __deepcopy__(self, memo):
+        return self                          # immutable; arrays are never written
 
 
 class JacobianTransposeIntegrator(LeafSystem):
@@ -91,15 +96,19 @@ class JacobianTransposeIntegrator(LeafSystem):
         - desired_state
         - status
 
-    Every ``period`` s: a new goal (a PointStamped whose ``seq`` changed) is transformed into
+    Every ``goal_check_period`` s a new goal (a PointStamped whose ``seq`` changed) is
+    transformed into
     ``pelvis`` at its own stamp through the TransformBuffer on ``transforms``; if that fails
     (too old, unknown frame) it is rejected and the previous goal kept. Then
     dq = α·Jᵀ·(p_goal − p_hand) with J the translational Jacobian of ``r_hand`` in ``pelvis``
     restricted to the masked joints, scaled so max|dq| ≤ max_step, added to the previous
-    command (mode ``commanded``, the seed's integral behaviour) or to the measured angles (mode
+    command (mode ``commanded``, the 2013 notes' integral behaviour) or to the measured angles (mode
     ``actual``), clamped to the joint limits and, with anti-windup, to within max_lead of the
-    measured angles; integration pauses while the hand makes no progress with the command pinned
-    at that lead. Between updates ``desired_state`` follows a minimum-jerk move of
+    measured angles. A goal ends "blocked", with a reason, when the command stays pinned at that
+    lead for 3 steps (pressing on an obstacle), or when the hand error falls by less than
+    stall_progress in stall_time (a slow creep, or a joint limit): the command then holds until
+    the next goal, which starts with bookkeeping of its own. Between steps ``desired_state``
+    follows a minimum-jerk move of
     move_duration from the previous command to the new one. Before any goal (and at
     initialization) the command is the measured pose: the hand holds where it is.
 
@@ -112,7 +121,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         if config.mode not in MODES:
             raise ValueError(f"mode={config.mode!r} must be one of {MODES}")
         for name, value in (("period", config.period), ("max_step", config.max_step),
-                            ("max_lead", config.max_lead)):
+                            ("max_lead", config.max_lead), ("stall_time", config.stall_time),
+                            ("stall_progress", config.stall_progress)):
             if not value > 0:
                 raise ValueError(f"{name}={value!r} must be positive")
         if config.move_duration < 0:
@@ -146,7 +156,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(_Goal()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0, self._update)
+        # The first step one period after the start: at t = 0 only the initialization runs.
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period, self._update)
         if config.goal_check_period > 0:
             # Accept (or reject) a new goal between steps, so a click becomes the goal within
             # milliseconds; offset by half a check period so it never coincides with a step.
@@ -156,7 +167,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             "desired_state", BasicVector(2 * n), self._calc_desired,
             {self.time_ticket(), self.discrete_state_ticket(self._xd)})
         self._status_port = self.DeclareAbstractOutputPort(
-            "status", lambda: AbstractValue.Make(dict()), self._calc_status,
+            "status", lambda: AbstractValue.Make(ReachStatus()), self._calc_status,
             {self.abstract_state_ticket(self._goal_state), self.discrete_state_ticket(self._xd)})
 
     # ------------------------------------------------------------------ accessors
@@ -210,6 +221,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         state.get_mutable_abstract_state(self._goal_state).set_value(_Goal(p_hand=p_hand))
 
     def _new_goal(self, context, goal_state: _Goal) -> _Goal:
+        """The goal state after looking at the goal port: unchanged (the same object) if there
+        is no new goal message."""
         if not self._goal_port.HasValue(context):
             return goal_state
         msg = self._goal_port.Eval(context)
@@ -219,62 +232,84 @@ class JacobianTransposeIntegrator(LeafSystem):
         try:
             p = buffer.transform_point(msg, self._base_name).point
         except TransformError as e:
-            # The seed's try/catch: a point too old for the cache is skipped, not fatal.
-            return _replace(goal_state, goal_seq=msg.seq, rejected=True,
-                            reason=f"goal seq {msg.seq} rejected: {e}",
+            # The notes' try/catch: a point too old for the cache is skipped, not fatal.
+            return _replace(goal_state, goal_seq=msg.seq,
+                            rejected_reason=f"goal seq {msg.seq} rejected: {e}",
                             num_rejected=goal_state.num_rejected + 1)
         return _replace(goal_state, p_goal=np.asarray(p, float), goal_seq=msg.seq,
-                        goal_stamp=msg.header.stamp, rejected=False, reason="", last_error=None,
-                        stalled_steps=0, paused=False, arrived=False,
+                        goal_stamp=msg.header.stamp, goal_time=context.get_time(),
+                        rejected_reason="", blocked_reason="", last_error=None,
+                        pinned_steps=0, window_error=None, window_start=None, arrived=False,
                         num_goals=goal_state.num_goals + 1)
 
-    def _check_goal(self, context, state) -> None:
-        old = context.get_abstract_state(self._goal_state).get_value()
+    def _accept_goal(self, context, old: _Goal) -> _Goal:
+        """Looks for a new goal; a new one describes the hand's error to it at once."""
         new = self._new_goal(context, old)
-        if new is old:
-            return
-        if new.p_goal is not None and new.goal_seq != old.goal_seq and not new.rejected:
-            # The status must describe the new goal at once: the hand's error to it, now.
-            q_full, _ = self._measured(context)
-            p_hand, _ = self.hand_and_jacobian(context, q_full)
-            new = _replace(new, p_hand=p_hand, error=new.p_goal - p_hand)
-        state.get_mutable_abstract_state(self._goal_state).set_value(new)
+        if new is old or new.goal_seq == old.goal_seq or new.rejected_reason:
+            return new
+        q_full, _ = self._measured(context)
+        p_hand, _ = self.hand_and_jacobian(context, q_full)
+        return _replace(new, p_hand=p_hand, error=new.p_goal - p_hand)
 
-    def _update(self, context, state) -> None:
+    def _check_goal(self, context, state):
+        old = context.get_abstract_state(self._goal_state).get_value()
+        new = self._accept_goal(context, old)
+        if new is old:
+            return EventStatus.DidNothing()
+        state.get_mutable_abstract_state(self._goal_state).set_value(new)
+        return EventStatus.Succeeded()
+
+    def _update(self, context, state):
         cfg, n = self._cfg, self._n
         t = context.get_time()
+        goal_state = self._accept_goal(
+            context, context.get_abstract_state(self._goal_state).get_value())
         x = context.get_discrete_state(self._xd).get_value()
         q_from, q_to, t0 = x[:n], x[n:2 * n], x[2 * n]
         q_now_cmd, _ = smooth_move(q_from, q_to, t0, cfg.move_duration, t)
-        goal_state = self._new_goal(context, context.get_abstract_state(self._goal_state)
-                                    .get_value())
         q_full, q_meas = self._measured(context)
         p_hand, J = self.hand_and_jacobian(context, q_full)
         goal_state = _replace(goal_state, p_hand=p_hand)
-        if goal_state.p_goal is None:
+        if goal_state.p_goal is None or goal_state.blocked_reason:
+            if goal_state.p_goal is not None:
+                goal_state = _replace(goal_state, error=goal_state.p_goal - p_hand)
             state.get_mutable_abstract_state(self._goal_state).set_value(goal_state)
-            return
+            return EventStatus.Succeeded()
         error = goal_state.p_goal - p_hand
         err = float(np.linalg.norm(error))
         arrived = err <= cfg.arrive_tolerance
         dq = jacobian_transpose_step(J, error, cfg.gain, cfg.max_step)
         base = q_to if cfg.mode == "commanded" else q_meas
         q_new = base + dq
-        paused = goal_state.paused
-        stalled = goal_state.stalled_steps
+        pinned_steps, blocked = goal_state.pinned_steps, ""
+        window_error, window_start = goal_state.window_error, goal_state.window_start
         if cfg.anti_windup:
             lead_lo, lead_hi = q_meas - cfg.max_lead, q_meas + cfg.max_lead
             # Pinned: most of the step would push joints further past their lead limits (the
-            # hand is blocked); a step that backs off (the goal moved away) is not pinned.
+            # hand is pressing on something); a step that backs off is not pinned.
             pushing = ((q_new >= lead_hi) & (dq > 0)) | ((q_new <= lead_lo) & (dq < 0))
             norm = float(np.linalg.norm(dq))
             pinned = norm > 0 and float(np.linalg.norm(dq[pushing])) > 0.5 * norm
             q_new = np.clip(q_new, lead_lo, lead_hi)
             progress = (goal_state.last_error - err) if goal_state.last_error is not None else 1.0
-            no_progress = (not arrived) and progress < cfg.progress_eps
-            stalled = stalled + 1 if (no_progress and pinned) else 0
-            paused = stalled >= 3
-            if paused:
+            pinned_steps = pinned_steps + 1 if (pinned and not arrived
+                                                and progress < cfg.progress_eps) else 0
+            if arrived or window_start is None:
+                window_error, window_start = err, t
+            elif t - window_start >= cfg.stall_time - 1e-9:
+                if window_error - err < cfg.stall_progress:
+                    blocked = (f"no progress: the hand error went from "
+                               f"{window_error * 1000:.1f} to {err * 1000:.1f} mm in the last "
+                               f"{t - window_start:.1f} s (less than stall_progress="
+                               f"{cfg.stall_progress * 1000:g} mm per stall_time="
+                               f"{cfg.stall_time:g} s): an obstacle or a joint limit is in "
+                               f"the way")
+                window_error, window_start = err, t
+            if pinned_steps >= 3:
+                blocked = (f"pressing on an obstacle: the command has led the measured angles "
+                           f"by max_lead={cfg.max_lead:g} rad for {pinned_steps} steps and the "
+                           f"hand error stays at {err * 1000:.1f} mm")
+            if blocked:
                 q_new = q_to.copy()     # hold: press with the bounded lead, do not integrate
         q_new = np.clip(q_new, self._lo, self._hi)
         q_new = q_to + np.clip(q_new - q_to, -cfg.max_step, cfg.max_step)
@@ -282,8 +317,9 @@ class JacobianTransposeIntegrator(LeafSystem):
         state.get_mutable_discrete_state(self._xd).set_value(
             np.concatenate([q_now_cmd, q_new, [t]]))
         state.get_mutable_abstract_state(self._goal_state).set_value(_replace(
-            goal_state, last_error=err, stalled_steps=stalled, paused=paused, arrived=arrived,
-            error=error))
+            goal_state, last_error=err, pinned_steps=pinned_steps, window_error=window_error,
+            window_start=window_start, arrived=arrived, error=error, blocked_reason=blocked))
+        return EventStatus.Succeeded()
 
     # ------------------------------------------------------------------ outputs
     def _calc_desired(self, context, output) -> None:
@@ -296,33 +332,25 @@ class JacobianTransposeIntegrator(LeafSystem):
     def _calc_status(self, context, out) -> None:
         g = context.get_abstract_state(self._goal_state).get_value()
         has_goal = g.p_goal is not None
-        err = float(np.linalg.norm(g.error)) if has_goal else None
         if not has_goal:
-            mode = "hold"
-        elif g.paused:
-            mode = "paused (blocked)"
+            mode = "idle"
+        elif g.blocked_reason:
+            mode = "blocked"
         elif g.arrived:
             mode = "arrived"
         else:
             mode = "reaching"
-        out.set_value({
-            "mode": mode,
-            "control_mode": self._cfg.mode,
-            "anti_windup": self._cfg.anti_windup,
-            "goal_pelvis": [float(v) for v in g.p_goal] if has_goal else None,
-            "goal_seq": g.goal_seq,
-            "goal_stamp": g.goal_stamp,
-            "hand_pelvis": [float(v) for v in g.p_hand],
-            "hand_error": [float(v) for v in g.error] if has_goal else None,
-            "hand_error_norm": err,
-            "rejected": g.rejected,
-            "reason": g.reason,
-            "paused": g.paused,
-            "arrived": g.arrived,
-            "num_goals": g.num_goals,
-            "num_rejected": g.num_rejected,
-            "command": [float(v) for v in self.command(context)],
-        })
+        out.set_value(ReachStatus(
+            mode=mode, control_mode=self._cfg.mode, anti_windup=self._cfg.anti_windup,
+            goal_pelvis=tuple(float(v) for v in g.p_goal) if has_goal else None,
+            goal_seq=g.goal_seq, goal_stamp=g.goal_stamp, goal_time=g.goal_time,
+            hand_pelvis=tuple(float(v) for v in g.p_hand),
+            hand_error=tuple(float(v) for v in g.error) if has_goal else None,
+            hand_error_norm=float(np.linalg.norm(g.error)) if has_goal else None,
+            rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
+            arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,
+            num_rejected=g.num_rejected,
+            command=tuple(float(v) for v in self.command(context))))
 
 
 def _replace(goal: _Goal, **changes) -> _Goal:
@@ -343,5 +371,5 @@ def finite_difference_jacobian(system: JacobianTransposeIntegrator, context, q_f
     return np.stack(cols, axis=1)
 
 
-__all__ = ["JacobianTransposeIntegrator", "jacobian_transpose_step", "smooth_move",
+__all__ = ["JacobianTransposeIntegrator", "ReachStatus", "jacobian_transpose_step", "smooth_move",
            "finite_difference_jacobian"]

@@ -10,7 +10,7 @@ from pydrake.systems.framework import LeafSystem
 
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer
-from diagram.types import Header, PointStamped
+from diagram.types import Header, PointStamped, ReachStatus
 
 TRAIL_POINTS = 400
 
@@ -46,7 +46,7 @@ class MeshcatMarkers(LeafSystem):
         self._transforms_port = self.DeclareAbstractInputPort(
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._status_port = self.DeclareAbstractInputPort("reach_status",
-                                                          AbstractValue.Make(dict()))
+                                                          AbstractValue.Make(ReachStatus()))
         self._trail = self.DeclareAbstractState(AbstractValue.Make(np.zeros((0, 3))))
         self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, 0.0, self._sample)
         self.DeclarePeriodicPublishEvent(publish_period, 0.0, self._draw)
@@ -99,7 +99,7 @@ class MeshcatMarkers(LeafSystem):
                 self._place(f"{pre}/picked_point", buffer, picked)
         if self._status_port.HasValue(context):
             status = self._status_port.Eval(context)
-            goal = status.get("goal_pelvis")
+            goal = status.goal_pelvis
             if goal is not None:
                 # The goal lives in pelvis; place it with the newest pelvis pose tf holds
                 # (None: a static chain, valid at any stamp).
