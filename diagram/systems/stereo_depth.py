@@ -16,14 +16,14 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
 from diagram.config import StereoConfig
 from diagram.types import CameraIntrinsics, Header, OrganizedCloud
 
 LEFT_FRAME = "left_camera_optical_frame"
-INVALID_RGB = (255, 0, 0)       # the seed paints pixels without a stereo match pure red
+INVALID_RGB = (255, 0, 0)       # the 2013 notes paint pixels without a stereo match pure red
 
 _MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -172,7 +172,8 @@ def disparity_to_xyz(disparity: np.ndarray, fx: float, fy: float, cx: float, cy:
 
 
 def cloud_image(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
-    """RGBA image of a cloud: its colour where valid, pure red where stereo failed (the seed's)."""
+    """RGBA image of a cloud: its colour where valid, pure red where stereo failed (the 2013
+    notes' convention)."""
     out = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2RGBA)
     invalid = (~np.isfinite(xyz[..., 2])).view(np.uint8)
     red = np.empty_like(out)
@@ -311,7 +312,7 @@ class StereoDepthRenderer(LeafSystem):
         - drake_point_cloud
         - X_WC
 
-    Every 1/rate_hz seconds (and at initialization) an unrestricted update renders the left
+    At initialization and every 1/rate_hz seconds after it an unrestricted update renders the left
     and right colour images at the head body's current pose (the cameras move with the neck),
     adds image noise, matches with ``match_stereo``, triangulates and stores the frame in the
     Context. ``point_cloud`` is an OrganizedCloud stamped with the capture time in
@@ -356,8 +357,10 @@ class StereoDepthRenderer(LeafSystem):
         self._frame_index = self.DeclareAbstractState(AbstractValue.Make(empty))
         self._pending_index = self.DeclareAbstractState(AbstractValue.Make(None))
         period = 1.0 / config.rate_hz
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+        # One capture at t = 0, by the initialization event (so a frame exists right after
+        # Simulator.Initialize()); the periodic captures start one period later.
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, period, self._update)
 
         state_ticket = {self.abstract_state_ticket(self._frame_index)}
         self._cloud_port = self.DeclareAbstractOutputPort(
@@ -401,6 +404,11 @@ class StereoDepthRenderer(LeafSystem):
     def intrinsics(self) -> CameraIntrinsics:
         return self._k
 
+    def close(self) -> None:
+        """Ends the matching worker thread (pipelined mode); the system cannot step after."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
     def frame(self, context) -> StereoFrame:
         """The latest published frame (for tests, benchmarks and the page)."""
         return self._frame(context)
@@ -418,7 +426,16 @@ class StereoDepthRenderer(LeafSystem):
         return (np.array(left.data[:, :, :3]), np.array(right.data[:, :, :3]),
                 X_WH @ self._X_HL, render_s)
 
-    def _update(self, context, state) -> None:
+    def _initialize(self, context, state):
+        """The first frame, matched at once even when pipelined."""
+        left, right, X_WC, render_s = self.render_pair(self._query_port.Eval(context))
+        frame = compute_frame(0, context.get_time(), left, right, X_WC, self._k, self._cfg,
+                              render_s, self._noise)
+        state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+        state.get_mutable_abstract_state(self._pending_index).set_value(None)
+        return EventStatus.Succeeded()
+
+    def _update(self, context, state):
         query_object = self._query_port.Eval(context)
         pending = context.get_abstract_state(self._pending_index).get_value()  # pipelined only
         index = (pending.index if pending is not None else self._frame(context).index) + 1
@@ -428,12 +445,13 @@ class StereoDepthRenderer(LeafSystem):
             frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s,
                                   self._noise)
             state.get_mutable_abstract_state(self._frame_index).set_value(frame)
-            return
+            return EventStatus.Succeeded()
         future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
                                        self._cfg, render_s, self._noise)
         if pending is not None:
             state.get_mutable_abstract_state(self._frame_index).set_value(pending.future.result())
         state.get_mutable_abstract_state(self._pending_index).set_value(_Pending(future, index))
+        return EventStatus.Succeeded()
 
     # ------------------------------------------------------------------ outputs
     @staticmethod
