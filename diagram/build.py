@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 from pydrake.geometry import (
     Meshcat,
     MeshcatParams,
-    MeshcatPointCloudVisualizer,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
     Role,
@@ -28,6 +27,7 @@ from diagram.scene import (
     welded_edges,
 )
 from diagram.systems.click_selector import ClickToPointSelector
+from diagram.systems.cloud_visualizer import CloudVisualizer
 from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.jacobian_transpose import JacobianTransposeIntegrator
 from diagram.systems.joint_command import JointCommandMux
@@ -183,11 +183,11 @@ def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: 
         builder, scene.scene_graph, meshcat, params)
     stereo = systems.get("stereo")
     if stereo is not None:
-        cloud_viz = builder.AddNamedSystem("stereo.cloud_visualizer", MeshcatPointCloudVisualizer(
-            meshcat, config.meshcat.cloud_path, config.meshcat.cloud_period))
-        cloud_viz.set_point_size(0.004)
-        builder.Connect(stereo.drake_point_cloud_output_port(), cloud_viz.cloud_input_port())
-        builder.Connect(stereo.camera_pose_output_port(), cloud_viz.pose_input_port())
+        cloud_viz = builder.AddNamedSystem("stereo.cloud_visualizer", CloudVisualizer(
+            meshcat=meshcat, path=config.meshcat.cloud_path, period=config.meshcat.cloud_period,
+            point_size=0.004, stride=config.meshcat.cloud_stride))
+        builder.Connect(stereo.point_cloud_output_port(), cloud_viz.point_cloud_input_port())
+        builder.Connect(stereo.camera_pose_output_port(), cloud_viz.camera_pose_input_port())
         systems["stereo.cloud_visualizer"] = cloud_viz
     markers = builder.AddNamedSystem("markers", MeshcatMarkers(
         meshcat=meshcat, plant=scene.plant, publish_period=config.meshcat.publish_period))
