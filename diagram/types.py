@@ -65,7 +65,9 @@ class OrganizedCloud:
 
     xyz is (H, W, 3) float32 in ``header.frame_id`` with NaN where stereo found no match;
     rgb is (H, W, 3) uint8. ``baseline`` (m) and ``disparity_sigma`` (px) let consumers
-    compute the expected depth uncertainty σz = z²·σd/(f·B).
+    compute the expected depth uncertainty σz = z²·σd/(f·B). A stereo cloud also carries the
+    ``disparity`` it was triangulated from (a third of the bytes of xyz), so that a store of
+    many clouds can keep that and triangulate again, exactly, when one is needed.
     """
 
     header: Header
@@ -74,6 +76,7 @@ class OrganizedCloud:
     intrinsics: CameraIntrinsics
     baseline: float = 0.07
     disparity_sigma: float = 0.25
+    disparity: np.ndarray | None = None   # (H, W) float32 px the xyz came from, if known
 
     @property
     def height(self) -> int:

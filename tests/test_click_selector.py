@@ -276,3 +276,22 @@ def test_the_first_stereo_frame_is_made_once_at_the_start():
     assert stereo.frame(sctx).index == 0            # not rendered again at t = 0
     sim.AdvanceTo(0.1 + 1e-6)
     assert stereo.frame(sctx).index == 1 and stereo.frame(sctx).cloud.header.stamp == 0.1
+
+
+def test_the_history_keeps_disparity_not_xyz_and_restores_the_very_cloud():
+    built, queue, context, sim, sel, sc = _selector_rig()
+    sim.AdvanceTo(0.55)
+    stereo = built.systems["stereo"]
+    shown = stereo.frame(stereo.GetMyContextFromRoot(context)).cloud
+    full = shown.xyz.nbytes + shown.rgb.nbytes
+    kept = sel.history_nbytes(sc)
+    n = 6                                          # clouds at 0, 0.1, ..., 0.5 s
+    print(f"history of {n} clouds: {kept / 1e6:.1f} MB, {kept / (n * full):.0%} of xyz + rgb")
+    assert kept <= 0.5 * n * full
+    u, v, _ = target_pixel(built, context, "shifter_handle")
+    ticket = queue.put(Click(u, v, shown.header.stamp, "test"))
+    sim.AdvanceTo(0.57)
+    result = ticket.wait(0)
+    assert result["accepted"], result
+    expected = robust_pick(shown, Click(u, v, shown.header.stamp), built.config.selector)
+    assert result["point"]["xyz"] == [float(x) for x in expected.point.point]   # bit for bit

@@ -164,3 +164,22 @@ def test_pipelined_matching_is_deterministic_and_keeps_the_capture_stamp():
     np.testing.assert_array_equal(first.xyz, second.xyz)      # NaNs in the same places too
     assert first.header.stamp == pytest.approx(0.4)           # published one period late
     assert synchronous.header.stamp == pytest.approx(0.5)
+
+
+def test_match_stereo_with_the_pair_alone_matches_as_the_system_does():
+    from pydrake.math import RigidTransform
+
+    from diagram.config import StereoConfig
+    from diagram.systems.stereo_depth import compute_frame
+
+    h, w = 240, 400
+    big = _texture(h, w + 80, seed=3)
+    xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    left = cv2.remap(big, xs, ys, cv2.INTER_CUBIC)
+    right = cv2.remap(big, xs + np.float32(30.5), ys, cv2.INTER_CUBIC)
+    cfg = StereoConfig(width=w, height=h)
+    frame = compute_frame(0, 0.0, left, right, RigidTransform(), camera_intrinsics(cfg), cfg)
+    alone = match_stereo(left, right)
+    assert np.isfinite(alone).mean() > 0.5
+    np.testing.assert_array_equal(alone, frame.cloud.disparity)

@@ -18,7 +18,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.click_queue import ClickQueue
 from diagram.config import SelectorConfig
-from diagram.systems.stereo_depth import LEFT_FRAME, depth_sigma
+from diagram.systems.stereo_depth import LEFT_FRAME, cloud_from_disparity, depth_sigma
 from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud, PointStamped
 
 # A click's image stamp matches a kept cloud's capture stamp within this (s): far below any
@@ -207,26 +207,68 @@ def _ray_plane_point(pts: np.ndarray, cloud: OrganizedCloud, u: float, v: float,
 
 
 @dataclass(frozen=True, eq=False)
+class _Kept:
+    """A cloud as the history keeps it: its disparity instead of its xyz when it has one
+    (3 of the 12 bytes a pixel's xyz takes), triangulated again, exactly, when looked up."""
+
+    cloud: OrganizedCloud
+
+    @staticmethod
+    def of(cloud: OrganizedCloud) -> _Kept:
+        if cloud.disparity is None:
+            return _Kept(cloud)
+        return _Kept(dataclasses.replace(cloud, xyz=_NO_XYZ))
+
+    @property
+    def stamp(self) -> float:
+        return self.cloud.header.stamp
+
+    def restore(self) -> OrganizedCloud:
+        c = self.cloud
+        if c.disparity is None:
+            return c
+        return cloud_from_disparity(c.header, c.disparity, c.rgb, c.intrinsics, c.baseline,
+                                    c.disparity_sigma)
+
+    def nbytes(self) -> int:
+        c = self.cloud
+        return c.xyz.nbytes + c.rgb.nbytes + (c.disparity.nbytes if c.disparity is not None
+                                              else 0)
+
+
+_NO_XYZ = np.empty((0, 0, 3), np.float32)
+
+
+@dataclass(frozen=True, eq=False)
 class _History:
     """Recent clouds by stamp (oldest first). Immutable: an update makes a new one, and a Context
     copy shares the clouds (they are read-only) instead of duplicating them."""
 
-    clouds: tuple = ()
+    clouds: tuple = ()          # of _Kept
 
     def __deepcopy__(self, memo):
         return self
 
     def newest_stamp(self) -> float | None:
-        return self.clouds[-1].header.stamp if self.clouds else None
+        return self.clouds[-1].stamp if self.clouds else None
 
-    def find(self, stamp: float | None) -> OrganizedCloud | None:
-        """The cloud captured at ``stamp`` (within STAMP_TOLERANCE), the newest for None."""
+    def find(self, stamp: float | None, restored: dict | None = None) -> OrganizedCloud | None:
+        """The cloud captured at ``stamp`` (within STAMP_TOLERANCE), the newest for None.
+        ``restored`` memoises the triangulation over several lookups (one update's clicks)."""
         if not self.clouds:
             return None
-        if stamp is None:
-            return self.clouds[-1]
-        best = min(self.clouds, key=lambda c: abs(c.header.stamp - stamp))
-        return best if abs(best.header.stamp - stamp) <= STAMP_TOLERANCE else None
+        best = self.clouds[-1] if stamp is None else min(
+            self.clouds, key=lambda c: abs(c.stamp - stamp))
+        if stamp is not None and abs(best.stamp - stamp) > STAMP_TOLERANCE:
+            return None
+        if restored is None:
+            return best.restore()
+        if id(best) not in restored:
+            restored[id(best)] = best.restore()
+        return restored[id(best)]
+
+    def nbytes(self) -> int:
+        return sum(c.nbytes() for c in self.clouds)
 
 
 @dataclass(frozen=True, eq=False)
@@ -331,21 +373,26 @@ class ClickToPointSelector(LeafSystem):
     def status_output_port(self):
         return self._status_port
 
+    def history_nbytes(self, context) -> int:
+        """Bytes of the clouds the selector keeps (for the memory benchmark)."""
+        return context.get_abstract_state(self._history).get_value().nbytes()
+
     def _get_status(self, context) -> SelectorStatus:
         return context.get_abstract_state(self._status).get_value()
 
-    def resolve(self, history: _History, click: Click) -> PickResult:
+    def resolve(self, history: _History, click: Click, restored: dict | None = None
+                ) -> PickResult:
         """Looks the click's image up by stamp and picks in that cloud."""
         if click.image_stamp is not None:
             stamp = click.image_stamp
             if isinstance(stamp, bool) or not isinstance(stamp, (int, float)) or not math.isfinite(
                     float(stamp)):
                 return _reject(f"stamp={stamp!r} must be a finite number of seconds", click)
-        cloud = history.find(click.image_stamp)
+        cloud = history.find(click.image_stamp, restored)
         if cloud is None:
             if not history.clouds:
                 return _reject("no stereo cloud has arrived yet", click)
-            oldest, newest = history.clouds[0].header.stamp, history.clouds[-1].header.stamp
+            oldest, newest = history.clouds[0].stamp, history.clouds[-1].stamp
             return _reject(f"no cloud stamped {click.image_stamp:.4f} s (within "
                            f"{STAMP_TOLERANCE * 1000:g} ms): clouds kept cover [{oldest:.4f}, "
                            f"{newest:.4f}] s (history={self._cfg.history} s)", click)
@@ -360,8 +407,8 @@ class ClickToPointSelector(LeafSystem):
         if cloud.header.stamp >= 0 and (newest is None
                                         or cloud.header.stamp > newest + STAMP_TOLERANCE):
             horizon = cloud.header.stamp - self._cfg.history - STAMP_TOLERANCE
-            history = _History(tuple(c for c in history.clouds if c.header.stamp >= horizon)
-                               + (cloud,))
+            history = _History(tuple(c for c in history.clouds if c.stamp >= horizon)
+                               + (_Kept.of(cloud),))
             state.get_mutable_abstract_state(self._history).set_value(history)
             changed = True
 
@@ -380,9 +427,9 @@ class ClickToPointSelector(LeafSystem):
             return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
         seq, picked = status.seq, status.picked
         acc, rej = status.num_accepted, status.num_rejected
-        results = []
+        results, restored = [], {}
         for click, index in due:
-            result = self.resolve(history, click)
+            result = self.resolve(history, click, restored)
             seq += 1
             if result.accepted:
                 acc += 1

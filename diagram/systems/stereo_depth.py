@@ -43,12 +43,23 @@ def _check_image(name: str, image) -> np.ndarray:
     return image
 
 
-def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray, num_disparities: int = 64, *,
-                 block_size: int = 5, mode: str = "sgbm3way", uniqueness_ratio: int = 15,
-                 speckle_window: int = 100, speckle_range: int = 2, lr_max_diff: float = 1.0,
-                 texture_threshold: float = 4.0, min_disparity: int = 0,
-                 refine_iterations: int = 1) -> np.ndarray:
+_DEFAULTS = StereoConfig()   # the keyword defaults below are the config's, read from it
+
+
+def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
+                 num_disparities: int = _DEFAULTS.num_disparities, *,
+                 block_size: int = _DEFAULTS.block_size, mode: str = _DEFAULTS.mode,
+                 uniqueness_ratio: int = _DEFAULTS.uniqueness_ratio,
+                 speckle_window: int = _DEFAULTS.speckle_window,
+                 speckle_range: int = _DEFAULTS.speckle_range,
+                 lr_max_diff: float = _DEFAULTS.lr_max_diff,
+                 texture_threshold: float = _DEFAULTS.texture_threshold,
+                 min_disparity: int = _DEFAULTS.min_disparity,
+                 refine_iterations: int = _DEFAULTS.refine_iterations) -> np.ndarray:
     """Disparity (pixels, float32, sub-pixel) of a rectified RGB pair, NaN where untrustworthy.
+
+    Usable on any rectified pair; every keyword's default is the one of ``StereoConfig``
+    (diagram/config.py), so a call with the pair alone matches as the system does.
 
     Matching is OpenCV's StereoSGBM on the grey images. A pixel is NaN when SGBM finds no
     match, when the left-right consistency check fails (more than ``lr_max_diff`` px),
@@ -171,6 +182,17 @@ def disparity_to_xyz(disparity: np.ndarray, fx: float, fy: float, cx: float, cy:
     return xyz
 
 
+def cloud_from_disparity(header: Header, disparity: np.ndarray, rgb: np.ndarray,
+                         intrinsics: CameraIntrinsics, baseline: float,
+                         disparity_sigma: float) -> OrganizedCloud:
+    """The OrganizedCloud triangulated from a disparity map, as the renderer makes it."""
+    k = intrinsics
+    xyz = disparity_to_xyz(disparity, k.fx, k.fy, k.cx, k.cy, baseline)
+    _freeze(xyz)
+    return OrganizedCloud(header=header, xyz=xyz, rgb=rgb, intrinsics=k, baseline=baseline,
+                          disparity_sigma=disparity_sigma, disparity=disparity)
+
+
 def cloud_image(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     """RGBA image of a cloud: its colour where valid, pure red where stereo failed (the 2013
     notes' convention)."""
@@ -234,6 +256,15 @@ class StereoFrame:
         return self
 
 
+def matcher_options(cfg: StereoConfig) -> dict:
+    """match_stereo's keyword arguments as ``cfg`` sets them."""
+    return {"num_disparities": cfg.num_disparities, "block_size": cfg.block_size,
+            "mode": cfg.mode, "uniqueness_ratio": cfg.uniqueness_ratio,
+            "speckle_window": cfg.speckle_window, "speckle_range": cfg.speckle_range,
+            "lr_max_diff": cfg.lr_max_diff, "texture_threshold": cfg.texture_threshold,
+            "min_disparity": cfg.min_disparity, "refine_iterations": cfg.refine_iterations}
+
+
 def _freeze(*arrays: np.ndarray) -> None:
     for a in arrays:
         a.flags.writeable = False
@@ -251,21 +282,15 @@ def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.
         left_rgb = noise.apply(left_rgb, index, 0)
         right_rgb = noise.apply(right_rgb, index, 1)
     t0 = time.perf_counter()
-    disparity = match_stereo(
-        left_rgb, right_rgb, cfg.num_disparities, block_size=cfg.block_size, mode=cfg.mode,
-        uniqueness_ratio=cfg.uniqueness_ratio, speckle_window=cfg.speckle_window,
-        speckle_range=cfg.speckle_range, lr_max_diff=cfg.lr_max_diff,
-        texture_threshold=cfg.texture_threshold, min_disparity=cfg.min_disparity)
+    disparity = match_stereo(left_rgb, right_rgb, **matcher_options(cfg))
     t1 = time.perf_counter()
-    k = intrinsics
-    xyz = disparity_to_xyz(disparity, k.fx, k.fy, k.cx, k.cy, cfg.baseline)
+    cloud = cloud_from_disparity(Header(stamp=float(stamp), frame_id=LEFT_FRAME), disparity,
+                                 left_rgb, intrinsics, cfg.baseline, cfg.disparity_sigma)
+    xyz = cloud.xyz
     rgba = cloud_image(xyz, left_rgb)
     left_rgba = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2RGBA)
     t2 = time.perf_counter()
-    _freeze(xyz, left_rgb, rgba, left_rgba)
-    cloud = OrganizedCloud(header=Header(stamp=float(stamp), frame_id=LEFT_FRAME), xyz=xyz,
-                           rgb=left_rgb, intrinsics=k, baseline=cfg.baseline,
-                           disparity_sigma=cfg.disparity_sigma)
+    _freeze(disparity, left_rgb, rgba, left_rgba)
     return StereoFrame(index=index, cloud=cloud, cloud_rgba=rgba, left_rgba=left_rgba, X_WC=X_WC,
                        timing={"render": render_s, "match": t1 - t0, "triangulate": t2 - t1})
 
