@@ -150,7 +150,7 @@ def latency_row(clicks: int, resolution) -> list[str]:
     while not done.is_set() and time.perf_counter() - wall0 < 60:
         sim.AdvanceTo(context.get_time() + 0.01)
         publisher.publish(context)
-        seq = reach.status_output_port().Eval(rc)["goal_seq"]
+        seq = reach.status_output_port().Eval(rc).goal_seq
         if seq != last_seq:
             goal_seen[seq] = time.perf_counter()
             last_seq = seq

@@ -9,7 +9,7 @@ from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
 from diagram.config import Config
-from diagram.types import Header, PointStamped
+from diagram.types import Header, PointStamped, ReachStatus
 
 # Reachable, collision-free targets in the cabin: offsets (m, pelvis frame) from the hand's
 # start position, 0.10-0.39 m away, down towards the controls and back towards the body.
@@ -40,11 +40,11 @@ class Rig:
         self.sim.Initialize()
         self.seq = 0
 
-    def status(self) -> dict:
+    def status(self) -> ReachStatus:
         return self.reach.status_output_port().Eval(self.rc)
 
     def hand(self) -> np.ndarray:
-        return np.array(self.status()["hand_pelvis"])
+        return np.array(self.status().hand_pelvis)
 
     def goal(self, p, frame: str = "pelvis", stamp: float | None = None) -> None:
         self.seq += 1
