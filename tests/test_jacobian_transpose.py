@@ -271,3 +271,17 @@ def test_an_unreachable_goal_in_free_space_ends_blocked_for_lack_of_progress():
     command = rig.reach.command(rig.rc)
     rig.sim.AdvanceTo(rig.context.get_time() + 1.0)
     np.testing.assert_array_equal(rig.reach.command(rig.rc), command)
+
+
+def test_the_reported_sequence_shifter_dashboard_wheel_shifter_reaches_after_the_block():
+    """An operator's session (pelvis-frame goals of picks on the shifter handle, the dashboard
+    face and the wheel rim): the dashboard blocks; the wheel after it is reached anyway."""
+    shifter, dash, wheel = (0.436, -0.284, 0.184), (0.581, -0.301, 0.169), (0.460, -0.164, 0.360)
+    rig = Rig()
+    times = []
+    for goal, expect, limit in ((shifter, "arrived", 4.0), (dash, "blocked", 12.0),
+                                (wheel, "arrived", 6.0), (shifter, "arrived", 6.0)):
+        rig.goal(np.array(goal))
+        times.append(_advance_until(rig, expect, limit))
+        assert times[-1] < limit, (goal, rig.status())
+    print("shifter, dashboard (blocked), wheel, shifter after:", np.round(times, 1), "s")

@@ -21,6 +21,8 @@ from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import Header, PointStamped, ReachStatus
 
 PELVIS = "pelvis"
+RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
+RETREAT_TOLERANCE = 0.03    # rad: backed out once every joint is this close to the free pose
 MODES = ("commanded", "actual")
 
 
@@ -73,6 +75,8 @@ class _Goal:
     window_error: float | None = None        # |e| at the start of the progress window
     window_start: float | None = None        # s, start of the progress window
     arrived: bool = False
+    q_free: np.ndarray | None = None         # the command of the last arrival (or the start)
+    retreat_steps: int = 0                   # > 0: backing out towards q_free, steps left
     p_hand: np.ndarray = field(default_factory=lambda: np.zeros(3))
     error: np.ndarray = field(default_factory=lambda: np.zeros(3))
     num_goals: int = 0
@@ -107,7 +111,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     measured angles. A goal ends "blocked", with a reason, when the command stays pinned at that
     lead for 3 steps (pressing on an obstacle), or when the hand error falls by less than
     stall_progress in stall_time (a slow creep, or a joint limit): the command then holds until
-    the next goal, which starts with bookkeeping of its own. Between steps ``desired_state``
+    the next goal, which starts with bookkeeping of its own, after backing out of the jam
+    towards the pose of the last arrival (joint space, max_step per step). Between steps
+    ``desired_state``
     follows a minimum-jerk move of
     move_duration from the previous command to the new one. Before any goal (and at
     initialization) the command is the measured pose: the hand holds where it is.
@@ -218,7 +224,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         state.get_mutable_discrete_state(self._xd).set_value(
             np.concatenate([q_arm, q_arm, [t]]))
         p_hand, _ = self.hand_and_jacobian(context, q_full)
-        state.get_mutable_abstract_state(self._goal_state).set_value(_Goal(p_hand=p_hand))
+        state.get_mutable_abstract_state(self._goal_state).set_value(
+            _Goal(p_hand=p_hand, q_free=q_arm.copy()))
 
     def _new_goal(self, context, goal_state: _Goal) -> _Goal:
         """The goal state after looking at the goal port: unchanged (the same object) if there
@@ -243,13 +250,17 @@ class JacobianTransposeIntegrator(LeafSystem):
                         num_goals=goal_state.num_goals + 1)
 
     def _accept_goal(self, context, old: _Goal) -> _Goal:
-        """Looks for a new goal; a new one describes the hand's error to it at once."""
+        """Looks for a new goal; a new one describes the hand's error to it at once. After a
+        blocked goal the arm first backs out, in joint space, towards the pose of its last
+        arrival: the way it came in is free, while a Jacobian-transpose step from the jam
+        may well push on the obstacle again (under the dashboard's lip, say)."""
         new = self._new_goal(context, old)
         if new is old or new.goal_seq == old.goal_seq or new.rejected_reason:
             return new
         q_full, _ = self._measured(context)
         p_hand, _ = self.hand_and_jacobian(context, q_full)
-        return _replace(new, p_hand=p_hand, error=new.p_goal - p_hand)
+        retreat = RETREAT_STEPS if (old.blocked_reason and old.q_free is not None) else 0
+        return _replace(new, p_hand=p_hand, error=new.p_goal - p_hand, retreat_steps=retreat)
 
     def _check_goal(self, context, state):
         old = context.get_abstract_state(self._goal_state).get_value()
@@ -277,6 +288,21 @@ class JacobianTransposeIntegrator(LeafSystem):
             return EventStatus.Succeeded()
         error = goal_state.p_goal - p_hand
         err = float(np.linalg.norm(error))
+        if goal_state.retreat_steps > 0:
+            # Backing out: straight towards the last free pose, max_step per step, within the
+            # lead; done there, or after RETREAT_STEPS steps.
+            q_free = goal_state.q_free
+            q_new = q_to + np.clip(q_free - q_to, -cfg.max_step, cfg.max_step)
+            if cfg.anti_windup:
+                q_new = np.clip(q_new, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
+            q_new = np.clip(q_new, self._lo, self._hi)
+            done = float(np.max(np.abs(q_meas - q_free))) < RETREAT_TOLERANCE
+            state.get_mutable_discrete_state(self._xd).set_value(
+                np.concatenate([q_now_cmd, q_new, [t]]))
+            state.get_mutable_abstract_state(self._goal_state).set_value(_replace(
+                goal_state, error=error, last_error=None, window_start=None,
+                retreat_steps=0 if done else goal_state.retreat_steps - 1))
+            return EventStatus.Succeeded()
         arrived = err <= cfg.arrive_tolerance
         dq = jacobian_transpose_step(J, error, cfg.gain, cfg.max_step)
         base = q_to if cfg.mode == "commanded" else q_meas
@@ -318,7 +344,8 @@ class JacobianTransposeIntegrator(LeafSystem):
             np.concatenate([q_now_cmd, q_new, [t]]))
         state.get_mutable_abstract_state(self._goal_state).set_value(_replace(
             goal_state, last_error=err, pinned_steps=pinned_steps, window_error=window_error,
-            window_start=window_start, arrived=arrived, error=error, blocked_reason=blocked))
+            window_start=window_start, arrived=arrived, error=error, blocked_reason=blocked,
+            q_free=q_new.copy() if arrived else goal_state.q_free))
         return EventStatus.Succeeded()
 
     # ------------------------------------------------------------------ outputs
