@@ -187,8 +187,8 @@ def _robot_scene(with_store: bool):
 
 
 def robot_scene_step_us(with_store: bool, warmup: float, seconds: float) -> float:
-    """Wall µs per plant step of the real robot-in-cabin plant (the DESIGN.md frames), with or
-    without the store recording them at 100 Hz."""
+    """Wall µs per plant step of the real robot-in-cabin plant (the frames of
+    docs/architecture.md), with or without the store recording them at 100 Hz."""
     cfg, _, diagram, context = _robot_scene(with_store)
     sim = Simulator(diagram, context)
     sim.AdvanceTo(warmup)
@@ -291,7 +291,8 @@ def main(argv: list[str] | None = None) -> None:
         ]
 
     # The real scene: 9-DOF robot in the cabin, SAP, 2 ms steps; the store records the six
-    # DESIGN.md frames (three of them welded, so static) every 5th step. Best of several runs:
+    # frames of docs/architecture.md (three of them welded, so static) every 5th step. Best of
+    # several runs:
     # this VM's step time wanders by +-20% between runs, more than the store costs.
     scene_seconds = 1.0 if args.quick else 3.0
     step_us = min(robot_scene_step_us(False, 0.5, scene_seconds)

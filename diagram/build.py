@@ -1,4 +1,4 @@
-"""build_diagram(config): the whole pickreach diagram, wired as DESIGN.md draws it."""
+"""build_diagram(config): the whole pickreach diagram, wired as docs/architecture.md draws it."""
 
 from __future__ import annotations
 

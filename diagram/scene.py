@@ -22,7 +22,7 @@ from models import MODELS_DIR
 
 RENDERER = "vtk"
 
-# DESIGN.md frame name -> the plant frame that carries it.
+# docs/architecture.md frame name -> the plant frame that carries it.
 NAMED_FRAMES = {
     "pelvis": "pelvis",
     "head": "head",
