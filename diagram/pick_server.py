@@ -1,44 +1,56 @@
 """The browser picking page and its small HTTP API.
 
-The simulation thread hands the server its latest pictures and status through three cheap,
-thread-safe calls (``publish_frame``, ``publish_status``, ``publish_pick``); the server never
-calls back into the simulation. A click on the page becomes a ``Click`` in the ``ClickQueue``,
-the one door into the diagram (see DESIGN.md); the HTTP thread then waits a bounded time for the
-ClickToPointSelector to resolve the ticket and answers with its result.
+The simulation thread hands the server what the page shows through three cheap, thread-safe
+calls, and the server never calls back into the simulation: ``publish_frame`` (the newest
+cloud image, its stamp and the left image), ``publish_status`` (sim_time, goal, hand_error,
+arm with mode and reason, camera intrinsics, cloud_path, ...) and ``publish_picks`` (every pick
+resolved since the last call, oldest first, each with an int ``seq``; the only way a pick is
+recorded). A click on the page becomes a ``Click`` in the ``ClickQueue``, the one door into the
+diagram; the HTTP thread waits up to ``click_timeout`` for the selector's result and answers
+with it (202 if it has not come by then; the pick still reaches the page through publish_picks).
 
-Routes (every error answer is JSON ``{"error": "..."}``):
+Routes (every error answer is JSON ``{"error": "..."}``, a 4xx, or 503 when busy):
 
 ====================  ======  ==========================================================
 ``/``                 GET     the page (``web/index.html``)
 ``/static/<name>``    GET     a file of ``web/`` (one path component, no traversal)
 ``/api/frame``        GET     latest cloud image (PNG), stamp in ``X-Stamp``; 503 before any
 ``/api/left``         GET     latest left camera image (JPEG), same headers
-``/api/status``       GET     JSON: sim_time, goal, hand_error, last_pick, ... (publish_status)
+``/api/status``       GET     JSON: the published status, plus last_pick, last_pick_seq
+                              (0 before any), picks (the last PICKS_SHOWN, oldest first), ...
 ``/api/config``       GET     JSON: the Meshcat URLs the page's 3-D view connects to
 ``/api/click``        POST    JSON ``{"u": col, "v": row, "stamp": s}`` -> the pick's result
 ====================  ======  ==========================================================
 
-Pixel convention of a click (OpenCV's and Drake's, and the ClickToPointSelector's ``round``):
-(u, v) are continuous image coordinates in which integer values are pixel centres, so pixel
-(column k, row l) spans [k - 0.5, k + 0.5) x [l - 0.5, l + 0.5). The page sends a click on the
-image as ``offsetX / clientWidth * naturalWidth - 0.5`` and a 3-D pick as ``fx * x / z + cx``;
-both land on the pixel under the cursor.
+Pixel convention of a click (OpenCV's and Drake's): (u, v) are continuous image coordinates in
+which integer values are pixel centres, so pixel (column k, row l) spans [k - 0.5, k + 0.5) x
+[l - 0.5, l + 0.5), and the selector takes pixel (floor(u + 0.5), floor(v + 0.5)). The page
+sends a click x CSS pixels from the left edge of an image of W pixels drawn w CSS pixels wide
+as ``u = x / w * W - 0.5``, and a 3-D pick of a cloud point (x, y, z) in the left camera frame
+as ``u = fx * x / z + cx``; both land on the pixel under the cursor.
+
+Transport: http.server, one thread per connection, at most ``max_handlers`` at once (another
+waits up to BUSY_WAIT s for one to finish, else it gets 503); a request must arrive within
+``request_deadline`` s of its first byte (else 408); idle connections close after IDLE_TIMEOUT.
 """
 
 from __future__ import annotations
 
-import hashlib
+import collections
 import http.client
+import io
 import json
 import logging
 import math
 import re
+import select
 import socket
 import threading
 import time
 import urllib.parse
 import urllib.request
-from collections.abc import Mapping
+import uuid
+from collections.abc import Iterable, Mapping
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -46,37 +58,30 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from diagram.click_queue import ClickQueue, ClickTicket
+from diagram.click_queue import ClickQueue
+from diagram.config import ServerConfig
 from diagram.types import Click
 
 _log = logging.getLogger(__name__)
 
-WEB_DIR = Path(__file__).resolve().parent / "web"
-"""The only folder the server reads files from."""
-
-MAX_CLICK_BODY_BYTES = 4096
-"""Largest accepted POST /api/click body."""
-
-DEFAULT_CLOUD_PATH = "/drake/stereo_cloud"
-"""Meshcat path of the stereo cloud, unless publish_status says otherwise (``cloud_path``)."""
-
+WEB_DIR = Path(__file__).resolve().parent / "web"  # the only folder files are served from
+MAX_CLICK_BODY_BYTES = 4096     # largest accepted POST /api/click body
+PICKS_KEPT = 100                # picks remembered
+PICKS_SHOWN = 20                # picks in /api/status "picks"
+MAX_HANDLERS = 32               # connections served at once
+REQUEST_DEADLINE = 5.0          # s from a request's first byte to its last
+IDLE_TIMEOUT = 10.0             # s a connection may wait for a request or for a read of its answer
+BUSY_WAIT = 0.25                # s a new connection waits for a free handler before a 503
 CLICK_FIELDS = ("u", "v", "stamp")
 
-_STATIC_TYPES = {
-    ".html": "text/html; charset=utf-8",
-    ".js": "text/javascript; charset=utf-8",
-    ".css": "text/css; charset=utf-8",
-    ".json": "application/json",
-    ".png": "image/png",
-    ".jpg": "image/jpeg",
-    ".svg": "image/svg+xml",
-    ".ico": "image/x-icon",
-    ".txt": "text/plain; charset=utf-8",
-}
+_STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                 ".css": "text/css; charset=utf-8", ".json": "application/json",
+                 ".png": "image/png", ".jpg": "image/jpeg", ".svg": "image/svg+xml",
+                 ".ico": "image/x-icon", ".txt": "text/plain; charset=utf-8"}
 _STATIC_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 _METHOD_TOKEN = re.compile(r"[!#$%&'*+.^_`|~0-9A-Za-z-]{1,32}")
 _CONTENT_LENGTH = re.compile(r"[0-9]{1,18}")
-_DISCARD_LIMIT = 1 << 20  # an unwanted body up to this size is read and dropped, not left unread
+_LINGER_BYTES = 1 << 20  # before closing, read and drop up to this much unread input
 
 
 class RequestError(Exception):
@@ -132,17 +137,10 @@ def _finite_number(name: str, value: object) -> float:
 
 
 def _json_kind(value: object) -> str:
-    if value is None:
-        return "null"
     if isinstance(value, bool):
         return f"boolean ({json.dumps(value)})"
-    if isinstance(value, str):
-        return "string"
-    if isinstance(value, list):
-        return "array"
-    if isinstance(value, dict):
-        return "object"
-    return "number"
+    kinds = {type(None): "null", str: "string", list: "array", dict: "object"}
+    return kinds.get(type(value), "number")
 
 
 def request_path(target: str) -> str:
@@ -171,15 +169,11 @@ def jsonable(value: object, _depth: int = 0) -> object:
     floats become null, objects with ``to_dict`` are expanded, anything else becomes its str."""
     if _depth > 32:
         return str(value)
-    if value is None or isinstance(value, (bool, str)):
+    if value is None or isinstance(value, (bool, str, int)):
         return value
-    if isinstance(value, int):
-        return int(value)
     if isinstance(value, float):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.generic):
-        return jsonable(value.item(), _depth + 1)
-    if isinstance(value, np.ndarray):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (np.generic, np.ndarray)):
         return jsonable(value.tolist(), _depth + 1)
     if isinstance(value, Mapping):
         return {str(k): jsonable(v, _depth + 1) for k, v in value.items()}
@@ -204,91 +198,91 @@ def _as_image(name: str, image: np.ndarray, channels: tuple[int, ...]) -> np.nda
     return np.array(array, dtype=np.uint8, copy=True, order="C")
 
 
-def _to_bgr(image: np.ndarray) -> np.ndarray:
-    if image.ndim == 2:
-        return image
-    if image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_RGBA2BGR)
-    return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-
-
 class _ImageSlot:
-    """The latest image of one kind, and its encoding made on demand once per version."""
+    """The latest image of one kind, encoded at most once per version, in the first HTTP
+    thread that asks; the others wait for that encoding. ``publish`` (the simulation thread)
+    replaces one tuple and never waits."""
 
     def __init__(self, extension: str, params: list[int], content_type: str) -> None:
-        self.extension = extension
-        self.params = params
-        self.content_type = content_type
+        self.extension, self.params, self.content_type = extension, params, content_type
+        self._latest: tuple[int, float, np.ndarray] | None = None  # (version, stamp, image)
+        self._encoded: tuple[int, float, bytes] | None = None
         self._lock = threading.Lock()
-        self._encode_lock = threading.Lock()
-        self._image: np.ndarray | None = None
-        self._stamp: float | None = None
-        self._version = 0
-        self._encoded: tuple[int, bytes] | None = None
 
     def publish(self, image: np.ndarray, stamp: float) -> None:
-        with self._lock:
-            if stamp != self._stamp:
-                self._version += 1  # the same stamp is the same capture: keep its encoding
-            self._image = image
-            self._stamp = stamp
+        latest = self._latest
+        version = 1 if latest is None else latest[0] + (stamp != latest[1])
+        self._latest = (version, stamp, image)  # the same stamp is the same capture
 
     @property
     def stamp(self) -> float | None:
-        with self._lock:
-            return self._stamp
+        latest = self._latest
+        return None if latest is None else latest[1]
 
-    def encoded(self) -> tuple[bytes, float, int] | None:
-        """(encoded bytes, stamp, version) of the latest image, or None before the first."""
-        with self._lock:
-            image, stamp, version = self._image, self._stamp, self._version
-        if image is None or stamp is None:
+    def encoded(self) -> tuple[int, float, bytes] | None:
+        """(version, stamp, encoded bytes) of the latest image, or None before the first."""
+        latest = self._latest
+        if latest is None:
             return None
-        with self._encode_lock:
-            if self._encoded is None or self._encoded[0] != version:
-                ok, buffer = cv2.imencode(self.extension, _to_bgr(image), self.params)
+        with self._lock:
+            if self._encoded is None or self._encoded[0] < latest[0]:
+                version, stamp, image = latest
+                if image.ndim == 3:
+                    code = cv2.COLOR_RGBA2BGR if image.shape[2] == 4 else cv2.COLOR_RGB2BGR
+                    image = cv2.cvtColor(image, code)
+                ok, buffer = cv2.imencode(self.extension, image, self.params)
                 if not ok:
                     raise RuntimeError(f"cv2.imencode({self.extension!r}) failed for an image "
                                        f"of shape {image.shape}")
-                self._encoded = (version, buffer.tobytes())
-            return self._encoded[1], stamp, version
+                self._encoded = (version, stamp, buffer.tobytes())
+            return self._encoded
 
 
 class PickServer:
     """Serves the picking page and its API; feeds clicks into ``click_queue``.
 
     ``start()`` binds ``host:port`` (port 0 picks a free port) and serves in a daemon thread;
-    ``stop()`` shuts it down and joins. The ``publish_*`` methods are for the simulation thread:
-    each takes a lock for a few microseconds (plus a copy of the images) and never waits on a
-    client. Images are encoded lazily, in the HTTP thread that asks for them.
+    ``stop()`` shuts it down. The ``publish_*`` methods are for the simulation thread: each
+    copies its input and takes a lock for microseconds, never waiting on a client. Images are
+    encoded in the HTTP threads, once per new stamp.
+
+    ``cloud_path`` is the Meshcat path of the drawn stereo cloud (config.meshcat.cloud_path);
+    a ``cloud_path`` in publish_status overrides it. The defaults of host, port and
+    click_timeout are ServerConfig's.
     """
 
-    def __init__(self, *, click_queue: ClickQueue, host: str = "127.0.0.1", port: int = 7001,
-                 meshcat_url: str | None = None, click_timeout: float = 2.0,
+    def __init__(self, *, click_queue: ClickQueue, host: str = ServerConfig.host,
+                 port: int = ServerConfig.port, meshcat_url: str | None = None,
+                 cloud_path: str | None = None, click_timeout: float = ServerConfig.click_timeout,
+                 max_handlers: int = MAX_HANDLERS, request_deadline: float = REQUEST_DEADLINE,
                  log_requests: bool = False) -> None:
         if not isinstance(click_queue, ClickQueue):
             raise TypeError(f"click_queue must be a ClickQueue, got {type(click_queue).__name__}")
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise ValueError(f"port={port!r} must be an integer in [0, 65535]")
-        if not (math.isfinite(click_timeout) and click_timeout >= 0):
-            raise ValueError(f"click_timeout={click_timeout!r} must be a finite number >= 0")
+        for name, value in (("click_timeout", click_timeout),
+                            ("request_deadline", request_deadline)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}={value!r} must be a finite number >= 0")
+        if not (isinstance(max_handlers, int) and max_handlers >= 1):
+            raise ValueError(f"max_handlers={max_handlers!r} must be an integer >= 1")
         self._queue = click_queue
-        self._host = host
-        self._port = port
+        self._host, self._port = host, port
         self._meshcat_url = _check_meshcat_url(meshcat_url)
         self._meshcat_script: str | None = None
+        self._cloud_path = cloud_path
         self.click_timeout = float(click_timeout)
+        self.max_handlers = max_handlers
+        self.request_deadline = float(request_deadline)
         self.log_requests = log_requests
         self._lock = threading.Lock()
         self._cloud = _ImageSlot(".png", [cv2.IMWRITE_PNG_COMPRESSION, 1], "image/png")
         self._left = _ImageSlot(".jpg", [cv2.IMWRITE_JPEG_QUALITY, 85], "image/jpeg")
         self._status: dict = {}
-        self._last_pick: dict | None = None
-        self._pick_seq = 0
-        self._waiting: list[ClickTicket] = []  # answered 202, still to be recorded when resolved
+        self._picks: collections.deque[dict] = collections.deque(maxlen=PICKS_KEPT)
         self._internal_errors = 0
-        self._instance = hashlib.sha1(f"{id(self)}-{time.time_ns()}".encode()).hexdigest()[:8]
-        self._httpd: _PickHTTPServer | None = None
+        self._instance = uuid.uuid4().hex[:8]  # in ETags: a restarted server's differ
+        self._httpd: _Server | None = None
         self._thread: threading.Thread | None = None
 
     # ---- lifecycle -------------------------------------------------------------------------
@@ -296,7 +290,7 @@ class PickServer:
     def start(self) -> PickServer:
         if self._httpd is not None:
             raise RuntimeError(f"PickServer is already serving at {self.url}")
-        self._httpd = _PickHTTPServer(self, self._host, self._port)
+        self._httpd = _Server(self)
         self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={
             "poll_interval": 0.1}, name=f"PickServer:{self.port}", daemon=True)
         self._thread.start()
@@ -311,8 +305,7 @@ class PickServer:
         httpd.server_close()
         if thread is not None:
             thread.join(timeout=5.0)
-        self._httpd = None
-        self._thread = None
+        self._httpd = self._thread = None
 
     def __enter__(self) -> PickServer:
         if self._httpd is None:
@@ -332,14 +325,8 @@ class PickServer:
 
     @property
     def url(self) -> str:
-        host = self._host
-        if host in ("", "0.0.0.0"):
-            host = "127.0.0.1"
-        elif host == "::":
-            host = "::1"
-        if ":" in host:
-            host = f"[{host}]"
-        return f"http://{host}:{self.port}/"
+        host = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1"}.get(self._host, self._host)
+        return f"http://{f'[{host}]' if ':' in host else host}:{self.port}/"
 
     @property
     def serving(self) -> bool:
@@ -357,7 +344,7 @@ class PickServer:
                       left_image_rgb: np.ndarray | None = None) -> None:
         """Store the latest cloud image (RGBA or RGB uint8), its capture stamp (simulation
         seconds) and optionally the left camera image (RGB, RGBA or gray uint8) of that stamp.
-        The arrays are copied; encoding happens later in the HTTP thread."""
+        The arrays are copied; encoding happens later in the HTTP threads."""
         stamp = float(stamp)
         if not math.isfinite(stamp):
             raise ValueError(f"stamp={stamp!r} must be a finite number of seconds")
@@ -376,53 +363,46 @@ class PickServer:
         with self._lock:
             self._status = snapshot  # type: ignore[assignment]
 
-    def publish_pick(self, result: Mapping) -> None:
-        """Store the result of the last pick (from whoever made it) for /api/status."""
-        if not isinstance(result, Mapping):
-            raise TypeError(f"result must be a dict, got {type(result).__name__}")
-        self._record_pick(result)
+    def publish_picks(self, results: Iterable[Mapping]) -> None:
+        """Record the picks resolved since the last call, oldest first; each is a dict with an
+        int ``seq`` (the selector's count of resolved clicks). A pick whose seq is not above the
+        newest recorded one is already recorded and is skipped, so overlapping calls are
+        harmless."""
+        snapshots = []
+        for result in results:
+            seq = result.get("seq") if isinstance(result, Mapping) else None
+            if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)):
+                raise TypeError(f"each pick must be a dict with an int 'seq', got {result!r:.200}")
+            snapshots.append(jsonable(result))
+        with self._lock:
+            for snapshot in snapshots:
+                if not self._picks or snapshot["seq"] > self._picks[-1]["seq"]:
+                    self._picks.append(snapshot)
 
     # ---- used by the HTTP threads ----------------------------------------------------------
 
-    def _record_pick(self, result: Mapping) -> int:
-        snapshot = jsonable(result)
-        with self._lock:
-            self._last_pick = snapshot  # type: ignore[assignment]
-            self._pick_seq += 1
-            return self._pick_seq
-
-    def _collect_waiting(self) -> None:
-        with self._lock:
-            done = [t for t in self._waiting if t.done()]
-            self._waiting = [t for t in self._waiting if not t.done()]
-        for ticket in done:
-            result = ticket.wait(0)
-            if result is not None:
-                self._record_pick(result)
-
-    def _submit_click(self, u: float, v: float, stamp: float) -> tuple[int, dict, int | None]:
+    def _submit_click(self, u: float, v: float, stamp: float) -> tuple[int, dict]:
         ticket = self._queue.put(Click(u, v, image_stamp=stamp, source="page"))
         result = ticket.wait(self.click_timeout)
         if result is None:
-            with self._lock:
-                self._waiting = [*self._waiting[-63:], ticket]
-            return 202, {"accepted": None,
-                         "reason": "queued; the simulation has not handled it yet"}, None
+            return 202, {"accepted": None, "seq": None, "reason": (
+                f"queued; the simulation has not answered within {self.click_timeout:g} s, the "
+                f"pick will appear in the log when it does")}
         snapshot = jsonable(result)
         if not isinstance(snapshot, dict):
             snapshot = {"accepted": None, "reason": f"the selector answered {snapshot!r}"}
-        return 200, snapshot, self._record_pick(snapshot)
+        return 200, snapshot
 
     def _status_snapshot(self) -> dict:
-        self._collect_waiting()
         with self._lock:
             status = dict(self._status)
-            last_pick, pick_seq = self._last_pick, self._pick_seq
+            picks = list(self._picks)[-PICKS_SHOWN:]
         out: dict = {"sim_time": None, "goal": None, "hand_error": None, "camera": None,
-                     "cloud_path": DEFAULT_CLOUD_PATH}
+                     "arm": None, "cloud_path": self._cloud_path}
         out.update(status)
-        out["last_pick"] = last_pick if last_pick is not None else status.get("last_pick")
-        out["last_pick_seq"] = pick_seq
+        out["last_pick"] = picks[-1] if picks else None
+        out["last_pick_seq"] = picks[-1]["seq"] if picks else 0
+        out["picks"] = picks
         out["frame_stamp"] = self._cloud.stamp
         out["left_stamp"] = self._left.stamp
         out["clicks_waiting"] = len(self._queue)
@@ -436,13 +416,12 @@ class PickServer:
             if script is not None:
                 self._meshcat_script = script
                 scripts.append(script)
-            fallback = self._meshcat_url + "/meshcat.js"
-            if fallback not in scripts:
-                scripts.append(fallback)
             parts = urllib.parse.urlsplit(self._meshcat_url)
             ws_url = f"{'wss' if parts.scheme == 'https' else 'ws'}://{parts.netloc}"
+        with self._lock:
+            cloud_path = self._status.get("cloud_path", self._cloud_path)
         return {"meshcat_url": self._meshcat_url, "meshcat_ws_url": ws_url,
-                "meshcat_script_urls": scripts, "cloud_path": DEFAULT_CLOUD_PATH,
+                "meshcat_script_urls": scripts, "cloud_path": cloud_path,
                 "max_click_body_bytes": MAX_CLICK_BODY_BYTES}
 
     def _note_internal_error(self) -> None:
@@ -474,28 +453,42 @@ def _discover_meshcat_script(meshcat_url: str, timeout: float = 1.0) -> str | No
     return urllib.parse.urljoin(meshcat_url + "/", sources[0]) if sources else None
 
 
-class _PickHTTPServer(ThreadingHTTPServer):
+def _json_bytes(payload: object) -> bytes:
+    return json.dumps(payload, allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+
+class _Server(ThreadingHTTPServer):
+    """One daemon thread per connection, at most ``pick.max_handlers`` at once."""
+
     daemon_threads = True
     allow_reuse_address = True
     request_queue_size = 64
 
-    def __init__(self, pick: PickServer, host: str, port: int) -> None:
-        if ":" in host:
+    def __init__(self, pick: PickServer) -> None:
+        if ":" in pick._host:
             self.address_family = socket.AF_INET6
         self.pick = pick
+        self._slots = threading.BoundedSemaphore(pick.max_handlers)
         self._connections: set[socket.socket] = set()
         self._connections_lock = threading.Lock()
-        super().__init__((host, port), _Handler)
+        super().__init__((pick._host, pick._port), _Handler)
 
     def process_request(self, request, client_address) -> None:
+        if not self._slots.acquire(timeout=BUSY_WAIT):
+            _answer_busy(request, self.pick.max_handlers)
+            self.shutdown_request(request)
+            return
         with self._connections_lock:
             self._connections.add(request)
         super().process_request(request, client_address)
 
-    def shutdown_request(self, request) -> None:
-        with self._connections_lock:
-            self._connections.discard(request)
-        super().shutdown_request(request)
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            with self._connections_lock:
+                self._connections.discard(request)
+            self._slots.release()
 
     def close_connections(self) -> None:
         """End open (keep-alive) connections so their threads finish after stop()."""
@@ -512,96 +505,113 @@ class _PickHTTPServer(ThreadingHTTPServer):
                    exc_info=True)
 
 
-_GET_ROUTES = {
-    "/": "_get_page",
-    "/index.html": "_get_page",
-    "/api/frame": "_get_frame",
-    "/api/left": "_get_left",
-    "/api/status": "_get_status",
-    "/api/config": "_get_config",
-}
-_POST_ROUTES = {"/api/click": "_post_click"}
+def _answer_busy(sock: socket.socket, limit: int) -> None:
+    """503 on the accepting thread: take what the client has sent so far (waiting at most
+    50 ms for it), so that closing does not reset the connection under the answer."""
+    body = _json_bytes({"error": f"the server is busy: {limit} connections are being served; "
+                                 f"retry shortly"})
+    head = (f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\nRetry-After: 1\r\nConnection: close\r\n\r\n")
+    try:
+        sock.setblocking(False)
+        if select.select([sock], [], [], 0.05)[0]:
+            sock.recv(65536)
+        sock.send(head.encode("ascii") + body)
+        sock.shutdown(socket.SHUT_WR)
+    except OSError:
+        pass
+
+
+class _RequestTimeout(Exception):
+    """The request was not complete within the server's request deadline."""
+
+
+class _DeadlineReader(io.RawIOBase):
+    """A connection's input: waiting for a request is bounded by IDLE_TIMEOUT; from the
+    request's first byte on (``deadline`` is None until then), the whole request by ``limit``."""
+
+    def __init__(self, sock: socket.socket, limit: float) -> None:
+        self.sock, self.limit, self.deadline = sock, limit, None
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer) -> int:
+        if self.deadline is not None:
+            if (remaining := self.deadline - time.monotonic()) <= 0:
+                raise _RequestTimeout
+            self.sock.settimeout(remaining)
+        try:
+            n = self.sock.recv_into(buffer)
+        except TimeoutError:
+            if self.deadline is None:
+                raise
+            raise _RequestTimeout from None
+        finally:
+            self.sock.settimeout(IDLE_TIMEOUT)  # for waiting, and for the answer's writes
+        if n and self.deadline is None:
+            self.deadline = time.monotonic() + self.limit
+        return n
 
 
 class _Handler(BaseHTTPRequestHandler):
-    server: _PickHTTPServer
+    """BaseHTTPRequestHandler with every answer, errors included, as JSON 4xx (or 503/500)."""
+
+    server: _Server
     protocol_version = "HTTP/1.1"
     default_request_version = "HTTP/1.0"  # never answer without a status line (HTTP/0.9)
     server_version = "PickServer/1"
-    timeout = 10.0  # seconds a connection may sit idle or stall mid-request
-
-    # ---- request loop ----------------------------------------------------------------------
+    timeout = IDLE_TIMEOUT
+    disable_nagle_algorithm = True  # headers and body are two writes
 
     def setup(self) -> None:
         super().setup()
+        self.rfile.close()  # StreamRequestHandler's reader: replaced by one with a deadline
+        self._reader = _DeadlineReader(self.connection, self.server.pick.request_deadline)
+        self.rfile = io.BufferedReader(self._reader)
         self._linger = False
 
+    def __getattr__(self, name: str):
+        # Every method, also unknown ones, reaches _dispatch, which answers 405 or 400.
+        if name.startswith("do_"):
+            return self._dispatch
+        raise AttributeError(name)
+
     def handle_one_request(self) -> None:
-        self._responded = False
-        self._body_read = False
-        self.command = ""
-        self.headers = None  # type: ignore[assignment]  # not the previous request's
-        self.request_version = self.default_request_version
+        self._reader.deadline = None
+        self._answered = False
         try:
-            line = self.rfile.readline(65537)
-            for _ in range(4):  # tolerate stray blank lines before a request (RFC 9112 2.2)
-                if line not in (b"\r\n", b"\n"):
-                    break
-                line = self.rfile.readline(65537)
-            if not line:
-                self.close_connection = True
-                return
-            self.raw_requestline = line
-            if len(line) > 65536:
-                self.requestline = ""
-                self.send_error(HTTPStatus.REQUEST_URI_TOO_LONG, "request line is longer than "
-                                                                 "65536 bytes")
-                return
-            if not line.strip():
-                self.requestline = ""
-                self.send_error(HTTPStatus.BAD_REQUEST, "empty request line")
-                return
-            if not self.parse_request():
-                return  # parse_request has answered through send_error
-            if len(self.requestline.split()) != 3:
-                self.send_error(HTTPStatus.BAD_REQUEST, "request line must be "
-                                                        "'METHOD /path HTTP/1.x'")
-                return
-            self._dispatch()
-            self.wfile.flush()
-        except (ConnectionError, TimeoutError):  # the client is gone or stalled
+            super().handle_one_request()
+        except _RequestTimeout:
+            if not self._answered:
+                self.send_error(408, f"the request was not complete within "
+                                     f"{self.server.pick.request_deadline:g} s of its first byte")
             self.close_connection = True
-        except Exception:  # a bug here; the serve loop must go on
-            self.server.pick._note_internal_error()
-            _log.exception("PickServer: internal error answering %r", self.requestline)
-            self.close_connection = True
-            if not self._responded:
-                try:
-                    self._send_json(500, {"error": "internal server error"})
-                    self.wfile.flush()
-                except Exception:
-                    pass
+
+    def parse_request(self) -> bool:
+        if not super().parse_request():
+            if self.command is None and not self.requestline.strip():  # a blank line
+                self.send_error(400, "empty request line")
+            return False
+        if len(self.requestline.split()) != 3:  # the parser takes "GET /path" as HTTP/0.9
+            self.send_error(400, "request line must be 'METHOD /path HTTP/1.x'")
+            return False
+        return True
 
     def finish(self) -> None:
         try:
             super().finish()
         except OSError:
             pass
-        if self._linger:
-            self._drain_after_close()
-
-    def _drain_after_close(self) -> None:
-        # Closing a socket with unread input resets the connection, which can destroy the
-        # answer before the client reads it. Half-close and read what the client still sends.
+        # Closing with unread input resets the connection, which can destroy the answer
+        # before the client reads it: half-close, and read what the client still sends.
         try:
-            self.connection.shutdown(socket.SHUT_WR)
-            self.connection.settimeout(1.0)
-            received = 0
-            while received < _DISCARD_LIMIT:
-                chunk = self.connection.recv(65536)
-                if not chunk:
-                    break
-                received += len(chunk)
+            if self._linger:
+                self.connection.shutdown(socket.SHUT_WR)
+                self.connection.settimeout(1.0)
+                received = 0
+                while received < _LINGER_BYTES and (chunk := self.connection.recv(65536)):
+                    received += len(chunk)
         except OSError:
             pass
 
@@ -616,81 +626,81 @@ class _Handler(BaseHTTPRequestHandler):
 
     def send_error(self, code: int, message: str | None = None,
                    explain: str | None = None) -> None:
-        """Every error, including those found by BaseHTTPRequestHandler.parse_request, is a 4xx
-        with a JSON body; the connection is closed after it."""
+        """Every error, also those found by BaseHTTPRequestHandler, is JSON; the connection is
+        closed after it. The parser's 505 (HTTP/2 and up) is a 400 here."""
         code = int(code)
         if code == HTTPStatus.HTTP_VERSION_NOT_SUPPORTED:
             code, message = 400, f"{message}; this server speaks HTTP/1.0 and HTTP/1.1"
-        elif code >= 500 and code != 503:
-            code = 400
         text = message or HTTPStatus(code).phrase
         if explain and explain not in text:
             text = f"{text}: {explain}"
         self.close_connection = True
-        self._send_json(code, {"error": text})
+        self._send(code, _json_bytes({"error": text}), "application/json")
 
     def _send(self, code: int, body: bytes, content_type: str,
               headers: Mapping[str, str] | None = None) -> None:
-        self._settle_unread_body()
-        if self.close_connection and code >= 400:
-            self._linger = True
+        self._linger = self.close_connection
         self.send_response(code)
-        self.send_header("Content-Type", content_type)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        self.send_header("X-Content-Type-Options", "nosniff")
-        for key, value in (headers or {}).items():
+        for key, value in {"Content-Type": content_type, "Content-Length": str(len(body)),
+                           "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
+                           **(headers or {})}.items():
             self.send_header(key, value)
         if self.close_connection:
             self.send_header("Connection", "close")
         self.end_headers()
         if self.command != "HEAD" and code not in (204, 304):
             self.wfile.write(body)
-        self._responded = True
+        self._answered = True
 
     def _send_json(self, code: int, payload: object,
                    headers: Mapping[str, str] | None = None) -> None:
-        body = json.dumps(payload, allow_nan=False, separators=(",", ":")).encode("utf-8")
-        self._send(code, body, "application/json", headers)
+        self._send(code, _json_bytes(payload), "application/json", headers)
 
-    def _settle_unread_body(self) -> None:
-        """Read and drop a request body nobody asked for, or close the connection after the
-        answer when it is too large or its length unknown."""
-        if self._body_read or self.headers is None:
-            return
-        self._body_read = True
-        if self.headers.get("Transfer-Encoding") is not None:
-            self.close_connection = True
-            return
+    def _read_body(self) -> bytes:
+        """The request's body (b"" if none is announced), or RequestError for one that can't
+        be framed or is over MAX_CLICK_BODY_BYTES; the connection is closed after those."""
         lengths = self.headers.get_all("Content-Length") or []
-        if not lengths:
-            return
         values = {value.strip() for value in lengths}
-        value = values.pop() if len(values) == 1 else ""
-        if not _CONTENT_LENGTH.fullmatch(value) or int(value) > _DISCARD_LIMIT:
+        try:
+            if "Transfer-Encoding" in self.headers:
+                raise RequestError(411, "Transfer-Encoding is not supported; send the body with "
+                                        "a Content-Length header")
+            if not values:
+                self.close_connection |= self.command not in ("GET", "HEAD")  # a body may follow
+                return b""
+            if len(values) != 1 or not _CONTENT_LENGTH.fullmatch(value := values.pop()):
+                raise RequestError(400, f"Content-Length must be one non-negative integer, got "
+                                        f"{', '.join(lengths)[:80]!r}")
+            if int(value) > MAX_CLICK_BODY_BYTES:
+                raise RequestError(413, f"body of {value} bytes is larger than the "
+                                        f"{MAX_CLICK_BODY_BYTES}-byte limit")
+            body = self.rfile.read(int(value))
+            if len(body) < int(value):
+                raise RequestError(400, f"body ended after {len(body)} of the {value} bytes that "
+                                        f"Content-Length announced")
+            return body
+        except RequestError:
             self.close_connection = True
-            return
-        remaining = int(value)
-        while remaining > 0:
-            chunk = self.rfile.read(min(remaining, 65536))
-            if not chunk:
-                self.close_connection = True
-                return
-            remaining -= len(chunk)
+            raise
 
     # ---- routing ---------------------------------------------------------------------------
 
     def _dispatch(self) -> None:
+        pick = self.server.pick
         try:
+            body = self._read_body()
             if not _METHOD_TOKEN.fullmatch(self.command):
                 raise RequestError(400, f"malformed method {self.command[:40]!r}")
             path = request_path(self.path)
-            if path in _GET_ROUTES:
-                allowed, name = ("GET", "HEAD"), _GET_ROUTES[path]
-            elif path in _POST_ROUTES:
-                allowed, name = ("POST",), _POST_ROUTES[path]
-            elif path.startswith("/static/"):
-                allowed, name = ("GET", "HEAD"), "_get_static"
+            gets = {"/": self._get_page, "/index.html": self._get_page,
+                    "/api/frame": lambda: self._get_image(pick._cloud, "cloud image"),
+                    "/api/left": lambda: self._get_image(pick._left, "left camera image"),
+                    "/api/status": lambda: self._send_json(200, pick._status_snapshot()),
+                    "/api/config": lambda: self._send_json(200, pick._config())}
+            if path in gets or path.startswith("/static/"):
+                allowed, answer = ("GET", "HEAD"), gets.get(path, lambda: self._get_static(path))
+            elif path == "/api/click":
+                allowed, answer = ("POST",), lambda: self._post_click(body)
             else:
                 raise RequestError(404, f"no resource at {path[:80]!r}; the API is /, "
                                         f"/static/<name>, /api/frame, /api/left, /api/status, "
@@ -698,82 +708,48 @@ class _Handler(BaseHTTPRequestHandler):
             if self.command not in allowed:
                 raise RequestError(405, f"method {self.command} is not allowed on {path}; use "
                                         f"{' or '.join(allowed)}", {"Allow": ", ".join(allowed)})
-            getattr(self, name)(path)
+            answer()
         except RequestError as error:
             self._send_json(error.status, {"error": error.message}, error.headers)
+        except (_RequestTimeout, OSError):
+            raise
+        except Exception:  # a bug here; the serve loop must go on
+            pick._note_internal_error()
+            _log.exception("PickServer: internal error answering %r", self.requestline)
+            self.close_connection = True
+            if not self._answered:
+                self._send_json(500, {"error": "internal server error"})
 
-    def _get_page(self, path: str) -> None:
-        body = (WEB_DIR / "index.html").read_bytes()
-        self._send(200, body, _STATIC_TYPES[".html"])
+    def _get_page(self) -> None:
+        self._send(200, (WEB_DIR / "index.html").read_bytes(), _STATIC_TYPES[".html"])
 
     def _get_static(self, path: str) -> None:
         name = path[len("/static/"):]
         suffix = Path(name).suffix.lower()
-        if not _STATIC_NAME.fullmatch(name) or suffix not in _STATIC_TYPES:
-            raise RequestError(404, f"no static asset named {name[:80]!r}")
         web = WEB_DIR.resolve()
         file = (web / name).resolve()
-        if file.parent != web or not file.is_file():
+        if (not _STATIC_NAME.fullmatch(name) or suffix not in _STATIC_TYPES
+                or file.parent != web or not file.is_file()):
             raise RequestError(404, f"no static asset named {name[:80]!r}")
         self._send(200, file.read_bytes(), _STATIC_TYPES[suffix])
 
     def _get_image(self, slot: _ImageSlot, what: str) -> None:
         encoded = slot.encoded()
         if encoded is None:
-            raise RequestError(503, f"no {what} has been published yet",
-                               {"Retry-After": "1"})
-        body, stamp, version = encoded
+            raise RequestError(503, f"no {what} has been published yet", {"Retry-After": "1"})
+        version, stamp, body = encoded
         etag = f'"{self.server.pick._instance}-{version}"'
         headers = {"X-Stamp": repr(stamp), "ETag": etag}
-        if etag in (self.headers.get("If-None-Match") or ""):
-            self._send(304, b"", slot.content_type, headers)
-        else:
-            self._send(200, body, slot.content_type, headers)
+        fresh = etag in (self.headers.get("If-None-Match") or "")
+        self._send(304 if fresh else 200, b"" if fresh else body, slot.content_type, headers)
 
-    def _get_frame(self, path: str) -> None:
-        self._get_image(self.server.pick._cloud, "cloud image")
-
-    def _get_left(self, path: str) -> None:
-        self._get_image(self.server.pick._left, "left camera image")
-
-    def _get_status(self, path: str) -> None:
-        self._send_json(200, self.server.pick._status_snapshot())
-
-    def _get_config(self, path: str) -> None:
-        self._send_json(200, self.server.pick._config())
-
-    def _post_click(self, path: str) -> None:
-        content_type = self.headers.get("Content-Type")
-        if content_type is not None:
-            media_type = content_type.split(";", 1)[0].strip().lower()
-            if media_type != "application/json":
-                raise RequestError(415, f"Content-Type must be application/json (or absent), "
-                                        f"got {content_type[:80]!r}")
-        body = self._read_body(MAX_CLICK_BODY_BYTES)
-        u, v, stamp = parse_click_body(body)
-        code, result, seq = self.server.pick._submit_click(u, v, stamp)
-        self._send_json(code, result, {"X-Pick-Seq": str(seq)} if seq is not None else None)
-
-    def _read_body(self, limit: int) -> bytes:
-        if self.headers.get("Transfer-Encoding") is not None:
-            raise RequestError(411, "Transfer-Encoding is not supported; send the body with a "
-                                    "Content-Length header")
-        lengths = self.headers.get_all("Content-Length") or []
-        if not lengths:
+    def _post_click(self, body: bytes) -> None:
+        if "Content-Length" not in self.headers:
             raise RequestError(411, "a Content-Length header is required")
-        values = {value.strip() for value in lengths}
-        value = values.pop() if len(values) == 1 else ""
-        if not _CONTENT_LENGTH.fullmatch(value):
-            raise RequestError(400, f"Content-Length must be one non-negative integer, got "
-                                    f"{', '.join(lengths)[:80]!r}")
-        length = int(value)
-        if length > limit:
-            raise RequestError(413, f"body of {length} bytes is larger than the {limit}-byte "
-                                    f"limit")
-        self._body_read = True
-        body = self.rfile.read(length)
-        if len(body) < length:
-            self.close_connection = True
-            raise RequestError(400, f"body ended after {len(body)} of the {length} bytes that "
-                                    f"Content-Length announced")
-        return body
+        content_type = self.headers.get("Content-Type")
+        if content_type is not None and content_type.split(";", 1)[0].strip().lower() != (
+                "application/json"):
+            raise RequestError(415, f"Content-Type must be application/json (or absent), got "
+                                    f"{content_type[:80]!r}")
+        u, v, stamp = parse_click_body(body)
+        self._send_json(*self.server.pick._submit_click(u, v, stamp))

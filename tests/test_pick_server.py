@@ -1,11 +1,12 @@
 """PickServer: the browser picking page and its small HTTP API.
 
-The clicks in these tests are answered by a *test consumer* (``CloudPickConsumer``): a small
-function that runs on the simulation thread, in the monitor of a real Drake Simulator, drains the
-real ClickQueue and resolves each ticket by indexing the synthetic organized cloud of the stamp the
-click names, the way the ClickToPointSelector (built elsewhere) looks a click up in the very cloud
-the user saw. Everything else is real: the server, its sockets, the queue, the simulator loop and,
-for the page, headless Chromium.
+Most clicks in these tests are answered by a *test consumer* (``CloudPickConsumer``): a small
+function that runs on the simulation thread, in the monitor of a real Drake Simulator, takes the
+clicks of the real ClickQueue and resolves each by indexing the synthetic organized cloud of the
+stamp the click names, the way the ClickToPointSelector looks a click up in the very cloud the
+user saw, and publishes the results as the examples do. Everything else is real: the server, its
+sockets, the queue, the simulator loop, Drake's Meshcat and, for the page, headless Chromium.
+The last browser test runs the real diagram (stereo, selector, cloud visualizer).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import json
 import math
 import os
 import re
+import select
 import socket
 import time
 from dataclasses import dataclass
@@ -84,37 +86,45 @@ def left_image(cloud: OrganizedCloud) -> np.ndarray:
 
 class CloudPickConsumer:
     """The test consumer: resolves clicks against the remembered cloud of the clicked stamp,
-    rounding (u, v) to the nearest pixel centre as the ClickToPointSelector does."""
+    taking pixel (floor(u + 0.5), floor(v + 0.5)) as the ClickToPointSelector does, and numbers
+    every result (seq 1, 2, 3, ...) as the selector counts resolved clicks."""
 
     def __init__(self, keep: int = 200) -> None:
         self.clouds: collections.OrderedDict[float, OrganizedCloud] = collections.OrderedDict()
         self.keep = keep
         self.handled: list[tuple[Click, dict]] = []
         self.seq = 0
+        self.taken = 0  # ClickQueue number of the last click taken
 
     def remember(self, cloud: OrganizedCloud) -> None:
         self.clouds[cloud.header.stamp] = cloud
         while len(self.clouds) > self.keep:
             self.clouds.popitem(last=False)
 
-    def resolve_clicks(self, queue: ClickQueue) -> None:
-        for ticket in queue.drain():
-            result = self.pick(ticket.click)
-            self.handled.append((ticket.click, result))
-            ticket.resolve(result)
+    def resolve_clicks(self, queue: ClickQueue) -> list[dict]:
+        """Resolves the queued clicks; returns their results, oldest first."""
+        results = {}
+        for index, click in queue.pending(self.taken):
+            self.seq += 1
+            results[index] = {**self.pick(click), "seq": self.seq, "source": click.source,
+                              "image_stamp": click.image_stamp}
+            self.handled.append((click, results[index]))
+            self.taken = index
+        if results:
+            queue.commit(self.taken, results)
+        return list(results.values())
 
     def pick(self, click: Click) -> dict:
         cloud = self.clouds.get(click.image_stamp)
         if cloud is None:
             return {"accepted": False, "reason": f"no cloud with stamp {click.image_stamp!r}"}
-        u, v = int(round(click.u)), int(round(click.v))  # pixel centres are integers
+        u, v = math.floor(click.u + 0.5), math.floor(click.v + 0.5)  # [k - 0.5, k + 0.5) -> k
         if not (0 <= u < cloud.width and 0 <= v < cloud.height):
             return {"accepted": False, "reason": f"pixel ({u}, {v}) is outside the "
                                                  f"{cloud.width}x{cloud.height} image"}
         xyz = cloud.xyz[v, u]
         if not np.all(np.isfinite(xyz)):
             return {"accepted": False, "reason": f"pixel ({u}, {v}) has no stereo match"}
-        self.seq += 1
         point = PointStamped(cloud.header, xyz.astype(float), seq=self.seq)
         return {"accepted": True, "reason": "", "point": point.to_dict(), "support": 1,
                 "uncertainty": UNCERTAINTY, "pixel": [u, v]}
@@ -123,7 +133,7 @@ class CloudPickConsumer:
 class StereoSim:
     """A real Drake Simulator whose 10 Hz ZeroOrderHold events pace the loop. Its monitor, on
     the simulation thread, plays the stereo head (one frame per period, stamped with the
-    simulation time), publishes the status, and runs the test consumer."""
+    simulation time), publishes the status, runs the test consumer and publishes its picks."""
 
     def __init__(self, server: PickServer, queue: ClickQueue, consumer: CloudPickConsumer):
         builder = DiagramBuilder()
@@ -144,7 +154,9 @@ class StereoSim:
             cloud = synthetic_cloud(t)
             self.consumer.remember(cloud)
             self.server.publish_frame(cloud_image(cloud), t, left_image(cloud))
-        self.consumer.resolve_clicks(self.queue)
+        picks = self.consumer.resolve_clicks(self.queue)
+        if picks:
+            self.server.publish_picks(picks)
         self.server.publish_status({"sim_time": t, **STATUS})
         return EventStatus.Succeeded()
 
@@ -351,9 +363,10 @@ def test_status_reports_sim_time_goal_hand_error_and_last_pick(server, queue,
     assert status["sim_time"] == 2.5 and status["goal"] == [0.1, 0.2, 0.3]
     assert status["hand_error"] is None and status["arm"] == {"q": [0.0, 0.0]}
 
-    server.publish_pick({"accepted": False, "reason": "scripted"})
+    server.publish_picks([{"seq": 1, "accepted": False, "reason": "scripted"}])
     status = request(server, "GET", "/api/status").json()
-    assert status["last_pick"] == {"accepted": False, "reason": "scripted"}
+    assert status["last_pick"] == {"seq": 1, "accepted": False, "reason": "scripted"}
+    assert status["last_pick_seq"] == 1 and status["picks"] == [status["last_pick"]]
 
 
 # ---- clicks --------------------------------------------------------------------------------
@@ -377,8 +390,7 @@ def test_click_round_trip_gives_the_point_of_the_clicked_frame(server, sim, cons
     assert (click.u, click.v, click.image_stamp, click.source) == (40.3, 19.6, clicked_stamp,
                                                                    "page")
     status = request(server, "GET", "/api/status").json()
-    assert status["last_pick"] == result
-    assert status["last_pick_seq"] == int(reply.headers["x-pick-seq"])
+    assert status["last_pick"] == result and status["last_pick_seq"] == result["seq"] == 1
 
     for payload, reason in (({"u": 3, "v": 10, "stamp": clicked_stamp}, "no stereo match"),
                             ({"u": 2000, "v": 5, "stamp": clicked_stamp}, "outside the 64x48"),
@@ -391,19 +403,73 @@ def test_click_round_trip_gives_the_point_of_the_clicked_frame(server, sim, cons
 
 
 @pytest.mark.timeout(30)
-def test_unhandled_click_is_202_and_recorded_once_the_simulation_answers(queue, consumer):
+def test_unhandled_click_is_202_and_recorded_once_the_simulation_publishes_it(queue, consumer):
     with PickServer(click_queue=queue, port=0, click_timeout=0.05) as server:
         sim = StereoSim(server, queue, consumer)
         sim.step()
         reply = post_click(server, {"u": 40, "v": 20, "stamp": sim.time})
         assert reply.status == 202
-        assert reply.json() == {"accepted": None,
-                                "reason": "queued; the simulation has not handled it yet"}
+        assert reply.json()["accepted"] is None and reply.json()["seq"] is None
+        assert reply.json()["reason"].startswith("queued; the simulation has not answered")
         assert len(queue) == 1
+        status = request(server, "GET", "/api/status").json()
+        assert status["last_pick"] is None and status["last_pick_seq"] == 0  # not recorded
         sim.step()
         status = request(server, "GET", "/api/status").json()
         assert status["last_pick"]["accepted"] is True and status["last_pick"]["pixel"] == [40, 20]
+        assert status["last_pick_seq"] == 1 and len(status["picks"]) == 1
         assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(60)
+def test_one_page_click_is_recorded_once(server, sim, background):
+    """The answer to a click is not recorded again: only publish_picks records."""
+    sim.step(2)
+    before = request(server, "GET", "/api/status").json()["last_pick_seq"]
+    for n in (1, 2):
+        answer = background.submit(post_click, server, {"u": 40, "v": 20, "stamp": sim.time})
+        assert sim.run_until(answer.done)
+        result = answer.result().json()
+        sim.step()
+        status = request(server, "GET", "/api/status").json()
+        assert status["last_pick_seq"] == before + n == result["seq"]
+        assert [p["seq"] for p in status["picks"]] == list(range(before + 1, before + n + 1))
+        assert status["last_pick"] == result
+
+
+@pytest.mark.timeout(30)
+def test_picks_published_together_all_appear_in_order(server):
+    picks = [{"seq": k, "accepted": k != 2, "reason": "" if k != 2 else "no stereo match",
+              "pixel": [k, 2 * k], "point": None, "source": "page"} for k in (1, 2, 3)]
+    server.publish_picks(picks)
+    status = request(server, "GET", "/api/status").json()
+    assert status["picks"] == picks and status["last_pick"] == picks[-1]
+    assert status["last_pick_seq"] == 3
+
+    server.publish_picks(picks[1:] + [{"seq": np.int64(4), "accepted": True}])  # overlap: once
+    assert [p["seq"] for p in request(server, "GET", "/api/status").json()["picks"]] == [1, 2,
+                                                                                        3, 4]
+    server.publish_picks([])
+    server.publish_picks({"seq": k, "accepted": True} for k in range(5, 200))
+    status = request(server, "GET", "/api/status").json()
+    assert [p["seq"] for p in status["picks"]] == list(range(180, 200))  # the last 20
+    assert status["last_pick_seq"] == 199
+    for bad in ([{"accepted": True}], [{"seq": "7"}], [{"seq": True}], [None]):
+        with pytest.raises(TypeError, match="int 'seq'"):
+            server.publish_picks(bad)
+    assert request(server, "GET", "/api/status").json()["last_pick_seq"] == 199
+
+
+@pytest.mark.timeout(30)
+def test_cloud_path_comes_from_the_constructor_or_the_status(queue):
+    with PickServer(click_queue=queue, port=0) as server:
+        assert request(server, "GET", "/api/status").json()["cloud_path"] is None
+        assert request(server, "GET", "/api/config").json()["cloud_path"] is None
+    with PickServer(click_queue=queue, port=0, cloud_path="/drake/a") as server:
+        assert request(server, "GET", "/api/status").json()["cloud_path"] == "/drake/a"
+        server.publish_status({"cloud_path": "/drake/b"})
+        assert request(server, "GET", "/api/status").json()["cloud_path"] == "/drake/b"
+        assert request(server, "GET", "/api/config").json()["cloud_path"] == "/drake/b"
 
 
 MALFORMED_CLICKS = [
@@ -469,7 +535,7 @@ def test_content_type_may_carry_parameters_or_be_absent(queue):
         for headers in ({"Content-Type": "application/json; charset=utf-8"}, {}):
             reply = request(server, "POST", "/api/click", body, headers)
             assert reply.status == 202
-        assert [t.click.u for t in queue.drain()] == [1.0, 1.0]
+        assert [click.u for _, click in queue.pending(0)] == [1.0, 1.0]
 
 
 @pytest.mark.timeout(30)
@@ -557,6 +623,66 @@ def test_a_stalled_client_blocks_neither_the_simulation_nor_other_clients(server
         assert request(server, "GET", "/api/frame").status == 200
     finally:
         stalled.close()
+
+
+def read_answer(sock: socket.socket) -> Reply:
+    response = http.client.HTTPResponse(sock)
+    response.begin()
+    return Reply(response.status, {k.lower(): v for k, v in response.getheaders()},
+                 response.read())
+
+
+@pytest.mark.timeout(60)
+def test_a_request_dribbled_slower_than_the_deadline_gets_408_json(queue):
+    with PickServer(click_queue=queue, port=0, request_deadline=0.5) as server:
+        wait_until_serving(server)
+        with socket.create_connection(("127.0.0.1", server.port), timeout=30) as slow:
+            slow.sendall(b"GET /api/status HTTP/1.1\r\n")
+            # One header byte every 50 ms: each wait is short, the request never ends.
+            for _ in range(400):
+                if select.select([slow], [], [], 0.05)[0]:
+                    break
+                try:
+                    slow.sendall(b"X")
+                except OSError:
+                    break
+            reply = read_answer(slow)
+        assert_json_error(reply, 408, mentions="not complete within 0.5 s")
+        assert reply.headers["connection"] == "close"
+        assert request(server, "GET", "/api/status").status == 200
+        assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(60)
+def test_connections_beyond_max_handlers_get_503_json_and_service_resumes(queue):
+    with PickServer(click_queue=queue, port=0, max_handlers=2, request_deadline=30) as server:
+        wait_until_serving(server)
+        stalled = [socket.create_connection(("127.0.0.1", server.port), timeout=30)
+                   for _ in range(2)]
+        try:
+            for sock in stalled:  # each holds a handler: its headers never end
+                sock.sendall(b"GET /api/status HTTP/1.1\r\nHost: x\r\n")
+            busy = request(server, "GET", "/api/status")
+            assert_json_error(busy, 503, mentions="busy")
+            assert busy.headers["retry-after"] == "1"
+        finally:
+            for sock in stalled:
+                sock.close()
+        for _ in range(200):  # the handlers see the clients gone and free their slots
+            if request(server, "GET", "/api/status").status == 200:
+                break
+        assert request(server, "GET", "/api/status").status == 200
+        assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(60)
+def test_fifty_concurrent_frame_polls_all_get_the_one_encoding(server, sim):
+    sim.step()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=50) as pool:
+        replies = list(pool.map(lambda _: request(server, "GET", "/api/frame"), range(50)))
+    assert [r.status for r in replies] == [200] * 50
+    assert len({r.headers["etag"] for r in replies}) == 1 and len({r.body for r in replies}) == 1
+    assert float(replies[0].headers["x-stamp"]) == sim.time
 
 
 # ---- the request parsing rules on their own ------------------------------------------------
@@ -790,6 +916,59 @@ def test_start_stop_and_context_manager(queue):
         PickServer(click_queue=[])  # type: ignore[arg-type]
 
 
+# ---- the cloud visualizer ------------------------------------------------------------------
+
+@pytest.mark.timeout(60)
+def test_cloud_visualizer_draws_each_new_cloud_once_with_its_stamp_and_pose():
+    import struct
+
+    from pydrake.common.value import AbstractValue
+    from pydrake.geometry import Meshcat
+    from pydrake.math import RigidTransform
+    from pydrake.systems.framework import LeafSystem
+    from pydrake.systems.primitives import ConstantValueSource
+
+    from diagram.systems.cloud_visualizer import CloudVisualizer
+
+    class Head(LeafSystem):  # a new synthetic cloud every 0.3 s
+        def __init__(self):
+            super().__init__()
+            self.DeclareAbstractOutputPort(
+                "point_cloud", lambda: AbstractValue.Make(synthetic_cloud(0.0)),
+                lambda ctx, out: out.set_value(synthetic_cloud(
+                    round(math.floor(ctx.get_time() / 0.3 + 1e-9) * 0.3, 9))))
+
+    meshcat = Meshcat()
+    X_WC = RigidTransform([0.1, 0.2, 1.0])
+    builder = DiagramBuilder()
+    head = builder.AddSystem(Head())
+    pose = builder.AddSystem(ConstantValueSource(AbstractValue.Make(X_WC)))
+    viz = builder.AddSystem(CloudVisualizer(meshcat=meshcat, path=CLOUD_PATH, period=0.1,
+                                            point_size=0.005, stride=2))
+    builder.Connect(head.get_output_port(), viz.point_cloud_input_port())
+    builder.Connect(pose.get_output_port(), viz.camera_pose_input_port())
+    simulator = Simulator(builder.Build())
+    context = viz.GetMyContextFromRoot(simulator.get_context())
+    assert math.isnan(viz.drawn_stamp(context)) and not meshcat.HasPath(CLOUD_PATH)
+
+    def drawn_stamp_in_meshcat() -> bytes:
+        return meshcat._GetPackedProperty(f"{CLOUD_PATH}/<object>", "userData")
+
+    simulator.AdvanceTo(0.05)
+    assert viz.drawn_stamp(context) == 0.0 and meshcat.HasPath(CLOUD_PATH)
+    assert struct.pack(">d", 0.0) in drawn_stamp_in_meshcat()
+    assert struct.pack(">d", 1.0) in meshcat._GetPackedTransform(CLOUD_PATH)  # z of X_WC
+    meshcat.Delete(CLOUD_PATH)
+    simulator.AdvanceTo(0.25)  # updates at 0.1 and 0.2 see the same stamp: nothing redrawn
+    assert viz.drawn_stamp(context) == 0.0 and not meshcat.HasPath(CLOUD_PATH)
+    simulator.AdvanceTo(0.35)  # the update at 0.3 sees a new cloud
+    assert viz.drawn_stamp(context) == 0.3 and meshcat.HasPath(CLOUD_PATH)
+    assert struct.pack(">d", 0.3) in drawn_stamp_in_meshcat()
+    with pytest.raises(ValueError, match="absolute Meshcat path"):
+        CloudVisualizer(meshcat=meshcat, path="stereo_cloud", period=0.1, point_size=0.005,
+                        stride=2)
+
+
 # ---- the page in a real browser ------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -849,9 +1028,9 @@ def test_browser_click_on_the_cloud_image_shows_the_accepted_point(server, sim, 
                      box["y"] + (v0 + 0.85) * box["height"] / H)
     assert sim.run_until(lambda: len(consumer.handled) >= 1)
     click, result = consumer.handled[0]
-    assert (round(click.u), round(click.v)) == (u0, v0)
-    assert click.u == pytest.approx(u0 + 0.35, abs=0.1) and click.v == pytest.approx(v0 + 0.35,
-                                                                                      abs=0.1)
+    assert (math.floor(click.u + 0.5), math.floor(click.v + 0.5)) == (u0, v0)
+    assert click.u == pytest.approx(u0 + 0.35, abs=0.02)
+    assert click.v == pytest.approx(v0 + 0.35, abs=0.02)
     assert click.image_stamp == shown and click.source == "page"
     assert result["accepted"] is True
     pick = page.locator("#pick-result")
@@ -865,80 +1044,231 @@ def test_browser_click_on_the_cloud_image_shows_the_accepted_point(server, sim, 
     page.mouse.click(box["x"] + 3.5 * box["width"] / W, box["y"] + 10.5 * box["height"] / H)
     assert sim.run_until(lambda: len(consumer.handled) >= 2)
     expect(pick).to_contain_text("Rejected: pixel (3, 10) has no stereo match")
+
+    # Pixel k spans [k, k + 1) of the image from its left edge: just inside either border of
+    # pixel (30, 12) is that pixel, just outside is its neighbour.
+    for fx, fy, expected in ((0.03, 0.03, (30, 12)), (0.97, 0.97, (30, 12)),
+                             (-0.03, 0.5, (29, 12)), (1.03, 0.5, (31, 12)),
+                             (0.5, -0.03, (30, 11)), (0.5, 1.03, (30, 13))):
+        n = len(consumer.handled)
+        page.mouse.click(box["x"] + (30 + fx) * box["width"] / W,
+                         box["y"] + (12 + fy) * box["height"] / H)
+        assert sim.run_until(lambda n=n: len(consumer.handled) > n)
+        click, result = consumer.handled[-1]
+        assert (math.floor(click.u + 0.5), math.floor(click.v + 0.5)) == expected, (fx, fy)
+        assert result["pixel"] == list(expected)
+
+    # Each pick is in the page's log once, under its seq, also after more status polls.
+    seqs = [r["seq"] for _, r in consumer.handled]
+    assert seqs == list(range(1, 9))
+    for _ in range(3):  # three more status polls that list the same picks again
+        sim.step()
+        page.wait_for_function("(t) => window.pickreach.state.status.sim_time >= t",
+                               arg=sim.time)
+    logged = page.eval_on_selector_all("#pick-log li", "items => items.map(i => i.dataset.seq)")
+    assert logged == [str(seq) for seq in reversed(seqs)]
     assert page.errors == []
 
 
-@pytest.mark.timeout(180)
-def test_browser_meshcat_view_loads_and_shift_click_picks_a_cloud_point(queue, consumer,
-                                                                        page):
+@pytest.mark.timeout(60)
+def test_browser_shows_the_arms_reason_and_a_blocked_arm_in_red(server, page):
     from playwright.sync_api import expect
-    from pydrake.geometry import Meshcat, Rgba
+
+    cloud = synthetic_cloud(0.0)
+    server.publish_frame(cloud_image(cloud), 0.0, left_image(cloud))
+    server.publish_status({**STATUS, "arm": {"mode": "reaching", "reason": "", "goal_seq": 1}})
+    page.goto(server.url)
+    expect(page.locator("#arm-mode")).to_have_text("mode: reaching")
+    expect(page.locator("#arm-reason")).to_be_hidden()
+    expect(page.locator("#arm-status")).to_contain_text("goal_seq: 1")
+    reason = "no progress for 1.5 s: the hand is pressed against the dashboard"
+    server.publish_status({**STATUS, "arm": {"mode": "blocked", "reason": reason,
+                                             "goal_seq": 1}})
+    expect(page.locator("#arm-reason")).to_have_text(f"Blocked: {reason}")
+    expect(page.locator("#arm-mode")).to_have_text("mode: blocked")
+    for element in ("#arm-reason", "#arm-mode"):
+        color = page.eval_on_selector(element, "e => getComputedStyle(e).color")
+        r, g, b = (int(c) for c in re.findall(r"\d+", color)[:3])
+        assert r > 200 and g < 120 and b < 120, (element, color)
+    server.publish_status({**STATUS, "arm": {"mode": "idle", "reason": "goal seq 2 rejected: "
+                                                                       "stamp too old"}})
+    expect(page.locator("#arm-reason")).to_have_text("goal seq 2 rejected: stamp too old")
+    assert page.locator("#arm-reason").get_attribute("data-mode") == "idle"
+    assert page.errors == []
+
+
+SCREEN_POINT_JS = """([path, target]) => {
+    // Where the drawn cloud point nearest ``target`` (cloud frame) is on screen.
+    const THREE = MeshCat.THREE;
+    const viewer = window.pickreach.state.viewer;
+    const cloud = window.pickreach.findCloudObjects(path)[0];
+    const pos = cloud.geometry.attributes.position;
+    let best = -1, bestD = Infinity;
+    for (let i = 0; i < pos.count; i++) {
+        const d = Math.hypot(pos.getX(i) - target[0], pos.getY(i) - target[1],
+                             pos.getZ(i) - target[2]);
+        if (d < bestD) { bestD = d; best = i; }
+    }
+    viewer.scene.updateMatrixWorld(true);
+    const p = new THREE.Vector3(pos.getX(best), pos.getY(best), pos.getZ(best));
+    const xyz = [p.x, p.y, p.z];
+    cloud.localToWorld(p);
+    p.project(viewer.camera);
+    const rect = viewer.renderer.domElement.getBoundingClientRect();
+    return {x: rect.left + (p.x + 1) / 2 * rect.width, y: rect.top + (1 - p.y) / 2 * rect.height,
+            d: bestD, xyz: xyz, stamp: window.pickreach.cloudStamp(cloud),
+            inside: Math.abs(p.x) < 1 && Math.abs(p.y) < 1 && rect.top >= 0
+                    && rect.bottom <= window.innerHeight};
+}"""
+
+
+@pytest.mark.timeout(180)
+def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, consumer, page):
+    """The 3-D view draws an older cloud than the image on screen: a shift-click a few pixels
+    off a drawn point picks that point, in the drawn cloud's stamp."""
+    from playwright.sync_api import expect
+    from pydrake.geometry import Meshcat
     from pydrake.math import RigidTransform, RotationMatrix
-    from pydrake.perception import BaseField, Fields, PointCloud
+
+    from diagram.systems.cloud_visualizer import draw_cloud
 
     meshcat = Meshcat()  # Drake's own server, on localhost:7000 or the next free port
     with PickServer(click_queue=queue, port=0, meshcat_url=meshcat.web_url(),
                     click_timeout=30.0) as server:
         sim = StereoSim(server, queue, consumer)
         sim.step(2)
-        cloud = synthetic_cloud(sim.time)
-        valid = cloud.valid_mask()
-        points = PointCloud(int(valid.sum()), Fields(BaseField.kXYZs | BaseField.kRGBs))
-        points.mutable_xyzs()[:] = cloud.xyz[valid].T
-        points.mutable_rgbs()[:] = cloud.rgb[valid].T
-        meshcat.SetObject(CLOUD_PATH, points, point_size=0.01, rgba=Rgba(1, 1, 1, 1))
+        drawn_stamp = sim.time
+        sim.step(2)  # the image on the page is two frames newer than the drawn cloud
         # The left optical frame at 1 m height looking along world +x (+x right, +y down).
         R_WC = RotationMatrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
-        meshcat.SetTransform(CLOUD_PATH, RigidTransform(R_WC, [0.0, 0.0, 1.0]))
+        cloud = synthetic_cloud(drawn_stamp)
+        draw_cloud(meshcat, CLOUD_PATH, cloud, RigidTransform(R_WC, [0.0, 0.0, 1.0]),
+                   point_size=0.01, stride=1)
         meshcat.SetCameraPose(camera_in_world=[-0.7, 0.0, 1.0], target_in_world=[1.0, 0.0, 1.0])
 
         page.goto(server.url)
         page.wait_for_function(
             "(path) => window.pickreach && window.pickreach.findCloudObjects(path).length > 0"
+            " && window.pickreach.cloudStamp(window.pickreach.findCloudObjects(path)[0]) !== null"
             " && window.pickreach.state.displayedStamp !== null && window.pickreach.state.status"
             " && window.pickreach.state.status.camera", arg=CLOUD_PATH)
         expect(page.locator("#meshcat-note")).to_contain_text("Connected to Meshcat")
         shown = page.evaluate("() => window.pickreach.state.displayedStamp")
+        assert shown == pytest.approx(drawn_stamp + 2 * PERIOD)
 
-        # Where the cloud point of pixel (u0, v0) is drawn on screen.
         page.locator("#meshcat-pane").scroll_into_view_if_needed()
         u0, v0 = 44, 30
-        screen = page.evaluate("""([path, target]) => {
-            const THREE = MeshCat.THREE;
-            const viewer = window.pickreach.state.viewer;
-            const cloud = window.pickreach.findCloudObjects(path)[0];
-            const pos = cloud.geometry.attributes.position;
-            let best = -1, bestD = Infinity;
-            for (let i = 0; i < pos.count; i++) {
-                const d = Math.hypot(pos.getX(i) - target[0], pos.getY(i) - target[1],
-                                     pos.getZ(i) - target[2]);
-                if (d < bestD) { bestD = d; best = i; }
-            }
-            viewer.scene.updateMatrixWorld(true);
-            const p = new THREE.Vector3(pos.getX(best), pos.getY(best), pos.getZ(best));
-            cloud.localToWorld(p);
-            p.project(viewer.camera);
-            const rect = viewer.renderer.domElement.getBoundingClientRect();
-            return {x: rect.left + (p.x + 1) / 2 * rect.width,
-                    y: rect.top + (1 - p.y) / 2 * rect.height, d: bestD,
-                    inside: Math.abs(p.x) < 1 && Math.abs(p.y) < 1 && rect.top >= 0
-                            && rect.bottom <= window.innerHeight};
-        }""", [CLOUD_PATH, cloud.xyz[v0, u0].astype(float).tolist()])
-        assert screen["d"] < 1e-6 and screen["inside"], screen
-
+        screen = page.evaluate(SCREEN_POINT_JS, [CLOUD_PATH, cloud.xyz[v0, u0].astype(float)
+                                                 .tolist()])
+        assert screen["d"] < 1e-6 and screen["inside"] and screen["stamp"] == drawn_stamp, screen
+        right, below = (page.evaluate(SCREEN_POINT_JS, [CLOUD_PATH, cloud.xyz[v, u].astype(
+            float).tolist()]) for u, v in ((u0 + 1, v0), (u0, v0 + 1)))
+        dx, dy = right["x"] - screen["x"], below["y"] - screen["y"]
+        assert 1.5 < abs(dx) < 12 and 1.5 < abs(dy) < 12, (dx, dy)  # points a few px apart
         page.keyboard.down("Shift")
-        page.mouse.click(screen["x"], screen["y"])
+        page.mouse.click(screen["x"] + 0.35 * dx, screen["y"] - 0.35 * dy)  # off the point
         page.keyboard.up("Shift")
         assert sim.run_until(lambda: len(consumer.handled) >= 1)
         click, result = consumer.handled[0]
         assert click.u == pytest.approx(u0, abs=0.01) and click.v == pytest.approx(v0, abs=0.01)
-        assert click.image_stamp == shown and result["accepted"] is True
+        assert click.image_stamp == drawn_stamp and result["accepted"] is True
+        np.testing.assert_allclose(result["point"]["xyz"], cloud.xyz[v0, u0], atol=1e-7)
         expect(page.locator("#pick-result")).to_contain_text(f"pixel ({u0}, {v0})")
+        expect(page.locator("#pick-result")).to_contain_text(f"stamp {drawn_stamp:.3f} s")
         expect(page.locator("#pick-result")).to_contain_text("Accepted")
+
+        # Nothing drawn within 6 px of the cursor (the NaN columns' side): no click is sent.
+        left = page.evaluate(SCREEN_POINT_JS, [CLOUD_PATH, cloud.xyz[v0, NO_MATCH_COLUMNS]
+                                               .astype(float).tolist()])
+        page.keyboard.down("Shift")
+        page.mouse.click(left["x"] - 40, left["y"])
+        page.keyboard.up("Shift")
+        expect(page.locator("#pick-result")).to_contain_text("no cloud point within 6 px")
 
         # A plain click (no shift) in the 3-D view only moves the camera: no pick.
         page.mouse.click(screen["x"], screen["y"])
         sim.step(3)
         assert len(consumer.handled) == 1
+        assert server.internal_errors == 0
+    assert page.errors == []
+
+
+@pytest.mark.timeout(300)
+def test_browser_shift_click_on_the_real_stereo_cloud_is_accepted(page):
+    """The real diagram (stereo, selector, the cloud visualizer in Meshcat): a shift-click on a
+    densely matched patch of the drawn cloud is sent with the drawn cloud's stamp and
+    accepted by the ClickToPointSelector."""
+    from playwright.sync_api import expect
+    from pydrake.geometry import Meshcat
+    from pydrake.systems.analysis import Simulator
+
+    from diagram.build import build_diagram
+    from diagram.config import Config
+
+    cfg = Config(with_reach=False).with_overrides(stereo={"width": 640, "height": 360})
+    meshcat = Meshcat()
+    built = build_diagram(cfg, meshcat=meshcat)
+    stereo, viz = built.systems["stereo"], built.systems["stereo.cloud_visualizer"]
+    context = built.create_context()
+    simulator = Simulator(built.diagram, context)
+    simulator.Initialize()
+    k = stereo.intrinsics
+    camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height}
+
+    with PickServer(click_queue=built.click_queue, port=0, meshcat_url=meshcat.web_url(),
+                    cloud_path=cfg.meshcat.cloud_path, click_timeout=60.0) as server:
+        def step(dt: float) -> None:
+            simulator.AdvanceTo(context.get_time() + dt)
+            frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+            server.publish_frame(frame.cloud_rgba, frame.cloud.header.stamp,
+                                 frame.left_rgba[:, :, :3])
+            server.publish_status({"sim_time": context.get_time(), "camera": camera})
+
+        step(0.25)
+        frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+        drawn = viz.drawn_stamp(viz.GetMyContextFromRoot(context))
+        assert drawn == frame.cloud.header.stamp > 0
+        # Look along the left camera from just in front of it, as the operator would.
+        p, z_axis = frame.X_WC.translation(), frame.X_WC.rotation().matrix()[:, 2]
+        meshcat.SetCameraPose(camera_in_world=p + 0.05 * z_axis, target_in_world=p + z_axis)
+        # A drawn point (every cloud_stride-th pixel) in the middle of a densely matched patch.
+        s = cfg.meshcat.cloud_stride
+        valid = np.isfinite(frame.cloud.xyz[..., 2]).astype(np.float32)
+        density = cv2.boxFilter(valid, -1, (21, 21))
+        density[:, : k.width // 4] = density[:, -k.width // 4:] = 0  # away from the borders
+        density[: k.height // 4] = density[-k.height // 4:] = 0
+        drawable = np.zeros_like(valid, bool)
+        drawable[::s, ::s] = True
+        v0, u0 = np.unravel_index(np.argmax(np.where(drawable & (valid > 0), density, 0)),
+                                  valid.shape)
+        assert density[v0, u0] > 0.9
+
+        page.goto(server.url)
+        page.wait_for_function(
+            "([path, stamp]) => { const c = window.pickreach.findCloudObjects(path);"
+            " return c.length > 0 && window.pickreach.cloudStamp(c[0]) === stamp"
+            " && window.pickreach.state.status && window.pickreach.state.status.camera; }",
+            arg=[cfg.meshcat.cloud_path, drawn])
+        page.locator("#meshcat-pane").scroll_into_view_if_needed()
+        screen = page.evaluate(SCREEN_POINT_JS, [cfg.meshcat.cloud_path,
+                                                 frame.cloud.xyz[v0, u0].astype(float).tolist()])
+        assert screen["d"] < 1e-6 and screen["inside"], screen
+
+        with page.expect_request("**/api/click") as sent:
+            page.keyboard.down("Shift")
+            page.mouse.click(screen["x"], screen["y"])
+            page.keyboard.up("Shift")
+        click = sent.value.post_data_json
+        assert click["stamp"] == drawn
+        assert (math.floor(click["u"] + 0.5), math.floor(click["v"] + 0.5)) == (u0, v0)
+        result = page.locator("#pick-result")
+        for _ in range(200):  # the selector takes the click at its next update
+            if result.get_attribute("data-state") in ("accepted", "rejected", "error"):
+                break
+            step(0.02)
+            page.wait_for_timeout(20)
+        expect(result).to_contain_text("Accepted")
+        expect(result).to_contain_text(f"stamp {drawn:.3f} s")
+        expect(result).to_contain_text(f"pixel ({u0}, {v0})")
         assert server.internal_errors == 0
     assert page.errors == []

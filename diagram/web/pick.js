@@ -1,21 +1,25 @@
-// The picking page: polls the PickServer's API, shows the cloud and left images, the last pick
-// and the arm status; turns a click on the cloud image (or a shift-click on a cloud point in the
-// embedded Meshcat view) into POST /api/click with the stamp of the frame on screen.
+// The picking page: polls the PickServer's API, shows the cloud and left images, the picks and
+// the arm status; turns a click on the cloud image into POST /api/click with the stamp of the
+// frame on screen, and a shift-click on a cloud point in the embedded Meshcat view into one with
+// the stamp of the cloud drawn there.
 "use strict";
 
 (function () {
   const FRAME_POLL_MS = 200;
   const LEFT_POLL_MS = 500;
   const STATUS_POLL_MS = 400;
-  const RAY_THRESHOLD_M = 0.01;   // THREE.Raycaster params.Points.threshold
+  const PICK_TOLERANCE_PX = 6;    // a 3-D pick takes the cloud point nearest the cursor within this
+  const FRONT_MARGIN_M = 0.05;    // ... among the points at most this far behind the nearest one
   const DRAG_PIXELS = 4;          // a pointer that moved further is a drag, not a click
+  const LOG_LENGTH = 12;
 
   const $ = (id) => document.getElementById(id);
   const state = {
     displayedStamp: null,   // X-Stamp of the cloud image on screen
     status: null,           // latest /api/status
     config: null,           // /api/config
-    lastPickSeq: 0,         // newest pick shown (server's last_pick_seq / X-Pick-Seq)
+    loggedSeqs: new Set(),  // seq of every pick logged so far
+    newestSeq: 0,           // newest pick shown in #pick-result
     clicksSent: 0,
     viewer: null,
   };
@@ -37,6 +41,11 @@
     return null;
   }
 
+  // The pixel the selector takes for continuous (u, v): pixel k spans [k - 0.5, k + 0.5).
+  function pixelOf(u, v) {
+    return [Math.floor(u + 0.5), Math.floor(v + 0.5)];
+  }
+
   function describePick(result) {
     if (!result || typeof result !== "object") return ["error", "no answer"];
     if (result.accepted === true) {
@@ -45,9 +54,8 @@
       let text = `Accepted: x ${mm(xyz[0])} mm, y ${mm(xyz[1])} mm, z ${mm(xyz[2])} mm`;
       if (Number.isFinite(result.uncertainty)) text += ` ± ${mm(result.uncertainty)} mm`;
       text += `\nframe ${p.frame || "?"}, stamp ${seconds(p.stamp)}`;
-      if (Array.isArray(result.pixel)) {
-        const px = result.pixel.map((c) => (Number.isInteger(c) ? String(c) : Number(c).toFixed(1)));
-        text += `, pixel (${px.join(", ")})`;
+      if (Array.isArray(result.pixel) && result.pixel.length === 2) {
+        text += `, pixel (${pixelOf(Number(result.pixel[0]), Number(result.pixel[1])).join(", ")})`;
       }
       if (Number.isFinite(result.support)) text += `, support ${result.support}`;
       return ["accepted", text];
@@ -57,22 +65,30 @@
     return ["queued", `Queued: ${result.reason || "waiting for the simulation"}`];
   }
 
-  function showPick(result, origin) {
-    const [kind, text] = describePick(result);
-    const box = $("pick-result");
-    box.dataset.state = kind;
-    box.textContent = text;
-    const log = $("pick-log");
-    const item = document.createElement("li");
-    item.textContent = `${origin}: ${text.split("\n")[0]}`;
-    log.prepend(item);
-    while (log.children.length > 6) log.lastChild.remove();
-  }
-
   function showMessage(kind, text) {
     const box = $("pick-result");
     box.dataset.state = kind;
     box.textContent = text;
+  }
+
+  // Every pick the simulation resolved, once, by its seq (from /api/status "picks" or from the
+  // answer to this page's click, whichever comes first); #pick-result shows the newest.
+  function recordPick(pick) {
+    if (!pick || !Number.isInteger(pick.seq) || state.loggedSeqs.has(pick.seq)) return;
+    state.loggedSeqs.add(pick.seq);
+    const [kind, text] = describePick(pick);
+    const log = $("pick-log");
+    const item = document.createElement("li");
+    item.value = pick.seq;
+    item.dataset.seq = String(pick.seq);
+    item.textContent = `${pick.source || "pick"}: ${text.split("\n")[0]}`;
+    const later = Array.from(log.children).find((li) => Number(li.dataset.seq) < pick.seq);
+    log.insertBefore(item, later || null);
+    while (log.children.length > LOG_LENGTH) log.lastChild.remove();
+    if (pick.seq > state.newestSeq) {
+      state.newestSeq = pick.seq;
+      showMessage(kind, text);
+    }
   }
 
   function setConnection(ok) {
@@ -132,8 +148,9 @@
 
   async function sendClick(u, v, stamp, origin) {
     const n = ++state.clicksSent;
-    showMessage("queued", `Sending ${origin} click #${n}: pixel (${u.toFixed(1)}, ${v.toFixed(1)}) `
-      + `of the frame stamped ${seconds(stamp)}…`);
+    const [pu, pv] = pixelOf(u, v);
+    showMessage("queued", `Sending ${origin} click #${n}: pixel (${pu}, ${pv}) of the `
+      + `${origin === "3-D" ? "cloud" : "frame"} stamped ${seconds(stamp)}…`);
     let result;
     try {
       const response = await fetch("/api/click", {
@@ -142,13 +159,31 @@
         body: JSON.stringify({ u: u, v: v, stamp: stamp }),
         cache: "no-store",
       });
-      const seq = parseInt(response.headers.get("X-Pick-Seq"), 10);
-      if (Number.isFinite(seq)) state.lastPickSeq = Math.max(state.lastPickSeq, seq);
       result = await response.json();
     } catch (error) {
       result = { error: `the click could not be sent (${error.message})` };
     }
-    showPick(result, `${origin} click #${n}`);
+    if (Number.isInteger(result.seq)) {
+      recordPick(result);
+    } else {
+      showMessage(...describePick(result));
+    }
+  }
+
+  // A click: pointerdown and pointerup of the primary button close together. Pointer events
+  // carry the cursor's fractional CSS position (a click event's offsetX is rounded).
+  function watchClicks(element, wanted, onClick) {
+    let down = null;
+    element.addEventListener("pointerdown", (e) => {
+      down = e.button === 0 && wanted(e) ? { x: e.clientX, y: e.clientY } : null;
+    }, true);
+    element.addEventListener("pointerup", (e) => {
+      const start = down;
+      down = null;
+      if (!start || !wanted(e)) return;
+      if (Math.hypot(e.clientX - start.x, e.clientY - start.y) > DRAG_PIXELS) return;
+      onClick(e);
+    }, true);
   }
 
   function onCloudClick(event) {
@@ -157,37 +192,50 @@
       showMessage("error", "No frame on screen yet; wait for the cloud image.");
       return;
     }
-    // Image pixels whatever the CSS scaling (the image has no border or padding), with integer
-    // values at pixel centres as the selector rounds them: pixel k spans [k - 0.5, k + 0.5).
-    const u = (event.offsetX / img.clientWidth) * img.naturalWidth - 0.5;
-    const v = (event.offsetY / img.clientHeight) * img.naturalHeight - 0.5;
+    // Image coordinates whatever the CSS scaling (the image has no border or padding): the
+    // cursor x CSS pixels from the left edge is x / width * naturalWidth pixels in, and pixel
+    // k spans [k, k + 1) of that, so u = that - 0.5 has pixel centres at integers.
+    const rect = img.getBoundingClientRect();
+    const x = event.clientX - rect.left;
+    const y = event.clientY - rect.top;
+    const u = (x / rect.width) * img.naturalWidth - 0.5;
+    const v = (y / rect.height) * img.naturalHeight - 0.5;
     const marker = $("cloud-marker");
-    marker.style.left = `${event.offsetX}px`;
-    marker.style.top = `${event.offsetY}px`;
+    marker.style.left = `${x}px`;
+    marker.style.top = `${y}px`;
     marker.hidden = false;
     sendClick(u, v, state.displayedStamp, "image");
   }
 
   // ---- status -----------------------------------------------------------------------------
 
-  function describeArm(status) {
+  function showArm(status) {
     const lines = [];
     const goal = status.goal;
     const goalXyz = xyzOf(goal);
     if (goalXyz) {
-      const frame = goal && goal.frame ? ` in ${goal.frame}` : "";
+      const frame = goal && goal.frame ? ` in ${goal.frame}` : (status.goal_frame ? ` in ${status.goal_frame}` : "");
       lines.push(`goal: x ${mm(goalXyz[0])} mm, y ${mm(goalXyz[1])} mm, z ${mm(goalXyz[2])} mm${frame}`);
     } else {
       lines.push("goal: none");
     }
     lines.push(`hand error: ${Number.isFinite(status.hand_error) ? mm(status.hand_error) + " mm" : "?"}`);
     lines.push(`sim time: ${seconds(status.sim_time)}`);
-    if (status.arm && typeof status.arm === "object") {
-      for (const [key, value] of Object.entries(status.arm)) {
-        lines.push(`${key}: ${typeof value === "object" ? JSON.stringify(value) : value}`);
-      }
+    const arm = status.arm && typeof status.arm === "object" ? status.arm : {};
+    for (const [key, value] of Object.entries(arm)) {
+      if (key === "mode" || key === "reason") continue;
+      lines.push(`${key}: ${typeof value === "object" ? JSON.stringify(value) : value}`);
     }
-    return lines.join("\n");
+    $("arm-status").textContent = lines.join("\n");
+    const mode = typeof arm.mode === "string" ? arm.mode : "";
+    $("arm-mode").dataset.mode = mode;
+    $("arm-mode").textContent = `mode: ${mode || "?"}`;
+    // Whatever the mode, a reason is shown; a blocked arm's reason in red.
+    const reason = $("arm-reason");
+    const text = typeof arm.reason === "string" ? arm.reason.trim() : "";
+    reason.hidden = text === "";
+    reason.dataset.mode = mode;
+    reason.textContent = mode === "blocked" ? `Blocked: ${text}` : text;
   }
 
   async function pollStatus() {
@@ -196,11 +244,13 @@
       if (response.ok) {
         const status = await response.json();
         state.status = status;
-        $("arm-status").textContent = describeArm(status);
-        if (status.last_pick_seq > state.lastPickSeq && status.last_pick) {
-          state.lastPickSeq = status.last_pick_seq;
-          showPick(status.last_pick, "pick");
+        showArm(status);
+        if (status.last_pick_seq < state.newestSeq) {  // a new simulation counts from 1 again
+          state.loggedSeqs.clear();
+          state.newestSeq = 0;
+          $("pick-log").replaceChildren();
         }
+        for (const pick of status.picks || []) recordPick(pick);
       }
     } catch (error) {
       setConnection(false);
@@ -215,7 +265,8 @@
   }
 
   function cloudPath() {
-    let path = (state.status && state.status.cloud_path) || state.config.cloud_path;
+    let path = (state.status && state.status.cloud_path) || (state.config && state.config.cloud_path);
+    if (!path) return null;
     if (!path.startsWith("/")) path = "/drake/" + path;  // Drake's relative Meshcat paths
     return path;
   }
@@ -228,7 +279,7 @@
   // THREE.Points under a Meshcat path, found by walking the viewer's scene tree by name.
   function findCloudObjects(path) {
     const viewer = state.viewer;
-    if (!viewer) return [];
+    if (!viewer || !path) return [];
     let node = viewer.scene_tree;
     for (const name of path.split("/").filter((s) => s.length > 0)) {
       node = node && node.children ? node.children[name] : undefined;
@@ -239,79 +290,82 @@
     return found;
   }
 
-  // The hit cloud point in the cloud object's own frame, which is the left optical frame.
-  function localPoint(hit) {
+  // The capture stamp the cloud visualizer put on the drawn points (three.js userData).
+  function cloudStamp(points) {
+    return typeof points.userData === "number" && Number.isFinite(points.userData)
+      ? points.userData : null;
+  }
+
+  // The cloud point drawn nearest the cursor, within PICK_TOLERANCE_PX screen pixels, on the
+  // front surface there: {points, index, local (its position in the cloud's frame), pixels}.
+  function nearestCloudPoint(clouds, clientX, clientY) {
     const THREE = MeshCat.THREE;
-    const position = hit.object.geometry && hit.object.geometry.attributes.position;
-    if (position && Number.isInteger(hit.index) && hit.index < position.count) {
-      return new THREE.Vector3(position.getX(hit.index), position.getY(hit.index),
-        position.getZ(hit.index));
+    const viewer = state.viewer;
+    const camera = viewer.camera;
+    const rect = viewer.renderer.domElement.getBoundingClientRect();
+    viewer.scene.updateMatrixWorld(true);
+    camera.updateMatrixWorld(true);
+    const cx = clientX - rect.left;
+    const cy = clientY - rect.top;
+    const toView = new THREE.Matrix4();
+    const p = new THREE.Vector3();
+    const near = [];
+    for (const points of clouds) {
+      toView.multiplyMatrices(camera.matrixWorldInverse, points.matrixWorld);
+      const position = points.geometry.attributes.position;
+      for (let i = 0; i < position.count; i++) {
+        p.set(position.getX(i), position.getY(i), position.getZ(i)).applyMatrix4(toView);
+        const depth = -p.z;
+        if (!(depth > 0)) continue;
+        p.applyMatrix4(camera.projectionMatrix);
+        const sx = (p.x + 1) / 2 * rect.width;
+        const sy = (1 - p.y) / 2 * rect.height;
+        const pixels = Math.hypot(sx - cx, sy - cy);
+        if (pixels <= PICK_TOLERANCE_PX && Math.abs(p.z) <= 1) near.push({ points, index: i, depth, pixels });
+      }
     }
-    return hit.object.worldToLocal(hit.point.clone());
+    if (near.length === 0) return null;
+    const front = near.reduce((a, b) => (b.depth < a.depth ? b : a)).depth + FRONT_MARGIN_M;
+    const best = near.filter((c) => c.depth <= front).reduce((a, b) => (b.pixels < a.pixels ? b : a));
+    const position = best.points.geometry.attributes.position;
+    best.local = new THREE.Vector3(position.getX(best.index), position.getY(best.index),
+      position.getZ(best.index));
+    return best;
   }
 
   function pick3d(clientX, clientY) {
-    const THREE = MeshCat.THREE;
-    const viewer = state.viewer;
     const camera = state.status && state.status.camera;
     if (!camera || !["fx", "fy", "cx", "cy"].every((k) => Number.isFinite(camera[k]))) {
       showMessage("error", "3-D pick: /api/status has no camera intrinsics yet.");
       return;
     }
-    if (state.displayedStamp === null) {
-      showMessage("error", "3-D pick: no cloud frame on screen yet.");
+    const path = cloudPath();
+    if (!path) {
+      showMessage("error", "3-D pick: the server was given no Meshcat path for the cloud.");
       return;
     }
-    const path = cloudPath();
     const clouds = findCloudObjects(path);
     if (clouds.length === 0) {
       showMessage("error", `3-D pick: no point cloud at ${path} in the 3-D view.`);
       return;
     }
-    const canvas = viewer.renderer.domElement;
-    const rect = canvas.getBoundingClientRect();
-    const ndc = new THREE.Vector2(((clientX - rect.left) / rect.width) * 2 - 1,
-      -((clientY - rect.top) / rect.height) * 2 + 1);
-    viewer.scene.updateMatrixWorld(true);
-    viewer.camera.updateMatrixWorld(true);
-    const raycaster = new THREE.Raycaster();
-    raycaster.params.Points.threshold = RAY_THRESHOLD_M;
-    raycaster.setFromCamera(ndc, viewer.camera);
-    const hits = raycaster.intersectObjects(clouds, false);
-    if (hits.length === 0) {
-      showMessage("rejected", `3-D pick: no cloud point within ${RAY_THRESHOLD_M * 100} cm of the ray.`);
+    const hit = nearestCloudPoint(clouds, clientX, clientY);
+    if (!hit) {
+      showMessage("rejected", `3-D pick: no cloud point within ${PICK_TOLERANCE_PX} px of the cursor.`);
       return;
     }
-    // Of the points near the front of the ray, take the one closest to it.
-    const front = hits.filter((h) => h.distance < hits[0].distance + 0.05);
-    const hit = front.reduce((a, b) => (b.distanceToRay < a.distanceToRay ? b : a));
-    const p = localPoint(hit);
+    const stamp = cloudStamp(hit.points);
+    if (stamp === null) {
+      showMessage("error", "3-D pick: the drawn cloud carries no stamp yet; try again.");
+      return;
+    }
+    const p = hit.local;  // in the left camera's optical frame, where the cloud is drawn
     if (!(p.z > 0)) {
       showMessage("rejected", `3-D pick: the point is not in front of the camera (z = ${p.z.toFixed(3)} m).`);
       return;
     }
     // Pinhole projection; integer (u, v) are pixel centres, as for image clicks.
-    const u = camera.fx * p.x / p.z + camera.cx;
-    const v = camera.fy * p.y / p.z + camera.cy;
-    sendClick(u, v, state.displayedStamp, "3-D");
-  }
-
-  function watchShiftClicks(pane) {
-    let down = null;
-    pane.addEventListener("pointerdown", (e) => {
-      down = e.shiftKey ? { x: e.clientX, y: e.clientY } : null;
-    }, true);
-    pane.addEventListener("pointerup", (e) => {
-      const start = down;
-      down = null;
-      if (!start || !e.shiftKey) return;
-      if (Math.hypot(e.clientX - start.x, e.clientY - start.y) > DRAG_PIXELS) return;
-      try {
-        pick3d(e.clientX, e.clientY);
-      } catch (error) {
-        showMessage("error", `3-D pick failed: ${error.message}`);
-      }
-    }, true);
+    sendClick(camera.fx * p.x / p.z + camera.cx, camera.fy * p.y / p.z + camera.cy, stamp, "3-D");
   }
 
   function connectViewer(isReconnect) {
@@ -351,7 +405,13 @@
       note3d(`The 3-D viewer could not start (is WebGL available?): ${error.message}`);
       return;
     }
-    watchShiftClicks(pane);
+    watchClicks(pane, (e) => e.shiftKey, (e) => {
+      try {
+        pick3d(e.clientX, e.clientY);
+      } catch (error) {
+        showMessage("error", `3-D pick failed: ${error.message}`);
+      }
+    });
     connectViewer(false);
   }
 
@@ -399,7 +459,7 @@
 
   // ---- start ------------------------------------------------------------------------------
 
-  $("cloud").addEventListener("click", onCloudClick);
+  watchClicks($("cloud"), () => true, onCloudClick);
   startImagePoller("/api/frame", $("cloud"), $("cloud-stamp"), FRAME_POLL_MS, (stamp) => {
     state.displayedStamp = stamp;
     $("cloud-stamp").textContent = `stamp ${seconds(stamp)}`;
@@ -412,5 +472,5 @@
   setup3d();
 
   // For tests and the console.
-  window.pickreach = { state, findCloudObjects, pick3d, sendClick };
+  window.pickreach = { state, findCloudObjects, cloudStamp, nearestCloudPoint, pick3d, sendClick };
 })();
