@@ -45,6 +45,7 @@ import math
 import re
 import select
 import socket
+import sys
 import threading
 import time
 import urllib.parse
@@ -501,8 +502,11 @@ class _Server(ThreadingHTTPServer):
                 pass
 
     def handle_error(self, request, client_address) -> None:
-        _log.debug("PickServer: connection from %s ended with an error", client_address,
-                   exc_info=True)
+        if isinstance(sys.exc_info()[1], OSError):  # the client went away
+            _log.debug("PickServer: connection from %s failed", client_address, exc_info=True)
+        else:
+            self.pick._note_internal_error()
+            _log.exception("PickServer: internal error on a connection from %s", client_address)
 
 
 def _answer_busy(sock: socket.socket, limit: int) -> None:
@@ -580,6 +584,8 @@ class _Handler(BaseHTTPRequestHandler):
     def handle_one_request(self) -> None:
         self._reader.deadline = None
         self._answered = False
+        # For an answer before the request line is read:
+        self.command, self.requestline, self.request_version = "", "", "HTTP/1.0"
         try:
             super().handle_one_request()
         except _RequestTimeout:

@@ -633,12 +633,13 @@ def read_answer(sock: socket.socket) -> Reply:
 
 
 @pytest.mark.timeout(60)
-def test_a_request_dribbled_slower_than_the_deadline_gets_408_json(queue):
+@pytest.mark.parametrize("start", [b"GET /api/status HTTP/1.1\r\n", b"GET /api/stat"])
+def test_a_request_dribbled_slower_than_the_deadline_gets_408_json(queue, start):
     with PickServer(click_queue=queue, port=0, request_deadline=0.5) as server:
         wait_until_serving(server)
         with socket.create_connection(("127.0.0.1", server.port), timeout=30) as slow:
-            slow.sendall(b"GET /api/status HTTP/1.1\r\n")
-            # One header byte every 50 ms: each wait is short, the request never ends.
+            slow.sendall(start)
+            # One more byte every 50 ms: each wait is short, the request never ends.
             for _ in range(400):
                 if select.select([slow], [], [], 0.05)[0]:
                     break
