@@ -163,3 +163,40 @@ class Config:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_file(path) -> Config:
+        """The Config a YAML (or JSON) file describes: a mapping of sections to the fields that
+        differ from the defaults, or a whole ``to_dict()``, or a scripted_reach report (its
+        ``run.config``), so that a reported run can be reproduced. Unknown sections or fields
+        raise ValueError naming them and the allowed ones."""
+        from pydrake.common.yaml import yaml_load_file
+
+        data = yaml_load_file(str(path))
+        if isinstance(data, dict) and isinstance(data.get("run"), dict) and \
+                "config" in data["run"]:
+            data = data["run"]["config"]
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of config sections, got "
+                             f"{type(data).__name__}")
+        base = Config()
+        names = {f.name for f in dataclasses.fields(base)}
+        sections = {}
+        for name, values in data.items():
+            if name not in names:
+                raise ValueError(f"{path}: unknown config section {name!r}; allowed: "
+                                 f"{', '.join(sorted(names))}")
+            current = getattr(base, name)
+            if not dataclasses.is_dataclass(current):
+                sections[name] = values
+                continue
+            fields = {f.name: f for f in dataclasses.fields(current)}
+            if not isinstance(values, dict):
+                raise ValueError(f"{path}: section {name!r} must be a mapping of its fields")
+            unknown = sorted(set(values) - set(fields))
+            if unknown:
+                raise ValueError(f"{path}: unknown field {name}.{unknown[0]}; allowed: "
+                                 f"{', '.join(sorted(fields))}")
+            sections[name] = {k: tuple(v) if isinstance(getattr(current, k), tuple) else v
+                              for k, v in values.items()}
+        return base.with_overrides(**sections)

@@ -1,9 +1,10 @@
 """What both examples share: the command-line flags that map onto Config, and the log lines
-(one per pick, goal, rejection and arrival, as the seed's ROS_INFO lines)."""
+(one per pick, goal, rejection and arrival, as the 2013 notes' ROS_INFO lines)."""
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from diagram.config import Config
@@ -26,9 +27,29 @@ def _positive(text: str) -> float:
     return value
 
 
-def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    d = Config()
+def base_config(argv: list[str] | None) -> Config:
+    """The Config that ``--config FILE`` names in ``argv`` (the defaults without one); the
+    other flags then default to its values. Exits with status 2 on a bad file."""
+    pre = argparse.ArgumentParser(add_help=False, usage="%(prog)s --config FILE.yaml ...")
+    pre.add_argument("--config")
+    known, _ = pre.parse_known_args(argv)
+    if known.config is None:
+        return Config()
+    try:
+        return Config.from_file(known.config)
+    except (OSError, ValueError, RuntimeError) as e:
+        pre.error(f"--config: {e}")
+    raise AssertionError("unreachable")
+
+
+def add_config_flags(parser: argparse.ArgumentParser, d: Config | None = None) -> None:
+    """The scene and control flags, defaulting to ``d`` (the --config file's values)."""
+    d = d or Config()
     g = parser.add_argument_group("scene and control")
+    g.add_argument("--config", metavar="FILE.yaml", default=None,
+                   help="start from this config (YAML or JSON: sections of diagram/config.py, "
+                        "or a scripted_reach report, whose run.config is used); the flags "
+                        "below override it")
     g.add_argument("--resolution", type=_resolution, default=(d.stereo.width, d.stereo.height),
                    metavar="WxH", help="stereo camera resolution (default %(default)s)")
     g.add_argument("--stereo-rate", type=_positive, default=d.stereo.rate_hz, metavar="HZ",
@@ -38,28 +59,32 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", type=float, default=d.stereo.noise_std, metavar="STD",
                    help="camera image noise, grey levels (default %(default)s)")
     g.add_argument("--mode", choices=("commanded", "actual"), default=d.reach.mode,
-                   help="integrate onto the commanded angles (the seed, converges despite droop)"
-                        " or the measured ones (gentle, keeps the droop); default %(default)s")
-    g.add_argument("--no-anti-windup", action="store_true",
-                   help="let the joint command integrate without bound (the seed's behaviour)")
+                   help="integrate onto the commanded angles (the 2013 notes' way: converges "
+                        "despite droop) or the measured ones (gentle, keeps the droop); default "
+                        "%(default)s")
+    g.add_argument("--no-anti-windup", action="store_false", dest="anti_windup",
+                   default=d.reach.anti_windup,
+                   help="let the joint command integrate without bound (as the 2013 notes' "
+                        "node did)")
     g.add_argument("--max-step", type=_positive, default=d.reach.max_step, metavar="RAD",
                    help="max joint change per Jacobian-transpose step (default %(default)s)")
     g.add_argument("--reach-rate", type=_positive, default=1.0 / d.reach.period, metavar="HZ",
                    help="Jacobian-transpose steps per second (default %(default)s)")
-    g.add_argument("--neck-scan", action="store_true",
+    g.add_argument("--neck-scan", action="store_true", default=d.neck_scan.enabled,
                    help="sweep the neck slowly so that the cameras move")
-    g.add_argument("--gravity-ff", action="store_true",
+    g.add_argument("--gravity-ff", action="store_true", default=d.plant.gravity_feedforward,
                    help="add gravity feed-forward to the arm's PD (no droop)")
     g.add_argument("--time-step", type=_positive, default=d.plant.time_step, metavar="S",
                    help="plant time step (default %(default)s)")
 
 
-def config_from_flags(args: argparse.Namespace, **overrides) -> Config:
+def config_from_flags(args: argparse.Namespace, base: Config | None = None,
+                      **overrides) -> Config:
     w, h = args.resolution
-    cfg = Config().with_overrides(
+    cfg = (base or Config()).with_overrides(
         stereo={"width": w, "height": h, "rate_hz": args.stereo_rate, "mode": args.stereo_mode,
                 "noise_std": args.noise},
-        reach={"mode": args.mode, "anti_windup": not args.no_anti_windup,
+        reach={"mode": args.mode, "anti_windup": args.anti_windup,
                "max_step": args.max_step, "period": 1.0 / args.reach_rate},
         neck_scan={"enabled": args.neck_scan},
         plant={"gravity_feedforward": args.gravity_ff, "time_step": args.time_step},
@@ -71,17 +96,28 @@ def _xyz(v) -> str:
     return "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
 
 
+def describe_pick(pick: dict) -> str:
+    """One log line for one pick result (PickResult.to_dict())."""
+    u, v = pick["pixel"]
+    head = f"pick #{pick['seq']} at pixel ({u:.1f}, {v:.1f})"
+    if pick["accepted"]:
+        p = pick["point"]
+        sigma = pick["uncertainty"] or 0.0
+        return (f"{head} accepted: {_xyz(p['xyz'])} m in {p['frame']} at stamp "
+                f"{p['stamp']:.4f} s, {pick['support']} points, ±{sigma * 1000:.1f} mm")
+    return f"{head} rejected: {pick['reason']}"
+
+
 class EventLog:
-    """Prints one line for each new pick, goal, rejection and arrival."""
+    """Prints one line for every pick (in order, none skipped), goal, rejection, arrival and
+    block, like the ROS_INFO lines of the 2013 notes' nodes."""
 
     def __init__(self, stream=None) -> None:
         self._out = stream or sys.stdout
-        self._pick_count = 0
+        self._pick_seq = 0
         self._goal_seq = 0
         self._rejected = 0
-        self._arrived = False
-        self._goal_time = None
-        self._paused = False
+        self._mode = "idle"
         self.lines: list[str] = []
 
     def _say(self, t: float, text: str) -> None:
@@ -89,34 +125,82 @@ class EventLog:
         self.lines.append(line)
         print(line, file=self._out, flush=True)
 
-    def update(self, t: float, selector_status: dict | None, reach_status: dict | None) -> None:
-        if selector_status is not None:
-            count = selector_status["accepted"] + selector_status["rejected"]
-            if count != self._pick_count:
-                self._pick_count = count
-                pick = selector_status["last_pick"]
-                if pick and pick["accepted"]:
-                    p = pick["point"]
-                    sigma = pick["uncertainty"] or 0.0
-                    self._say(t, f"pick accepted: {_xyz(p['xyz'])} m in {p['frame']} at stamp "
-                                 f"{p['stamp']:.2f} s, {pick['support']} points, "
-                                 f"±{sigma * 1000:.1f} mm")
-                elif pick:
-                    self._say(t, f"pick rejected: {pick['reason']}")
-        if reach_status is not None:
-            if reach_status["num_rejected"] != self._rejected:
-                self._rejected = reach_status["num_rejected"]
-                self._say(t, f"goal rejected: {reach_status['reason']}")
-            if reach_status["goal_seq"] != self._goal_seq and not reach_status["rejected"]:
-                self._goal_seq = reach_status["goal_seq"]
-                self._arrived = False
-                self._goal_time = t
-                self._say(t, f"new goal in pelvis: {_xyz(reach_status['goal_pelvis'])} m")
-            if reach_status["arrived"] and not self._arrived and self._goal_time is not None:
-                self._arrived = True
-                self._say(t, f"arrived: hand error {reach_status['hand_error_norm'] * 1000:.1f}"
-                             f" mm, {t - self._goal_time:.1f} s after the goal")
-            if reach_status["paused"] and not self._paused:
-                self._say(t, "hand blocked: integration paused (anti-windup), pressing with "
-                             "bounded force")
-            self._paused = reach_status["paused"]
+    def new_picks(self, selector_status) -> list[dict]:
+        """The pick results (dicts) not yet logged, oldest first; marks them logged."""
+        if selector_status is None:
+            return []
+        picks = [r.to_dict() for r in selector_status.since(self._pick_seq)]
+        if picks:
+            self._pick_seq = picks[-1]["seq"]
+        return picks
+
+    def update(self, t: float, selector_status, reach_status) -> list[dict]:
+        """Logs what changed; returns the new pick results (for the page)."""
+        picks = self.new_picks(selector_status)
+        for pick in picks:
+            self._say(t, describe_pick(pick))
+        r = reach_status
+        if r is None:
+            return picks
+        if r.num_rejected != self._rejected:
+            self._rejected = r.num_rejected
+            self._say(t, f"goal rejected: {r.reason}")
+        if r.goal_seq != self._goal_seq and r.goal_time is not None and (
+                r.goal_pelvis is not None and not r.rejected):
+            self._goal_seq = r.goal_seq
+            self._mode = "reaching"
+            self._say(t, f"new goal in pelvis: {_xyz(r.goal_pelvis)} m, hand error "
+                         f"{r.hand_error_norm * 1000:.1f} mm")
+        if r.mode != self._mode and r.goal_time is not None:
+            since = t - r.goal_time
+            if r.mode == "arrived":
+                self._say(t, f"arrived: hand error {r.hand_error_norm * 1000:.1f} mm, "
+                             f"{since:.1f} s after the goal")
+            elif r.mode == "blocked":
+                self._say(t, f"blocked {since:.1f} s after the goal: {r.reason}")
+            self._mode = r.mode
+        return picks
+
+
+class StopSignals:
+    """SIGINT (Ctrl-C) and SIGTERM stop a run cleanly, with its summary and exit status
+    128 + signal number (130 for Ctrl-C).
+
+    Before ``running()`` (while the diagram is built) the first signal raises
+    KeyboardInterrupt at once; after it the signal only sets ``requested``, which the run loop
+    checks between chunks. Any later signal is ignored with a note, so a second Ctrl-C never
+    interrupts the clean-up.
+    """
+
+    def __init__(self, stream=None) -> None:
+        self._out = stream or sys.stderr
+        self.signum: int | None = None
+        self._raise = True
+        self._previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + int(self.signum) if self.signum is not None else 0
+
+    def running(self) -> None:
+        self._raise = False
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            print(f"\n{signal.Signals(signum).name}: already stopping", file=self._out,
+                  flush=True)
+            return
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: stopping", file=self._out, flush=True)
+        if self._raise:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)

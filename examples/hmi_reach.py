@@ -13,45 +13,50 @@ import argparse
 import sys
 import time
 
-from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import BuiltDiagram, build_diagram
+from diagram.config import Config
 from diagram.pick_server import PickServer
-from examples.common import EventLog, add_config_flags, config_from_flags
+from examples.common import (
+    EventLog,
+    StopSignals,
+    add_config_flags,
+    base_config,
+    config_from_flags,
+)
 
 
 def page_status(built: BuiltDiagram, context) -> dict:
     """What the page's /api/status shows, read from the diagram's output ports."""
-    t = context.get_time()
-    out: dict = {"sim_time": t}
+    out: dict = {"sim_time": context.get_time(), "cloud_path": built.config.meshcat.cloud_path}
     stereo = built.systems.get("stereo")
     if stereo is not None:
         k = stereo.intrinsics
         out["camera"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
                          "height": k.height}
-        out["cloud_path"] = built.config.meshcat.cloud_path
     reach = built.systems.get("reach")
     if reach is not None:
         rs = reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
-        out["arm"] = {k: rs[k] for k in ("mode", "control_mode", "anti_windup", "goal_seq",
-                                         "rejected", "reason", "paused", "arrived")}
-        out["goal"] = rs["goal_pelvis"]
+        out["arm"] = {k: getattr(rs, k) for k in (
+            "mode", "reason", "control_mode", "anti_windup", "goal_seq", "rejected", "arrived",
+            "blocked", "goal_time")}
+        out["goal"] = rs.goal_pelvis
         out["goal_frame"] = "pelvis"
-        out["hand_error"] = rs["hand_error_norm"]
+        out["hand_error"] = rs.hand_error_norm
     return out
 
 
 class PagePublisher:
-    """Copies the newest stereo frame and the statuses to the pick page after each step."""
+    """Hands the page the newest stereo frame, every new pick result (in order) and the status
+    after each chunk of simulated time."""
 
     def __init__(self, built: BuiltDiagram, server: PickServer) -> None:
         self._built = built
         self._server = server
         self._frame_index = None
-        self._pick_count = None
 
-    def publish(self, context) -> None:
+    def publish(self, context, new_picks: list[dict]) -> None:
         built, server = self._built, self._server
         stereo = built.systems.get("stereo")
         if stereo is not None:
@@ -60,33 +65,32 @@ class PagePublisher:
                 self._frame_index = frame.index
                 server.publish_frame(frame.cloud_rgba, frame.cloud.header.stamp,
                                      frame.left_rgba[:, :, :3])
-        selector = built.systems.get("selector")
-        if selector is not None:
-            ss = selector.status_output_port().Eval(selector.GetMyContextFromRoot(context))
-            count = ss["accepted"] + ss["rejected"]
-            if count != self._pick_count and ss["last_pick"] is not None:
-                server.publish_pick(ss["last_pick"])
-            self._pick_count = count
+        if new_picks:
+            server.publish_picks(new_picks)
         server.publish_status(page_status(built, context))
 
 
-def statuses(built: BuiltDiagram, context) -> tuple[dict | None, dict | None]:
+def statuses(built: BuiltDiagram, context):
+    """(SelectorStatus or None, ReachStatus or None) read from the systems' status ports."""
     sel, reach = built.systems.get("selector"), built.systems.get("reach")
     return (sel.status_output_port().Eval(sel.GetMyContextFromRoot(context)) if sel else None,
             reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
             if reach else None)
 
 
-def make_parser() -> argparse.ArgumentParser:
+def make_parser(base: Config | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m examples.hmi_reach",
         description="Interactive pickreach: Meshcat plus the pick page, in real time. Click a "
-                    "point of the stereo cloud image and the robot's right hand goes there.")
+                    "point of the stereo cloud image and the robot's right hand goes there. "
+                    "Re-creates the two ROS nodes of Wyatt Newman's 2013 notes on point-cloud "
+                    "HMIs (point_cloud_HMI and hand_follow_hmi).")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="simulated seconds to run (default: until Ctrl-C)")
-    parser.add_argument("--port", type=int, default=7001,
+    defaults = base or Config()
+    parser.add_argument("--port", type=int, default=defaults.server.port,
                         help="pick page port on 127.0.0.1 (default %(default)s; 0 = any free)")
-    parser.add_argument("--meshcat-port", type=int, default=None,
+    parser.add_argument("--meshcat-port", type=int, default=defaults.meshcat.port,
                         help="Meshcat port (default: Drake's choice, 7000 or the next free)")
     parser.add_argument("--realtime-rate", type=float, default=1.0, metavar="R",
                         help="target simulated seconds per wall second (default %(default)s; "
@@ -97,67 +101,86 @@ def make_parser() -> argparse.ArgumentParser:
                              "later with the capture stamp)")
     parser.add_argument("--record", metavar="FILE.html", default=None,
                         help="record the run with Meshcat and write a standalone HTML file")
-    add_config_flags(parser)
+    add_config_flags(parser, defaults)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = make_parser().parse_args(argv)
+    base = base_config(argv)
+    args = make_parser(base).parse_args(argv)
+    args.base_config = base
     if args.duration is not None and args.duration <= 0:
         print(f"--duration {args.duration} must be positive", file=sys.stderr)
         return 2
-    cfg = config_from_flags(args, server={"port": args.port},
+    stop = StopSignals()
+    try:
+        return _run(args, stop)
+    except KeyboardInterrupt:          # a signal while the diagram was being built
+        return stop.exit_status or 130
+    finally:
+        stop.restore()
+
+
+def _run(args, stop: StopSignals) -> int:
+    cfg = config_from_flags(args, args.base_config, server={"port": args.port},
                             meshcat={"port": args.meshcat_port})
-    meshcat = Meshcat(args.meshcat_port) if args.meshcat_port else Meshcat()
-    print(f"Meshcat:   {meshcat.web_url()}", flush=True)
+    print(f"building the diagram ({cfg.stereo.width}x{cfg.stereo.height} stereo at "
+          f"{cfg.stereo.rate_hz:g} Hz)", flush=True)
+    built = build_diagram(cfg, pipelined_stereo=not args.synchronous_stereo)
+    meshcat = built.meshcat
     # Look over the robot's right shoulder at the controls.
     meshcat.SetCameraPose([-0.9, -1.1, 1.9], [0.45, -0.1, 0.8])
-    built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=not args.synchronous_stereo)
     server = PickServer(click_queue=built.click_queue, host=cfg.server.host, port=args.port,
-                        meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout)
+                        meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout,
+                        cloud_path=cfg.meshcat.cloud_path)
     try:
         server.start()
     except OSError as e:
         print(f"cannot serve the pick page on {cfg.server.host}:{args.port}: {e}; "
               f"try --port 0", file=sys.stderr)
         return 2
+    stop.running()                     # from here a signal stops the loop between chunks
+    print(f"Meshcat:   {meshcat.web_url()}", flush=True)
     print(f"Pick page: {server.url}", flush=True)
-    context = built.create_context()
-    simulator = Simulator(built.diagram, context)
-    simulator.set_target_realtime_rate(args.realtime_rate)
     visualizer = built.systems.get("meshcat_visualizer")
-    if args.record and visualizer is not None:
-        visualizer.StartRecording()
-    simulator.Initialize()
-    publisher = PagePublisher(built, server)
-    log = EventLog()
-    chunk = 0.05
     wall0 = time.perf_counter()
-    print("running" + (f" for {args.duration} s" if args.duration else "; Ctrl-C stops"),
-          flush=True)
+    context = None
     try:
-        while args.duration is None or context.get_time() < args.duration - 1e-9:
+        context = built.create_context()
+        simulator = Simulator(built.diagram, context)
+        simulator.set_target_realtime_rate(args.realtime_rate)
+        if args.record and visualizer is not None:
+            visualizer.StartRecording()
+        simulator.Initialize()
+        publisher = PagePublisher(built, server)
+        log = EventLog()
+        chunk = 0.05
+        print("running" + (f" for {args.duration} s" if args.duration else "; Ctrl-C stops"),
+              flush=True)
+        while not stop.requested and (args.duration is None
+                                      or context.get_time() < args.duration - 1e-9):
             t_next = context.get_time() + chunk
             if args.duration is not None:
                 t_next = min(t_next, args.duration)
             simulator.AdvanceTo(t_next)
-            publisher.publish(context)
-            log.update(context.get_time(), *statuses(built, context))
-    except KeyboardInterrupt:
-        print("\ninterrupted; stopping", flush=True)
+            new_picks = log.update(context.get_time(), *statuses(built, context))
+            publisher.publish(context, new_picks)
     finally:
         server.stop()
+        stereo = built.systems.get("stereo")
+        if stereo is not None:
+            stereo.close()
         wall = time.perf_counter() - wall0
-        t = context.get_time()
-        print(f"simulated {t:.2f} s in {wall:.2f} s wall (realtime factor {t / wall:.2f})",
-              flush=True)
+        t = context.get_time() if context is not None else 0.0
+        print(f"simulated {t:.2f} s in {wall:.2f} s wall (realtime factor "
+              f"{t / wall if wall > 0 else 0:.2f})", flush=True)
         if args.record and visualizer is not None:
             visualizer.StopRecording()
             visualizer.PublishRecording()
             with open(args.record, "w") as f:
                 f.write(meshcat.StaticHtml())
             print(f"recording written to {args.record}", flush=True)
-    return 0
+    return stop.exit_status
 
 
 if __name__ == "__main__":

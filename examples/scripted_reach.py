@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -18,13 +19,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 from pydrake.systems.analysis import Simulator
+from tqdm import tqdm
 
 from diagram.build import BuiltDiagram, build_diagram
 from diagram.cameras import pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
 from diagram.ground_truth import ground_truth, named_target_points, visible_surface_point
+from diagram.systems.click_selector import STAMP_TOLERANCE
 from diagram.types import Click
-from examples.common import EventLog, add_config_flags, config_from_flags
+from examples.common import (
+    EventLog,
+    StopSignals,
+    add_config_flags,
+    base_config,
+    config_from_flags,
+)
 
 CHUNK = 0.05          # s of simulated time between looks at the diagram
 
@@ -43,7 +52,9 @@ class PickRecord:
     pixel: tuple
     image_stamp: float
     ticket: object
+    image: np.ndarray | None = None   # the cloud image the click was made on (RGB)
     result: dict | None = None
+    blocked_reason: str = ""
     pick_error: float | None = None
     goal_pelvis: list | None = None
     arrived_at: float | None = None
@@ -69,6 +80,7 @@ class PickRecord:
             "time_to_arrive": (round(self.arrived_at - self.at, 3)
                                if self.arrived_at is not None else None),
             "final_hand_error": self.final_hand_error,
+            "blocked_reason": self.blocked_reason,
         }
 
 
@@ -101,8 +113,10 @@ def _parse(argv):
     parser.add_argument("--record", metavar="FILE.html", default=None,
                         help="record the run with Meshcat into a standalone HTML file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_config_flags(parser)
+    base = base_config(argv)
+    add_config_flags(parser, base)
     args = parser.parse_args(argv)
+    args.base_config = base
     if len(args.at) != len(args.pick):
         parser.error(f"give one --at per --pick: {len(args.pick)} --pick and {len(args.at)} "
                      f"--at")
@@ -116,35 +130,6 @@ def _parse(argv):
     return args
 
 
-class _Progress:
-    """A progress bar on a terminal; a line every few seconds of wall time otherwise."""
-
-    def __init__(self, total: float | None, enabled: bool) -> None:
-        self.total, self.enabled = total, enabled
-        self._tty = sys.stderr.isatty()
-        self._last_wall = -1e9
-
-    def show(self, t: float, wall: float, note: str = "") -> None:
-        if not self.enabled or wall - self._last_wall < (0.25 if self._tty else 5.0):
-            return
-        self._last_wall = wall
-        rtf = t / wall if wall > 0 else 0.0
-        if self.total:
-            n = int(30 * min(t / self.total, 1.0))
-            bar = "[" + "#" * n + "-" * (30 - n) + f"] {t:6.2f}/{self.total:.2f} s"
-        else:
-            bar = f"[sim {t:6.2f} s]"
-        text = f"{bar}  realtime x{rtf:.2f}  {note}"
-        if self._tty:
-            print(f"\r{text:90.90s}", end="", file=sys.stderr, flush=True)
-        else:
-            print(text, file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.enabled and self._tty:
-            print(file=sys.stderr)
-
-
 def _latest_frame(built: BuiltDiagram, context):
     stereo = built.systems["stereo"]
     return stereo.frame(stereo.GetMyContextFromRoot(context))
@@ -154,16 +139,16 @@ def _truth_at_pixel(built: BuiltDiagram, context, frame, u: float, v: float):
     """The true surface point under pixel (u, v) of ``frame`` (its optical frame), from a Drake
     depth render at the frame's capture pose."""
     z, _ = ground_truth(built.scene_graph, context, built.config.stereo, frame.X_WC)
-    iu, iv = int(round(u)), int(round(v))
+    iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
     k = frame.cloud.intrinsics
     if not (0 <= iu < k.width and 0 <= iv < k.height) or not np.isfinite(z[iv, iu]):
         return None
     return pixel_points(z, k)[iv, iu]
 
 
-def run(args) -> dict:
-    cfg = config_from_flags(args, meshcat={"enabled": bool(args.meshcat or args.record)},
-                            server={"enabled": False})
+def run(args, stop: StopSignals | None = None) -> dict:
+    cfg = config_from_flags(args, args.base_config,
+                            meshcat={"enabled": bool(args.meshcat or args.record)})
     queue = ClickQueue()
     built = build_diagram(cfg, click_queue=queue)
     context = built.create_context()
@@ -173,6 +158,8 @@ def run(args) -> dict:
     if args.record and visualizer is not None:
         visualizer.StartRecording()
     sim.Initialize()
+    if stop is not None:
+        stop.running()
     if built.meshcat is not None:
         print(f"Meshcat: {built.meshcat.web_url()}", flush=True)
 
@@ -189,7 +176,11 @@ def run(args) -> dict:
     errors_t: list[tuple[float, float]] = []
     wall0 = time.perf_counter()
     duration = args.duration
-    progress = _Progress(duration, not args.no_progress)
+    bar = ("{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}{postfix}]" if duration
+           else "{n:.2f} sim s [{elapsed}{postfix}]")
+    # A line every 5 s of wall time when stderr is a file or a pipe, not a stream of \r.
+    progress = tqdm(total=duration, disable=args.no_progress, file=sys.stderr, bar_format=bar,
+                    mininterval=0.25 if sys.stderr.isatty() else 5.0)
     next_target_time = args.first_at
 
     def submit(plan: PickPlan, t: float) -> PickRecord:
@@ -200,9 +191,10 @@ def run(args) -> dict:
         else:
             u, v = plan.pixel
         ticket = queue.put(Click(float(u), float(v), frame.cloud.header.stamp, "script"))
-        return PickRecord(plan, t, (u, v), frame.cloud.header.stamp, ticket)
+        return PickRecord(plan, t, (u, v), frame.cloud.header.stamp, ticket,
+                          image=np.ascontiguousarray(frame.cloud_rgba[:, :, :3]))
 
-    while True:
+    while stop is None or not stop.requested:
         t = context.get_time()
         if duration is not None and t >= duration - 1e-9:
             break
@@ -219,10 +211,12 @@ def run(args) -> dict:
         sim.AdvanceTo(t + CHUNK if duration is None else min(t + CHUNK, duration))
         t = context.get_time()
         status = reach.status_output_port().Eval(reach_ctx)
+        progress.set_postfix_str(f"pick {len(records)}, arm {status.mode}", refresh=False)
+        progress.update(t - progress.n)
         log.update(t, selector.status_output_port().Eval(selector.GetMyContextFromRoot(
             context)), status)
-        if status["hand_error_norm"] is not None:
-            errors_t.append((t, status["hand_error_norm"]))
+        if status.hand_error_norm is not None:
+            errors_t.append((t, status.hand_error_norm))
         rec = active
         if rec is None or rec.done_at is not None:
             continue
@@ -238,20 +232,19 @@ def run(args) -> dict:
                 rec.done_at = t
                 next_target_time = t
         point = (rec.result or {}).get("point") or {}
-        if point and status["goal_seq"] == point.get("seq"):   # the integrator has this pick
-            rec.goal_pelvis = status["goal_pelvis"]
-            err = status["hand_error_norm"]
+        if point and status.goal_seq == point.get("seq"):   # the integrator has this pick
+            rec.goal_pelvis = list(status.goal_pelvis)
+            err = status.hand_error_norm
             rec.final_hand_error = err
             if rec.arrived_at is None and err is not None and err < tol:
                 rec.arrived_at = t
+            rec.blocked_reason = status.reason if status.blocked else ""
         settled = rec.arrived_at is not None and t - rec.arrived_at >= args.settle - 1e-9
         timed_out = t - rec.at >= args.timeout - 1e-9
-        if rec.result is not None and (settled or timed_out) and (
+        if rec.result is not None and (settled or timed_out or rec.blocked_reason) and (
                 plans or targets or duration is None):
             rec.done_at = t
             next_target_time = t
-        progress.show(t, time.perf_counter() - wall0,
-                      f"pick {len(records)}: {rec.plan.target or rec.pixel}")
     progress.close()
     wall = time.perf_counter() - wall0
     sim_t = context.get_time()
@@ -273,7 +266,7 @@ def run(args) -> dict:
 
 def _frame_with_stamp(built, context, stamp):
     frame = _latest_frame(built, context)
-    if abs(frame.cloud.header.stamp - stamp) < 1e-6:
+    if abs(frame.cloud.header.stamp - stamp) <= STAMP_TOLERANCE:
         return frame
     # The selector keeps recent clouds; for the truth we only need the capture pose, which the
     # transform store has: rebuild X_WC from it.
@@ -310,23 +303,67 @@ def _plots(out: Path, built, context, records, errors_t, tol) -> None:
     fig.tight_layout()
     fig.savefig(out / "hand_error.png")
     plt.close(fig)
-    frame = _latest_frame(built, context)
-    img = cv2.cvtColor(np.ascontiguousarray(frame.cloud_rgba[:, :, :3]), cv2.COLOR_RGB2BGR)
+    _click_panels(out / "clicks.png", records)
+
+
+# Colour-blind-safe marker colours (Okabe & Ito, 2008), BGR: blue for an accepted pick,
+# orange for a rejected one; shapes differ too (circle / cross).
+_ACCEPTED_BGR = (178, 114, 0)
+_REJECTED_BGR = (0, 159, 230)
+
+
+def _click_panels(path: Path, records, panel_width: int = 480) -> None:
+    """One panel per pick: the cloud image the click was made on, the click marked, and the
+    pick's outcome and error written under it."""
+    panels = []
     for i, r in enumerate(records):
-        u, v = (int(round(c)) for c in r.pixel)
-        ok = bool((r.result or {}).get("accepted"))
-        color = (0, 220, 0) if ok else (255, 255, 255)
-        cv2.circle(img, (u, v), 9, color, 2, cv2.LINE_AA)
-        cv2.putText(img, f"{i + 1} {r.plan.target or ''}", (u + 12, v - 6),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
-    cv2.putText(img, f"cloud image, stamp {frame.cloud.header.stamp:.2f} s (red: no stereo)",
-                (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.imwrite(str(out / "clicks.png"), img)
+        if r.image is None:
+            continue
+        img = cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR)
+        scale = panel_width / img.shape[1]
+        img = cv2.resize(img, (panel_width, round(img.shape[0] * scale)),
+                         interpolation=cv2.INTER_AREA)
+        u, v = (round(c * scale) for c in r.pixel)
+        res = r.result or {}
+        ok = bool(res.get("accepted"))
+        color = _ACCEPTED_BGR if ok else _REJECTED_BGR
+        cv2.circle(img, (u, v), 10, (255, 255, 255), 4, cv2.LINE_AA)
+        if ok:
+            cv2.circle(img, (u, v), 10, color, 2, cv2.LINE_AA)
+        else:
+            for d in (-1, 1):
+                cv2.line(img, (u - 8, v - 8 * d), (u + 8, v + 8 * d), color, 2, cv2.LINE_AA)
+        if ok:
+            err = (f", pick error {r.pick_error * 1000:.1f} mm" if r.pick_error is not None
+                   else "")
+            text = f"#{i + 1} {r.plan.target or ''} accepted{err}"
+        else:
+            text = f"#{i + 1} rejected: {res.get('reason', 'not handled')}"
+        caption = np.full((44, panel_width, 3), 255, np.uint8)
+        cv2.putText(caption, text[:70], (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+        cv2.putText(caption, f"clicked at t={r.at:.2f} s on the image stamped "
+                             f"{r.image_stamp:.2f} s", (6, 36), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (60, 60, 60), 1, cv2.LINE_AA)
+        panels.append(np.vstack([img, caption]))
+    if not panels:
+        return
+    cols = min(2, len(panels))
+    blank = np.full_like(panels[0], 255)
+    rows = [np.hstack(panels[k:k + cols] + [blank] * (cols - len(panels[k:k + cols])))
+            for k in range(0, len(panels), cols)]
+    cv2.imwrite(str(path), np.vstack(rows))
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
-    report = run(args)
+    stop = StopSignals()
+    try:
+        report = run(args, stop)
+    except KeyboardInterrupt:           # a signal while the diagram was being built
+        return stop.exit_status or 130
+    finally:
+        stop.restore()
     for p in report["picks"]:
         err = p["final_hand_error"]
         print(f"{p['target'] or 'pixel'} at {p['pixel']}: "
@@ -341,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(report, indent=2))
         print(f"report written to {args.report}")
-    return 0
+    return stop.exit_status
 
 
 if __name__ == "__main__":

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -97,7 +99,8 @@ class App:
         return urllib.request.urlopen(self.page.rstrip("/") + path, timeout=timeout)
 
     def wait_for_frame(self) -> float:
-        for _ in range(600):            # bounded: each try waits on the server, not a sleep
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:      # each try waits on the server, not a sleep
             try:
                 with self.get("/api/frame") as r:
                     return float(r.headers["X-Stamp"])
@@ -108,9 +111,10 @@ class App:
                     pass
         raise AssertionError("no stereo frame reached the page")
 
-    def stop(self) -> tuple[int, str]:
+    def stop(self, signum: int = signal.SIGINT, times: int = 1) -> tuple[int, str]:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            for _ in range(times):
+                self.proc.send_signal(signum)
         out, _ = self.proc.communicate(timeout=60)
         self.lines += out.splitlines()
         return self.proc.returncode, "\n".join(self.lines)
@@ -140,7 +144,8 @@ def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint
                 headers={"Content-Type": "application/json"}), timeout=10)
         assert bad.value.code == 400
         assert "error" in json.loads(bad.value.read())
-        for _ in range(2000):            # bounded: until the goal reaches the integrator
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:      # until the goal reaches the integrator
             with app.get("/api/status") as r:
                 status = json.loads(r.read())
             if status["arm"]["goal_seq"] >= 1 and status["goal"] is not None:
@@ -150,9 +155,44 @@ def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint
     finally:
         code, output = app.stop()
     print(output[-2000:])
-    assert code == 0, output
-    assert "interrupted; stopping" in output
-    assert "pick accepted" in output and "new goal in pelvis" in output
+    assert code == 130, output
+    assert "SIGINT: stopping" in output and "simulated " in output
+    assert "Traceback" not in output and "Exception ignored" not in output
+    assert re.search(r"pick #1 at pixel \([0-9.]+, [0-9.]+\) accepted", output), output
+    assert "new goal in pelvis" in output
+    # The page's click is logged once.
+    assert len(re.findall(r"pick #\d+ at pixel", output)) == 1, output
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_and_a_double_ctrl_c_stop_as_cleanly_as_one_ctrl_c():
+    app = App()
+    code, output = app.stop(signal.SIGTERM)
+    assert code == 143, output
+    assert "SIGTERM: stopping" in output and "simulated " in output
+    assert "Traceback" not in output
+    app = App()
+    code, output = app.stop(signal.SIGINT, times=2)
+    assert code == 130, output
+    assert "Traceback" not in output and "Exception ignored" not in output, output
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_while_the_diagram_is_built_exits_130_without_a_traceback():
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "examples.hmi_reach", "--port", "0", *SMALL], cwd=ROOT, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("building the diagram"):
+            proc.send_signal(signal.SIGINT)
+            break
+    out, _ = proc.communicate(timeout=60)
+    output = "".join(lines) + out
+    assert proc.returncode == 130, output
+    assert "Traceback" not in output and "Exception ignored" not in output, output
 
 
 def _malformed_requests(n: int, seed: int = 7):
@@ -212,7 +252,7 @@ def test_hundreds_of_malformed_requests_to_the_running_app_get_4xx_and_it_keeps_
 @pytest.mark.timeout(300)
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser at {CHROMIUM}; "
                     "install Debian's chromium (.ci/run does)")
-def test_browser_click_on_the_shifter_handle_shows_the_accepted_point():
+def test_browser_click_on_the_shifter_handle_shows_the_accepted_point(tmp_path):
     from playwright.sync_api import sync_playwright
 
     u, v = _shifter_pixel(640, 360)
@@ -237,12 +277,28 @@ def test_browser_click_on_the_shifter_handle_shows_the_accepted_point():
                 "() => document.querySelector('#pick-result').dataset.state === 'accepted'",
                 timeout=60000)
             text = page.locator("#pick-result").inner_text()
-            shot = ROOT / "out" / "pick_page.png"
-            shot.parent.mkdir(exist_ok=True)
-            page.screenshot(path=str(shot))
+            page.screenshot(path=str(tmp_path / "pick_page.png"))
             browser.close()
         print("page shows:", text)
-        assert "left_camera_optical_frame" in text or "mm" in text
+        assert "left_camera_optical_frame" in text, text
+        assert re.search(r"[-+]?\d+(\.\d+)? mm", text), text
     finally:
         code, output = app.stop()
     assert code == 0, output
+
+
+def test_a_report_s_config_is_loadable_and_bad_config_files_are_named(tmp_path, capsys):
+    from diagram.config import Config
+
+    cfg = Config().with_overrides(stereo={"width": 320, "height": 240},
+                                  reach={"max_step": 0.02, "anti_windup": False})
+    (tmp_path / "report.json").write_text(json.dumps({"run": {"config": cfg.to_dict()}}))
+    assert Config.from_file(tmp_path / "report.json") == cfg
+    (tmp_path / "few.yaml").write_text("reach:\n  max_step: 0.03\n")
+    assert Config.from_file(tmp_path / "few.yaml").reach.max_step == 0.03
+    (tmp_path / "bad.yaml").write_text("stereo:\n  widht: 640\n")
+    with pytest.raises(SystemExit) as e:
+        scripted_reach.main(["--config", str(tmp_path / "bad.yaml"), "--target",
+                             "shifter_handle"])
+    assert e.value.code == 2
+    assert "unknown field stereo.widht" in capsys.readouterr().err
