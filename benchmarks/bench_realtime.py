@@ -90,7 +90,8 @@ def realtime_table(seconds: float, resolutions, with_meshcat: bool) -> None:
 def latency_row(clicks: int, resolution) -> list[str]:
     """Wall time from POST /api/click to the integrator's goal changing, running in real time."""
     from diagram.pick_server import PickServer
-    from examples.hmi_reach import PagePublisher
+    from examples.common import EventLog
+    from examples.hmi_reach import PagePublisher, statuses
 
     w, h = resolution
     cfg = Config().with_overrides(meshcat={"enabled": False}, stereo={"width": w, "height": h})
@@ -101,6 +102,7 @@ def latency_row(clicks: int, resolution) -> list[str]:
     sim.set_target_realtime_rate(1.0)
     sim.Initialize()
     publisher = PagePublisher(built, server)
+    log = EventLog()                                # only for its new_picks: prints nothing
     reach = built.systems["reach"]
     rc = reach.GetMyContextFromRoot(context)
     plant = built.plant
@@ -149,7 +151,7 @@ def latency_row(clicks: int, resolution) -> list[str]:
     last_seq = 0
     while not done.is_set() and time.perf_counter() - wall0 < 60:
         sim.AdvanceTo(context.get_time() + 0.01)
-        publisher.publish(context)
+        publisher.publish(context, log.new_picks(statuses(built, context)[0]))
         seq = reach.status_output_port().Eval(rc).goal_seq
         if seq != last_seq:
             goal_seen[seq] = time.perf_counter()
