@@ -51,6 +51,8 @@ def _run(cfg: Config, seconds: float, *, pipelined: bool, meshcat: Meshcat | Non
                 render += frame.timing["render"]
                 match += frame.timing["match"] + frame.timing["triangulate"]
     wall = time.perf_counter() - wall0
+    if stereo is not None:
+        stereo.close()              # a match still in the worker would run into the next row
     return {"wall": wall, "rtf": seconds / wall, "render": render / seconds,
             "match": match / seconds, "frames": len(seen)}
 
@@ -157,6 +159,7 @@ def latency_row(clicks: int, resolution) -> list[str]:
             goal_seen[seq] = time.perf_counter()
             last_seq = seq
     server.stop()
+    built.systems["stereo"].close()
     lat = [goal_seen[i + 1] - posted[i] for i in range(len(posted)) if i + 1 in goal_seen]
     ans = [answered[i] - posted[i] for i in range(len(answered))]
     period = 1.0 / cfg.stereo.rate_hz
