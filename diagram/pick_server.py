@@ -407,6 +407,7 @@ class PickServer:
         out["frame_stamp"] = self._cloud.stamp
         out["left_stamp"] = self._left.stamp
         out["clicks_waiting"] = len(self._queue)
+        out["server_instance"] = self._instance
         return out
 
     def _config(self) -> dict:

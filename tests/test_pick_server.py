@@ -1072,6 +1072,39 @@ def test_browser_click_on_the_cloud_image_shows_the_accepted_point(server, sim, 
 
 
 @pytest.mark.timeout(60)
+def test_browser_logs_a_pick_once_whether_its_answer_or_its_publication_comes_first(server,
+                                                                                    queue, page):
+    from playwright.sync_api import expect
+
+    cloud = synthetic_cloud(0.1)
+    server.publish_frame(cloud_image(cloud), 0.1, left_image(cloud))
+    server.publish_status({"sim_time": 0.0, **STATUS})
+    page.goto(server.url)
+    page.wait_for_function("() => document.getElementById('cloud').naturalWidth > 0")
+    box = page.locator("#cloud").bounding_box()
+    page.mouse.click(box["x"] + 40.5 * box["width"] / W, box["y"] + 20.5 * box["height"] / H)
+    for _ in range(500):  # until the page's POST is in the queue
+        if (pending := queue.pending(0)):
+            break
+        page.wait_for_timeout(10)
+    index, click = pending[0]
+    pick = {"seq": 1, "accepted": False, "reason": "answered first", "source": "page",
+            "pixel": [40, 20], "image_stamp": click.image_stamp}
+    queue.commit(index, {index: pick})  # answered, not yet published
+    log = page.locator("#pick-log li")
+    expect(log).to_have_count(1)
+    for t in (0.1, 0.2):  # status polls that do not list the pick yet
+        server.publish_status({"sim_time": t, **STATUS})
+        page.wait_for_function("(t) => window.pickreach.state.status.sim_time >= t", arg=t)
+    expect(log).to_have_count(1)
+    server.publish_picks([pick, {**pick, "seq": 2, "reason": "published only"}])
+    expect(log).to_have_count(2)
+    assert log.evaluate_all("items => items.map(i => i.dataset.seq)") == ["2", "1"]
+    expect(page.locator("#pick-result")).to_contain_text("Rejected: published only")
+    assert page.errors == []
+
+
+@pytest.mark.timeout(60)
 def test_browser_shows_the_arms_reason_and_a_blocked_arm_in_red(server, page):
     from playwright.sync_api import expect
 

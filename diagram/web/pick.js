@@ -20,6 +20,7 @@
     config: null,           // /api/config
     loggedSeqs: new Set(),  // seq of every pick logged so far
     newestSeq: 0,           // newest pick shown in #pick-result
+    instance: null,         // /api/status server_instance the picks belong to
     clicksSent: 0,
     viewer: null,
   };
@@ -245,10 +246,13 @@
         const status = await response.json();
         state.status = status;
         showArm(status);
-        if (status.last_pick_seq < state.newestSeq) {  // a new simulation counts from 1 again
-          state.loggedSeqs.clear();
-          state.newestSeq = 0;
-          $("pick-log").replaceChildren();
+        if (state.instance !== status.server_instance) {  // a restarted server counts from 1
+          if (state.instance !== null) {
+            state.loggedSeqs.clear();
+            state.newestSeq = 0;
+            $("pick-log").replaceChildren();
+          }
+          state.instance = status.server_instance;
         }
         for (const pick of status.picks || []) recordPick(pick);
       }
