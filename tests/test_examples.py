@@ -246,7 +246,7 @@ def test_hundreds_of_malformed_requests_to_the_running_app_get_4xx_and_it_keeps_
         assert t1 > t0
     finally:
         code, output = app.stop()
-    assert code == 0, output
+    assert code == 130, output          # stopped by SIGINT
 
 
 @pytest.mark.timeout(300)
@@ -284,7 +284,7 @@ def test_browser_click_on_the_shifter_handle_shows_the_accepted_point(tmp_path):
         assert re.search(r"[-+]?\d+(\.\d+)? mm", text), text
     finally:
         code, output = app.stop()
-    assert code == 0, output
+    assert code == 130, output          # stopped by SIGINT
 
 
 def test_a_report_s_config_is_loadable_and_bad_config_files_are_named(tmp_path, capsys):
