@@ -98,12 +98,10 @@ class RequestError(Exception):
 def parse_click_body(body: bytes) -> tuple[float, float, float]:
     """(u, v, stamp) from a POST /api/click body, or RequestError(400) naming the bad field."""
     try:
-        text = body.decode("utf-8")
+        data = json.loads(body.decode("utf-8"))
     except UnicodeDecodeError as error:
         raise RequestError(400, f"body is not UTF-8 text ({error.reason} at byte "
                                 f"{error.start})") from None
-    try:
-        data = json.loads(text)
     except json.JSONDecodeError as error:
         raise RequestError(400, f"body is not valid JSON: {error.msg} at line {error.lineno} "
                                 f"column {error.colno}; expected {{\"u\": number, \"v\": number, "
@@ -449,10 +447,8 @@ def _discover_meshcat_script(meshcat_url: str, timeout: float = 1.0) -> str | No
     except (OSError, ValueError, http.client.HTTPException):
         return None
     sources = re.findall(r"<script[^>]*\bsrc=[\"']([^\"']+)[\"']", html)
-    for src in sources:
-        if "meshcat" in src or src.startswith("cas-"):
-            return urllib.parse.urljoin(meshcat_url + "/", src)
-    return urllib.parse.urljoin(meshcat_url + "/", sources[0]) if sources else None
+    return next((urllib.parse.urljoin(meshcat_url + "/", src) for src in sources
+                 if "meshcat" in src or src.startswith("cas-")), None)
 
 
 def _json_bytes(payload: object) -> bytes:
