@@ -58,7 +58,7 @@ def _run(cfg: Config, seconds: float, *, pipelined: bool, meshcat: Meshcat | Non
 
 
 def realtime_table(seconds: float, resolutions, with_meshcat: bool) -> None:
-    base = Config().with_overrides(meshcat={"enabled": False}, server={"enabled": False})
+    base = Config().with_overrides(meshcat={"enabled": False})
     meshcat = Meshcat() if with_meshcat else None
     bare = dataclasses.replace(base, with_stereo=False, with_selector=False, with_reach=False)
     progress(f"bare plant alone, {seconds:g} simulated s")

@@ -65,7 +65,7 @@ MODES = ("sgbm3way", "sgbm")
 def bench_config(**stereo) -> Config:
     """The benchmark diagram: plant and stereo only, no selector, reach, Meshcat or page."""
     return Config(with_selector=False, with_reach=False).with_overrides(
-        meshcat={"enabled": False}, server={"enabled": False}, stereo=stereo)
+        meshcat={"enabled": False}, stereo=stereo)
 
 
 def capture(cfg: Config) -> tuple[BuiltDiagram, object, StereoFrame]:

@@ -25,6 +25,7 @@ from pydrake.multibody.tree import FixedOffsetFrame, RevoluteJoint, SpatialInert
 from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 
+from benchmarks.report import print_table  # noqa: E402
 from diagram.systems.transform_store import (  # noqa: E402
     StampedTransformStore,
     TransformBuffer,
@@ -306,15 +307,12 @@ def main(argv: list[str] | None = None) -> None:
         ("robot scene: store share of a step (target <= 5%)", f"{per_step / step_us:.1%}"),
     ]
 
-    width = max(len(name) for name, _ in rows)
-    print(
+    print_table(
         f"StampedTransformStore / TransformBuffer (cache {CACHE:g} s at "
-        f"{1 / STORE_PERIOD:g} Hz, plant step {PLANT_STEP * 1e3:g} ms, warm-up {warmup:g} s)"
+        f"{1 / STORE_PERIOD:g} Hz, plant step {PLANT_STEP * 1e3:g} ms, warm-up {warmup:g} s)",
+        ["measurement", "value"],
+        rows,
     )
-    print(f"{'measurement':<{width}}  value")
-    print(f"{'-' * width}  -----")
-    for name, value in rows:
-        print(f"{name:<{width}}  {value:>7}")
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ def reach_config(plant: dict | None = None, **reach) -> Config:
     """The robot in the cabin, the store and the integrator; no stereo, selector, Meshcat or
     page. ``plant`` and ``reach`` override those sections."""
     return Config(with_stereo=False, with_selector=False).with_overrides(
-        meshcat={"enabled": False}, server={"enabled": False}, plant=plant or {}, reach=reach)
+        meshcat={"enabled": False}, plant=plant or {}, reach=reach)
 
 
 class Rig:

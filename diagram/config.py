@@ -127,7 +127,6 @@ class MeshcatConfig:
 
 @dataclass(frozen=True)
 class ServerConfig:
-    enabled: bool = True                # serve the pick page
     host: str = "127.0.0.1"
     port: int = 7001
     click_timeout: float = 2.0          # s an HTTP click waits for the simulation's answer

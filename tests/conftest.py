@@ -10,12 +10,12 @@ from diagram.config import Config
 def bare_config(**sections) -> Config:
     """The robot in the cabin, no stereo, selector or reach, no Meshcat."""
     cfg = Config(with_stereo=False, with_selector=False, with_reach=False)
-    return cfg.with_overrides(meshcat={"enabled": False}, server={"enabled": False}, **sections)
+    return cfg.with_overrides(meshcat={"enabled": False}, **sections)
 
 
 def full_config(**sections) -> Config:
     """Every system, no Meshcat, no page."""
-    return Config().with_overrides(meshcat={"enabled": False}, server={"enabled": False},
+    return Config().with_overrides(meshcat={"enabled": False},
                                    **sections)
 
 

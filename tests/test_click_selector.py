@@ -24,7 +24,7 @@ pytestmark = pytest.mark.timeout(300)
 
 def picking_config(width=1024, height=544, stereo=None, **sections) -> Config:
     cfg = dataclasses.replace(Config(), with_reach=False)
-    return cfg.with_overrides(meshcat={"enabled": False}, server={"enabled": False},
+    return cfg.with_overrides(meshcat={"enabled": False},
                               stereo={"width": width, "height": height, **(stereo or {})},
                               **sections)
 

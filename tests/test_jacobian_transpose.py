@@ -3,84 +3,21 @@ clamps, wind-up against the dashboard, stale goals, and the Jacobian itself."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
-from pydrake.systems.analysis import Simulator
 
-from diagram.build import build_diagram
+from benchmarks.reach_rig import TARGET_OFFSETS, Rig
 from diagram.config import NECK_JOINTS, RIGHT_ARM_JOINTS, WAIST_JOINTS
 from diagram.systems.jacobian_transpose import (
     finite_difference_jacobian,
     jacobian_transpose_step,
     smooth_move,
 )
-from diagram.types import Header, PointStamped
-from tests.conftest import bare_config
 
 pytestmark = pytest.mark.timeout(300)
 
-# Reachable, collision-free targets in the cabin: offsets (m, pelvis frame) from the hand's
-# start position, 0.10-0.39 m away, down towards the controls and back towards the body.
-TARGET_OFFSETS = [
-    (0.0, 0.0, -0.10), (0.0, 0.0, -0.20), (-0.10, 0.0, -0.25), (-0.15, 0.0, -0.10),
-    (-0.10, -0.10, -0.20), (-0.20, 0.05, -0.20), (0.0, -0.10, -0.10), (-0.25, 0.0, -0.30),
-    (0.05, -0.05, -0.10), (-0.10, -0.05, -0.30), (0.0, 0.05, -0.25), (-0.20, -0.10, -0.10),
-]
 DASH_GOAL = np.array([0.68, -0.30, 0.25])     # 10 cm inside the dashboard (pelvis frame)
 FREE_GOAL = np.array([0.45, -0.29, 0.29])     # straight back from the dashboard, in free space
-
-
-def reach_config(plant: dict | None = None, **reach):
-    cfg = dataclasses.replace(bare_config(), with_reach=True)
-    if plant:
-        cfg = cfg.with_overrides(plant=plant)
-    return cfg.with_overrides(reach=reach) if reach else cfg
-
-
-class Rig:
-    """The plant, the store and the integrator, with the goal fixed on the input port."""
-
-    def __init__(self, plant: dict | None = None, **reach) -> None:
-        self.built = build_diagram(reach_config(plant, **reach))
-        self.context = self.built.create_context()
-        self.sim = Simulator(self.built.diagram, self.context)
-        self.reach = self.built.systems["reach"]
-        self.rc = self.reach.GetMyContextFromRoot(self.context)
-        self.pc = self.built.plant.GetMyContextFromRoot(self.context)
-        self.sim.Initialize()
-        self.seq = 0
-
-    def status(self) -> dict:
-        return self.reach.status_output_port().Eval(self.rc)
-
-    def hand(self) -> np.ndarray:
-        return np.array(self.status().hand_pelvis)
-
-    def goal(self, p, frame: str = "pelvis", stamp: float | None = None) -> None:
-        self.seq += 1
-        t = self.context.get_time() if stamp is None else stamp
-        self.reach.goal_input_port().FixValue(
-            self.rc, PointStamped(Header(t, frame), np.asarray(p, float), self.seq))
-
-    def angles(self, names) -> np.ndarray:
-        plant = self.built.plant
-        return np.array([plant.GetJointByName(n).get_angle(self.pc) for n in names])
-
-    def contact_force(self, body: str = "dashboard") -> float:
-        plant = self.built.plant
-        results = plant.get_contact_results_output_port().Eval(self.pc)
-        other = plant.GetBodyByName(body).index()
-        arm = {plant.GetBodyByName(n).index() for n in
-               ("r_hand_link", "r_wrist", "r_larm", "r_uarm")}
-        total = 0.0
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            pair = {info.bodyA_index(), info.bodyB_index()}
-            if other in pair and pair & arm:
-                total += float(np.linalg.norm(info.contact_force()))
-        return total
 
 
 def test_jacobian_matches_finite_differences():
