@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat, Rgba, Sphere
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer
@@ -48,9 +48,11 @@ class MeshcatMarkers(LeafSystem):
         self._status_port = self.DeclareAbstractInputPort("reach_status",
                                                           AbstractValue.Make(ReachStatus()))
         self._trail = self.DeclareAbstractState(AbstractValue.Make(np.zeros((0, 3))))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, 0.0, self._sample)
-        self.DeclarePeriodicPublishEvent(publish_period, 0.0, self._draw)
+        # At t = 0 only the initialization creates the objects; sampling and drawing start one
+        # period later.
         self.DeclareInitializationPublishEvent(self._create)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, publish_period, self._sample)
+        self.DeclarePeriodicPublishEvent(publish_period, publish_period, self._draw)
 
     def robot_state_input_port(self):
         return self._state_port
@@ -69,13 +71,14 @@ class MeshcatMarkers(LeafSystem):
         self._plant.SetPositionsAndVelocities(pc, self._state_port.Eval(context))
         return self._hand.CalcPoseInWorld(pc).translation()
 
-    def _sample(self, context, state) -> None:
+    def _sample(self, context, state):
         trail = context.get_abstract_state(self._trail).get_value()
         p = self._hand_in_world(context)
         if len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3:
-            return
+            return EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._trail).set_value(
             np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]]))
+        return EventStatus.Succeeded()
 
     def _create(self, context) -> None:
         m, pre = self._meshcat, self._prefix
