@@ -24,9 +24,9 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
 from benchmarks.report import print_header, print_table, progress
-from diagram.build import build_diagram
+from diagram.build import build_diagram, start_meshcat
 from diagram.cameras import camera_intrinsics, project_to_pixel
-from diagram.config import Config
+from diagram.config import Config, MeshcatConfig
 from diagram.ground_truth import visible_surface_point
 
 RESOLUTIONS = ((640, 360), (1024, 544), (2048, 1088))
@@ -59,7 +59,7 @@ def _run(cfg: Config, seconds: float, *, pipelined: bool, meshcat: Meshcat | Non
 
 def realtime_table(seconds: float, resolutions, with_meshcat: bool) -> None:
     base = Config().with_overrides(meshcat={"enabled": False})
-    meshcat = Meshcat() if with_meshcat else None
+    meshcat = start_meshcat(MeshcatConfig()) if with_meshcat else None
     bare = dataclasses.replace(base, with_stereo=False, with_selector=False, with_reach=False)
     progress(f"bare plant alone, {seconds:g} simulated s")
     physics = _run(bare, seconds, pipelined=False, meshcat=None)

@@ -81,10 +81,10 @@ def _quiet_drake_texture_warning() -> None:
 
 
 def start_meshcat(config: MeshcatConfig) -> Meshcat:
-    """A Meshcat server listening on localhost only, on ``config.port`` (None: the first free
-    port from 7000; 0: any free port)."""
+    """A Meshcat server listening on 127.0.0.1 only (the address the pick page is printed
+    with), on ``config.port`` (None: the first free port from 7000; 0: any free port)."""
     params = MeshcatParams()
-    params.host = "localhost"
+    params.host = "127.0.0.1"
     if config.port is not None:
         params.port = config.port
     return Meshcat(params)

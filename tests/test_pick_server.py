@@ -168,13 +168,13 @@ class StereoSim:
         for _ in range(periods):
             self.simulator.AdvanceTo(self.time + PERIOD)
 
-    def run_until(self, done, max_steps: int = 1000) -> bool:
-        """Step until ``done()`` (bounded tries; the short pause lets the HTTP thread run)."""
-        for _ in range(max_steps):
+    def run_until(self, done, deadline_s: float = 30.0) -> bool:
+        """Step until ``done()`` or a deadline (the HTTP threads run between the steps)."""
+        deadline = time.monotonic() + deadline_s
+        while time.monotonic() < deadline:
             if done():
                 return True
             self.step()
-            time.sleep(0.005)
         return done()
 
 
@@ -190,13 +190,14 @@ class Reply:
         return json.loads(self.body)
 
 
-def wait_until_serving(server: PickServer, tries: int = 100) -> None:
-    for _ in range(tries):
+def wait_until_serving(server: PickServer, deadline_s: float = 10.0) -> None:
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
         try:
             if request(server, "GET", "/api/status").status == 200:
                 return
         except OSError:
-            time.sleep(0.02)
+            continue
     raise AssertionError(f"{server.url} did not answer")
 
 
@@ -924,11 +925,12 @@ def test_cloud_visualizer_draws_each_new_cloud_once_with_its_stamp_and_pose():
     import struct
 
     from pydrake.common.value import AbstractValue
-    from pydrake.geometry import Meshcat
     from pydrake.math import RigidTransform
     from pydrake.systems.framework import LeafSystem
     from pydrake.systems.primitives import ConstantValueSource
 
+    from diagram.build import start_meshcat
+    from diagram.config import MeshcatConfig
     from diagram.systems.cloud_visualizer import CloudVisualizer
 
     class Head(LeafSystem):  # a new synthetic cloud every 0.3 s
@@ -939,7 +941,7 @@ def test_cloud_visualizer_draws_each_new_cloud_once_with_its_stamp_and_pose():
                 lambda ctx, out: out.set_value(synthetic_cloud(
                     round(math.floor(ctx.get_time() / 0.3 + 1e-9) * 0.3, 9))))
 
-    meshcat = Meshcat()
+    meshcat = start_meshcat(MeshcatConfig())
     X_WC = RigidTransform([0.1, 0.2, 1.0])
     builder = DiagramBuilder()
     head = builder.AddSystem(Head())
@@ -1161,12 +1163,13 @@ def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, cons
     """The 3-D view draws an older cloud than the image on screen: a shift-click a few pixels
     off a drawn point picks that point, in the drawn cloud's stamp."""
     from playwright.sync_api import expect
-    from pydrake.geometry import Meshcat
     from pydrake.math import RigidTransform, RotationMatrix
 
+    from diagram.build import start_meshcat
+    from diagram.config import MeshcatConfig
     from diagram.systems.cloud_visualizer import draw_cloud
 
-    meshcat = Meshcat()  # Drake's own server, on localhost:7000 or the next free port
+    meshcat = start_meshcat(MeshcatConfig())  # 127.0.0.1, 7000 or the next free port
     with PickServer(click_queue=queue, port=0, meshcat_url=meshcat.web_url(),
                     click_timeout=30.0) as server:
         sim = StereoSim(server, queue, consumer)
@@ -1233,14 +1236,13 @@ def test_browser_shift_click_on_the_real_stereo_cloud_is_accepted(page):
     densely matched patch of the drawn cloud is sent with the drawn cloud's stamp and
     accepted by the ClickToPointSelector."""
     from playwright.sync_api import expect
-    from pydrake.geometry import Meshcat
     from pydrake.systems.analysis import Simulator
 
-    from diagram.build import build_diagram
-    from diagram.config import Config
+    from diagram.build import build_diagram, start_meshcat
+    from diagram.config import Config, MeshcatConfig
 
     cfg = Config(with_reach=False).with_overrides(stereo={"width": 640, "height": 360})
-    meshcat = Meshcat()
+    meshcat = start_meshcat(MeshcatConfig())
     built = build_diagram(cfg, meshcat=meshcat)
     stereo, viz = built.systems["stereo"], built.systems["stereo.cloud_visualizer"]
     context = built.create_context()

@@ -60,14 +60,14 @@ def test_building_the_scene_does_not_import_the_model_generator():
                    cwd=Path(__file__).resolve().parent.parent)
 
 
-def test_meshcat_listens_on_localhost_at_the_configured_port():
+def test_meshcat_listens_on_127_0_0_1_at_the_configured_port():
     with socket.socket() as probe:                  # a port that was free a moment ago
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     config = bare_config().with_overrides(meshcat={"enabled": True, "port": port})
     built = build_diagram(config)
     assert built.meshcat.port() == port
-    assert built.meshcat.web_url() == f"http://localhost:{port}"
+    assert built.meshcat.web_url() == f"http://127.0.0.1:{port}"
 
 
 def test_every_named_frame_exists_and_cameras_are_a_multisense_baseline_apart(bare):
