@@ -47,6 +47,50 @@ class PointStamped:
 
 
 @dataclass(frozen=True)
+class ApproachTarget:
+    """Where the palm should meet a surface: a point and the surface's unit normal (pointing
+    towards the camera that saw it) in ``header.frame_id`` at ``header.stamp``.
+
+    The normal is rotated, never translated, into other frames. ``normal_source`` says where
+    it came from: "plane fit" (the robust pick's plane through the points around the click,
+    with ``normal_sigma_deg`` its 1-σ angular uncertainty from the fit's residuals and
+    support) or "camera ray" (a pick without a plane: the reversed viewing ray, no σ).
+    ``standoff`` (m) is how far out along the normal the pre-grasp pose lies; ``seq`` counts
+    accepted picks as PointStamped.seq does (0 = none yet).
+    """
+
+    header: Header
+    point: np.ndarray
+    normal: np.ndarray
+    normal_source: str = "camera ray"
+    normal_sigma_deg: float | None = None
+    standoff: float = 0.08
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.point, dtype=float).reshape(-1)
+        n = np.asarray(self.normal, dtype=float).reshape(-1)
+        if p.shape != (3,) or n.shape != (3,):
+            raise ValueError(f"point and normal must have 3 coordinates, got shapes "
+                             f"{np.shape(self.point)} and {np.shape(self.normal)}")
+        length = float(np.linalg.norm(n))
+        if not (np.all(np.isfinite(n)) and length > 1e-9):
+            raise ValueError(f"normal={n.tolist()} must be a finite non-zero vector")
+        object.__setattr__(self, "point", p)
+        object.__setattr__(self, "normal", n / length)
+
+    def as_point(self) -> PointStamped:
+        return PointStamped(self.header, self.point, self.seq)
+
+    def to_dict(self) -> dict:
+        return {"frame": self.header.frame_id, "stamp": self.header.stamp,
+                "xyz": [float(x) for x in self.point],
+                "normal": [float(x) for x in self.normal], "normal_source": self.normal_source,
+                "normal_sigma_deg": self.normal_sigma_deg, "standoff": self.standoff,
+                "seq": self.seq}
+
+
+@dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole intrinsics of a rectified camera (pixels)."""
 
