@@ -17,7 +17,7 @@ from diagram.config import Config, SelectorConfig
 from diagram.ground_truth import ground_truth, visible_surface_point
 from diagram.systems.click_selector import robust_pick, single_pixel_pick
 from diagram.systems.stereo_depth import LEFT_FRAME
-from diagram.types import Click, Header, OrganizedCloud
+from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -295,3 +295,116 @@ def test_the_history_keeps_disparity_not_xyz_and_restores_the_very_cloud():
     assert result["accepted"], result
     expected = robust_pick(shown, Click(u, v, shown.header.stamp), built.config.selector)
     assert result["point"]["xyz"] == [float(x) for x in expected.point.point]   # bit for bit
+
+
+# ------------------------------------------------------------------------------ surface normals
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    cos = float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def _synthetic_plane_trial(rng, nu, nv, pitch, noise, blur=1, along_ray=False):
+    """One noisy nu×nv grid on a random plane ~0.5-1 m in front of a camera at the origin:
+    (fit_plane's PlaneFit, the true normal). ``blur`` > 1 correlates the errors in blur×blur
+    patches (a box filter, scaled back to std ``noise``): blur² points per independent one."""
+    from diagram.systems.click_selector import fit_plane
+
+    n = np.array([rng.normal(0, 0.5), rng.normal(0, 0.5), -1.0])
+    n /= np.linalg.norm(n)
+    e1 = np.cross(n, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    a, b = np.meshgrid(np.arange(nu) - (nu - 1) / 2, np.arange(nv) - (nv - 1) / 2)
+    origin = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.5, 1.0)])
+    pts = origin + pitch * (a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2)
+
+    def field():
+        w = rng.normal(0.0, 1.0, (nv, nu))
+        if blur > 1:
+            w = cv2.blur(w, (blur, blur), borderType=cv2.BORDER_REFLECT) * blur
+        return noise * w.reshape(-1)
+
+    if along_ray:        # stereo-like: depth errors along each point's viewing ray
+        pts = pts + field()[:, None] * pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    else:                # isotropic: the least-squares plane's own assumption
+        pts = pts + np.stack([field(), field(), field()], axis=1)
+    return fit_plane(pts, 3.0, float(blur) ** 2), n
+
+
+def test_plane_normal_sigma_matches_a_monte_carlo_on_synthetic_planes():
+    # σθ = σr/√N_eff·√(1/spread₁² + 1/spread₂²) is the RMS angle error: |error|/σθ should have
+    # an RMS of 1 and a median of 0.83 (square patch, Rayleigh) to 0.67 (long strip).
+    rng = np.random.default_rng(7)
+    cases = [  # (label, nu, nv, pitch m, noise m, blur, along_ray)
+        ("21x21 iid", 21, 21, 0.0015, 0.002, 1, False),
+        ("8x8 iid", 8, 8, 0.003, 0.001, 1, False),
+        ("41x9 strip iid", 41, 9, 0.002, 0.001, 1, False),
+        ("51x51 correlated 5x5", 51, 51, 0.0012, 0.002, 5, False),
+        ("51x51 correlated 7x7, along rays", 51, 51, 0.0012, 0.002, 7, True),
+    ]
+    for label, nu, nv, pitch, noise, blur, along_ray in cases:
+        ratios, sigmas = [], []
+        for _ in range(300):
+            fit, n_true = _synthetic_plane_trial(rng, nu, nv, pitch, noise, blur, along_ray)
+            assert fit is not None and fit.normal @ fit.centroid < 0     # towards the camera
+            ratios.append(_angle_deg(fit.normal, n_true) / fit.sigma_deg)
+            sigmas.append(fit.sigma_deg)
+        median, rms = float(np.median(ratios)), float(np.sqrt(np.mean(np.square(ratios))))
+        print(f"{label}: median |angle error|/σθ {median:.2f}, RMS {rms:.2f} "
+              f"(median σθ {np.median(sigmas):.2f}°)")
+        assert 0.5 <= median <= 1.2, (label, median)
+        assert 0.7 <= rms <= 1.35, (label, rms)
+
+
+def _plane_cloud(normal, distance, width=160, height=120, noise=0.0, seed=0, stamp=0.0):
+    """An organized cloud of the plane normal·p = distance (camera at the origin), depth
+    errors of ``noise`` m along the rays."""
+    k = CameraIntrinsics(width, height, 150.0, 150.0, (width - 1) / 2, (height - 1) / 2)
+    v, u = np.mgrid[0:height, 0:width]
+    rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones(u.shape)], axis=2)
+    t = distance / (rays @ np.asarray(normal, float))
+    z = t + np.random.default_rng(seed).normal(0.0, noise, t.shape)
+    xyz = (rays * z[..., None]).astype(np.float32)
+    return OrganizedCloud(Header(stamp, LEFT_FRAME), xyz, np.zeros((height, width, 3), np.uint8), k)
+
+
+def test_plane_fit_normal_points_to_the_camera_and_fallbacks_use_the_camera_ray():
+    from diagram.systems.click_selector import CAMERA_RAY, PLANE_FIT
+
+    n_true = np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
+    for sign in (1.0, -1.0):        # the same plane written with either normal
+        cloud = _plane_cloud(sign * n_true, sign * -0.8, noise=0.002)
+        r = robust_pick(cloud, Click(90.0, 50.0), SelectorConfig())
+        assert r.accepted and r.normal_source == PLANE_FIT
+        assert r.normal @ r.point.point < 0
+        assert _angle_deg(r.normal, n_true) < min(1.0, 3 * r.normal_sigma_deg)
+        d = r.to_dict()
+        assert d["normal"] == [float(x) for x in r.normal] and d["normal_source"] == PLANE_FIT
+        assert d["normal_sigma_deg"] == r.normal_sigma_deg > 0
+        print(f"synthetic plane: normal off by {_angle_deg(r.normal, n_true):.2f}°, "
+              f"σ {r.normal_sigma_deg:.2f}°")
+
+    def is_camera_ray(result):
+        p = result.point.point
+        assert result.accepted and result.normal_source == CAMERA_RAY
+        assert result.normal_sigma_deg is None
+        np.testing.assert_allclose(result.normal, -p / np.linalg.norm(p), atol=1e-12)
+        assert result.to_dict()["normal_source"] == CAMERA_RAY
+
+    full = _plane_cloud(n_true, -0.8)
+    is_camera_ray(single_pixel_pick(full, Click(90.0, 50.0)))
+    # Fewer than 6 points: the centroid, no plane.
+    few = np.full_like(full.xyz, np.nan)
+    few[50, 88:93] = full.xyz[50, 88:93]
+    cloud = dataclasses.replace(full, xyz=few)
+    is_camera_ray(robust_pick(cloud, Click(90.0, 50.0), SelectorConfig(min_support=3)))
+    # One row of pixels: the points lie on a line.
+    row = np.full_like(full.xyz, np.nan)
+    row[50, 80:101] = full.xyz[50, 80:101]
+    is_camera_ray(robust_pick(dataclasses.replace(full, xyz=row), Click(90.0, 50.0),
+                              SelectorConfig()))
+    # A rejected pick has no normal.
+    rejected = robust_pick(full, Click(-5.0, 50.0), SelectorConfig())
+    assert not rejected.accepted and rejected.normal is None
+    assert rejected.to_dict()["normal"] is None

@@ -19,7 +19,14 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 from diagram.click_queue import ClickQueue
 from diagram.config import SelectorConfig
 from diagram.systems.stereo_depth import LEFT_FRAME, cloud_from_disparity, depth_sigma
-from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud, PointStamped
+from diagram.types import (
+    ApproachTarget,
+    CameraIntrinsics,
+    Click,
+    Header,
+    OrganizedCloud,
+    PointStamped,
+)
 
 # A click's image stamp matches a kept cloud's capture stamp within this (s): far below any
 # stereo period, far above the rounding of a stamp that went through JSON or a text field.
@@ -30,6 +37,11 @@ RECENT_RESULTS = 256      # results kept in the status: more than a full ClickQu
 # (calibrated with benchmarks/bench_picking.py: median |error_z| / σz ≈ 0.67 at the default
 # noise, as it should be for a Gaussian σ).
 CORRELATION = 1.5
+PLANE_FIT = "plane fit"         # PickResult.normal_source / ApproachTarget.normal_source
+CAMERA_RAY = "camera ray"
+MIN_PLANE_POINTS = 6
+# The normal's window (robust_pick step 6) is this many times window_radius.
+NORMAL_WINDOW = 2.5
 
 
 @dataclass(frozen=True)
@@ -46,6 +58,12 @@ class PickResult:
     source: str = "page"
     seq: int = 0                         # the selector's number for this click (1, 2, ...)
     click_index: int | None = None       # the ClickQueue's number, None for scheduled clicks
+    # Unit surface normal at the point, in the point's frame, towards the camera (normal ·
+    # point < 0); None when rejected. normal_source: PLANE_FIT (normal_sigma_deg is then its
+    # 1-σ (RMS) angle error, degrees) or CAMERA_RAY (-point/|point|, no σ).
+    normal: np.ndarray | None = None
+    normal_source: str = ""
+    normal_sigma_deg: float | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -60,6 +78,9 @@ class PickResult:
             "support": self.support,
             "uncertainty": self.uncertainty,
             "source": self.source,
+            "normal": [float(x) for x in self.normal] if self.normal is not None else None,
+            "normal_source": self.normal_source,
+            "normal_sigma_deg": self.normal_sigma_deg,
         }
 
 
@@ -90,9 +111,18 @@ def single_pixel_pick(cloud: OrganizedCloud, click: Click) -> PickResult:
     p = cloud.xyz[iv, iu]
     if not np.isfinite(p[2]):
         return _reject(f"pixel ({iu}, {iv}) has no stereo point (red)", click)
+    point = p.astype(float)
     return PickResult(True, "", (click.u, click.v), cloud.header.stamp,
-                      PointStamped(cloud.header, p.astype(float)), 1,
-                      _sigma_z(cloud, float(p[2]), 1), click.source)
+                      PointStamped(cloud.header, point), 1,
+                      _sigma_z(cloud, float(p[2]), 1), click.source,
+                      normal=camera_ray_normal(point), normal_source=CAMERA_RAY)
+
+
+def camera_ray_normal(point: np.ndarray) -> np.ndarray:
+    """The normal of a pick without a plane: the reversed viewing ray, -point/|point| (the
+    camera sits at the origin of the point's frame)."""
+    p = np.asarray(point, dtype=float)
+    return -p / float(np.linalg.norm(p))
 
 
 def _sigma_z(cloud: OrganizedCloud, z: float, n_effective: float) -> float:
@@ -101,7 +131,7 @@ def _sigma_z(cloud: OrganizedCloud, z: float, n_effective: float) -> float:
 
 
 def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
-                block_size: int = 5) -> PickResult:
+                block_size: int = 5, normal_radius: int | None = None) -> PickResult:
     """The improvement the 2013 notes propose: a coherent constellation of points around the click.
 
     1. Take the valid points in a (2r+1)² window around the pixel.
@@ -115,6 +145,14 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
        mean of the window would slide sideways where holes make the window lopsided).
     5. Support is the inlier count; σz = z²·σd/(f·B) shrunk by the square root of the number of
        independent matches (support / (1.5·block_size)², see CORRELATION).
+    6. The normal, towards the camera, with its 1-σ angle (``fit_plane``), is that of the same
+       surface over a wider window, ``normal_radius`` px (default NORMAL_WINDOW ×
+       window_radius): the points there within ``mad_k`` predicted sigmas of the step-4 plane
+       (and ``depth_gate``), refitted. A normal's error falls as 1/spread·1/√N ~ 1/radius², a
+       point's only as 1/radius, and the point would blur over edges in a wide window: at the
+       default 10 px the window's normal is off by 2-8° on the dashboard, at 25 px by < 2°.
+       Where step 4 meets no plane (too few points, a line, a grazing ray) the normal is the
+       reversed camera ray (CAMERA_RAY, no σ).
     A click on a red pixel is filled from its neighbours only if they surround it.
     """
     pixel = _check_pixel(cloud, click.u, click.v)
@@ -169,41 +207,131 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
             return _reject(f"pixel ({iu}, {iv}) is invalid (red) and at the edge of the stereo "
                            f"points around it (support in {quadrants} of 4 quadrants within "
                            f"{r} px); click on the surface itself", click)
-    centre = _ray_plane_point(pts, cloud, float(click.u), float(click.v), cfg.mad_k)
-    sigma = _sigma_z(cloud, float(centre[2]), support / float(CORRELATION * block_size) ** 2)
+    correlated = float(CORRELATION * block_size) ** 2
+    centre, plane = _ray_plane_point(pts, cloud, float(click.u), float(click.v), cfg.mad_k,
+                                     correlated)
+    sigma = _sigma_z(cloud, float(centre[2]), support / correlated)
+    if normal_radius is None:
+        normal_radius = round(NORMAL_WINDOW * r)
+    if plane is not None and normal_radius > r:
+        plane = _wide_plane(cloud, iu, iv, normal_radius, plane, cfg, correlated) or plane
+    if plane is None:
+        normal, source, normal_sigma = camera_ray_normal(centre), CAMERA_RAY, None
+    else:
+        normal, source, normal_sigma = plane.normal, PLANE_FIT, plane.sigma_deg
     return PickResult(True, "", (click.u, click.v), cloud.header.stamp,
-                      PointStamped(cloud.header, centre), support, sigma, click.source)
+                      PointStamped(cloud.header, centre), support, sigma, click.source,
+                      normal=normal, normal_source=source, normal_sigma_deg=normal_sigma)
+
+
+@dataclass(frozen=True, eq=False)
+class PlaneFit:
+    """A least-squares plane through points (see ``fit_plane``)."""
+
+    centroid: np.ndarray          # of the points the plane was fitted to
+    normal: np.ndarray            # unit, towards the camera at the origin: normal · centroid < 0
+    sigma_deg: float              # 1-σ (RMS) angle between this normal and the true one, degrees
+    residual_std: float           # σr (m), the points' scatter along the normal
+    spread: tuple                 # (m) RMS extent of the points along the plane's two axes
+    n_effective: float            # independent points among the fitted ones
+    inliers: np.ndarray           # (N,) bool: the points the plane was fitted to
+    singular_values: np.ndarray   # of the centred inliers, largest first
+
+
+def fit_plane(pts: np.ndarray, mad_k: float = 3.0, points_per_independent: float = 1.0
+              ) -> PlaneFit | None:
+    """The plane through ``pts`` (N×3, in a frame whose origin is the camera) by SVD, refitted
+    once without the points beyond ``mad_k`` robust sigmas of it; None for fewer than
+    MIN_PLANE_POINTS points or points on a line.
+
+    The angular uncertainty. Let c be the centroid, e1, e2 the plane's axes and n its normal
+    (the SVD's right singular vectors), s1 ≥ s2 ≥ s3 the singular values of the centred
+    points, and let each point be off the true plane by rᵢ (its error's component along n; to
+    first order the in-plane components of the errors do not tilt the plane). Perturbing the
+    scatter matrix Σ (pᵢ − c)(pᵢ − c)ᵀ gives the tilt of the normal towards eₖ
+
+        δθₖ = Σᵢ aᵢₖ rᵢ / sₖ²,   aᵢₖ = (pᵢ − c)·eₖ,   sₖ² = Σᵢ aᵢₖ²,
+
+    so for independent rᵢ of std σr its variance is σr² / sₖ² = σr² / (N·spreadₖ²), spreadₖ =
+    sₖ/√N being the points' RMS extent along eₖ. With errors correlated in patches of
+    ``points_per_independent`` points (SGBM: (CORRELATION·block)², see CORRELATION) each patch
+    acts as one point: N becomes N_eff = N / points_per_independent and
+
+        σθ² = σr²/N_eff · (1/spread₁² + 1/spread₂²)
+
+    is the mean square of the whole angle |δθ| (both tilts: ``sigma_deg`` is its root, the RMS
+    angle error; each tilt alone is σr/(spreadₖ·√N_eff)). For a square patch the two terms are
+    equal and |δθ| is Rayleigh-distributed: median |δθ| = 0.83·σθ; for a long strip it is
+    half-normal, 0.67·σθ. σr comes from the residuals with the degrees of freedom the fit used:
+    σr² = Σ rᵢ² · N_eff / (N·(N_eff − 3)) (for independent points Σ rᵢ²/(N − 3)); with fewer
+    than 4 independent points that denominator is held at N/N_eff (one degree of freedom).
+    tests/test_click_selector.py checks σθ against a Monte-Carlo on synthetic planes.
+    """
+    pts = np.asarray(pts, dtype=float)
+    if len(pts) < MIN_PLANE_POINTS:
+        return None
+    keep = np.ones(len(pts), bool)
+    for _ in range(2):
+        fitted = keep
+        c = pts[fitted].mean(axis=0)
+        _, sv, vt = np.linalg.svd(pts[fitted] - c, full_matrices=False)
+        normal = vt[-1]
+        residual = (pts - c) @ normal
+        scale = max(np.median(np.abs(residual[fitted])) * 1.4826, 1e-4)
+        new_keep = np.abs(residual) <= mad_k * scale
+        if new_keep.sum() < MIN_PLANE_POINTS or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    if sv[1] < 1e-6:               # the points lie on a line: no plane
+        return None
+    if float(normal @ c) > 0:      # towards the camera at the origin
+        normal = -normal
+    n = int(fitted.sum())
+    n_eff = n / max(float(points_per_independent), 1.0)
+    dof = max(n_eff - 3.0, 1.0) * n / n_eff
+    r_std = math.sqrt(float(np.sum(residual[fitted] ** 2)) / dof)
+    spread = (float(sv[0]) / math.sqrt(n), float(sv[1]) / math.sqrt(n))
+    sigma = r_std / math.sqrt(n_eff) * math.sqrt(1.0 / spread[0] ** 2 + 1.0 / spread[1] ** 2)
+    return PlaneFit(c, normal, math.degrees(sigma), r_std, spread, n_eff, fitted, sv)
+
+
+def _wide_plane(cloud: OrganizedCloud, iu: int, iv: int, radius: int, near: PlaneFit,
+                cfg: SelectorConfig, points_per_independent: float) -> PlaneFit | None:
+    """The clicked surface's plane over the (2·radius+1)² window around pixel (iu, iv): the
+    valid points within ``mad_k`` predicted sigmas of the ``near`` plane (its scatter σr and
+    its tilt σθ times the in-plane distance from its centroid), at most ``depth_gate``, fitted
+    again (``fit_plane``)."""
+    v0, v1 = max(iv - radius, 0), min(iv + radius + 1, cloud.height)
+    u0, u1 = max(iu - radius, 0), min(iu + radius + 1, cloud.width)
+    pts = cloud.xyz[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
+    pts = pts[np.isfinite(pts[:, 2])]
+    offset = pts - near.centroid
+    height = offset @ near.normal
+    rho = np.linalg.norm(offset - np.outer(height, near.normal), axis=1)
+    predicted = np.sqrt(near.residual_std ** 2 + (math.radians(near.sigma_deg) * rho) ** 2)
+    keep = np.abs(height) <= np.minimum(cfg.mad_k * predicted, cfg.depth_gate)
+    return fit_plane(pts[keep], cfg.mad_k, points_per_independent)
 
 
 def _ray_plane_point(pts: np.ndarray, cloud: OrganizedCloud, u: float, v: float,
-                     mad_k: float) -> np.ndarray:
-    """The clicked pixel's ray met with a robust plane through ``pts``; the centroid if the
-    ray grazes the plane or the points do not span one."""
-    centroid = pts.mean(axis=0)
-    if len(pts) < 6:
-        return centroid
+                     mad_k: float, points_per_independent: float = 1.0
+                     ) -> tuple[np.ndarray, PlaneFit | None]:
+    """The clicked pixel's ray met with a robust plane through ``pts``, and that plane; the
+    centroid (of all points, or of the plane's) and None if the points do not span a plane or
+    the ray grazes it."""
+    plane = fit_plane(pts, mad_k, points_per_independent)
+    if plane is None:
+        return pts.mean(axis=0), None
     k = cloud.intrinsics
     ray = np.array([(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0])
-    keep = np.ones(len(pts), bool)
-    for _ in range(2):
-        c = pts[keep].mean(axis=0)
-        _, sv, vt = np.linalg.svd(pts[keep] - c, full_matrices=False)
-        normal = vt[-1]
-        residual = (pts - c) @ normal
-        scale = max(np.median(np.abs(residual[keep])) * 1.4826, 1e-4)
-        new_keep = np.abs(residual) <= mad_k * scale
-        if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
-            break
-        keep = new_keep
-    if sv[1] < 1e-6:               # the points lie on a line: no plane to meet
-        return centroid
+    c, normal = plane.centroid, plane.normal
     denom = float(normal @ ray)
     if abs(denom) < 0.2 * np.linalg.norm(ray):   # grazing (> ~78 deg): unstable intersection
-        return c
+        return c, None
     point = ray * float(normal @ c) / denom
     if np.linalg.norm(point - c) > 3 * max(np.ptp(pts, axis=0)):
-        return c
-    return point
+        return c, None
+    return point, plane
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,9 +401,10 @@ class _History:
 
 @dataclass(frozen=True, eq=False)
 class SelectorStatus:
-    """What the selector's ``status`` port carries: the counts, the latest accepted point and
-    the most recent results (every resolved click, oldest first, numbered by ``seq``) so that
-    a log or a page that looks less often than clicks arrive still sees every one."""
+    """What the selector's ``status`` port carries: the counts, the latest accepted point (and
+    its ApproachTarget) and the most recent results (every resolved click, oldest first,
+    numbered by ``seq``) so that a log or a page that looks less often than clicks arrive
+    still sees every one."""
 
     seq: int = 0                          # clicks resolved so far (accepted or not)
     num_accepted: int = 0
@@ -285,6 +414,8 @@ class SelectorStatus:
     recent: tuple = ()                    # the last RECENT_RESULTS PickResults
     clicks_taken: int = 0                 # ClickQueue number of the last click taken
     next_scheduled: int = 0               # index of the next scheduled click
+    # The latest accepted pick with its normal (same seq, header and point as ``picked``).
+    approach: ApproachTarget = field(default_factory=lambda: _no_approach(0.08))
 
     def __deepcopy__(self, memo):
         return self
@@ -312,6 +443,7 @@ class ClickToPointSelector(LeafSystem):
         - point_cloud
         output_ports:
         - picked_point
+        - approach_target
         - status
 
     Every ``config.period`` seconds an unrestricted update (1) files the input cloud by its
@@ -327,12 +459,16 @@ class ClickToPointSelector(LeafSystem):
     ``ForcedPublish``), so a test can fire them directly.
 
     ``picked_point`` is the latest accepted PointStamped (``seq`` counts accepted picks; 0 =
-    none yet). ``status`` is a SelectorStatus: counts and the recent results, each numbered.
-    See docs/architecture.md.
+    none yet). ``approach_target`` is the same pick as an ApproachTarget: the same header
+    (the cloud's frame and stamp), point and seq, with the surface normal towards the camera
+    (``normal_source`` "plane fit" with ``normal_sigma_deg``, or "camera ray") and
+    ``standoff`` (the constructor's). ``status`` is a SelectorStatus: counts and the recent
+    results, each numbered. See docs/architecture.md.
     """
 
     def __init__(self, *, config: SelectorConfig, click_queue: ClickQueue | None = None,
-                 scheduled_clicks=(), block_size: int = 5) -> None:
+                 scheduled_clicks=(), block_size: int = 5, standoff: float = 0.08,
+                 normal_radius: int | None = None) -> None:
         super().__init__()
         if config.window_radius < 0 or config.min_support < 1 or config.depth_gate <= 0:
             raise ValueError(
@@ -340,6 +476,12 @@ class ClickToPointSelector(LeafSystem):
                 f"{config.min_support!r} >= 1, depth_gate={config.depth_gate!r} > 0")
         if not config.period > 0:
             raise ValueError(f"period={config.period!r} must be positive")
+        if isinstance(standoff, bool) or not isinstance(standoff, (int, float)) or not (
+                math.isfinite(standoff) and standoff >= 0):
+            raise ValueError(f"standoff={standoff!r} must be a finite distance >= 0 (m)")
+        self._standoff = float(standoff)
+        self._normal_radius = normal_radius
+        initial = SelectorStatus(approach=_no_approach(self._standoff))
         self._cfg = config
         self._queue = click_queue
         self._schedule = tuple(sorted(((float(t), c) for t, c in scheduled_clicks),
@@ -348,7 +490,7 @@ class ClickToPointSelector(LeafSystem):
         self._cloud_port = self.DeclareAbstractInputPort(
             "point_cloud", AbstractValue.Make(_placeholder_cloud()))
         self._history = self.DeclareAbstractState(AbstractValue.Make(_History()))
-        self._status = self.DeclareAbstractState(AbstractValue.Make(SelectorStatus()))
+        self._status = self.DeclareAbstractState(AbstractValue.Make(initial))
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0, self._update)
         self.DeclareForcedUnrestrictedUpdateEvent(self._update)
         if click_queue is not None:
@@ -356,11 +498,15 @@ class ClickToPointSelector(LeafSystem):
             self.DeclarePerStepPublishEvent(self._answer_tickets)
             self.DeclareForcedPublishEvent(self._answer_tickets)
         self._picked_port = self.DeclareAbstractOutputPort(
-            "picked_point", lambda: AbstractValue.Make(SelectorStatus().picked),
+            "picked_point", lambda: AbstractValue.Make(initial.picked),
             lambda ctx, out: out.set_value(self._get_status(ctx).picked),
             {self.abstract_state_ticket(self._status)})
+        self._approach_port = self.DeclareAbstractOutputPort(
+            "approach_target", lambda: AbstractValue.Make(initial.approach),
+            lambda ctx, out: out.set_value(self._get_status(ctx).approach),
+            {self.abstract_state_ticket(self._status)})
         self._status_port = self.DeclareAbstractOutputPort(
-            "status", lambda: AbstractValue.Make(SelectorStatus()),
+            "status", lambda: AbstractValue.Make(initial),
             lambda ctx, out: out.set_value(self._get_status(ctx)),
             {self.abstract_state_ticket(self._status)})
 
@@ -370,8 +516,15 @@ class ClickToPointSelector(LeafSystem):
     def picked_point_output_port(self):
         return self._picked_port
 
+    def approach_target_output_port(self):
+        return self._approach_port
+
     def status_output_port(self):
         return self._status_port
+
+    @property
+    def standoff(self) -> float:
+        return self._standoff
 
     def history_nbytes(self, context) -> int:
         """Bytes of the clouds the selector keeps (for the memory benchmark)."""
@@ -396,7 +549,7 @@ class ClickToPointSelector(LeafSystem):
             return _reject(f"no cloud stamped {click.image_stamp:.4f} s (within "
                            f"{STAMP_TOLERANCE * 1000:g} ms): clouds kept cover [{oldest:.4f}, "
                            f"{newest:.4f}] s (history={self._cfg.history} s)", click)
-        return robust_pick(cloud, click, self._cfg, self._block)
+        return robust_pick(cloud, click, self._cfg, self._block, self._normal_radius)
 
     def _update(self, context, state):
         history = context.get_abstract_state(self._history).get_value()
@@ -425,7 +578,7 @@ class ClickToPointSelector(LeafSystem):
                 taken = index
         if not due:
             return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
-        seq, picked = status.seq, status.picked
+        seq, picked, approach = status.seq, status.picked, status.approach
         acc, rej = status.num_accepted, status.num_rejected
         results, restored = [], {}
         for click, index in due:
@@ -434,6 +587,9 @@ class ClickToPointSelector(LeafSystem):
             if result.accepted:
                 acc += 1
                 picked = PointStamped(result.point.header, result.point.point, acc)
+                approach = ApproachTarget(picked.header, picked.point, result.normal,
+                                          result.normal_source, result.normal_sigma_deg,
+                                          self._standoff, acc)
                 result = dataclasses.replace(result, point=picked)
             else:
                 rej += 1
@@ -441,7 +597,7 @@ class ClickToPointSelector(LeafSystem):
         recent = (status.recent + tuple(results))[-RECENT_RESULTS:]
         state.get_mutable_abstract_state(self._status).set_value(SelectorStatus(
             seq=seq, num_accepted=acc, num_rejected=rej, picked=picked, recent=recent,
-            clicks_taken=taken, next_scheduled=n))
+            clicks_taken=taken, next_scheduled=n, approach=approach))
         return EventStatus.Succeeded()
 
     def _answer_tickets(self, context):
@@ -453,6 +609,12 @@ class ClickToPointSelector(LeafSystem):
                    if r.click_index is not None}
         self._queue.commit(status.clicks_taken, results)
         return EventStatus.Succeeded()
+
+
+def _no_approach(standoff: float) -> ApproachTarget:
+    """The approach_target before the first accepted pick (seq 0, stamp -1, the camera's -z)."""
+    return ApproachTarget(Header(-1.0, LEFT_FRAME), np.zeros(3), np.array([0.0, 0.0, -1.0]),
+                          CAMERA_RAY, None, standoff, 0)
 
 
 def _placeholder_cloud() -> OrganizedCloud:
