@@ -408,3 +408,97 @@ def test_plane_fit_normal_points_to_the_camera_and_fallbacks_use_the_camera_ray(
     rejected = robust_pick(full, Click(-5.0, 50.0), SelectorConfig())
     assert not rejected.accepted and rejected.normal is None
     assert rejected.to_dict()["normal"] is None
+
+
+def test_approach_target_port_carries_the_picked_point_with_its_normal_and_standoff():
+    from pydrake.common.value import AbstractValue
+
+    from diagram.systems.click_selector import CAMERA_RAY, PLANE_FIT, ClickToPointSelector
+
+    n_true = np.array([0.2, 0.5, -1.0]) / np.linalg.norm([0.2, 0.5, -1.0])
+    cloud = _plane_cloud(n_true, -0.7, noise=0.001, stamp=0.5)
+    clicks = [(0.0, Click(70.0, 60.0, 0.5, "test")), (0.02, Click(-5.0, 60.0, 0.5, "test")),
+              (0.04, Click(1.0, 1.0, 0.5, "test"))]
+    sel = ClickToPointSelector(config=SelectorConfig(), scheduled_clicks=clicks, standoff=0.12)
+    context = sel.CreateDefaultContext()
+    sel.point_cloud_input_port().FixValue(context, AbstractValue.Make(cloud))
+    before = sel.approach_target_output_port().Eval(context)
+    assert before.seq == 0 and before.standoff == 0.12 and before.normal_source == CAMERA_RAY
+    sim = Simulator(sel, context)
+    for t, expected_seq in ((0.01, 1), (0.03, 1), (0.05, 2)):   # accepted, rejected, accepted
+        sim.AdvanceTo(t)
+        picked = sel.picked_point_output_port().Eval(context)
+        target = sel.approach_target_output_port().Eval(context)
+        status = sel.status_output_port().Eval(context)
+        assert picked.seq == target.seq == expected_seq
+        assert target.header == picked.header == Header(0.5, LEFT_FRAME)   # the cloud's
+        np.testing.assert_array_equal(target.point, picked.point)
+        last_accepted = [r for r in status.recent if r.accepted][-1]
+        np.testing.assert_array_equal(target.normal, last_accepted.normal)
+        assert target.normal_source == last_accepted.normal_source == PLANE_FIT
+        assert target.normal_sigma_deg == last_accepted.normal_sigma_deg
+        assert target.standoff == 0.12 and status.approach is target
+        assert target.normal @ target.point < 0
+        assert _angle_deg(target.normal, n_true) < 1.0
+    assert status.num_rejected == 1
+    with pytest.raises(ValueError, match="standoff=-0.1"):
+        ClickToPointSelector(config=SelectorConfig(), standoff=-0.1)
+
+
+def test_normal_of_picks_on_the_flat_dashboard_is_within_3_degrees_of_the_model():
+    # The dashboard's rear face is the plane x = DASH_FACE_X of the vehicle (= world) frame,
+    # its normal -x (towards the robot); in the left camera's optical frame at the capture
+    # pose X_WC that is R_CW·(-x).
+    from diagram.systems.click_selector import NORMAL_WINDOW
+    from models import geometry
+
+    cfg = picking_config()                      # 1024x544, the default
+    queue = ClickQueue()
+    built = build_diagram(cfg, click_queue=queue)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sim.Initialize()                            # the first cloud, captured at t = 0
+    stereo, sel = built.systems["stereo"], built.systems["selector"]
+    frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+    u, v, p_W = target_pixel(built, context, "dashboard")
+    assert p_W[0] == pytest.approx(geometry.DASH_FACE_X)
+    n_C = frame.X_WC.rotation().inverse().multiply(np.array([-1.0, 0.0, 0.0]))
+    xyz_true, labels = true_points(built, context, frame.X_WC)
+    with np.errstate(invalid="ignore"):           # inf depth where nothing is rendered
+        p_true_W = xyz_true @ frame.X_WC.rotation().matrix().T + frame.X_WC.translation()
+    face = ((labels == int(built.plant.GetBodyByName("dashboard").index()))
+            & (np.abs(p_true_W[..., 0] - geometry.DASH_FACE_X) < 1e-3))
+    # The target and offsets from it whose whole normal window lies on the face (the truth)
+    # and has stereo points (no red: the arm occludes parts of the face from one camera).
+    radius = round(NORMAL_WINDOW * cfg.selector.window_radius)
+    valid = frame.cloud.valid_mask()
+    chosen = []
+    for du, dv in [(0, 0), (-40, 0), (0, 30), (0, 60), (40, 0), (-30, 40), (30, 60), (0, -30),
+                   (-30, 90), (0, 90)]:
+        iu, iv = int(round(u + du)), int(round(v + dv))
+        window = np.s_[max(iv - radius, 0):iv + radius + 1, max(iu - radius, 0):iu + radius + 1]
+        if face[window].all() and valid[window].mean() >= 0.9 and len(chosen) < 5:
+            chosen.append((du, dv))
+    assert len(chosen) >= 3 and chosen[0] == (0, 0), chosen
+    tickets = [queue.put(Click(u + du, v + dv, frame.cloud.header.stamp, "test"))
+               for du, dv in chosen]
+    sim.AdvanceTo(0.05)
+    sc = sel.GetMyContextFromRoot(context)
+    status = sel.status_output_port().Eval(sc)
+    for (du, dv), ticket, result in zip(chosen, tickets, status.since(0), strict=True):
+        assert ticket.wait(0)["accepted"] and result.accepted, result
+        error = _angle_deg(result.normal, n_C)
+        ray_error = _angle_deg(-result.point.point, n_C)
+        print(f"dashboard click {du:+4d},{dv:+4d} px from the target: normal off by "
+              f"{error:.2f}° (σ {result.normal_sigma_deg:.2f}°, {result.normal_source}); the "
+              f"camera ray would be off by {ray_error:.1f}°")
+        assert result.normal_source == "plane fit"
+        assert error < 3.0
+    # The port carries the newest accepted pick: the same seq, point and stamp as picked_point.
+    picked = sel.picked_point_output_port().Eval(sc)
+    target = sel.approach_target_output_port().Eval(sc)
+    assert target.seq == picked.seq == len(chosen)
+    assert target.header == picked.header and target.header.stamp == frame.cloud.header.stamp
+    np.testing.assert_array_equal(target.point, picked.point)
+    np.testing.assert_array_equal(target.normal, status.last.normal)
+    assert target.standoff == 0.08

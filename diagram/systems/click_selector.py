@@ -1,7 +1,8 @@
 """Click-to-point: a pixel clicked on the displayed cloud image becomes a stamped 3-D point,
 robustly estimated in the very cloud that image was made from.
 
-``robust_pick`` and ``single_pixel_pick`` are pure functions of an OrganizedCloud;
+``robust_pick`` and ``single_pixel_pick`` are pure functions of an OrganizedCloud (a pick
+carries the surface normal too: ``fit_plane``'s, or the reversed camera ray);
 ``ClickToPointSelector`` is the Drake system that keeps recent clouds by stamp and resolves
 clicks from a ClickQueue (the page) or from a schedule (tests, scripts).
 """
@@ -40,6 +41,7 @@ CORRELATION = 1.5
 PLANE_FIT = "plane fit"         # PickResult.normal_source / ApproachTarget.normal_source
 CAMERA_RAY = "camera ray"
 MIN_PLANE_POINTS = 6
+MIN_RESIDUAL_STD = 1e-4         # m, fit_plane's floor for σr (as the MAD scale's)
 # The normal's window (robust_pick step 6) is this many times window_radius.
 NORMAL_WINDOW = 2.5
 
@@ -149,8 +151,9 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
        surface over a wider window, ``normal_radius`` px (default NORMAL_WINDOW ×
        window_radius): the points there within ``mad_k`` predicted sigmas of the step-4 plane
        (and ``depth_gate``), refitted. A normal's error falls as 1/spread·1/√N ~ 1/radius², a
-       point's only as 1/radius, and the point would blur over edges in a wide window: at the
-       default 10 px the window's normal is off by 2-8° on the dashboard, at 25 px by < 2°.
+       point's only as 1/radius, and the point would blur over edges in a wide window: on the
+       dashboard at the default noise the 10 px window's normal is off by a median 4°, the
+       25 px window's by 1° (benchmarks/bench_picking.py, table 3).
        Where step 4 meets no plane (too few points, a line, a grazing ray) the normal is the
        reversed camera ray (CAMERA_RAY, no σ).
     A click on a red pixel is filled from its neighbours only if they surround it.
@@ -264,7 +267,12 @@ def fit_plane(pts: np.ndarray, mad_k: float = 3.0, points_per_independent: float
     equal and |δθ| is Rayleigh-distributed: median |δθ| = 0.83·σθ; for a long strip it is
     half-normal, 0.67·σθ. σr comes from the residuals with the degrees of freedom the fit used:
     σr² = Σ rᵢ² · N_eff / (N·(N_eff − 3)) (for independent points Σ rᵢ²/(N − 3)); with fewer
-    than 4 independent points that denominator is held at N/N_eff (one degree of freedom).
+    than 4 independent points that denominator is held at N/N_eff (one degree of freedom),
+    and σr at MIN_RESIDUAL_STD at least (a clean cloud's patch can sit on a few quantized
+    disparities with residuals of exactly 0: its normal is not exact). Stereo's errors lie
+    along the viewing rays rather than isotropically, which biases this (total least squares)
+    fit by about σ²·sin·cos(incidence)/spread² rad: 0.4° for 2 mm over robust_pick's normal
+    window (spread ≈ 17 mm), left out of σθ.
     tests/test_click_selector.py checks σθ against a Monte-Carlo on synthetic planes.
     """
     pts = np.asarray(pts, dtype=float)
@@ -289,7 +297,7 @@ def fit_plane(pts: np.ndarray, mad_k: float = 3.0, points_per_independent: float
     n = int(fitted.sum())
     n_eff = n / max(float(points_per_independent), 1.0)
     dof = max(n_eff - 3.0, 1.0) * n / n_eff
-    r_std = math.sqrt(float(np.sum(residual[fitted] ** 2)) / dof)
+    r_std = max(math.sqrt(float(np.sum(residual[fitted] ** 2)) / dof), MIN_RESIDUAL_STD)
     spread = (float(sv[0]) / math.sqrt(n), float(sv[1]) / math.sqrt(n))
     sigma = r_std / math.sqrt(n_eff) * math.sqrt(1.0 / spread[0] ** 2 + 1.0 / spread[1] ** 2)
     return PlaneFit(c, normal, math.degrees(sigma), r_std, spread, n_eff, fitted, sv)
@@ -590,7 +598,8 @@ class ClickToPointSelector(LeafSystem):
                 approach = ApproachTarget(picked.header, picked.point, result.normal,
                                           result.normal_source, result.normal_sigma_deg,
                                           self._standoff, acc)
-                result = dataclasses.replace(result, point=picked)
+                # The normal as the port carries it (ApproachTarget normalizes it again).
+                result = dataclasses.replace(result, point=picked, normal=approach.normal)
             else:
                 rej += 1
             results.append(dataclasses.replace(result, seq=seq, click_index=index))
