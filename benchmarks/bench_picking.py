@@ -8,12 +8,20 @@ its first cloud is captured at t = 0 with the robot still in that pose; ground t
 depth and label render of the left camera at the cloud's capture pose ``frame.X_WC`` (as
 tests/test_click_selector.py::true_points). The same random clicks, on textured surfaces
 (dashboard and steering wheel, each label eroded 10 px), go to both pickers in every cloud.
+
+Table 3 measures the picks' surface normals on the flat textured faces of the model: every
+visible face of a box (or cap of a cylinder) among the scene's visual geometries, its plane
+and normal taken from SceneGraph (shape and pose: the model itself), its pixels those of its
+body in the label render whose true point lies on that plane. The robust pick's normal
+(plane fit, or the camera ray where it has none) is set beside the trivial one, the reversed
+camera ray, for the same clicks.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -22,7 +30,10 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from pydrake.geometry import Box, Cylinder  # noqa: E402
+from pydrake.multibody.tree import BodyIndex  # noqa: E402
 
 from benchmarks.bench_stereo import (  # noqa: E402
     TEXTURED_BODIES,
@@ -34,7 +45,13 @@ from benchmarks.bench_stereo import (  # noqa: E402
 )
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import SelectorConfig  # noqa: E402
-from diagram.systems.click_selector import PickResult, robust_pick, single_pixel_pick  # noqa: E402
+from diagram.systems.click_selector import (  # noqa: E402
+    NORMAL_WINDOW,
+    PLANE_FIT,
+    PickResult,
+    robust_pick,
+    single_pixel_pick,
+)
 from diagram.types import Click, OrganizedCloud  # noqa: E402
 
 NOISES = (0.0, 1.5, 4.0, 8.0)       # grey levels of Gaussian image noise
@@ -44,6 +61,11 @@ ERODE_PX = 10                       # px kept away from every label border
 SEED = 20240611                     # click sampling
 GAUSSIAN_MEDIAN_ABS = 0.6745        # median |e|/σ of a Gaussian: a calibrated σ gives this
 GROSS = 0.020                       # m, an error beyond this is "on the wrong surface"
+FACE_TOLERANCE = 1e-3               # m, a true point this close to a face's plane lies on it
+MIN_FACE_PIXELS = 100               # px left after erosion for a face to get a row
+MIN_FACE_VALID = 0.3                # stereo-valid share below which a face is untextured
+RAYLEIGH_MEDIAN = 0.83              # median |angle error| / RMS σθ for a square window
+NORMAL_GOOD_DEG = 3.0
 
 
 @dataclasses.dataclass
@@ -130,6 +152,126 @@ def paired_row(noise: float, window: int, robust: Outcome, single: Outcome) -> l
     ]
 
 
+@dataclasses.dataclass
+class Face:
+    """A flat face of the model: world plane normal · p = offset, normal out of the solid."""
+
+    name: str
+    body_index: int
+    normal_W: np.ndarray
+    offset: float
+    coplanar: int = 0               # more faces of the body in the same plane, merged
+
+    @property
+    def label(self) -> str:
+        return self.name + (f" (+{self.coplanar} coplanar)" if self.coplanar else "")
+
+
+def model_faces(built, context, camera_W: np.ndarray) -> list[Face]:
+    """The box faces and cylinder caps of every body's visual geometry that face the camera,
+    coplanar ones of a body merged (the steering wheel's three spokes)."""
+    sg, plant = built.scene_graph, built.plant
+    inspector = sg.model_inspector()
+    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+    faces: list[Face] = []
+    for index in range(plant.num_bodies()):
+        body = plant.get_body(BodyIndex(index))
+        for gid in plant.GetVisualGeometriesForBody(body):
+            shape = inspector.GetShape(gid)
+            if isinstance(shape, Box):
+                half = np.array([shape.width(), shape.depth(), shape.height()]) / 2
+                axes = (0, 1, 2)
+            elif isinstance(shape, Cylinder):
+                half, axes = np.array([0.0, 0.0, shape.length() / 2]), (2,)
+            else:
+                continue
+            X_WG = query.GetPoseInWorld(gid)
+            R, p = X_WG.rotation().matrix(), X_WG.translation()
+            for axis in axes:
+                for sign in (1.0, -1.0):
+                    n = sign * R[:, axis]
+                    centre = p + n * half[axis]
+                    if n @ (camera_W - centre) <= 0:
+                        continue
+                    offset = float(n @ centre)
+                    same = [f for f in faces if f.body_index == int(body.index())
+                            and f.normal_W @ n > 1 - 1e-9
+                            and abs(f.offset - offset) < FACE_TOLERANCE]
+                    if same:
+                        same[0].coplanar += 1
+                        continue
+                    label = inspector.GetName(gid).split("::")[-1].removesuffix("_visual")
+                    faces.append(Face(f"{label} {'+' if sign > 0 else '-'}{'xyz'[axis]}",
+                                      int(body.index()), n, offset))
+    return faces
+
+
+def face_mask(face: Face, labels: np.ndarray, p_W: np.ndarray, erode_px: int) -> np.ndarray:
+    mask = (labels == face.body_index) & (np.abs(p_W @ face.normal_W - face.offset)
+                                          < FACE_TOLERANCE)
+    if erode_px > 0:
+        kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+        mask = cv2.erode(mask.astype(np.uint8), kernel) > 0
+    return mask
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b))
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+def deg(values: np.ndarray, q: float) -> str:
+    values = values[np.isfinite(values)]
+    return f"{np.percentile(values, q):.2f}" if values.size else "-"
+
+
+def normal_rows(built, context, frame, xyz_true: np.ndarray, labels: np.ndarray,
+                noise: float, count: int, sel: SelectorConfig, block: int, band: int,
+                rng: np.random.Generator) -> list[list[str]]:
+    """Table 3's rows for one cloud: each textured face facing the camera, at two distances
+    from its edges (the point's window and the normal's), ``count`` random clicks each."""
+    X_WC = frame.X_WC
+    R_CW = X_WC.rotation().inverse().matrix()
+    p_W = xyz_true @ X_WC.rotation().matrix().T + X_WC.translation()
+    valid = np.isfinite(frame.cloud.xyz[..., 2])
+    searchable = np.arange(labels.shape[1])[None, :] >= band
+    normal_radius = round(NORMAL_WINDOW * sel.window_radius)
+    rows = []
+    for face in model_faces(built, context, X_WC.translation()):
+        n_C = R_CW @ face.normal_W
+        for erode in (sel.window_radius, normal_radius):
+            mask = face_mask(face, labels, p_W, erode) & searchable
+            if mask.sum() < MIN_FACE_PIXELS or valid[mask].mean() < MIN_FACE_VALID:
+                continue
+            vs, us = np.nonzero(mask)
+            pick = rng.choice(len(us), size=min(count, len(us)), replace=False)
+            err, ray, sigma, fitted = [], [], [], 0
+            for i in pick:
+                r = robust_pick(frame.cloud, Click(float(us[i]), float(vs[i]),
+                                                   frame.cloud.header.stamp, "bench"), sel, block)
+                if not r.accepted:
+                    continue
+                err.append(angle_deg(r.normal, n_C))
+                ray.append(angle_deg(-r.point.point, n_C))
+                if r.normal_source == PLANE_FIT:
+                    fitted += 1
+                    sigma.append(r.normal_sigma_deg)
+                else:
+                    sigma.append(math.nan)
+            err, ray, sigma = np.array(err), np.array(ray), np.array(sigma)
+            fit = np.isfinite(sigma)
+            rows.append([
+                f"{noise:g}", face.label, f"{erode}", f"{len(pick)}",
+                f"{len(err) / len(pick):.0%}", f"{fitted / max(len(err), 1):.0%}",
+                deg(err, 50), deg(err, 95), f"{(err <= NORMAL_GOOD_DEG).mean():.0%}"
+                if err.size else "-",
+                deg(sigma, 50),
+                f"{np.median(err[fit] / sigma[fit]):.2f}" if fit.any() else "-",
+                deg(ray, 50), deg(ray, 95),
+            ])
+    return rows
+
+
 def sample_clicks(built, labels: np.ndarray, count: int) -> np.ndarray:
     textured = body_masks(built, labels, TEXTURED_BODIES, ERODE_PX)
     vs, us = np.nonzero(textured)
@@ -156,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
 
     own_rows: list[list[str]] = []
     paired_rows: list[list[str]] = []
+    normal_table: list[list[str]] = []
+    face_clicks = n_clicks
     clicks = searchable = None
     default_sel: SelectorConfig | None = None
     for noise in NOISES:
@@ -178,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
                                 frame.cloud, clicks, xyz_true)
             own_rows.append(own_row(noise, window, robust, single, searchable))
             paired_rows.append(paired_row(noise, window, robust, single))
+        progress(f"noise {noise:g}: normals on the model's flat faces")
+        normal_table += normal_rows(built, context, frame, xyz_true, labels, noise, face_clicks,
+                                    default_sel, block, band, np.random.default_rng(SEED))
 
     sel = default_sel
     print(f"Robust vs single-pixel pick, 1024x544, {len(clicks)} random clicks (seed {SEED}) on "
@@ -207,6 +354,25 @@ def main(argv: list[str] | None = None) -> int:
          "ratio med", "ratio p90", "robust only", "only med", "only p90", "only gross",
          "µs robust", "µs single"], paired_rows, notes=[
             "ratio = single / robust at the median and at p90; µs = median wall time per pick.",
+        ])
+    print_table(
+        "Table 3. Surface normals on the model's flat textured faces: the robust pick's normal "
+        "against the reversed camera ray (the same clicks)",
+        ["noise", "face", "edge px", "clicks", "accepted", "plane fit", "normal med",
+         "normal p95", f"<= {NORMAL_GOOD_DEG:g}°", "σ med", "calib", "ray med", "ray p95"],
+        normal_table, left=2, notes=[
+            "face: a box face (or cylinder cap) of the visual geometry facing the camera, "
+            "its plane from SceneGraph (the model); its pixels: its body in the label render "
+            f"with the true point within {FACE_TOLERANCE * 1e3:g} mm of that plane,",
+            f"eroded by edge px (the point's window, {sel.window_radius} px, and the normal's, "
+            f"{round(NORMAL_WINDOW * sel.window_radius)} px), u >= {band}; up to "
+            f"{face_clicks} random clicks each (seed {SEED}); faces with < {MIN_FACE_VALID:.0%} "
+            "stereo-valid pixels (untextured) left out.",
+            "normal / ray: angle (°) between the true normal and the pick's normal / the "
+            "reversed camera ray -p/|p| at the picked point; plane fit = share of accepted "
+            "picks with a plane (the rest use the ray);",
+            f"σ = the reported 1-σ (RMS) angle; calib = median angle / σ: {RAYLEIGH_MEDIAN:.2f} "
+            "if σ is right (square window, Rayleigh), larger = σ too optimistic.",
         ])
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
     return 0
