@@ -1,22 +1,71 @@
-"""Meshcat markers: the picked point, the goal and the hand's trail."""
+"""Meshcat markers: the picked point, the goal, the hand's trail, and the approach: the normal
+as an arrow at the pick, the pre-grasp pose as a ghost palm and the palm's frame."""
 
 from __future__ import annotations
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import Meshcat, Rgba, Sphere
-from pydrake.math import RigidTransform
+from pydrake.geometry import Box, Cylinder, Meshcat, MeshcatCone, Rgba, Sphere
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer
 from diagram.types import Header, PointStamped, ReachStatus
+from models.geometry import HAND_SIZE
 
 TRAIL_POINTS = 400
 
+# Okabe & Ito's colour-blind safe palette.
+ORANGE = (0.902, 0.624, 0.0)            # #E69F00 the picked point
+SKY_BLUE = (0.337, 0.706, 0.914)        # #56B4E9 the hand's trail
+BLUISH_GREEN = (0.0, 0.620, 0.451)      # #009E73 the goal; triads' y
+BLUE = (0.0, 0.447, 0.698)              # #0072B2 triads' z (the palm's normal)
+VERMILLION = (0.835, 0.369, 0.0)        # #D55E00 triads' x
+REDDISH_PURPLE = (0.800, 0.475, 0.655)  # #CC79A7 the approach: the normal arrow, the ghost
+AXIS_COLORS = {"x": VERMILLION, "y": BLUISH_GREEN, "z": BLUE}
+
+ARROW_RADIUS = 0.003                    # m, the normal arrow's shaft
+ARROW_HEAD = (0.02, 0.009)              # m, the arrow head's length and radius
+TRIAD_LENGTH = 0.06                     # m, each axis of the palm and pre-grasp triads
+TRIAD_RADIUS = 0.0025
+GHOST_ALPHA = 0.3                       # the pre-grasp ghost palm's opacity
+GHOST_TRIAD_ALPHA = 0.6
+
+# In r_palm (+z out of the palm face, +x along the hand towards the wrist): the hand box, behind
+# the palm face. HAND_SIZE is (thickness, width, length) in the hand link.
+PALM_BOX = Box(HAND_SIZE[2], HAND_SIZE[1], HAND_SIZE[0])
+X_PALM_BOX = RigidTransform([0.0, 0.0, -HAND_SIZE[0] / 2])
+
+
+def align_axis(z_from: np.ndarray, z_to: np.ndarray) -> RotationMatrix:
+    """The smallest rotation taking unit ``z_from`` onto unit ``z_to`` (the integrator's
+    pre-grasp orientation: the palm's +z turned onto -normal, roll left free)."""
+    cross = np.cross(z_from, z_to)
+    sin, cos = float(np.linalg.norm(cross)), float(z_from @ z_to)
+    if sin < 1e-12:
+        if cos > 0:
+            return RotationMatrix()
+        # Opposite: a half turn about any axis perpendicular to z_from.
+        axis = np.cross(z_from, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(z_from, [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return RotationMatrix(2.0 * np.outer(axis, axis) - np.eye(3))
+    k = cross / sin
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return RotationMatrix(np.eye(3) + sin * K + (1.0 - cos) * K @ K)
+
+
+def _rgba(color: tuple, alpha: float = 1.0) -> Rgba:
+    return Rgba(*color, alpha)
+
 
 class MeshcatMarkers(LeafSystem):
-    """Draws the picked point (orange), the reach goal (green) and the hand's trail (blue).
+    """Draws the picked point (orange), the reach goal (green), the hand's trail (sky blue) and,
+    while there is a goal, the approach: an arrow from the picked point along the approach
+    normal as long as the standoff (reddish purple), the pre-grasp pose as a ghost palm with
+    its triad (+z along -normal), and a triad on ``r_palm`` that follows the hand.
 
     .. pydrake_system::
 
@@ -27,8 +76,15 @@ class MeshcatMarkers(LeafSystem):
         - transforms (optional)
         - reach_status (optional)
 
+    Meshcat paths (under ``prefix``): ``picked_point``, ``goal``, ``hand_trail``,
+    ``approach/normal`` (origin at the picked point, +z along the normal; children ``shaft``
+    and ``head``), ``approach/pregrasp`` (the pre-grasp pose; children ``palm``, ``x``, ``y``,
+    ``z``), ``palm_frame`` (r_palm's pose; children ``x``, ``y``, ``z``). Triad axes are
+    vermillion, bluish green and blue (Okabe-Ito) for x, y and z.
+
     The trail is the last TRAIL_POINTS hand positions, sampled every publish period into the
-    Context's abstract state; drawing happens in a periodic publish event.
+    Context's abstract state; drawing happens in a periodic publish event, and on
+    ForcedPublish.
     """
 
     def __init__(self, *, meshcat: Meshcat, plant, publish_period: float = 0.05,
@@ -38,6 +94,7 @@ class MeshcatMarkers(LeafSystem):
         self._plant = plant
         self._prefix = prefix
         self._hand = plant.GetFrameByName("r_hand")
+        self._palm = plant.GetFrameByName("r_palm")
         self._scratch = declare_scratch_plant_context(self, plant)
         self._state_port = self.DeclareVectorInputPort("robot_state",
                                                        plant.num_multibody_states())
@@ -53,6 +110,8 @@ class MeshcatMarkers(LeafSystem):
         self.DeclareInitializationPublishEvent(self._create)
         self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, publish_period, self._sample)
         self.DeclarePeriodicPublishEvent(publish_period, publish_period, self._draw)
+        self.DeclareForcedPublishEvent(self._draw)  # ForcedPublish draws now, as Drake's
+        # MeshcatVisualizer does
 
     def robot_state_input_port(self):
         return self._state_port
@@ -66,14 +125,18 @@ class MeshcatMarkers(LeafSystem):
     def reach_status_input_port(self):
         return self._status_port
 
-    def _hand_in_world(self, context) -> np.ndarray:
+    def path(self, name: str) -> str:
+        """The Meshcat path of marker ``name`` (e.g. "approach/normal", "palm_frame")."""
+        return f"{self._prefix}/{name}"
+
+    def _plant_context(self, context):
         pc = scratch_context(self._scratch, context)
         self._plant.SetPositionsAndVelocities(pc, self._state_port.Eval(context))
-        return self._hand.CalcPoseInWorld(pc).translation()
+        return pc
 
     def _sample(self, context, state):
         trail = context.get_abstract_state(self._trail).get_value()
-        p = self._hand_in_world(context)
+        p = self._hand.CalcPoseInWorld(self._plant_context(context)).translation()
         if len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3:
             return EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._trail).set_value(
@@ -81,37 +144,94 @@ class MeshcatMarkers(LeafSystem):
         return EventStatus.Succeeded()
 
     def _create(self, context) -> None:
-        m, pre = self._meshcat, self._prefix
-        m.Delete(pre)
-        m.SetObject(f"{pre}/picked_point", Sphere(0.012), Rgba(1.0, 0.5, 0.0, 0.9))
-        m.SetObject(f"{pre}/goal", Sphere(0.016), Rgba(0.1, 0.9, 0.2, 0.5))
-        m.SetProperty(f"{pre}/picked_point", "visible", False)
-        m.SetProperty(f"{pre}/goal", "visible", False)
+        m, path = self._meshcat, self.path
+        m.Delete(self._prefix)
+        m.SetObject(path("picked_point"), Sphere(0.012), _rgba(ORANGE, 0.9))
+        m.SetObject(path("goal"), Sphere(0.016), _rgba(BLUISH_GREEN, 0.5))
+        # The arrow: a unit-length shaft scaled to the standoff each draw, and a head whose
+        # apex sits at the arrow's tip (MeshcatCone's apex is its origin, opening along +z).
+        m.SetObject(path("approach/normal/shaft"), Cylinder(ARROW_RADIUS, 1.0),
+                    _rgba(REDDISH_PURPLE))
+        m.SetObject(path("approach/normal/head"),
+                    MeshcatCone(ARROW_HEAD[0], ARROW_HEAD[1], ARROW_HEAD[1]),
+                    _rgba(REDDISH_PURPLE))
+        m.SetObject(path("approach/pregrasp/palm"), PALM_BOX, _rgba(REDDISH_PURPLE, GHOST_ALPHA))
+        m.SetTransform(path("approach/pregrasp/palm"), X_PALM_BOX)
+        self._create_triad(path("approach/pregrasp"), GHOST_TRIAD_ALPHA)
+        self._create_triad(path("palm_frame"), 1.0)
+        for name in ("picked_point", "goal", "approach", "palm_frame"):
+            m.SetProperty(path(name), "visible", False)
+
+    def _create_triad(self, path: str, alpha: float) -> None:
+        # Drake's Cylinder runs along its frame's z: turn it onto each axis, half out.
+        turn = {"x": RotationMatrix.MakeYRotation(np.pi / 2),
+                "y": RotationMatrix.MakeXRotation(-np.pi / 2), "z": RotationMatrix()}
+        for axis, R in turn.items():
+            m = self._meshcat
+            m.SetObject(f"{path}/{axis}", Cylinder(TRIAD_RADIUS, TRIAD_LENGTH),
+                        _rgba(AXIS_COLORS[axis], alpha))
+            m.SetTransform(f"{path}/{axis}",
+                           RigidTransform(R, R.multiply([0.0, 0.0, TRIAD_LENGTH / 2])))
 
     def _draw(self, context) -> None:
-        m, pre = self._meshcat, self._prefix
+        m, path = self._meshcat, self.path
         trail = context.get_abstract_state(self._trail).get_value()
         if len(trail) >= 2:
-            m.SetLine(f"{pre}/hand_trail", trail.T, 2.0, Rgba(0.2, 0.4, 1.0, 1.0))
-        if not self._transforms_port.HasValue(context):
-            return
-        buffer = self._transforms_port.Eval(context)
-        if self._picked_port.HasValue(context):
+            m.SetLine(path("hand_trail"), trail.T, 2.0, _rgba(SKY_BLUE))
+        buffer = (self._transforms_port.Eval(context)
+                  if self._transforms_port.HasValue(context) else None)
+        if buffer is not None and self._picked_port.HasValue(context):
             picked = self._picked_port.Eval(context)
             if picked.seq > 0:
-                self._place(f"{pre}/picked_point", buffer, picked)
-        if self._status_port.HasValue(context):
-            status = self._status_port.Eval(context)
-            goal = status.goal_pelvis
-            if goal is not None:
-                # The goal lives in pelvis; place it with the newest pelvis pose tf holds
-                # (None: a static chain, valid at any stamp).
-                try:
-                    stamp = buffer.latest_common_time("world", "pelvis")
-                except LookupError:
-                    return
-                self._place(f"{pre}/goal", buffer,
-                            PointStamped(Header(stamp or 0.0, "pelvis"), goal, 1))
+                self._place(path("picked_point"), buffer, picked)
+        status = (self._status_port.Eval(context)
+                  if self._status_port.HasValue(context) else None)
+        X_WP = None
+        if buffer is not None and status is not None and status.goal_pelvis is not None:
+            # The goal lives in pelvis; place it with the newest pelvis pose tf holds.
+            try:
+                X_WP = buffer.lookup("world", "pelvis")
+            except LookupError:
+                pass
+        if X_WP is None:  # no goal (or no pose for it): no goal, approach or palm frame
+            for name in ("goal", "approach", "palm_frame"):
+                m.SetProperty(path(name), "visible", False)
+            return
+        m.SetTransform(path("goal"), RigidTransform(X_WP.multiply(np.array(status.goal_pelvis))))
+        m.SetProperty(path("goal"), "visible", True)
+        X_W_palm = self._palm.CalcPoseInWorld(self._plant_context(context))
+        m.SetTransform(path("palm_frame"), X_W_palm)
+        m.SetProperty(path("palm_frame"), "visible", True)
+        self._draw_approach(status, X_WP, X_W_palm)
+
+    def _draw_approach(self, status: ReachStatus, X_WP: RigidTransform,
+                       X_W_palm: RigidTransform) -> None:
+        m, path = self._meshcat, self.path
+        if status.normal_pelvis is None or status.pregrasp_pelvis is None:  # approach "none"
+            m.SetProperty(path("approach"), "visible", False)
+            return
+        p_goal = X_WP.multiply(np.array(status.goal_pelvis))
+        p_pre = X_WP.multiply(np.array(status.pregrasp_pelvis))
+        n = X_WP.rotation().multiply(np.array(status.normal_pelvis))
+        n /= np.linalg.norm(n)
+        length = float(np.linalg.norm(p_pre - p_goal))
+        m.SetProperty(path("approach"), "visible", True)
+        # The arrow: origin at the pick, +z along the normal, tip at the standoff.
+        m.SetTransform(path("approach/normal"),
+                       RigidTransform(RotationMatrix.MakeFromOneVector(n, 2), p_goal))
+        head = min(ARROW_HEAD[0], length / 2)
+        shaft = np.diag([1.0, 1.0, max(length - head, 1e-6), 1.0])
+        shaft[2, 3] = (length - head) / 2
+        m.SetTransform(path("approach/normal/shaft"), shaft)
+        tip = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, length]).GetAsMatrix4()
+        tip[:3, :3] *= head / ARROW_HEAD[0]   # a standoff shorter than two heads: a smaller one
+        m.SetTransform(path("approach/normal/head"), tip)
+        m.SetProperty(path("approach/normal"), "visible", length > 1e-6)
+        # The ghost: the palm's pose turned the shortest way onto -normal, at the pre-grasp
+        # point; as the integrator drives it (roll about the normal left free).
+        R_W_palm = X_W_palm.rotation()
+        R = align_axis(R_W_palm.col(2), -n).multiply(R_W_palm)
+        m.SetTransform(path("approach/pregrasp"), RigidTransform(R, p_pre))
 
     def _place(self, path: str, buffer: TransformBuffer, point: PointStamped) -> None:
         """Puts a marker at ``point`` (any frame, its own stamp) in the world, if tf can."""
