@@ -9,7 +9,8 @@ from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
 from diagram.config import Config
-from diagram.types import Header, PointStamped, ReachStatus
+from diagram.systems.jacobian_transpose import ARM_BODIES
+from diagram.types import ApproachTarget, Header, ReachStatus
 
 # Reachable, collision-free targets in the cabin: offsets (m, pelvis frame) from the hand's
 # start position, 0.10-0.39 m away, down towards the controls and back towards the body.
@@ -22,7 +23,9 @@ TARGET_OFFSETS = [
 
 def reach_config(plant: dict | None = None, **reach) -> Config:
     """The robot in the cabin, the store and the integrator; no stereo, selector, Meshcat or
-    page. ``plant`` and ``reach`` override those sections."""
+    page. ``plant`` and ``reach`` override those sections; the reach is position-only
+    (approach "none", the 2013 notes' r_hand point) unless ``approach`` says otherwise."""
+    reach = {"approach": "none", **reach}
     return Config(with_stereo=False, with_selector=False).with_overrides(
         meshcat={"enabled": False}, plant=plant or {}, reach=reach)
 
@@ -46,11 +49,14 @@ class Rig:
     def hand(self) -> np.ndarray:
         return np.array(self.status().hand_pelvis)
 
-    def goal(self, p, frame: str = "pelvis", stamp: float | None = None) -> None:
+    def goal(self, p, frame: str = "pelvis", stamp: float | None = None,
+             normal=(-1.0, 0.0, 0.0)) -> None:
+        """A new goal at ``p`` in ``frame``; ``normal`` is the surface's (towards the robot)."""
         self.seq += 1
         t = self.context.get_time() if stamp is None else stamp
         self.reach.goal_input_port().FixValue(
-            self.rc, PointStamped(Header(t, frame), np.asarray(p, float), self.seq))
+            self.rc, ApproachTarget(Header(t, frame), np.asarray(p, float),
+                                    np.asarray(normal, float), seq=self.seq))
 
     def angles(self, names) -> np.ndarray:
         plant = self.built.plant
@@ -70,3 +76,21 @@ class Rig:
             if other in pair and pair & arm:
                 total += float(np.linalg.norm(info.contact_force()))
         return total
+
+    def arm_contacts(self) -> list[tuple[str, str, float, float]]:
+        """(arm body, other body, penetration depth m, |force| N) of every contact between an
+        arm body and a body that is not the robot's."""
+        plant = self.built.plant
+        robot = self.built.scene.robot
+        results = plant.get_contact_results_output_port().Eval(self.pc)
+        arm = {plant.GetBodyByName(n).index() for n in ARM_BODIES}
+        out = []
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            a, b = plant.get_body(info.bodyA_index()), plant.get_body(info.bodyB_index())
+            if b.index() in arm:
+                a, b = b, a
+            if a.index() in arm and b.model_instance() != robot:
+                out.append((a.name(), b.name(), float(info.point_pair().depth),
+                            float(np.linalg.norm(info.contact_force()))))
+        return out

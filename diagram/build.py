@@ -28,8 +28,9 @@ from diagram.scene import (
 )
 from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.cloud_visualizer import CloudVisualizer
+from diagram.systems.contact_monitor import ContactMonitor
 from diagram.systems.gravity_feedforward import GravityFeedForward
-from diagram.systems.jacobian_transpose import JacobianTransposeIntegrator
+from diagram.systems.jacobian_transpose import ARM_BODIES, JacobianTransposeIntegrator
 from diagram.systems.joint_command import JointCommandMux
 from diagram.systems.markers import MeshcatMarkers
 from diagram.systems.stereo_depth import StereoDepthRenderer
@@ -150,7 +151,7 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     if stereo is not None and config.with_selector:
         selector = builder.AddNamedSystem("selector", ClickToPointSelector(
             config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
-            block_size=config.stereo.block_size))
+            block_size=config.stereo.block_size, standoff=config.reach.standoff))
         builder.Connect(stereo.point_cloud_output_port(), selector.point_cloud_input_port())
         systems["selector"] = selector
 
@@ -159,11 +160,19 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
             plant=plant, config=config.reach))
         builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
         builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
+        builder.Connect(plant.get_contact_results_output_port(),
+                        reach.contact_results_input_port())
         builder.Connect(reach.desired_state_output_port(), mux.arm_desired_state_input_port())
         if "selector" in systems:
-            builder.Connect(systems["selector"].picked_point_output_port(),
+            builder.Connect(systems["selector"].approach_target_output_port(),
                             reach.goal_input_port())
         systems["reach"] = reach
+        monitor = builder.AddNamedSystem("contact_monitor", ContactMonitor(
+            plant=plant, arm_bodies=ARM_BODIES, robot=scene.robot))
+        builder.Connect(plant.get_contact_results_output_port(),
+                        monitor.contact_results_input_port())
+        builder.Connect(reach.status_output_port(), monitor.reach_status_input_port())
+        systems["contact_monitor"] = monitor
 
     if meshcat is None and config.meshcat.enabled:
         meshcat = start_meshcat(config.meshcat)

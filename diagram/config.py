@@ -27,8 +27,8 @@ class PoseConfig:
 
     joints: dict = field(default_factory=lambda: {
         "back_bkz": 0.0, "back_bky": 0.0, "neck_ry": 0.85,
-        "r_arm_shy": -0.55, "r_arm_shx": -0.15, "r_arm_shz": 0.0,
-        "r_arm_ely": -1.45, "r_arm_wrz": 0.0, "r_arm_wry": 0.0,
+        "r_arm_shy": -0.35, "r_arm_shx": -0.15, "r_arm_shz": 0.0,
+        "r_arm_ely": -1.70, "r_arm_wrz": 0.0, "r_arm_wry": 0.0,
     })
 
 
@@ -103,7 +103,8 @@ class ReachConfig:
     period: float = 0.1                 # s, one Jacobian-transpose step (the 2013 notes: 10 Hz)
     goal_check_period: float = 0.02     # s, how often a new goal is looked for between steps
     gain: float | None = None           # α of dq = α·Jᵀ·dp (rad/m²); None: Buss's adaptive α
-    max_step: float = 0.05              # rad, max |dq| per step (the 2013 notes' 0.05)
+    max_step: float = 0.10              # rad, max |dq| per step (the 2013 notes: 0.05; the
+                                        # wrist turns up to 1.7 rad to face a surface)
     move_duration: float = 0.1          # s, smooth move from one command to the next (<= period)
     mode: str = "commanded"             # "commanded" (integral, as in 2013) or "actual" (gentle)
     anti_windup: bool = True            # bound command lead and pause without progress
@@ -113,6 +114,28 @@ class ReachConfig:
     stall_time: float = 1.5             # s; a hand error that falls by less than
     stall_progress: float = 0.005       # m in stall_time ends the goal "blocked" (bounded time)
     arrive_tolerance: float = 0.01      # m, "arrived" when the hand error is below this
+    # Approach (docs/architecture.md): "normal" meets the surface palm first along the pick's
+    # normal, "ray" along the camera ray, "none" drives r_hand onto the point, position only,
+    # as the 2013 notes did (and filters hand-control collisions so that it can get there).
+    approach: str = "normal"
+    standoff: float = 0.08              # m, pre-grasp: the palm this far out along the normal
+    rotation_weight: float = 0.15       # m per rad: e = [w·θ, position error]
+    iterations: int = 4                 # Jᵀ iterations on the model per step (approach modes;
+                                        # "none" takes one, as in 2013)
+    approach_cone_deg: float = 15.0     # deg, palm axis vs -normal accepted where exact
+                                        # alignment is out of reach
+    pregrasp_tolerance: float = 0.01    # m, pre-grasp reached within this (and the cone)
+    approach_rotation_share: float = 0.5  # of rotation_weight while moving in: the palm keeps
+                                        # its pre-grasp axis loosely, trading a few degrees
+                                        # (within the cone) for reach
+    approach_speed: float = 0.05        # m/s, the approach sub-goal's speed along -normal
+    approach_lead: float = 0.012        # m, the sub-goal runs at most this far ahead of the palm
+    contact_lead: float = 0.03          # rad, max_lead while approaching and in contact: the
+                                        # press stays gentle
+    overtravel: float = 0.03            # m beyond the picked point without contact: blocked
+    contact_force: float = 2.0          # N on the hand: contact
+    press_depth: float = 0.002          # m, the holding sub-goal lies this far into the surface
+    hold_settle: float = 0.3            # s in contact before "holding"
 
 
 @dataclass(frozen=True)

@@ -32,8 +32,9 @@ def named_target_points() -> dict[str, tuple[np.ndarray, float]]:
         "steering_wheel_right_low": (rim(-math.pi / 2 + 0.6), g.WHEEL_TUBE_RADIUS),
         # The hub's face towards the driver is half its length from the centre.
         "steering_wheel_hub": (np.asarray(g.WHEEL_CENTER, float), g.WHEEL_HUB_LENGTH / 2),
-        # On the dashboard's face, half-way up, right of the wheel.
-        "dashboard": (np.array([g.DASH_FACE_X, -0.30, (g.DASH_BOTTOM_Z + g.DASH_TOP_Z) / 2]),
+        # On the dashboard's face, right of the wheel and of the shifter, where the camera sees
+        # it past the arm's start pose.
+        "dashboard": (np.array([g.DASH_FACE_X, -0.28, 0.86]),
                       0.0),
         # On the right thigh's top face, 3 cm behind its front end.
         "right_knee": (np.array([g.PELVIS_ON_SEAT[0] + thigh_x + g.THIGH_SIZE[0] / 2 - 0.03,
@@ -49,6 +50,30 @@ def visible_surface_point(name: str, p_W_camera: np.ndarray) -> np.ndarray:
     centre, radius = targets[name]
     d = np.asarray(p_W_camera, float) - centre
     return centre + radius * d / np.linalg.norm(d)
+
+
+def visible_surface_normal(name: str, p_W_camera: np.ndarray) -> np.ndarray:
+    """The true unit surface normal (world frame, towards the camera side) at the visible
+    surface point of a named target: the flat faces' normals, the hub's face along the
+    wheel's axis, and for the round ones (ball, rim tube) the direction from the centre to the
+    camera, which is the normal at the visible point."""
+    if name == "dashboard":
+        return np.array([-1.0, 0.0, 0.0])
+    if name == "right_knee":
+        return np.array([0.0, 0.0, 1.0])
+    centre, _ = named_target_points()[name]
+    d = np.asarray(p_W_camera, float) - centre
+    if name == "steering_wheel_hub":
+        axis = np.array(g.wheel_axis())
+        return axis if axis @ d > 0 else -axis
+    if name.startswith("steering_wheel"):
+        # On the rim's tube the normal is perpendicular to the rim's tangent there.
+        axis = np.array(g.wheel_axis())
+        radial = centre - np.asarray(g.WHEEL_CENTER, float)
+        tangent = np.cross(axis, radial)
+        tangent /= np.linalg.norm(tangent)
+        d = d - (d @ tangent) * tangent
+    return d / np.linalg.norm(d)
 
 
 def ground_truth(scene_graph, context, stereo: StereoConfig, X_WC: RigidTransform

@@ -29,6 +29,7 @@ NAMED_FRAMES = {
     "left_camera_optical_frame": "left_camera_optical_frame",
     "right_camera_optical_frame": "right_camera_optical_frame",
     "r_hand": "r_hand",
+    "r_palm": "r_palm",
     "utorso": "utorso",
 }
 # The published frame tree: child -> (parent, plant frame of the child).
@@ -39,6 +40,7 @@ FRAME_TREE = {
     "left_camera_optical_frame": ("head", "left_camera_optical_frame"),
     "right_camera_optical_frame": ("head", "right_camera_optical_frame"),
     "r_hand": ("pelvis", "r_hand"),
+    "r_palm": ("pelvis", "r_palm"),
 }
 
 
@@ -99,9 +101,16 @@ def add_scene(builder, config: Config) -> Scene:
         names.append(name)
     plant.Finalize()
 
-    # The palm is driven onto picked surface points (position only, as in the seed, with no
-    # grasp or path planning), so the hand and forearm pass through the wheel rim and the
-    # shifter; they do collide with the dashboard, the console, the cabin and the robot.
+    if config.reach.approach == "none":
+        _filter_hand_controls(plant, scene_graph, robot, vehicle)
+    return Scene(plant, scene_graph, robot, vehicle, tuple(names))
+
+
+def _filter_hand_controls(plant, scene_graph, robot, vehicle) -> None:
+    """Approach "none" drives r_hand onto picked surface points, position only, as the 2013
+    notes did (no orientation, no path planning): the hand and forearm then pass through the
+    wheel rim and the shifter, and still collide with the dashboard, console, cabin and robot.
+    With an approach the palm stops on the surface by contact, unfiltered."""
     hand_geoms = GeometrySet()
     for body_name in ("r_hand_link", "r_wrist", "r_larm"):
         hand_geoms.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, robot)))
@@ -110,7 +119,6 @@ def add_scene(builder, config: Config) -> Scene:
         controls.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, vehicle)))
     scene_graph.collision_filter_manager().Apply(
         CollisionFilterDeclaration().ExcludeBetween(hand_geoms, controls))
-    return Scene(plant, scene_graph, robot, vehicle, tuple(names))
 
 
 def set_start_pose(plant: MultibodyPlant, plant_context, config: Config) -> None:

@@ -150,21 +150,34 @@ class ReachStatus:
     """What the integrator's ``status`` port carries (metres, seconds, pelvis frame).
 
     ``mode`` is "idle" (no goal yet: holding the start pose), "reaching", "arrived" (the error
-    is within arrive_tolerance) or "blocked" (no progress: ``reason`` says why; the command
-    holds, pressing with at most max_lead, until a new goal). ``reason`` is the block's reason,
-    else the last rejected goal's, else "".
+    is within arrive_tolerance, or the palm touches) or "blocked" (no progress: ``reason``
+    says why; the command holds, pressing with at most max_lead, until a new goal); ``phase``
+    says where an approach is. ``reason`` is the block's reason, else the last rejected
+    goal's, else "".
     """
 
     mode: str = "idle"
+    phase: str = "idle"                     # idle, pregrasp, approach, contact, holding,
+                                            # blocked; approach "none": reaching, arrived
+    approach: str = "normal"                # "normal", "ray" or "none"
     control_mode: str = "commanded"
     anti_windup: bool = True
-    goal_pelvis: tuple | None = None
+    goal_pelvis: tuple | None = None        # the picked point
+    normal_pelvis: tuple | None = None      # the approach normal (towards the robot)
+    pregrasp_pelvis: tuple | None = None    # the pre-grasp point, standoff out along it
+    target_pelvis: tuple | None = None      # where the controlled point is driven now
     goal_seq: int = 0
     goal_stamp: float | None = None
     goal_time: float | None = None
-    hand_pelvis: tuple = (0.0, 0.0, 0.0)
-    hand_error: tuple | None = None
-    hand_error_norm: float | None = None
+    hand_pelvis: tuple = (0.0, 0.0, 0.0)    # the controlled point: r_palm, or r_hand ("none")
+    hand_error: tuple | None = None         # to target_pelvis
+    hand_error_norm: float | None = None    # (with approach, of the weighted pose error)
+    palm_error: float | None = None         # |controlled point - picked point|
+    approach_angle_deg: float | None = None   # palm axis vs -normal now
+    contact_angle_deg: float | None = None    # ... at contact
+    contact_force: float = 0.0              # N on the hand now
+    pregrasp_time: float | None = None      # s from the goal to the pre-grasp pose
+    contact_time: float | None = None       # s from the goal to contact
     rejected: bool = False                  # the last goal message was rejected (goal kept)
     reason: str = ""
     arrived: bool = False

@@ -62,6 +62,10 @@ def add_config_flags(parser: argparse.ArgumentParser, d: Config | None = None) -
                    help="integrate onto the commanded angles (the 2013 notes' way: converges "
                         "despite droop) or the measured ones (gentle, keeps the droop); default "
                         "%(default)s")
+    g.add_argument("--approach", choices=("normal", "ray", "none"), default=d.reach.approach,
+                   help="how the hand meets a pick: palm first along the surface normal, along "
+                        "the camera ray, or none (r_hand onto the point, position only, as the "
+                        "2013 notes did); default %(default)s")
     g.add_argument("--no-anti-windup", action="store_false", dest="anti_windup",
                    default=d.reach.anti_windup,
                    help="let the joint command integrate without bound (as the 2013 notes' "
@@ -84,7 +88,7 @@ def config_from_flags(args: argparse.Namespace, base: Config | None = None,
     cfg = (base or Config()).with_overrides(
         stereo={"width": w, "height": h, "rate_hz": args.stereo_rate, "mode": args.stereo_mode,
                 "noise_std": args.noise},
-        reach={"mode": args.mode, "anti_windup": args.anti_windup,
+        reach={"mode": args.mode, "anti_windup": args.anti_windup, "approach": args.approach,
                "max_step": args.max_step, "period": 1.0 / args.reach_rate},
         neck_scan={"enabled": args.neck_scan},
         plant={"gravity_feedforward": args.gravity_ff, "time_step": args.time_step},
@@ -151,15 +155,38 @@ class EventLog:
             self._mode = "reaching"
             self._say(t, f"new goal in pelvis: {_xyz(r.goal_pelvis)} m, hand error "
                          f"{r.hand_error_norm * 1000:.1f} mm")
-        if r.mode != self._mode and r.goal_time is not None:
-            since = t - r.goal_time
-            if r.mode == "arrived":
-                self._say(t, f"arrived: hand error {r.hand_error_norm * 1000:.1f} mm, "
-                             f"{since:.1f} s after the goal")
-            elif r.mode == "blocked":
-                self._say(t, f"blocked {since:.1f} s after the goal: {r.reason}")
-            self._mode = r.mode
+        state = r.phase if r.approach != "none" else r.mode
+        if state != self._mode and r.goal_time is not None:
+            self._say(t, _phase_line(r, t - r.goal_time))
+            self._mode = state
         return picks
+
+
+def _phase_line(r, since: float) -> str:
+    """One line for a phase change of the reach (ReachStatus)."""
+    if r.phase == "blocked" or r.mode == "blocked":
+        return f"blocked {since:.1f} s after the goal: {r.reason}"
+    if r.approach == "none" or r.phase in ("reaching", "arrived"):
+        if r.mode == "arrived":
+            return (f"arrived: hand error {r.hand_error_norm * 1000:.1f} mm, {since:.1f} s "
+                    f"after the goal")
+        return f"reaching, hand error {r.hand_error_norm * 1000:.1f} mm"
+    angle = f"{r.approach_angle_deg:.1f}°" if r.approach_angle_deg is not None else "?"
+    if r.phase == "depart":
+        return "depart: backing the palm out of the last contact along its normal"
+    if r.phase == "pregrasp":
+        return f"pre-grasp: palm to {r.pregrasp_pelvis and _xyz(r.pregrasp_pelvis)} m, axis " \
+               f"along -normal"
+    if r.phase == "approach":
+        return (f"approach: pre-grasp reached in {r.pregrasp_time:.1f} s, palm {angle} off "
+                f"the normal; moving in along it")
+    if r.phase == "contact":
+        return (f"contact {r.contact_time:.1f} s after the goal: {r.contact_force:.1f} N, palm "
+                f"{r.contact_angle_deg:.1f}° off the normal, {r.palm_error * 1000:.1f} mm from "
+                f"the picked point")
+    if r.phase == "holding":
+        return f"holding: {r.contact_force:.1f} N on the palm"
+    return f"{r.phase}"
 
 
 class StopSignals:

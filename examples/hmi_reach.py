@@ -39,8 +39,10 @@ def page_status(built: BuiltDiagram, context) -> dict:
     if reach is not None:
         rs = reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
         out["arm"] = {k: getattr(rs, k) for k in (
-            "mode", "reason", "control_mode", "anti_windup", "goal_seq", "rejected", "arrived",
-            "blocked", "goal_time")}
+            "mode", "phase", "approach", "reason", "control_mode", "anti_windup", "goal_seq",
+            "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
+            "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
+            "palm_error", "normal_pelvis", "pregrasp_pelvis")}
         out["goal"] = rs.goal_pelvis
         out["goal_frame"] = "pelvis"
         out["hand_error"] = rs.hand_error_norm

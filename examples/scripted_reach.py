@@ -55,6 +55,14 @@ class PickRecord:
     image: np.ndarray | None = None   # the cloud image the click was made on (RGB)
     result: dict | None = None
     blocked_reason: str = ""
+    normal: list | None = None          # approach normal in pelvis
+    phase: str | None = None            # the integrator's phase when the pick ended
+    pregrasp_time: float | None = None
+    contact_time: float | None = None
+    approach_error_deg: float | None = None
+    penetration_max: float | None = None
+    peak_force: float | None = None
+    final_palm_error: float | None = None
     pick_error: float | None = None
     goal_pelvis: list | None = None
     arrived_at: float | None = None
@@ -81,6 +89,14 @@ class PickRecord:
                                if self.arrived_at is not None else None),
             "final_hand_error": self.final_hand_error,
             "blocked_reason": self.blocked_reason,
+            "normal": self.normal,
+            "phase": self.phase,
+            "pregrasp_time": self.pregrasp_time,
+            "contact_time": self.contact_time,
+            "approach_error_deg": self.approach_error_deg,
+            "penetration_max": self.penetration_max,
+            "peak_force": self.peak_force,
+            "final_palm_error": self.final_palm_error,
         }
 
 
@@ -169,6 +185,7 @@ def run(args, stop: StopSignals | None = None) -> dict:
     reach = built.systems["reach"]
     reach_ctx = reach.GetMyContextFromRoot(context)
     selector = built.systems["selector"]
+    monitor = built.systems["contact_monitor"]
     tol = cfg.reach.arrive_tolerance
     records: list[PickRecord] = []
     active: PickRecord | None = None
@@ -234,11 +251,20 @@ def run(args, stop: StopSignals | None = None) -> dict:
         point = (rec.result or {}).get("point") or {}
         if point and status.goal_seq == point.get("seq"):   # the integrator has this pick
             rec.goal_pelvis = list(status.goal_pelvis)
-            err = status.hand_error_norm
-            rec.final_hand_error = err
-            if rec.arrived_at is None and err is not None and err < tol:
+            rec.final_hand_error = status.hand_error_norm
+            if rec.arrived_at is None and status.mode == "arrived":
                 rec.arrived_at = t
             rec.blocked_reason = status.reason if status.blocked else ""
+            rec.normal = list(status.normal_pelvis) if status.normal_pelvis else None
+            rec.phase = status.phase
+            rec.pregrasp_time = status.pregrasp_time
+            rec.contact_time = status.contact_time
+            rec.approach_error_deg = status.contact_angle_deg
+            rec.final_palm_error = status.palm_error
+            stats = monitor.stats_output_port().Eval(monitor.GetMyContextFromRoot(context))
+            if stats.goal_seq == status.goal_seq:
+                rec.penetration_max = stats.goal_max_depth
+                rec.peak_force = stats.goal_max_force
         settled = rec.arrived_at is not None and t - rec.arrived_at >= args.settle - 1e-9
         timed_out = t - rec.at >= args.timeout - 1e-9
         if rec.result is not None and (settled or timed_out or rec.blocked_reason) and (

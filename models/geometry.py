@@ -52,8 +52,21 @@ def wheel_point(angle: float, radius: float = WHEEL_RIM_RADIUS) -> tuple[float, 
     return (wx + c * lx, wy + ly, wz - s * lx)
 
 
+def wheel_axis() -> tuple[float, float, float]:
+    """The wheel frame's z (the wheel's axis) in the vehicle frame."""
+    return (math.sin(WHEEL_PITCH), 0.0, math.cos(WHEEL_PITCH))
+
+
 def shifter_handle_center() -> tuple[float, float, float]:
     """Centre of the shifter's handle (a sphere on the lever's top end)."""
     x, y, z = SHIFTER_BASE
     return (x - SHIFTER_LENGTH * math.sin(-SHIFTER_TILT), y,
             z + SHIFTER_LENGTH * math.cos(SHIFTER_TILT))
+
+
+# The right hand: a box hanging from the wrist pitch axis along the hand link's -z. Its -x face
+# is the palm: the r_palm frame sits at that face's centre, its +z out of the palm.
+HAND_SIZE = (0.05, 0.09, 0.08)          # m: thickness (x), width (y), length (z)
+HAND_CENTER_Z = -0.05                   # m, box centre below the wrist axis
+PALM_POINT_Z = -0.10                    # m, the r_hand point (the 2013 notes' /right_f1_base)
+

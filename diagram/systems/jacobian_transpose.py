@@ -1,8 +1,11 @@
-"""The hand_follow_hmi node of W. Newman's 2013 point-cloud HMI notes as a Drake system: drive
-the r_hand point to a stamped goal with Jacobian-transpose steps integrated into a smooth
-joint-space command, arm joints only, step-clamped, limit-clamped, and without wind-up.
+"""The hand_follow_hmi node of W. Newman's 2013 point-cloud HMI notes as a Drake system, with
+an approach: Jacobian-transpose steps, integrated into a smooth joint-space command on the arm
+joints only, step-clamped, limit-clamped and without wind-up, bring the palm to a pre-grasp
+pose out along the picked surface's normal, then along the normal until it touches, and hold
+there; or (approach "none") bring the r_hand point onto the goal, position only, as in 2013.
 
-``jacobian_transpose_step`` is the pure maths; ``JacobianTransposeIntegrator`` the system.
+``jacobian_transpose_step``, ``palm_alignment`` and ``smooth_move`` are the pure maths;
+``JacobianTransposeIntegrator`` the system. See docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -12,18 +15,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.multibody.plant import ContactResults
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
-from diagram.types import Header, PointStamped, ReachStatus
+from diagram.types import ApproachTarget, Header, ReachStatus
 
 PELVIS = "pelvis"
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
 RETREAT_TOLERANCE = 0.03    # rad: backed out once every joint is this close to the free pose
 MODES = ("commanded", "actual")
+APPROACHES = ("normal", "ray", "none")
+CONTACT_WINDOW = 0.02       # m: a touch farther than this before the picked surface is an obstacle
+PALM_FRAME = "r_palm"
+HAND_BODY = "r_hand_link"
+ARM_BODIES = ("r_uarm", "r_larm", "r_wrist", "r_hand_link")
 
 
 def jacobian_transpose_step(J: np.ndarray, error: np.ndarray, gain: float | None,
@@ -48,6 +57,24 @@ def jacobian_transpose_step(J: np.ndarray, error: np.ndarray, gain: float | None
     return dq
 
 
+def palm_alignment(z_palm: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
+    """The smallest rotation taking the palm axis ``z_palm`` onto ``direction`` (both unit,
+    same frame), as a rotation vector (axis·angle, rad), and the angle in degrees. The roll
+    about the axis is left free: the vector is perpendicular to both."""
+    cross = np.cross(z_palm, direction)
+    sin, cos = float(np.linalg.norm(cross)), float(z_palm @ direction)
+    angle = float(np.arctan2(sin, cos))
+    if sin < 1e-12:
+        if cos > 0:
+            return np.zeros(3), 0.0
+        # Opposite: any axis perpendicular to z_palm.
+        axis = np.cross(z_palm, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(z_palm, [0.0, 1.0, 0.0])
+        return axis / np.linalg.norm(axis) * np.pi, 180.0
+    return cross / sin * angle, float(np.degrees(angle))
+
+
 def smooth_move(q_from: np.ndarray, q_to: np.ndarray, t0: float, duration: float, t: float
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Minimum-jerk interpolation from q_from (at t0) to q_to (at t0 + duration): (q, v)."""
@@ -64,12 +91,25 @@ def smooth_move(q_from: np.ndarray, q_to: np.ndarray, t0: float, duration: float
 class _Goal:
     """The integrator's non-vector state: the current goal and what happened to it."""
 
-    p_goal: np.ndarray | None = None        # goal in pelvis (m), None: hold where the hand is
+    p_goal: np.ndarray | None = None        # picked point in pelvis (m), None: hold
+    normal: np.ndarray | None = None        # unit approach normal in pelvis (towards the robot)
     goal_seq: int = 0                        # seq of the last goal message handled
     goal_stamp: float | None = None
     goal_time: float | None = None           # simulation time the goal was accepted
     rejected_reason: str = ""                # why the last goal message was rejected, or ""
     blocked_reason: str = ""                 # why the current goal ended blocked, or ""
+    phase: str = "idle"                      # see ReachStatus
+    phase_time: float | None = None          # when the phase began
+    standoff: float = 0.0                    # m along the normal of the approach sub-goal
+    approach_axis: np.ndarray | None = None  # palm axis held during the approach (pelvis)
+    depart_target: np.ndarray | None = None  # "depart": back out of the last contact to here
+    depart_axis: np.ndarray | None = None    # ... keeping this palm axis
+    hold_target: np.ndarray | None = None    # palm target while in contact
+    pregrasp_time: float | None = None       # s after the goal
+    contact_time: float | None = None        # s after the goal
+    contact_angle: float | None = None       # deg, palm axis vs -normal at contact
+    angle: float | None = None               # deg, palm axis vs -normal now
+    force: float = 0.0                       # N on the hand now
     last_error: float | None = None          # |e| at the previous step
     pinned_steps: int = 0                    # steps in a row pinned at the lead limit
     window_error: float | None = None        # |e| at the start of the progress window
@@ -77,8 +117,8 @@ class _Goal:
     arrived: bool = False
     q_free: np.ndarray | None = None         # the command of the last arrival (or the start)
     retreat_steps: int = 0                   # > 0: backing out towards q_free, steps left
-    p_hand: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    error: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    p_hand: np.ndarray = field(default_factory=lambda: np.zeros(3))   # controlled point
+    error: np.ndarray = field(default_factory=lambda: np.zeros(3))    # to its target now
     num_goals: int = 0
     num_rejected: int = 0
 
@@ -96,48 +136,72 @@ class JacobianTransposeIntegrator(LeafSystem):
         - goal (optional)
         - transforms
         - robot_state
+        - contact_results (optional)
         output_ports:
         - desired_state
         - status
 
-    Every ``goal_check_period`` s a new goal (a PointStamped whose ``seq`` changed) is
-    transformed into
-    ``pelvis`` at its own stamp through the TransformBuffer on ``transforms``; if that fails
-    (too old, unknown frame) it is rejected and the previous goal kept. Then
-    dq = α·Jᵀ·(p_goal − p_hand) with J the translational Jacobian of ``r_hand`` in ``pelvis``
-    restricted to the masked joints, scaled so max|dq| ≤ max_step, added to the previous
-    command (mode ``commanded``, the 2013 notes' integral behaviour) or to the measured angles (mode
+    Every ``goal_check_period`` s a new goal (an ApproachTarget whose ``seq`` changed) is
+    transformed into ``pelvis`` at its own stamp through the TransformBuffer on
+    ``transforms`` (the point moved, the normal rotated); if that fails (too old, unknown
+    frame) it is rejected and the previous goal kept.
+
+    Approach "normal" (or "ray": the reversed camera ray instead of the surface normal), every
+    ``period`` s: dq = α·J_wᵀ·e_w with J_w = [w·J_ω; J_v] the spatial Jacobian of ``r_palm``
+    in ``pelvis`` on the masked joints and e_w = [w·θ·axis, p_target − p_palm], θ·axis the
+    smallest rotation taking the palm's +z onto −n (roll left free). The target is first the
+    pre-grasp point, ``standoff`` out along n ("pregrasp", done within pregrasp_tolerance and
+    the approach cone); then a sub-goal that moves along −n at approach_speed ("approach")
+    until the hand feels more than contact_force on ``contact_results`` ("contact"); then the
+    palm's contact point pressed press_depth into the surface ("holding" after hold_settle).
+    Approach "none": dq = α·J_vᵀ·(p_goal − p_hand) on the ``r_hand`` point, as in 2013.
+
+    dq is scaled so max|dq| ≤ max_step and added to the previous command (mode
+    ``commanded``, the 2013 notes' integral behaviour) or to the measured angles (mode
     ``actual``), clamped to the joint limits and, with anti-windup, to within max_lead of the
     measured angles. A goal ends "blocked", with a reason, when the command stays pinned at that
-    lead for 3 steps (pressing on an obstacle), or when the hand error falls by less than
-    stall_progress in stall_time (a slow creep, or a joint limit): the command then holds until
-    the next goal, which starts with bookkeeping of its own, after backing out of the jam
-    towards the pose of the last arrival (joint space, max_step per step). Between steps
-    ``desired_state``
-    follows a minimum-jerk move of
-    move_duration from the previous command to the new one. Before any goal (and at
-    initialization) the command is the measured pose: the hand holds where it is.
+    lead for 3 steps (pressing on an obstacle), when the error falls by less than
+    stall_progress in stall_time (a slow creep, a joint limit, an orientation out of reach),
+    or when the approach passes overtravel beyond the point without contact: the command then
+    holds until the next goal, which starts with bookkeeping of its own, after backing out of
+    the jam towards the pose of the last arrival (joint space, max_step per step). Between
+    steps ``desired_state`` follows a minimum-jerk move of move_duration from the previous
+    command to the new one. Before any goal the command is the measured pose.
 
     The discrete state is [q_from, q_to, t0]; the goal and its bookkeeping are abstract state.
     """
 
     def __init__(self, *, plant, config: ReachConfig, hand_frame: str = "r_hand",
-                 base_frame: str = PELVIS) -> None:
+                 palm_frame: str = PALM_FRAME, base_frame: str = PELVIS) -> None:
         super().__init__()
         if config.mode not in MODES:
             raise ValueError(f"mode={config.mode!r} must be one of {MODES}")
+        if config.approach not in APPROACHES:
+            raise ValueError(f"approach={config.approach!r} must be one of {APPROACHES}")
         for name, value in (("period", config.period), ("max_step", config.max_step),
                             ("max_lead", config.max_lead), ("stall_time", config.stall_time),
-                            ("stall_progress", config.stall_progress)):
+                            ("stall_progress", config.stall_progress),
+                            ("approach_speed", config.approach_speed),
+                            ("rotation_weight", config.rotation_weight),
+                            ("contact_force", config.contact_force)):
             if not value > 0:
                 raise ValueError(f"{name}={value!r} must be positive")
-        if config.move_duration < 0:
-            raise ValueError(f"move_duration={config.move_duration!r} must be >= 0")
+        if not 0 < config.approach_cone_deg < 90:
+            raise ValueError(f"approach_cone_deg={config.approach_cone_deg!r} must be in "
+                             f"(0, 90)")
+        if config.standoff < 0 or config.move_duration < 0:
+            raise ValueError(f"standoff={config.standoff!r} and move_duration="
+                             f"{config.move_duration!r} must be >= 0")
         self._plant = plant
         self._cfg = config
         self._hand = plant.GetFrameByName(hand_frame)
+        self._palm = plant.GetFrameByName(palm_frame)
         self._base = plant.GetFrameByName(base_frame)
         self._base_name = base_frame
+        hand = plant.GetBodyByName(HAND_BODY)
+        self._hand_body = hand.index()
+        self._robot_bodies = frozenset(plant.GetBodyIndices(hand.model_instance()))
+        self._arm_bodies = frozenset(plant.GetBodyByName(b).index() for b in ARM_BODIES)
         joints = []
         for name in config.joints:
             try:
@@ -153,11 +217,14 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._scratch = declare_scratch_plant_context(self, plant)
 
         self._goal_port = self.DeclareAbstractInputPort(
-            "goal", AbstractValue.Make(PointStamped(Header(-1.0, PELVIS), np.zeros(3), 0)))
+            "goal", AbstractValue.Make(ApproachTarget(Header(-1.0, PELVIS), np.zeros(3),
+                                                      np.array([-1.0, 0.0, 0.0]))))
         self._transforms_port = self.DeclareAbstractInputPort(
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._state_port = self.DeclareVectorInputPort("robot_state",
                                                        plant.num_multibody_states())
+        self._contact_port = self.DeclareAbstractInputPort(
+            "contact_results", AbstractValue.Make(ContactResults()))
         n = self._n
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(_Goal()))
@@ -186,6 +253,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     def robot_state_input_port(self):
         return self._state_port
 
+    def contact_results_input_port(self):
+        return self._contact_port
+
     def desired_state_output_port(self):
         return self._desired_port
 
@@ -211,21 +281,66 @@ class JacobianTransposeIntegrator(LeafSystem):
             pc, JacobianWrtVariable.kV, self._hand, np.zeros(3), self._base, self._base)
         return p, J[:, self._v_idx]
 
+    def palm_and_jacobian(self, context, q_full: np.ndarray):
+        """X_PelvisPalm and the palm's 6×n spatial Jacobian (angular rows first) in pelvis."""
+        pc = scratch_context(self._scratch, context)
+        self._plant.SetPositions(pc, q_full)
+        X = self._palm.CalcPose(pc, self._base)
+        J = self._plant.CalcJacobianSpatialVelocity(
+            pc, JacobianWrtVariable.kV, self._palm, np.zeros(3), self._base, self._base)
+        return X, J[:, self._v_idx]
+
+    def _arm_force(self, context) -> float:
+        """|F| of every point contact between an arm body and a body that is not the
+        robot's (N)."""
+        if not self._contact_port.HasValue(context):
+            return 0.0
+        results = self._contact_port.Eval(context)
+        total = 0.0
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            a, b = info.bodyA_index(), info.bodyB_index()
+            if (a in self._arm_bodies and b not in self._robot_bodies) or (
+                    b in self._arm_bodies and a not in self._robot_bodies):
+                total += float(np.linalg.norm(info.contact_force()))
+        return total
+
+    def _hand_force(self, context) -> float:
+        """|F| of every point contact between the hand and a body that is not the robot's (N;
+        the plant's contact model is "point" by default), 0 without contact results. The
+        hand touching the robot itself is an obstacle, not the target."""
+        if not self._contact_port.HasValue(context):
+            return 0.0
+        results = self._contact_port.Eval(context)
+        total = 0.0
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            a, b = info.bodyA_index(), info.bodyB_index()
+            other = b if a == self._hand_body else a if b == self._hand_body else None
+            if other is not None and other not in self._robot_bodies:
+                total += float(np.linalg.norm(info.contact_force()))
+        return total
+
     # ------------------------------------------------------------------ events
     def _measured(self, context) -> tuple[np.ndarray, np.ndarray]:
         x = self._state_port.Eval(context)
         q_full = np.asarray(x[: self._nq])
         return q_full, q_full[self._q_idx]
 
-    def _initialize(self, context, state) -> None:
+    def _controlled_point(self, context, q_full) -> np.ndarray:
+        if self._cfg.approach == "none":
+            return self.hand_and_jacobian(context, q_full)[0]
+        return self.palm_and_jacobian(context, q_full)[0].translation()
+
+    def _initialize(self, context, state):
         q_full, q_arm = self._measured(context)
         q_arm = np.clip(q_arm, self._lo, self._hi)
         t = context.get_time()
         state.get_mutable_discrete_state(self._xd).set_value(
             np.concatenate([q_arm, q_arm, [t]]))
-        p_hand, _ = self.hand_and_jacobian(context, q_full)
         state.get_mutable_abstract_state(self._goal_state).set_value(
-            _Goal(p_hand=p_hand, q_free=q_arm.copy()))
+            _Goal(p_hand=self._controlled_point(context, q_full), q_free=q_arm.copy()))
+        return EventStatus.Succeeded()
 
     def _new_goal(self, context, goal_state: _Goal) -> _Goal:
         """The goal state after looking at the goal port: unchanged (the same object) if there
@@ -237,116 +352,275 @@ class JacobianTransposeIntegrator(LeafSystem):
             return goal_state
         buffer = self._transforms_port.Eval(context)
         try:
-            p = buffer.transform_point(msg, self._base_name).point
+            X = buffer.lookup(self._base_name, msg.header.frame_id, msg.header.stamp)
         except TransformError as e:
             # The notes' try/catch: a point too old for the cache is skipped, not fatal.
             return _replace(goal_state, goal_seq=msg.seq,
                             rejected_reason=f"goal seq {msg.seq} rejected: {e}",
                             num_rejected=goal_state.num_rejected + 1)
-        return _replace(goal_state, p_goal=np.asarray(p, float), goal_seq=msg.seq,
-                        goal_stamp=msg.header.stamp, goal_time=context.get_time(),
-                        rejected_reason="", blocked_reason="", last_error=None,
-                        pinned_steps=0, window_error=None, window_start=None, arrived=False,
-                        num_goals=goal_state.num_goals + 1)
+        normal = msg.normal
+        if self._cfg.approach == "ray":
+            # Back along the viewing ray: from the point towards the frame's origin (the camera).
+            length = float(np.linalg.norm(msg.point))
+            if length > 1e-9:
+                normal = -msg.point / length
+        p = X @ msg.point
+        n = X.rotation() @ normal
+        return _replace(goal_state, p_goal=np.asarray(p, float), normal=n / np.linalg.norm(n),
+                        goal_seq=msg.seq, goal_stamp=msg.header.stamp,
+                        goal_time=context.get_time(), rejected_reason="", blocked_reason="",
+                        phase="reaching" if self._cfg.approach == "none" else "pregrasp",
+                        phase_time=context.get_time(), standoff=self._cfg.standoff,
+                        approach_axis=None, depart_target=None, depart_axis=None,
+                        hold_target=None, pregrasp_time=None, contact_time=None,
+                        contact_angle=None, last_error=None, pinned_steps=0, window_error=None,
+                        window_start=None, arrived=False, num_goals=goal_state.num_goals + 1)
 
     def _accept_goal(self, context, old: _Goal) -> _Goal:
-        """Looks for a new goal; a new one describes the hand's error to it at once. After a
-        blocked goal the arm first backs out, in joint space, towards the pose of its last
-        arrival: the way it came in is free, while a Jacobian-transpose step from the jam
-        may well push on the obstacle again (under the dashboard's lip, say)."""
+        """Looks for a new goal; a new one describes the error to it at once. After a blocked
+        goal the arm first backs out, in joint space, towards the pose of its last arrival:
+        the way it came in is free, while a Jacobian-transpose step from the jam may well push
+        on the obstacle again (under the dashboard's lip, say)."""
         new = self._new_goal(context, old)
         if new is old or new.goal_seq == old.goal_seq or new.rejected_reason:
             return new
         q_full, _ = self._measured(context)
-        p_hand, _ = self.hand_and_jacobian(context, q_full)
+        p = self._controlled_point(context, q_full)
         retreat = RETREAT_STEPS if (old.blocked_reason and old.q_free is not None) else 0
-        return _replace(new, p_hand=p_hand, error=new.p_goal - p_hand, retreat_steps=retreat)
+        if old.phase in ("contact", "holding") and old.normal is not None and not retreat:
+            # Leave a touched surface the way the palm came: back out along its normal by the
+            # standoff, keeping the orientation, before heading for the new pre-grasp.
+            new = _replace(new, phase="depart", depart_target=p + self._cfg.standoff *
+                           old.normal, depart_axis=-old.normal)
+        return _replace(new, p_hand=p, error=self._target(new) - p, retreat_steps=retreat)
+
+    def _target(self, g: _Goal) -> np.ndarray:
+        """Where the controlled point should be now."""
+        if self._cfg.approach == "none":
+            return g.p_goal
+        if g.phase in ("contact", "holding") and g.hold_target is not None:
+            return g.hold_target
+        if g.phase == "depart" and g.depart_target is not None:
+            return g.depart_target
+        return g.p_goal + g.standoff * g.normal
 
     def _check_goal(self, context, state):
         old = context.get_abstract_state(self._goal_state).get_value()
         new = self._accept_goal(context, old)
+        if new is old and old.phase == "approach" and old.retreat_steps == 0:
+            # Between steps, so that the palm stops within a few millimetres of the touch.
+            force = self._hand_force(context)
+            if force > self._cfg.contact_force:
+                new = self._touch(context, state, old, force)
         if new is old:
             return EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._goal_state).set_value(new)
         return EventStatus.Succeeded()
 
+    def _touch(self, context, state, g: _Goal, force: float) -> _Goal:
+        """Contact during the approach: stop the command where it is now and hold the palm
+        press_depth into the surface from where it touched."""
+        n, t = self._n, context.get_time()
+        x = context.get_discrete_state(self._xd).get_value()
+        q_now, _ = smooth_move(x[:n], x[n:2 * n], x[2 * n], self._cfg.move_duration, t)
+        state.get_mutable_discrete_state(self._xd).set_value(np.concatenate([q_now, q_now, [t]]))
+        q_full, _ = self._measured(context)
+        X, _ = self.palm_and_jacobian(context, q_full)
+        _, angle = palm_alignment(X.rotation().matrix()[:, 2], -g.normal)
+        along = float((X.translation() - g.p_goal) @ g.normal)
+        if along > CONTACT_WINDOW:
+            # Something else is in the way: the picked surface is still far ahead.
+            return _replace(g, phase="blocked", blocked_reason=(
+                f"touched an obstacle ({force:.1f} N on the hand) {along * 1000:.0f} mm before "
+                f"the picked surface"), force=force, angle=angle)
+        return _replace(g, phase="contact", phase_time=t, contact_time=t - g.goal_time,
+                        contact_angle=angle, angle=angle, force=force,
+                        hold_target=X.translation() - self._cfg.press_depth * g.normal)
+
     def _update(self, context, state):
         cfg, n = self._cfg, self._n
         t = context.get_time()
-        goal_state = self._accept_goal(
-            context, context.get_abstract_state(self._goal_state).get_value())
+        g = self._accept_goal(context, context.get_abstract_state(self._goal_state).get_value())
         x = context.get_discrete_state(self._xd).get_value()
         q_from, q_to, t0 = x[:n], x[n:2 * n], x[2 * n]
         q_now_cmd, _ = smooth_move(q_from, q_to, t0, cfg.move_duration, t)
         q_full, q_meas = self._measured(context)
-        p_hand, J = self.hand_and_jacobian(context, q_full)
-        goal_state = _replace(goal_state, p_hand=p_hand)
-        if goal_state.p_goal is None or goal_state.blocked_reason:
-            if goal_state.p_goal is not None:
-                goal_state = _replace(goal_state, error=goal_state.p_goal - p_hand)
-            state.get_mutable_abstract_state(self._goal_state).set_value(goal_state)
-            return EventStatus.Succeeded()
-        error = goal_state.p_goal - p_hand
-        err = float(np.linalg.norm(error))
-        if goal_state.retreat_steps > 0:
-            # Backing out: straight towards the last free pose, max_step per step, within the
-            # lead; done there, or after RETREAT_STEPS steps.
-            q_free = goal_state.q_free
-            q_new = q_to + np.clip(q_free - q_to, -cfg.max_step, cfg.max_step)
-            if cfg.anti_windup:
-                q_new = np.clip(q_new, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
-            q_new = np.clip(q_new, self._lo, self._hi)
-            done = float(np.max(np.abs(q_meas - q_free))) < RETREAT_TOLERANCE
+        force = self._hand_force(context)
+
+        def commit(q_new, goal):
             state.get_mutable_discrete_state(self._xd).set_value(
                 np.concatenate([q_now_cmd, q_new, [t]]))
-            state.get_mutable_abstract_state(self._goal_state).set_value(_replace(
-                goal_state, error=error, last_error=None, window_start=None,
-                retreat_steps=0 if done else goal_state.retreat_steps - 1))
+            state.get_mutable_abstract_state(self._goal_state).set_value(goal)
             return EventStatus.Succeeded()
-        arrived = err <= cfg.arrive_tolerance
-        dq = jacobian_transpose_step(J, error, cfg.gain, cfg.max_step)
+
+        if g.p_goal is None or g.blocked_reason:
+            p = self._controlled_point(context, q_full)
+            g = _replace(g, p_hand=p, force=force,
+                         error=self._target(g) - p if g.p_goal is not None else g.error)
+            state.get_mutable_abstract_state(self._goal_state).set_value(g)
+            return EventStatus.Succeeded()
+        if g.retreat_steps > 0:
+            # Backing out: straight towards the last free pose, max_step per step, within the
+            # lead; done there, or after RETREAT_STEPS steps.
+            q_new = q_to + np.clip(g.q_free - q_to, -cfg.max_step, cfg.max_step)
+            if cfg.anti_windup:
+                q_new = np.clip(q_new, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
+            done = float(np.max(np.abs(q_meas - g.q_free))) < RETREAT_TOLERANCE
+            p = self._controlled_point(context, q_full)
+            return commit(np.clip(q_new, self._lo, self._hi), _replace(
+                g, p_hand=p, error=self._target(g) - p, force=force, last_error=None,
+                window_start=None, retreat_steps=0 if done else g.retreat_steps - 1))
+
+        if cfg.approach == "none":
+            p, J = self.hand_and_jacobian(context, q_full)
+            error = g.p_goal - p
+            err = float(np.linalg.norm(error))
+            dq = jacobian_transpose_step(J, error, cfg.gain, cfg.max_step)
+            angle, arrived, phase = None, err <= cfg.arrive_tolerance, g.phase
+            phase = "arrived" if arrived else "reaching"
+            updates = {}
+        else:
+            X, J6 = self.palm_and_jacobian(context, q_full)
+            p = X.translation()
+            rot, angle = palm_alignment(X.rotation().matrix()[:, 2], -g.normal)
+            g, updates = self._advance_phase(g, t, p, angle, force, X.rotation().matrix()[:, 2])
+            target = self._target(g)
+            error = target - p
+            w = cfg.rotation_weight
+            err = float(np.linalg.norm(np.concatenate([w * rot, error])))
+            # Once within the cone, the approach keeps the palm axis it had at the pre-grasp:
+            # the last degrees (often against a wrist limit) must not slow the way in.
+            axis = -g.normal if g.approach_axis is None else g.approach_axis
+            if g.phase == "depart":
+                axis = g.depart_axis
+            if g.approach_axis is not None or g.phase == "depart":
+                rot, _ = palm_alignment(X.rotation().matrix()[:, 2], axis)
+            w_now = w if g.phase in ("pregrasp", "depart") else w * cfg.approach_rotation_share
+            dq = self._pose_step(context, q_full, J6, rot, error, target, axis, w_now)
+            phase = g.phase
+            arrived = phase in ("contact", "holding")
+            if arrived:
+                # Touching: hold the command the touch stopped at; the press stays what the
+                # arm had on at the touch (the sub-goal at most approach_lead ahead).
+                return commit(q_to.copy(), _replace(
+                    g, p_hand=p, error=error, angle=angle, force=force, arrived=True,
+                    q_free=g.q_free))
+            # Progress in the approach is the palm's way along the normal, not the error to
+            # a sub-goal that moves.
+            if phase == "approach":
+                err = float((p - g.p_goal) @ g.normal)
         base = q_to if cfg.mode == "commanded" else q_meas
         q_new = base + dq
-        pinned_steps, blocked = goal_state.pinned_steps, ""
-        window_error, window_start = goal_state.window_error, goal_state.window_start
+        pinned_steps, blocked = g.pinned_steps, updates.get("blocked_reason", "")
+        window_error, window_start = g.window_error, g.window_start
         if cfg.anti_windup:
-            lead_lo, lead_hi = q_meas - cfg.max_lead, q_meas + cfg.max_lead
+            # Touching the target, or bumping into something on the way: press gently.
+            bumped = phase in ("pregrasp", "depart") and \
+                self._arm_force(context) > cfg.contact_force
+            lead = cfg.contact_lead if (phase in ("contact", "holding") or bumped) else \
+                cfg.max_lead
+            lead_lo, lead_hi = q_meas - lead, q_meas + lead
             # Pinned: most of the step would push joints further past their lead limits (the
             # hand is pressing on something); a step that backs off is not pinned.
             pushing = ((q_new >= lead_hi) & (dq > 0)) | ((q_new <= lead_lo) & (dq < 0))
             norm = float(np.linalg.norm(dq))
             pinned = norm > 0 and float(np.linalg.norm(dq[pushing])) > 0.5 * norm
             q_new = np.clip(q_new, lead_lo, lead_hi)
-            progress = (goal_state.last_error - err) if goal_state.last_error is not None else 1.0
-            pinned_steps = pinned_steps + 1 if (pinned and not arrived
+            progress = (g.last_error - err) if g.last_error is not None else 1.0
+            watching = not arrived
+            pinned_steps = pinned_steps + 1 if (pinned and watching
                                                 and progress < cfg.progress_eps) else 0
-            if arrived or window_start is None:
+            if not watching or window_start is None:
                 window_error, window_start = err, t
             elif t - window_start >= cfg.stall_time - 1e-9:
-                if window_error - err < cfg.stall_progress:
-                    blocked = (f"no progress: the hand error went from "
-                               f"{window_error * 1000:.1f} to {err * 1000:.1f} mm in the last "
-                               f"{t - window_start:.1f} s (less than stall_progress="
-                               f"{cfg.stall_progress * 1000:g} mm per stall_time="
-                               f"{cfg.stall_time:g} s): an obstacle or a joint limit is in "
-                               f"the way")
+                if window_error - err < cfg.stall_progress and not blocked:
+                    blocked = (f"no progress: the error went from {window_error * 1000:.1f} "
+                               f"to {err * 1000:.1f} mm in the last {t - window_start:.1f} s "
+                               f"(less than stall_progress={cfg.stall_progress * 1000:g} mm "
+                               f"per stall_time={cfg.stall_time:g} s)")
+                    if angle is not None and angle > cfg.approach_cone_deg:
+                        blocked += (f"; the palm is {angle:.0f}° off the approach axis "
+                                    f"(cone {cfg.approach_cone_deg:g}°)")
+                    else:
+                        blocked += ": an obstacle or a joint limit is in the way"
                 window_error, window_start = err, t
-            if pinned_steps >= 3:
+            if pinned_steps >= 3 and not blocked:
                 blocked = (f"pressing on an obstacle: the command has led the measured angles "
                            f"by max_lead={cfg.max_lead:g} rad for {pinned_steps} steps and the "
-                           f"hand error stays at {err * 1000:.1f} mm")
-            if blocked:
-                q_new = q_to.copy()     # hold: press with the bounded lead, do not integrate
+                           f"error stays at {err * 1000:.1f} mm")
+        if blocked:
+            q_new = q_to.copy()         # hold: press with the bounded lead, do not integrate
         q_new = np.clip(q_new, self._lo, self._hi)
         q_new = q_to + np.clip(q_new - q_to, -cfg.max_step, cfg.max_step)
         q_new = np.clip(q_new, self._lo, self._hi)
-        state.get_mutable_discrete_state(self._xd).set_value(
-            np.concatenate([q_now_cmd, q_new, [t]]))
-        state.get_mutable_abstract_state(self._goal_state).set_value(_replace(
-            goal_state, last_error=err, pinned_steps=pinned_steps, window_error=window_error,
-            window_start=window_start, arrived=arrived, error=error, blocked_reason=blocked,
-            q_free=q_new.copy() if arrived else goal_state.q_free))
-        return EventStatus.Succeeded()
+        return commit(q_new, _replace(
+            g, p_hand=p, error=error, angle=angle, force=force, last_error=err,
+            pinned_steps=pinned_steps, window_error=window_error, window_start=window_start,
+            arrived=arrived, blocked_reason=blocked,
+            phase="blocked" if blocked else phase,
+            q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
+
+    def _pose_step(self, context, q_full, J6, rot, error, target, axis, w) -> np.ndarray:
+        """dq of ``iterations`` Jacobian-transpose steps towards the palm target on the model
+        (the first from the measured pose, each next one from where the last would put the
+        arm), scaled as a whole to max|dq| ≤ max_step. One iteration is the plain Jᵀ step;
+        a few let the slow directions of an ill-conditioned J catch up within one period."""
+        cfg = self._cfg
+        q = q_full.copy()
+        total = np.zeros(self._n)
+        for i in range(cfg.iterations):
+            if i:
+                X, J6 = self.palm_and_jacobian(context, q)
+                rot, _ = palm_alignment(X.rotation().matrix()[:, 2], axis)
+                error = target - X.translation()
+            Jw = np.vstack([w * J6[:3], J6[3:]])
+            e = np.concatenate([w * rot, error])
+            dq = jacobian_transpose_step(Jw, e, cfg.gain, cfg.max_step)
+            # A joint at its limit that the step pushes further cannot help: take its column
+            # out and step again with the others (else Jᵀ stalls against the limit).
+            qi = q[self._q_idx]
+            stuck = ((qi >= self._hi - 1e-6) & (dq > 0)) | ((qi <= self._lo + 1e-6) & (dq < 0))
+            if stuck.any() and not stuck.all():
+                dq = jacobian_transpose_step(Jw * ~stuck, e, cfg.gain, cfg.max_step)
+            total += dq
+            q[self._q_idx] = np.clip(q[self._q_idx] + dq, self._lo, self._hi)
+        biggest = float(np.max(np.abs(total)))
+        return total * (cfg.max_step / biggest) if biggest > cfg.max_step else total
+
+    def _advance_phase(self, g: _Goal, t: float, p: np.ndarray, angle: float, force: float,
+                       z_palm: np.ndarray) -> tuple[_Goal, dict]:
+        """The approach's phase machine: pregrasp → approach → contact → holding."""
+        cfg = self._cfg
+        since = t - g.goal_time
+        if g.phase == "depart":
+            if float(np.linalg.norm(g.depart_target - p)) <= cfg.pregrasp_tolerance:
+                return _replace(g, phase="pregrasp", phase_time=t, window_start=None), {}
+            return g, {}
+        if g.phase == "pregrasp":
+            off = float(np.linalg.norm(g.p_goal + g.standoff * g.normal - p))
+            if off <= cfg.pregrasp_tolerance and angle <= cfg.approach_cone_deg:
+                return _replace(g, phase="approach", phase_time=t, pregrasp_time=since,
+                                window_start=None, approach_axis=z_palm.copy()), {}
+            return g, {}
+        if g.phase == "approach":
+            if force > cfg.contact_force:
+                hold = p - cfg.press_depth * g.normal
+                return _replace(g, phase="contact", phase_time=t, contact_time=since,
+                                contact_angle=angle, hold_target=hold), {}
+            # The sub-goal moves along -n at approach_speed, never more than a lead ahead of
+            # the palm (a drooping arm lags; a sub-goal far ahead would hit hard), and the lead
+            # shrinks to press_depth as the palm nears the picked surface: the touch is soft.
+            along = float((p - g.p_goal) @ g.normal)
+            lead = min(cfg.approach_lead, cfg.press_depth + 0.3 * max(along, 0.0))
+            standoff = max(g.standoff - cfg.approach_speed * cfg.period, along - lead)
+            if along < -cfg.overtravel:
+                return g, {"blocked_reason": (
+                    f"no contact: the palm went {cfg.overtravel * 1000:.0f} mm beyond the "
+                    f"picked point along the approach without touching anything")}
+            return _replace(g, standoff=standoff), {}
+        if g.phase == "contact" and t - g.phase_time >= cfg.hold_settle - 1e-9:
+            return _replace(g, phase="holding", phase_time=t), {}
+        return g, {}
 
     # ------------------------------------------------------------------ outputs
     def _calc_desired(self, context, output) -> None:
@@ -367,17 +641,28 @@ class JacobianTransposeIntegrator(LeafSystem):
             mode = "arrived"
         else:
             mode = "reaching"
+        approach = self._cfg.approach != "none"
+
+        def vec(v):
+            return tuple(float(c) for c in v) if v is not None else None
+
+        err = float(np.linalg.norm(g.error)) if has_goal else None
         out.set_value(ReachStatus(
-            mode=mode, control_mode=self._cfg.mode, anti_windup=self._cfg.anti_windup,
-            goal_pelvis=tuple(float(v) for v in g.p_goal) if has_goal else None,
+            mode=mode, phase=g.phase if has_goal else "idle", approach=self._cfg.approach,
+            control_mode=self._cfg.mode, anti_windup=self._cfg.anti_windup,
+            goal_pelvis=vec(g.p_goal), normal_pelvis=vec(g.normal) if approach else None,
+            pregrasp_pelvis=vec(g.p_goal + self._cfg.standoff * g.normal)
+            if (approach and has_goal) else None,
+            target_pelvis=vec(self._target(g)) if has_goal else None,
             goal_seq=g.goal_seq, goal_stamp=g.goal_stamp, goal_time=g.goal_time,
-            hand_pelvis=tuple(float(v) for v in g.p_hand),
-            hand_error=tuple(float(v) for v in g.error) if has_goal else None,
-            hand_error_norm=float(np.linalg.norm(g.error)) if has_goal else None,
+            hand_pelvis=vec(g.p_hand), hand_error=vec(g.error) if has_goal else None,
+            hand_error_norm=err,
+            palm_error=float(np.linalg.norm(g.p_hand - g.p_goal)) if has_goal else None,
+            approach_angle_deg=g.angle, contact_angle_deg=g.contact_angle,
+            contact_force=g.force, pregrasp_time=g.pregrasp_time, contact_time=g.contact_time,
             rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
             arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,
-            num_rejected=g.num_rejected,
-            command=tuple(float(v) for v in self.command(context))))
+            num_rejected=g.num_rejected, command=vec(self.command(context))))
 
 
 def _replace(goal: _Goal, **changes) -> _Goal:
