@@ -1120,9 +1120,11 @@ def test_browser_shows_the_arms_reason_and_a_blocked_arm_in_red(server, page):
     reason = "no progress for 1.5 s: the hand is pressed against the dashboard"
     server.publish_status({**STATUS, "arm": {"mode": "blocked", "reason": reason,
                                              "goal_seq": 1}})
-    expect(page.locator("#arm-reason")).to_have_text(f"Blocked: {reason}")
+    # A status without a phase: the mode stands in; a block's reason is in the phase line.
+    expect(page.locator("#arm-phase")).to_have_text(f"blocked: {reason}")
     expect(page.locator("#arm-mode")).to_have_text("mode: blocked")
-    for element in ("#arm-reason", "#arm-mode"):
+    expect(page.locator("#arm-reason")).to_be_hidden()
+    for element in ("#arm-phase", "#arm-mode"):
         color = page.eval_on_selector(element, "e => getComputedStyle(e).color")
         r, g, b = (int(c) for c in re.findall(r"\d+", color)[:3])
         assert r > 200 and g < 120 and b < 120, (element, color)
@@ -1130,6 +1132,94 @@ def test_browser_shows_the_arms_reason_and_a_blocked_arm_in_red(server, page):
                                                                        "stamp too old"}})
     expect(page.locator("#arm-reason")).to_have_text("goal seq 2 rejected: stamp too old")
     assert page.locator("#arm-reason").get_attribute("data-mode") == "idle"
+    assert page.errors == []
+
+
+def red_green_blue(page, selector: str) -> tuple[int, int, int]:
+    color = page.eval_on_selector(selector, "e => getComputedStyle(e).color")
+    r, g, b = (int(c) for c in re.findall(r"\d+", color)[:3])
+    return r, g, b
+
+
+@pytest.mark.timeout(60)
+def test_browser_shows_the_approach_phase_angle_force_and_times_in_words(server, page):
+    from playwright.sync_api import expect
+
+    cloud = synthetic_cloud(0.0)
+    server.publish_frame(cloud_image(cloud), 0.0, left_image(cloud))
+    arm = {"mode": "reaching", "phase": "approach", "approach": "normal", "reason": "",
+           "goal_seq": 2, "approach_angle_deg": 4.27, "contact_angle_deg": None,
+           "contact_force": 0.0, "pregrasp_time": 1.84, "contact_time": None,
+           "palm_error": 0.0523, "normal_pelvis": [-1.0, 0.0, 0.0],
+           "pregrasp_pelvis": [0.37, -0.25, 0.1]}
+    server.publish_status({**STATUS, "sim_time": 3.0, "arm": arm})
+    page.set_viewport_size({"width": 1280, "height": 720})
+    page.goto(server.url)
+    phase = page.locator("#arm-phase")
+    expect(phase).to_have_text("approaching: palm first along the surface normal")
+
+    def fact(key: str):
+        return page.locator(f'#arm-approach dd[data-key="{key}"]')
+
+    expect(fact("approach")).to_have_text("along the surface normal")
+    expect(fact("approach_angle_deg")).to_have_text("4.3°")
+    expect(fact("contact_force")).to_have_text("0.0 N")
+    expect(fact("pregrasp_time")).to_have_text("1.84 s after the goal")
+    expect(fact("palm_error")).to_have_text("52.3 mm")
+    for unknown in ("contact_time", "contact_angle_deg"):  # not yet known: not shown
+        expect(fact(unknown)).to_have_count(0)
+    status = page.locator("#arm-status")
+    expect(status).to_contain_text("pre-grasp: x 370.0 mm, y -250.0 mm, z 100.0 mm in pelvis")
+    expect(status).to_contain_text("normal: (-1.000, 0.000, 0.000) in pelvis")
+    expect(status).to_contain_text("goal_seq: 2")
+    assert "approach_angle_deg" not in status.text_content()  # in words above, not raw
+
+    # At 1280x720 the images and the arm's phase are on the first screen, nothing wider.
+    assert page.evaluate("() => document.documentElement.scrollWidth") <= 1280
+    box = phase.bounding_box()
+    assert box["y"] + box["height"] <= 720 and box["x"] + box["width"] <= 1280
+    cloud_box = page.locator("#cloud").bounding_box()
+    assert cloud_box["width"] > 400 and cloud_box["y"] + cloud_box["height"] < box["y"]
+
+    # The palm presses: the words, the angle at contact, the force and both times.
+    server.publish_status({**STATUS, "sim_time": 4.0, "arm": {
+        **arm, "mode": "arrived", "phase": "holding", "approach_angle_deg": 3.04,
+        "contact_angle_deg": 3.12, "contact_force": 2.56, "contact_time": 3.021,
+        "palm_error": 0.003}})
+    expect(phase).to_have_text("holding: the palm presses gently on the surface")
+    expect(fact("approach_angle_deg")).to_have_text("3.0°")
+    expect(fact("contact_angle_deg")).to_have_text("3.1°")
+    expect(fact("contact_force")).to_have_text("2.6 N")
+    expect(fact("contact_time")).to_have_text("3.02 s after the goal")
+    r, g, b = red_green_blue(page, "#arm-phase")
+    assert g > 150 and r < 200, (r, g, b)  # green, not red
+
+    for name, words in (("pregrasp", "pre-grasp: moving the palm 80.0 mm out along the "
+                                     "camera ray"),
+                        ("contact", "touching: the palm is on the surface, settling")):
+        server.publish_status({**STATUS, "arm": {
+            **arm, "phase": name, "approach": "ray",
+            "pregrasp_pelvis": [0.37, -0.25, 0.1]}})  # STATUS's goal + 80 mm along -x
+        expect(phase).to_have_text(words)
+    expect(fact("approach")).to_have_text("along the camera ray")
+
+    # Blocked: red, with its reason, in the phase line.
+    reason = "no contact 30 mm beyond the picked point"
+    server.publish_status({**STATUS, "arm": {**arm, "mode": "blocked", "phase": "blocked",
+                                             "reason": reason}})
+    expect(phase).to_have_text(f"blocked: {reason}")
+    assert phase.get_attribute("data-phase") == "blocked"
+    r, g, b = red_green_blue(page, "#arm-phase")
+    assert r > 200 and g < 120 and b < 120, (r, g, b)
+    expect(page.locator("#arm-reason")).to_be_hidden()
+
+    # Position only: no approach measures but the force-free facts.
+    server.publish_status({**STATUS, "arm": {"mode": "reaching", "phase": "reaching",
+                                             "approach": "none", "reason": "",
+                                             "contact_force": 0.0}})
+    expect(phase).to_have_text("reaching: the hand to the point (position only)")
+    expect(fact("approach")).to_have_text("none (position only)")
+    expect(fact("contact_force")).to_have_count(0)
     assert page.errors == []
 
 

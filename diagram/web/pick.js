@@ -210,33 +210,125 @@
 
   // ---- status -----------------------------------------------------------------------------
 
+  function degrees(value) {
+    return `${value.toFixed(1)}°`;
+  }
+
+  function vectorOf(value) {
+    const v = xyzOf(value);
+    return v && v.length === 3 && v.every(Number.isFinite) ? v : null;
+  }
+
+  // The reach's phase in words (ReachStatus.phase; the mode where a status has no phase).
+  function describePhase(arm, status) {
+    const phase = typeof arm.phase === "string" && arm.phase ? arm.phase
+      : (typeof arm.mode === "string" ? arm.mode : "");
+    const reason = typeof arm.reason === "string" ? arm.reason.trim() : "";
+    const along = arm.approach === "ray" ? "the camera ray" : "the surface normal";
+    const goal = vectorOf(status.goal);
+    const pregrasp = vectorOf(arm.pregrasp_pelvis);
+    const standoff = goal && pregrasp
+      ? Math.hypot(pregrasp[0] - goal[0], pregrasp[1] - goal[1], pregrasp[2] - goal[2]) : NaN;
+    const out = Number.isFinite(standoff) ? `${mm(standoff)} mm ` : "";
+    switch (phase) {
+      case "": return [phase, "phase: ?"];
+      case "idle": return [phase, "idle: no goal yet"];
+      case "pregrasp": return [phase, `pre-grasp: moving the palm ${out}out along ${along}`];
+      case "approach": return [phase, `approaching: palm first along ${along}`];
+      case "contact": return [phase, "touching: the palm is on the surface, settling"];
+      case "holding": return [phase, "holding: the palm presses gently on the surface"];
+      case "reaching": return [phase, "reaching: the hand to the point (position only)"];
+      case "arrived": return [phase, "arrived: the hand is at the point"];
+      case "blocked": return [phase, `blocked: ${reason || "no reason given"}`];
+      default: return [phase, `phase: ${phase}`];
+    }
+  }
+
+  // Keys of status.arm that showArm puts in words; the others are listed as they come.
+  const ARM_SHOWN = new Set(["mode", "phase", "reason", "approach", "approach_angle_deg",
+    "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time", "palm_error",
+    "normal_pelvis", "pregrasp_pelvis"]);
+
+  // The approach's measures, each only when known: [key, label, text].
+  function approachFacts(arm) {
+    const facts = [];
+    const approach = arm.approach;
+    if (approach === "normal") facts.push(["approach", "approach", "along the surface normal"]);
+    else if (approach === "ray") facts.push(["approach", "approach", "along the camera ray"]);
+    else if (approach === "none") facts.push(["approach", "approach", "none (position only)"]);
+    // The palm's axis against the approach axis (−normal), now and when it touched.
+    if (Number.isFinite(arm.approach_angle_deg)) {
+      facts.push(["approach_angle_deg", "approach angle", degrees(arm.approach_angle_deg)]);
+    }
+    if (Number.isFinite(arm.contact_angle_deg)) {
+      facts.push(["contact_angle_deg", "angle at contact", degrees(arm.contact_angle_deg)]);
+    }
+    if (Number.isFinite(arm.contact_force) && approach !== "none") {
+      facts.push(["contact_force", "contact force", `${arm.contact_force.toFixed(1)} N`]);
+    }
+    if (Number.isFinite(arm.pregrasp_time)) {
+      facts.push(["pregrasp_time", "to pre-grasp", `${arm.pregrasp_time.toFixed(2)} s after the goal`]);
+    }
+    if (Number.isFinite(arm.contact_time)) {
+      facts.push(["contact_time", "to contact", `${arm.contact_time.toFixed(2)} s after the goal`]);
+    }
+    if (Number.isFinite(arm.palm_error)) {
+      facts.push(["palm_error", "palm to point", `${mm(arm.palm_error)} mm`]);
+    }
+    return facts;
+  }
+
   function showArm(status) {
+    const arm = status.arm && typeof status.arm === "object" ? status.arm : {};
+    const mode = typeof arm.mode === "string" ? arm.mode : "";
+    const [phase, words] = describePhase(arm, status);
+    const blocked = mode === "blocked" || phase === "blocked";
+    const phaseEl = $("arm-phase");
+    phaseEl.dataset.phase = blocked ? "blocked" : phase;
+    phaseEl.textContent = words;
+    $("arm-mode").dataset.mode = mode;
+    $("arm-mode").textContent = `mode: ${mode || "?"}`;
+    // A block's reason is in the phase line, in red; any other reason (a rejected goal) here.
+    const reason = $("arm-reason");
+    const text = typeof arm.reason === "string" ? arm.reason.trim() : "";
+    reason.hidden = text === "" || blocked;
+    reason.dataset.mode = mode;
+    reason.textContent = text;
+
+    const facts = approachFacts(arm);
+    const list = $("arm-approach");
+    list.replaceChildren(...facts.flatMap(([key, label, value]) => {
+      const dt = document.createElement("dt");
+      dt.textContent = label;
+      const dd = document.createElement("dd");
+      dd.dataset.key = key;
+      dd.textContent = value;
+      return [dt, dd];
+    }));
+    list.hidden = facts.length === 0;
+
     const lines = [];
     const goal = status.goal;
     const goalXyz = xyzOf(goal);
+    const frame = goal && goal.frame ? ` in ${goal.frame}` : (status.goal_frame ? ` in ${status.goal_frame}` : "");
     if (goalXyz) {
-      const frame = goal && goal.frame ? ` in ${goal.frame}` : (status.goal_frame ? ` in ${status.goal_frame}` : "");
       lines.push(`goal: x ${mm(goalXyz[0])} mm, y ${mm(goalXyz[1])} mm, z ${mm(goalXyz[2])} mm${frame}`);
     } else {
       lines.push("goal: none");
     }
+    const pregrasp = vectorOf(arm.pregrasp_pelvis);
+    if (pregrasp) {
+      lines.push(`pre-grasp: x ${mm(pregrasp[0])} mm, y ${mm(pregrasp[1])} mm, z ${mm(pregrasp[2])} mm in pelvis`);
+    }
+    const normal = vectorOf(arm.normal_pelvis);
+    if (normal) lines.push(`normal: (${normal.map((c) => c.toFixed(3)).join(", ")}) in pelvis`);
     lines.push(`hand error: ${Number.isFinite(status.hand_error) ? mm(status.hand_error) + " mm" : "?"}`);
     lines.push(`sim time: ${seconds(status.sim_time)}`);
-    const arm = status.arm && typeof status.arm === "object" ? status.arm : {};
     for (const [key, value] of Object.entries(arm)) {
-      if (key === "mode" || key === "reason") continue;
+      if (ARM_SHOWN.has(key)) continue;
       lines.push(`${key}: ${typeof value === "object" ? JSON.stringify(value) : value}`);
     }
     $("arm-status").textContent = lines.join("\n");
-    const mode = typeof arm.mode === "string" ? arm.mode : "";
-    $("arm-mode").dataset.mode = mode;
-    $("arm-mode").textContent = `mode: ${mode || "?"}`;
-    // Whatever the mode, a reason is shown; a blocked arm's reason in red.
-    const reason = $("arm-reason");
-    const text = typeof arm.reason === "string" ? arm.reason.trim() : "";
-    reason.hidden = text === "";
-    reason.dataset.mode = mode;
-    reason.textContent = mode === "blocked" ? `Blocked: ${text}` : text;
   }
 
   async function pollStatus() {
