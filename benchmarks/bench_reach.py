@@ -1,10 +1,32 @@
-"""Time to converge over the reach target set: our JacobianTransposeIntegrator side by side with
-Drake's DifferentialInverseKinematicsIntegrator driving the same drooping arm to the same points
-under the same joint velocity limit.
+"""Reach benchmarks against Drake, in two sections, both real Drake simulations of the same plant.
 
 Run from the repository root as ``python -m benchmarks.bench_reach`` (or
-``python benchmarks/bench_reach.py``). Prints the machine, a per-target table and a summary
-table; progress goes to stderr. ``--quick`` runs 3 targets.
+``python benchmarks/bench_reach.py``); ``--quick`` for a short run, ``--section`` for one of
+the two. Prints the machine and the tables; progress goes to stderr.
+
+**approach** (the issue "Reach with an approach"): on the scene's named targets (their visible
+surface point and true normal as seen from the left camera at the start pose,
+diagram.ground_truth), our JacobianTransposeIntegrator with approach "normal" (reach_rig.Rig)
+against Drake's DifferentialInverseKinematicsSystem (benchmarks/diffik_approach.py: a
+LeastSquaresCost on two position-only points, the palm centre and a point 0.15 m behind it along
+the palm axis, so that the roll stays free, and a JointVelocityLimitConstraint of ±max_step/period
+on the six arm joints, the only active dofs; its velocities integrated into the arm's desired
+positions, fed to the same PD through the same JointCommandMux, so both droop alike). Both go
+pre-grasp (palm at p + standoff·n, axis along −n; reached within pregrasp_tolerance and the
+approach cone) → approach (along −n at approach_speed) → contact (> contact_force on the hand
+from a cabin body; the command freezes) → holding. Measured per target and side: time to
+pre-grasp and to contact (s simulated from the goal), palm +z vs −n and palm centre to the
+picked point at contact, peak arm-cabin contact force and deepest arm-cabin penetration over the
+run (every plant step, through a Simulator monitor), and the wall cost of one controller step:
+the median over the steps while reaching (pre-grasp and approach) of one call timed on a clone
+of the diagram's context at the step's own state, its inputs evaluated first (so plant, contact
+and transform-store work is not counted): ours JacobianTransposeIntegrator._update (its
+periodic step), theirs the commanded_velocity output calc of DifferentialInverseKinematicsSystem
+(kinematics and the QP). Pass: our time to contact ≤ --target-ratio × theirs.
+
+**position** (the 2013 notes' position-only reach): time to converge over the reach target set:
+our JacobianTransposeIntegrator side by side with Drake's DifferentialInverseKinematicsIntegrator
+driving the same drooping arm to the same points under the same joint velocity limit.
 
 Both controllers feed the right arm's part of the plant's desired state through the same
 JointCommandMux, into MultibodyPlant's built-in joint PD with the same gains and no gravity
@@ -27,11 +49,13 @@ velocity is the finite difference of its successive joint positions.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
+import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository root importable
@@ -46,12 +70,25 @@ from pydrake.multibody.inverse_kinematics import (  # noqa: E402
 from pydrake.multibody.parsing import Parser  # noqa: E402
 from pydrake.multibody.plant import MultibodyPlant  # noqa: E402
 from pydrake.systems.analysis import Simulator  # noqa: E402
-from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem  # noqa: E402
+from pydrake.systems.framework import (  # noqa: E402
+    BasicVector,
+    DiagramBuilder,
+    EventStatus,
+    LeafSystem,
+)
 from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa: E402
 
+from benchmarks.diffik_approach import (  # noqa: E402
+    DiffIkSetup,
+    arm_cabin_contacts,
+    build_diffik_approach,
+    palm_angle_deg,
+    palm_pose,
+)
 from benchmarks.reach_rig import TARGET_OFFSETS, Rig, reach_config  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config  # noqa: E402
+from diagram.ground_truth import visible_surface_normal, visible_surface_point  # noqa: E402
 from diagram.scene import add_scene, set_start_pose, start_positions  # noqa: E402
 from diagram.systems.gravity_feedforward import GravityFeedForward  # noqa: E402
 from diagram.systems.joint_command import JointCommandMux  # noqa: E402
@@ -320,28 +357,305 @@ def ratio_line(name: str, ours: dict, theirs: dict, target: float) -> str:
             f"{ratio:.2f}x (target <= {target:.1f}x) -> {verdict}")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.bench_reach",
-        description="Time to converge over the reach target set: our JacobianTransposeIntegrator "
-                    "vs Drake's DifferentialInverseKinematicsIntegrator, same drooping arm, same "
-                    "targets, same joint velocity limit (max_step / period).")
-    parser.add_argument("--quick", action="store_true", help="3 targets instead of all 12")
-    parser.add_argument("--duration", type=float, default=8.0,
-                        help="simulated seconds per target (default 8)")
-    parser.add_argument("--diffik-step", type=float, default=0.01,
-                        help="DiffIK's integration time step in s (default 0.01; an extra row "
-                             "always runs it at our period)")
-    parser.add_argument("--diffik-velocity", choices=("fd", "zero"), default="fd",
-                        help="desired joint velocities fed with DiffIK's positions: finite "
-                             "difference of successive outputs (default) or zero")
-    parser.add_argument("--target-ratio", type=float, default=1.2,
-                        help="pass when ours/Drake's median time is at most this (default 1.2)")
-    args = parser.parse_args(argv)
-    if args.duration <= 0 or args.diffik_step <= 0:
-        parser.error("--duration and --diffik-step must be positive")
+# ============================================================================== approach section
+APPROACH_TARGETS = ("shifter_handle", "steering_wheel", "steering_wheel_hub", "dashboard")
+CAMERA = "left_camera_optical_frame"
+REACHING = ("depart", "pregrasp", "approach")
+TOUCHED = ("contact", "holding")
 
-    logging.getLogger("drake").setLevel(logging.ERROR)   # texture notes, DiffIK "stuck" logs
+
+@contextlib.contextmanager
+def quiet_c_stdout():
+    """OSQP (DiffIK's QP solver here) prints "Polishing not needed ..." from C to fd 1 on many
+    solves; the tables are on stdout, so fd 1 goes to /dev/null while Drake's side runs."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.close(devnull)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+@dataclass
+class ApproachRun:
+    """One side's approach to one named target (s simulated from the goal, m, N, deg)."""
+
+    pregrasp_time: float | None = None
+    contact_time: float | None = None
+    contact_angle: float | None = None     # palm +z vs −n at contact, deg
+    contact_error: float | None = None     # palm centre to the picked point at contact, m
+    peak_force: float = 0.0                # N, arm bodies vs cabin, over the run
+    peak_at: float | None = None           # s simulated, when
+    peak_pair: tuple = ()                  # (arm body, cabin body) of the largest contact then
+    max_depth: float = 0.0                 # m, deepest arm-cabin penetration over the run
+    costs: list = field(default_factory=list)   # s of wall time per controller step
+    phase: str = ""                        # at the end of the run
+    reason: str = ""
+    steps: int = 0                         # Drake: QP evaluations
+    zero_steps: int = 0                    # Drake: QP outputs exactly zero, palm off target
+    sim_time: float = 0.0
+    wall: float = 0.0
+
+    @property
+    def cost(self) -> float | None:
+        return float(np.median(self.costs)) if self.costs else None
+
+
+def target_in_world(plant, plant_context, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The named target's visible surface point and its normal (world) from the left camera."""
+    cam = plant.GetFrameByName(CAMERA).CalcPoseInWorld(plant_context).translation()
+    return visible_surface_point(name, cam), visible_surface_normal(name, cam)
+
+
+def drive(simulator, plant, plant_context, robot, *, period: float, phase, step_cost,
+          p_goal: np.ndarray, normal: np.ndarray, duration: float, hold: float,
+          run: ApproachRun) -> ApproachRun:
+    """Runs to ``hold`` s after contact (or the end of ``duration``, or a block), the controller
+    step by step: before each of its steps (events at the boundary are still pending after
+    AdvanceTo) ``step_cost()`` times that step while reaching. A monitor after every simulator
+    step records the arm-cabin force and depth, and the palm at the first touched step."""
+
+    def monitor(_root_context):
+        force, depth, names = arm_cabin_contacts(plant, plant_context, robot)
+        if force > run.peak_force:
+            run.peak_force, run.peak_pair = force, names
+            run.peak_at = plant_context.get_time()
+        run.max_depth = max(run.max_depth, depth)
+        if run.contact_angle is None and phase() in TOUCHED:
+            X = palm_pose(plant, plant_context)
+            run.contact_angle = palm_angle_deg(X, normal)
+            run.contact_error = float(np.linalg.norm(X.translation() - p_goal))
+        return EventStatus.DidNothing()
+
+    simulator.set_monitor(monitor)
+    start = time.perf_counter()
+    t_stop = duration
+    k = 0
+    while True:
+        k += 1
+        t = k * period
+        if t > t_stop + 1e-9:
+            break
+        simulator.AdvanceTo(t)
+        ph = phase()
+        if ph in REACHING:
+            run.costs.append(step_cost())
+        elif ph in TOUCHED and t_stop == duration:
+            t_stop = min(duration, t + hold)
+        elif ph == "blocked":
+            break
+    simulator.clear_monitor()
+    run.wall = time.perf_counter() - start
+    run.sim_time = simulator.get_context().get_time()
+    run.phase = phase()
+    return run
+
+
+def run_ours_approach(name: str, duration: float, hold: float) -> ApproachRun:
+    rig = Rig(approach="normal")
+    plant, pc = rig.built.plant, rig.pc
+    robot = rig.built.scene.robot
+    p_W, n_W = target_in_world(plant, pc, name)
+    X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+    t_goal = rig.context.get_time()
+    rig.goal(p_W, frame="world", normal=n_W)
+    reach = rig.reach
+
+    def phase() -> str:
+        return rig.status().phase
+
+    def step_cost() -> float:
+        # JacobianTransposeIntegrator's periodic step on a clone of the root context, its
+        # inputs evaluated first; the new state goes into a second clone.
+        clone, out = rig.context.Clone(), rig.context.Clone()
+        rc = reach.GetMyContextFromRoot(clone)
+        for port in (reach.goal_input_port(), reach.transforms_input_port(),
+                     reach.robot_state_input_port(), reach.contact_results_input_port()):
+            port.EvalAbstract(rc)
+        state = reach.GetMyMutableContextFromRoot(out).get_mutable_state()
+        start = time.perf_counter()
+        reach._update(rc, state)
+        return time.perf_counter() - start
+
+    run = drive(rig.sim, plant, pc, robot, period=rig.built.config.reach.period, phase=phase,
+                step_cost=step_cost, p_goal=X_PW @ p_W, normal=X_PW.rotation() @ n_W,
+                duration=duration, hold=hold, run=ApproachRun())
+    s = rig.status()
+    if s.pregrasp_time is not None:
+        run.pregrasp_time = s.goal_time + s.pregrasp_time - t_goal
+    if s.contact_time is not None:
+        run.contact_time = s.goal_time + s.contact_time - t_goal
+    run.reason = s.reason
+    return run
+
+
+def run_drake_approach(name: str, setup: DiffIkSetup, duration: float, hold: float
+                       ) -> ApproachRun:
+    config = reach_config(approach="normal")
+    with quiet_c_stdout():
+        rig = build_diffik_approach(config, setup)
+        plant, pc = rig.plant, rig.plant_context
+        p_W, n_W = target_in_world(plant, pc, name)
+        X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+        p, n = X_PW @ p_W, X_PW.rotation() @ n_W
+        rig.goal(p, n)
+        run = drive(rig.simulator, plant, pc, rig.robot, period=setup.time_step,
+                    phase=lambda: rig.state().phase, step_cost=rig.time_step_cost,
+                    p_goal=p, normal=n, duration=duration, hold=hold, run=ApproachRun())
+    s = rig.state()
+    run.pregrasp_time, run.contact_time = s.pregrasp_time, s.contact_time
+    run.steps, run.zero_steps = s.steps, s.zero_steps
+    if s.reason:
+        run.reason = s.reason
+    elif s.contact_time is None:
+        run.reason = ("no pre-grasp" if s.pregrasp_time is None else "no contact") + \
+            f" in {duration:g} s"
+    return run
+
+
+def fmt_opt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    return DASH if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+def pair(a: str, b: str) -> str:
+    return f"{a} | {b}"
+
+
+def contact_verdict(ours: ApproachRun, theirs: ApproachRun, target: float
+                    ) -> tuple[str, str, float | None]:
+    """(ratio cell, verdict cell, ratio) for our time to contact against theirs."""
+    a, b = ours.contact_time, theirs.contact_time
+    if a is None and b is None:
+        return DASH, "n/a", None
+    if a is None:
+        return DASH, "FAIL", None
+    if b is None:
+        return DASH, "PASS*", None
+    ratio = a / b
+    return f"{ratio:.2f}", "PASS" if ratio <= target else "FAIL", ratio
+
+
+def approach_section(args) -> None:
+    config = reach_config(approach="normal")
+    r = config.reach
+    names = list(args.targets or APPROACH_TARGETS)
+    setup = DiffIkSetup(time_step=args.approach_step, k_vx=args.kvx)
+    variants = [] if (args.quick or args.no_variants) else [
+        DiffIkSetup(time_step=0.02, k_vx=setup.k_vx), DiffIkSetup(time_step=setup.time_step,
+                                                                  k_vx=0.5)]
+    variants = [v for v in variants if v != setup]
+    D, T = args.approach_duration, args.hold
+    print(f"== approach: ours (JacobianTransposeIntegrator, approach \"normal\", mode "
+          f"{r.mode}, period {r.period:g} s, {r.iterations} Jᵀ iterations per step) against "
+          f"Drake's DifferentialInverseKinematicsSystem (LeastSquaresCost on r_palm + "
+          f"r_palm_back, position only; JointVelocityLimitConstraint ±"
+          f"{r.max_step / r.period:g} rad/s; Δt {setup.time_step:g} s, K_VX {setup.k_vx:g})")
+    print(f"   standoff {r.standoff:g} m, pre-grasp within {r.pregrasp_tolerance * 100:g} cm and "
+          f"{r.approach_cone_deg:g}°, approach {r.approach_speed:g} m/s, contact > "
+          f"{r.contact_force:g} N on r_hand_link from a cabin body; each run ends {T:g} s after "
+          f"contact or at {D:g} s; arm PD without gravity feed-forward (droop) on both sides")
+    print(flush=True)
+
+    results = []
+    for i, name in enumerate(names):
+        ours = run_ours_approach(name, D, T)
+        progress(f"[{i + 1}/{len(names)}] {name} ours: pre-grasp "
+                 f"{fmt_opt(ours.pregrasp_time)} s, contact {fmt_opt(ours.contact_time)} s, "
+                 f"{ours.phase}, {ours.wall:.1f} s wall")
+        theirs = run_drake_approach(name, setup, D, T)
+        progress(f"[{i + 1}/{len(names)}] {name} Drake: pre-grasp "
+                 f"{fmt_opt(theirs.pregrasp_time)} s, contact {fmt_opt(theirs.contact_time)} s, "
+                 f"{theirs.phase}, zero QP outputs {theirs.zero_steps}/{theirs.steps}, "
+                 f"{theirs.wall:.1f} s wall")
+        extra = []
+        for v in variants:
+            run = run_drake_approach(name, v, D, T)
+            extra.append(run)
+            progress(f"[{i + 1}/{len(names)}] {name} Drake Δt {v.time_step:g} K_VX {v.k_vx:g}: "
+                     f"contact {fmt_opt(run.contact_time)} s, {run.wall:.1f} s wall")
+        results.append((name, ours, theirs, extra))
+
+    rows, ratios, verdicts = [], [], []
+    for name, ours, theirs, _ in results:
+        ratio_cell, verdict, ratio = contact_verdict(ours, theirs, args.target_ratio)
+        verdicts.append(verdict)
+        if ratio is not None:
+            ratios.append(ratio)
+        rows.append([
+            name,
+            pair(fmt_opt(ours.pregrasp_time), fmt_opt(theirs.pregrasp_time)),
+            pair(fmt_opt(ours.contact_time), fmt_opt(theirs.contact_time)),
+            ratio_cell, verdict,
+            pair(fmt_opt(ours.contact_angle, digits=1), fmt_opt(theirs.contact_angle, digits=1)),
+            pair(fmt_opt(ours.contact_error, 1000, 1), fmt_opt(theirs.contact_error, 1000, 1)),
+            pair(fmt_opt(ours.peak_force, digits=1), fmt_opt(theirs.peak_force, digits=1)),
+            pair(fmt_opt(ours.max_depth, 1000, 2), fmt_opt(theirs.max_depth, 1000, 2)),
+            pair(fmt_opt(ours.cost, 1e6, 0), fmt_opt(theirs.cost, 1e6, 0)),
+            pair(ours.phase, theirs.phase),
+        ])
+    all_ours = [c for _, o, _, _ in results for c in o.costs]
+    all_theirs = [c for _, _, t, _ in results for c in t.costs]
+    print_table(
+        f"Approach per target, ours | Drake DiffIK (Δt {setup.time_step:g} s, K_VX "
+        f"{setup.k_vx:g}); ratio and verdict: our time to contact / theirs <= "
+        f"{args.target_ratio:g}",
+        ["target", "pre-grasp (s)", "contact (s)", "ratio", "verdict", "angle (deg)",
+         "palm-point (mm)", "peak F (N)", "depth (mm)", "cost/step (µs)", "end phase"], rows,
+        notes=[
+            "times: s simulated from the goal; angle: palm +z vs −n at contact; palm-point: "
+            "palm centre to the picked point at contact; peak F and depth: arm bodies vs "
+            "cabin over the run",
+            "cost/step: median wall µs of one step while reaching, on a cloned context at the "
+            "step's state, inputs pre-evaluated: ours JacobianTransposeIntegrator._update "
+            f"(every {r.period:g} s), theirs the commanded_velocity calc (every "
+            f"{setup.time_step:g} s)",
+            "PASS* = ours touched and Drake never did; — = never reached"])
+    for name, ours, theirs, _ in results:
+        for side, run in (("ours", ours), ("Drake", theirs)):
+            where = (f"peak {run.peak_force:.1f} N at t = {run.peak_at:.2f} s, "
+                     f"{' on '.join(run.peak_pair)}" if run.peak_at is not None else "no contact")
+            print(f"  {name}, {side}: {where}" + (f"; {run.reason}" if run.reason else ""))
+    zero = sum(t.zero_steps for _, _, t, _ in results)
+    steps = sum(t.steps for _, _, t, _ in results)
+    print(f"Drake QP outputs exactly zero with the palm > 1 mm off its target (a failed QP "
+          f"returns zero velocity): {zero} of {steps} steps")
+    cost_o = fmt_opt(float(np.median(all_ours)) if all_ours else None, 1e6, 0)
+    cost_t = fmt_opt(float(np.median(all_theirs)) if all_theirs else None, 1e6, 0)
+    print(f"cost per step over all targets (median): ours {cost_o} µs, Drake {cost_t} µs")
+    both = sum(v in ("PASS", "FAIL") for v in verdicts)
+    passed = sum(v == "PASS" for v in verdicts)
+    only_ours = [name for (name, *_), v in zip(results, verdicts, strict=True) if v == "PASS*"]
+    failed = [name for (name, *_), v in zip(results, verdicts, strict=True) if v == "FAIL"]
+    median = f"{np.median(ratios):.2f}x" if ratios else DASH
+    overall = "FAIL" if failed or not (both or only_ours) else "PASS"
+    print(f"ours / Drake, time to contact (target <= {args.target_ratio:g}x): {passed}/{both} "
+          f"of the targets both touched pass, median ratio {median}"
+          + (f"; only ours touched: {', '.join(only_ours)}" if only_ours else "")
+          + (f"; failed: {', '.join(failed)}" if failed else "") + f" -> {overall}")
+    print(flush=True)
+
+    if variants:
+        rows = []
+        for name, ours, theirs, extra in results:
+            for v, run in zip([setup, *variants], [theirs, *extra], strict=True):
+                ratio_cell, verdict, _ = contact_verdict(ours, run, args.target_ratio)
+                rows.append([name, f"{v.time_step:g}", f"{v.k_vx:g}",
+                             fmt_opt(run.pregrasp_time), fmt_opt(run.contact_time),
+                             ratio_cell, verdict, fmt_opt(run.contact_angle, digits=1),
+                             fmt_opt(run.contact_error, 1000, 1),
+                             fmt_opt(run.peak_force, digits=1), fmt_opt(run.max_depth, 1000, 2),
+                             fmt_opt(run.cost, 1e6, 0), f"{run.zero_steps}/{run.steps}"])
+        print_table("Drake DiffIK settings (sensitivity; ratio = our time to contact / this one's)",
+                    ["target", "Δt (s)", "K_VX", "pre-grasp (s)", "contact (s)", "ratio",
+                     "verdict", "angle (deg)", "palm-point (mm)", "peak F (N)", "depth (mm)",
+                     "cost/step (µs)", "zero QP"], rows)
+
+
+def position_section(args) -> None:
     config = reach_config()
     period = config.reach.period
     v_max = config.reach.max_step / period
@@ -367,9 +681,9 @@ def main(argv=None) -> int:
     if math.isclose(h, period):
         controllers = [c for c in controllers if c.key != "diffik_period"]
 
-    print_header("Reach benchmark: JacobianTransposeIntegrator against Drake's "
-                 "DifferentialInverseKinematicsIntegrator" + (" (--quick)" if args.quick else ""))
-    print(f"targets: {len(offsets)} offsets (m, pelvis) from the hand's start position; "
+    print(f"== position only: JacobianTransposeIntegrator (approach \"none\") against Drake's "
+          f"DifferentialInverseKinematicsIntegrator; targets: {len(offsets)} offsets (m, "
+          f"pelvis) from the hand's start position; "
           f"{T:g} s simulated each, error sampled every {SAMPLE:g} s; converged = below "
           f"{THRESHOLD * 100:g} cm from then on; joint velocity limit {v_max:g} rad/s "
           f"(max_step {config.reach.max_step:g} rad / period {period:g} s) on each arm joint; "
@@ -377,7 +691,6 @@ def main(argv=None) -> int:
     print(flush=True)
 
     results: dict[str, list[Run]] = {c.key: [] for c in controllers}
-    wall_start = time.perf_counter()
     for i, offset in enumerate(offsets):
         for c in controllers:
             run = c.run(offset)
@@ -417,6 +730,63 @@ def main(argv=None) -> int:
     print(ratio_line("Drake DiffIK, both without droop", summaries["ours_nodroop"],
                      summaries["diffik_nodroop"], args.target_ratio).replace(
                          "ours /", "ours without droop /"))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.bench_reach",
+        description="Reach benchmarks against Drake on the same plant (real simulations). "
+                    "approach: our approach (pre-grasp, along the normal, contact) against "
+                    "Drake's DifferentialInverseKinematicsSystem on the named targets; "
+                    "position: the position-only reach against Drake's "
+                    "DifferentialInverseKinematicsIntegrator over the reach target set.")
+    parser.add_argument("--quick", action="store_true",
+                        help="a short run: the approach table without the DiffIK-settings "
+                             "table, 3 position targets instead of 12")
+    parser.add_argument("--section", choices=("all", "approach", "position"), default="all",
+                        help="which comparison to run (default all)")
+    parser.add_argument("--target-ratio", type=float, default=1.2,
+                        help="pass when ours/Drake's time (to contact; median to 1 cm in the "
+                             "position section) is at most this (default 1.2)")
+    group = parser.add_argument_group("approach section")
+    group.add_argument("--targets", nargs="+", choices=APPROACH_TARGETS, metavar="NAME",
+                       help=f"named targets (default all: {', '.join(APPROACH_TARGETS)})")
+    group.add_argument("--approach-step", type=float, default=None,
+                       help="Δt of Drake's DifferentialInverseKinematicsSystem and of the "
+                            "integration of its velocities, s (default: our period, 0.1)")
+    group.add_argument("--kvx", type=float, default=1.0,
+                       help="its K_VX: Vd = K_VX·(X_desired − X_now)/Δt (default 1, Drake's "
+                            "typical value)")
+    group.add_argument("--approach-duration", type=float, default=12.0,
+                       help="simulated seconds at most per target and side (default 12)")
+    group.add_argument("--hold", type=float, default=1.0,
+                       help="simulated seconds run on after contact (default 1)")
+    group.add_argument("--no-variants", action="store_true",
+                       help="skip the table of other DiffIK settings (Δt 0.02 s; K_VX 0.5)")
+    group = parser.add_argument_group("position section")
+    group.add_argument("--duration", type=float, default=8.0,
+                       help="simulated seconds per target (default 8)")
+    group.add_argument("--diffik-step", type=float, default=0.01,
+                       help="DiffIK's integration time step in s (default 0.01; an extra row "
+                            "always runs it at our period)")
+    group.add_argument("--diffik-velocity", choices=("fd", "zero"), default="fd",
+                       help="desired joint velocities fed with DiffIK's positions: finite "
+                            "difference of successive outputs (default) or zero")
+    args = parser.parse_args(argv)
+    if args.approach_step is None:
+        args.approach_step = reach_config().reach.period
+    if min(args.duration, args.diffik_step, args.approach_step, args.approach_duration,
+           args.kvx) <= 0 or args.hold < 0:
+        parser.error("durations, steps and --kvx must be positive, --hold >= 0")
+
+    logging.getLogger("drake").setLevel(logging.ERROR)   # texture notes, DiffIK "stuck" logs
+    print_header("Reach benchmark: ours against Drake's differential IK"
+                 + (" (--quick)" if args.quick else ""))
+    wall_start = time.perf_counter()
+    if args.section in ("all", "approach"):
+        approach_section(args)
+    if args.section in ("all", "position"):
+        position_section(args)
     print(f"total wall time: {time.perf_counter() - wall_start:.0f} s")
     return 0
 

@@ -1,0 +1,521 @@
+"""Drake's DifferentialInverseKinematicsSystem doing our approach, in the same scene as ours: the
+rig bench_reach's approach table runs against reach_rig.Rig(approach="normal").
+
+The Drake side (``build_diffik_approach``):
+
+- The simulated scene is ours: ``diagram.scene.add_scene`` (discrete SAP plant, PD on the joints
+  through the desired-state port, no gravity feed-forward, so the arm droops as ours does), the
+  arm's desired state through ``JointCommandMux``; the other joints hold the start pose.
+- ``DifferentialInverseKinematicsSystem`` runs on a separate copy of the plant made with
+  ``RobotDiagramBuilder`` (vehicle + robot, the pelvis welded to the seat as in add_scene, plus a
+  frame ``r_palm_back`` 0.15 m behind the palm along its axis), with a
+  ``SceneGraphCollisionChecker`` over that copy (the system requires one; the recipe has no
+  CollisionConstraint, so it only supplies the plant). Recipe: a ``LeastSquaresCost`` that
+  tracks the positions only (mask [0, 0, 0, 1, 1, 1]) of two frames, ``pickreach_robot::r_palm``
+  and ``pickreach_robot::r_palm_back``, and a ``JointVelocityLimitConstraint`` of ±max_step/period
+  (our step limit as a rate) with the model's position limits. Active dofs: the six arm joints
+  only (the output is their six velocities). Task frame ``pickreach_robot::pelvis``.
+- Roll free: the palm centre at the pre-grasp point p + standoff·n and the back point at
+  p + (standoff + 0.15)·n put the palm's +z along −n and leave the roll about it to the QP.
+- ``DiffIkApproachCommand`` (ours, a small LeafSystem) is the phase machine and the integrator:
+  every Δt it feeds the measured positions and the targets to the QP, reads the commanded
+  velocity and integrates it into the arm's desired positions (q(t) = q_k + v_k·(t − t_k) between
+  steps, v_d = v_k, clamped to the joint limits), the same closed loop as our commanded mode
+  (error from the measured pose, integrated onto the command). Phases as ours: "pregrasp" until
+  the palm is within pregrasp_tolerance of the pre-grasp point and within approach_cone_deg of
+  −n; then "approach": both targets move along −n at approach_speed (down to overtravel past
+  the point); "contact" once the hand feels more than contact_force from a cabin body (the same
+  sum as ours, checked at ours' goal_check_period between steps and at every step): the command
+  freezes where it is, as ours does at the touch; "holding" hold_settle later. As ours, a touch
+  more than CONTACT_WINDOW before the picked surface, or overtravel past it without one, ends
+  "blocked" (the command frozen).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common import Parallelism
+from pydrake.common.value import AbstractValue, Value
+from pydrake.math import RigidTransform
+from pydrake.multibody.inverse_kinematics import DifferentialInverseKinematicsSystem
+from pydrake.multibody.math import SpatialVelocity
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import ContactResults
+from pydrake.multibody.tree import FixedOffsetFrame, ScopedName
+from pydrake.planning import (
+    CollisionCheckerParams,
+    DofMask,
+    JointLimits,
+    RobotDiagramBuilder,
+    SceneGraphCollisionChecker,
+)
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import (
+    BasicVector,
+    BusValue,
+    DiagramBuilder,
+    EventStatus,
+    LeafSystem,
+)
+from pydrake.systems.primitives import ConstantVectorSource, MatrixGain
+
+from diagram.config import Config, ReachConfig
+from diagram.scene import add_scene, set_start_pose, start_positions
+from diagram.systems.jacobian_transpose import ARM_BODIES, CONTACT_WINDOW, HAND_BODY, PALM_FRAME
+from diagram.systems.joint_command import JointCommandMux
+from models import MODELS_DIR
+
+ROBOT = "pickreach_robot"
+BASE = "pelvis"
+BACK_FRAME = "r_palm_back"
+BACK_DISTANCE = 0.15          # m behind the palm centre along the palm axis
+POSITION_ONLY = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])   # [ω; v] mask
+
+
+# ------------------------------------------------------------------------------ shared measures
+def palm_pose(plant, plant_context) -> RigidTransform:
+    """X_PelvisPalm."""
+    return plant.GetFrameByName(PALM_FRAME).CalcPose(plant_context, plant.GetFrameByName(BASE))
+
+
+def palm_angle_deg(X_palm: RigidTransform, normal: np.ndarray) -> float:
+    """Angle between the palm's +z and −n (deg)."""
+    z = X_palm.rotation().matrix()[:, 2]
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(z, -normal)), z @ -normal)))
+
+
+def hand_force(plant, plant_context, robot) -> float:
+    """|F| summed over the point contacts between the hand and a body that is not the robot's
+    (N): what JacobianTransposeIntegrator._hand_force sums, from the plant's contact results."""
+    results = plant.get_contact_results_output_port().Eval(plant_context)
+    return hand_force_from(results, plant, robot)
+
+
+def hand_force_from(results: ContactResults, plant, robot) -> float:
+    hand = plant.GetBodyByName(HAND_BODY).index()
+    robot_bodies = set(plant.GetBodyIndices(robot))
+    total = 0.0
+    for i in range(results.num_point_pair_contacts()):
+        info = results.point_pair_contact_info(i)
+        a, b = info.bodyA_index(), info.bodyB_index()
+        other = b if a == hand else a if b == hand else None
+        if other is not None and other not in robot_bodies:
+            total += float(np.linalg.norm(info.contact_force()))
+    return total
+
+
+def arm_cabin_contacts(plant, plant_context, robot) -> tuple[float, float, tuple]:
+    """(total |F| N, deepest penetration m, (arm body, other body) of the largest force) over
+    the contacts between an arm body (jacobian_transpose.ARM_BODIES) and a body that is not the
+    robot's: reach_rig.Rig.arm_contacts summed, for either diagram."""
+    results = plant.get_contact_results_output_port().Eval(plant_context)
+    arm = {plant.GetBodyByName(n).index() for n in ARM_BODIES}
+    robot_bodies = set(plant.GetBodyIndices(robot))
+    force = depth = biggest = 0.0
+    names: tuple = ()
+    for i in range(results.num_point_pair_contacts()):
+        info = results.point_pair_contact_info(i)
+        a, b = info.bodyA_index(), info.bodyB_index()
+        if b in arm:
+            a, b = b, a
+        if a in arm and b not in robot_bodies:
+            f = float(np.linalg.norm(info.contact_force()))
+            force += f
+            depth = max(depth, float(info.point_pair().depth))
+            if f > biggest:
+                biggest, names = f, (plant.get_body(a).name(), plant.get_body(b).name())
+    return force, depth, names
+
+
+# ------------------------------------------------------------------------------ Drake's side
+def control_model():
+    """A separate copy of the plant for DiffIK and its collision checker: RobotDiagramBuilder,
+    vehicle + robot as add_scene adds them, plus ``r_palm_back``. Returns (robot_diagram,
+    robot instance)."""
+    builder = RobotDiagramBuilder(time_step=0.0)
+    plant = builder.plant()
+    parser = Parser(plant)
+    (vehicle,) = parser.AddModels(str(MODELS_DIR / "vehicle.sdf"))
+    (robot,) = parser.AddModels(str(MODELS_DIR / "robot.sdf"))
+    plant.WeldFrames(plant.GetFrameByName("seat", vehicle), plant.GetFrameByName("pelvis", robot))
+    palm = plant.GetFrameByName(PALM_FRAME, robot)
+    plant.AddFrame(FixedOffsetFrame(BACK_FRAME, palm, RigidTransform([0.0, 0.0, -BACK_DISTANCE])))
+    plant.Finalize()
+    return builder.Build(), robot
+
+
+def frame_for_key(plant, key: str):
+    """The frame a BusValue / axis-mask key names; raises if none does. DiffIK 1.51 accepts a
+    mask key that names no frame and then tracks all six axes of the frame silently, so every
+    key is checked here before it is used."""
+    scoped = ScopedName.Parse(key)
+    if not plant.HasModelInstanceNamed(scoped.get_namespace()):
+        raise ValueError(f"{key!r}: no model instance {scoped.get_namespace()!r}")
+    instance = plant.GetModelInstanceByName(scoped.get_namespace())
+    if not plant.HasFrameNamed(scoped.get_element(), instance):
+        raise ValueError(f"{key!r}: no frame {scoped.get_element()!r} in {scoped.get_namespace()}")
+    return plant.GetFrameByName(scoped.get_element(), instance)
+
+
+@dataclass(frozen=True)
+class DiffIkSetup:
+    time_step: float = 0.1           # s, Δt of the QP and of the integration (our period)
+    k_vx: float = 1.0                # Vd = K_VX·(X_desired − X_now)/Δt
+    linear_limit: float = math.inf   # m/s, Vd_TG_limit on the translational rows
+    qp_weight: float = 1.0           # LeastSquaresCost cartesian_qp_weight
+
+
+def make_diffik(reach: ReachConfig, setup: DiffIkSetup):
+    """(DifferentialInverseKinematicsSystem, robot_diagram, checker, keys, arm velocity
+    indices)."""
+    robot_diagram, robot = control_model()
+    plant = robot_diagram.plant()
+    checker = SceneGraphCollisionChecker(CollisionCheckerParams(
+        model=robot_diagram, robot_model_instances=[robot], edge_step_size=0.05,
+        implicit_context_parallelism=Parallelism(1)))
+    keys = tuple(plant.GetFrameByName(name, robot).scoped_name().get_full()
+                 for name in (PALM_FRAME, BACK_FRAME))
+    for key in keys:
+        frame_for_key(plant, key)
+    active = np.zeros(plant.num_velocities(), bool)
+    arm_v = [plant.GetJointByName(n, robot).velocity_start() for n in reach.joints]
+    active[arm_v] = True
+    mask = DofMask(active.tolist())
+    v_max = reach.max_step / reach.period
+    position = JointLimits(plant, mask)
+    n = mask.count()
+    limits = JointLimits(
+        position_lower=position.position_lower(), position_upper=position.position_upper(),
+        velocity_lower=np.full(n, -v_max), velocity_upper=np.full(n, v_max),
+        acceleration_lower=np.full(n, -np.inf), acceleration_upper=np.full(n, np.inf))
+    Sys = DifferentialInverseKinematicsSystem
+    recipe = Sys.Recipe()
+    recipe.AddIngredient(Sys.LeastSquaresCost(Sys.LeastSquaresCost.Config(
+        cartesian_qp_weight=setup.qp_weight,
+        cartesian_axis_masks={k: POSITION_ONLY.copy() for k in keys})))
+    recipe.AddIngredient(Sys.JointVelocityLimitConstraint(
+        Sys.JointVelocityLimitConstraint.Config(), limits))
+    lin = setup.linear_limit
+    diffik = Sys(recipe=recipe, task_frame=plant.GetFrameByName(BASE, robot).scoped_name()
+                 .get_full(), collision_checker=checker, active_dof=mask,
+                 time_step=setup.time_step, K_VX=setup.k_vx,
+                 Vd_TG_limit=SpatialVelocity(np.full(3, np.inf), np.full(3, lin)))
+    return diffik, robot_diagram, checker, keys, np.array(arm_v, int)
+
+
+@dataclass(frozen=True)
+class ApproachState:
+    """DiffIkApproachCommand's abstract state (pelvis frame, s of simulated time)."""
+
+    p_goal: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    goal_time: float = 0.0
+    phase: str = "idle"              # idle, pregrasp, approach, contact, holding, blocked
+    reason: str = ""                 # why it ended blocked
+    approach_start: float | None = None
+    pregrasp_time: float | None = None   # s after the goal
+    contact_time: float | None = None    # s after the goal
+    contact_angle: float | None = None   # deg, palm +z vs −n at contact
+    contact_error: float | None = None   # m, palm centre to the picked point at contact
+    steps: int = 0                       # QP evaluations
+    zero_steps: int = 0                  # QP outputs exactly zero with the palm off its target
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+class DiffIkApproachCommand(LeafSystem):
+    """Phases, targets and the integration of DiffIK's velocities into the arm's desired state.
+
+    Inputs ``robot_state`` (the simulated plant's), ``contact_results`` and
+    ``commanded_velocity`` (DiffIK's, the six arm joints); outputs ``desired_cartesian_poses``
+    (BusValue for DiffIK) and ``arm_desired_state`` ([q, v] for JointCommandMux)."""
+
+    def __init__(self, *, plant, robot, reach: ReachConfig, time_step: float, keys,
+                 velocity_order) -> None:
+        """``velocity_order[i]``: the entry of DiffIK's output (active dofs in the control
+        plant's velocity order) that is reach.joints[i]'s."""
+        super().__init__()
+        self._order = np.asarray(velocity_order, int)
+        self._plant, self._robot, self._cfg, self._h = plant, robot, reach, float(time_step)
+        self._keys = tuple(keys)
+        joints = [plant.GetJointByName(n) for n in reach.joints]
+        self._q_idx = np.array([j.position_start() for j in joints], int)
+        self._lo = np.array([j.position_lower_limits()[0] for j in joints])
+        self._hi = np.array([j.position_upper_limits()[0] for j in joints])
+        self._n = n = len(joints)
+        self._nq = plant.num_positions()
+        self._scratch = plant.CreateDefaultContext()    # kinematics only, never simulated
+        self._state_port = self.DeclareVectorInputPort("robot_state",
+                                                       plant.num_multibody_states())
+        self._contact_port = self.DeclareAbstractInputPort(
+            "contact_results", AbstractValue.Make(ContactResults()))
+        self._v_port = self.DeclareVectorInputPort("commanded_velocity", n)
+        self._xd = self.DeclareDiscreteState(2 * n + 1)      # [q_k, v_k, t_k]
+        self._g = self.DeclareAbstractState(AbstractValue.Make(ApproachState()))
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._h, self._h, self._step)
+        if reach.goal_check_period > 0:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(
+                reach.goal_check_period, reach.goal_check_period / 2, self._check_contact)
+        bus = BusValue()
+        for k in self._keys:
+            bus.Set(k, Value(RigidTransform()))
+        self._poses_port = self.DeclareAbstractOutputPort(
+            "desired_cartesian_poses", lambda: AbstractValue.Make(bus), self._calc_poses,
+            # Not on commanded_velocity: DiffIK's output depends on these poses.
+            {self.all_state_ticket(), self.time_ticket(),
+             self.input_port_ticket(self._state_port.get_index())})
+        self._desired_port = self.DeclareVectorOutputPort(
+            "arm_desired_state", BasicVector(2 * n), self._calc_desired,
+            {self.time_ticket(), self.discrete_state_ticket(self._xd)})
+
+    # ports
+    def robot_state_input_port(self):
+        return self._state_port
+
+    def contact_results_input_port(self):
+        return self._contact_port
+
+    def commanded_velocity_input_port(self):
+        return self._v_port
+
+    def desired_poses_output_port(self):
+        return self._poses_port
+
+    def arm_desired_state_output_port(self):
+        return self._desired_port
+
+    def state(self, context) -> ApproachState:
+        return context.get_abstract_state(self._g).get_value()
+
+    def set_goal(self, context, p_pelvis, n_pelvis) -> None:
+        n = np.asarray(n_pelvis, float)
+        context.get_mutable_abstract_state(self._g).set_value(ApproachState(
+            p_goal=np.asarray(p_pelvis, float), normal=n / np.linalg.norm(n),
+            goal_time=context.get_time(), phase="pregrasp"))
+
+    # maths
+    def _measured_palm(self, context) -> RigidTransform:
+        x = self._state_port.Eval(context)
+        self._plant.SetPositions(self._scratch, np.asarray(x[: self._nq]))
+        return palm_pose(self._plant, self._scratch)
+
+    def _pregrasp_reached(self, g: ApproachState, X: RigidTransform) -> bool:
+        cfg = self._cfg
+        off = float(np.linalg.norm(g.p_goal + cfg.standoff * g.normal - X.translation()))
+        return off <= cfg.pregrasp_tolerance and palm_angle_deg(X, g.normal) <= \
+            cfg.approach_cone_deg
+
+    def _along(self, g: ApproachState, t: float, approach_start: float | None) -> float:
+        """The palm target's distance out along n from the picked point."""
+        cfg = self._cfg
+        if approach_start is None:
+            return cfg.standoff
+        return max(cfg.standoff - cfg.approach_speed * (t - approach_start), -cfg.overtravel)
+
+    def _advance(self, context, g: ApproachState) -> ApproachState:
+        """The phase this state has at this time (pregrasp -> approach on the measured palm),
+        the same predicate in the output and in the step, so the QP evaluated in a step sees
+        the targets of the phase the step switches to."""
+        if g.phase == "pregrasp" and self._pregrasp_reached(g, self._measured_palm(context)):
+            t = context.get_time()
+            return dataclasses.replace(g, phase="approach", approach_start=t,
+                                       pregrasp_time=t - g.goal_time)
+        return g
+
+    def _calc_poses(self, context, out) -> None:
+        g = self._advance(context, self.state(context))
+        bus = out.get_mutable_value()
+        if g.p_goal is None:
+            X = self._measured_palm(context)
+            palm, back = X.translation(), X.translation() - BACK_DISTANCE * \
+                X.rotation().matrix()[:, 2]
+        else:
+            s = self._along(g, context.get_time(), g.approach_start)
+            palm = g.p_goal + s * g.normal
+            back = palm + BACK_DISTANCE * g.normal
+        bus.Set(self._keys[0], Value(RigidTransform(palm)))
+        bus.Set(self._keys[1], Value(RigidTransform(back)))
+
+    def _command_now(self, context) -> np.ndarray:
+        n = self._n
+        x = context.get_discrete_state(self._xd).get_value()
+        q = x[:n] + x[n:2 * n] * (context.get_time() - x[2 * n])
+        return np.clip(q, self._lo, self._hi)
+
+    def _calc_desired(self, context, output) -> None:
+        n = self._n
+        x = context.get_discrete_state(self._xd).get_value()
+        q = self._command_now(context)
+        v = np.where((q <= self._lo) | (q >= self._hi), 0.0, x[n:2 * n])
+        output.SetFromVector(np.concatenate([q, v]))
+
+    # events
+    def _initialize(self, context, state):
+        x = self._state_port.Eval(context)
+        q = np.clip(np.asarray(x[: self._nq])[self._q_idx], self._lo, self._hi)
+        state.get_mutable_discrete_state(self._xd).set_value(
+            np.concatenate([q, np.zeros(self._n), [context.get_time()]]))
+        return EventStatus.Succeeded()
+
+    def _freeze(self, context, state) -> None:
+        """The command stops where it is now."""
+        q = self._command_now(context)
+        state.get_mutable_discrete_state(self._xd).set_value(
+            np.concatenate([q, np.zeros(self._n), [context.get_time()]]))
+
+    def _touch(self, context, state, g: ApproachState) -> ApproachState:
+        """As ours: the command stops; a touch more than CONTACT_WINDOW before the picked
+        surface is an obstacle (blocked), else contact."""
+        t = context.get_time()
+        self._freeze(context, state)
+        X = self._measured_palm(context)
+        along = float((X.translation() - g.p_goal) @ g.normal)
+        if along > CONTACT_WINDOW:
+            return dataclasses.replace(g, phase="blocked", reason=(
+                f"touched an obstacle {along * 1000:.0f} mm before the picked surface"))
+        return dataclasses.replace(
+            g, phase="contact", contact_time=t - g.goal_time,
+            contact_angle=palm_angle_deg(X, g.normal),
+            contact_error=float(np.linalg.norm(X.translation() - g.p_goal)))
+
+    def _force(self, context) -> float:
+        return hand_force_from(self._contact_port.Eval(context), self._plant, self._robot)
+
+    def _check_contact(self, context, state):
+        g = self.state(context)
+        if g.phase == "approach" and self._force(context) > self._cfg.contact_force:
+            state.get_mutable_abstract_state(self._g).set_value(self._touch(context, state, g))
+            return EventStatus.Succeeded()
+        if g.phase == "contact" and context.get_time() - g.goal_time - g.contact_time >= \
+                self._cfg.hold_settle - 1e-9:
+            state.get_mutable_abstract_state(self._g).set_value(
+                dataclasses.replace(g, phase="holding"))
+            return EventStatus.Succeeded()
+        return EventStatus.DidNothing()
+
+    def _step(self, context, state):
+        g = self.state(context)
+        if g.phase not in ("pregrasp", "approach"):
+            return EventStatus.DidNothing()
+        if g.phase == "approach" and self._force(context) > self._cfg.contact_force:
+            state.get_mutable_abstract_state(self._g).set_value(self._touch(context, state, g))
+            return EventStatus.Succeeded()
+        g = self._advance(context, g)
+        # The QP, at this state and time, in reach.joints order.
+        v = np.asarray(self._v_port.Eval(context), float)[self._order]
+        t = context.get_time()
+        q = self._command_now(context)
+        # Clamp so that the command stays within the limits over the coming step.
+        v = (np.clip(q + v * self._h, self._lo, self._hi) - q) / self._h
+        X = self._measured_palm(context)
+        if g.phase == "approach" and float((X.translation() - g.p_goal) @ g.normal) < \
+                -self._cfg.overtravel:
+            self._freeze(context, state)
+            state.get_mutable_abstract_state(self._g).set_value(dataclasses.replace(
+                g, phase="blocked", reason=f"no contact {self._cfg.overtravel * 1000:.0f} mm "
+                f"beyond the picked point"))
+            return EventStatus.Succeeded()
+        target = g.p_goal + self._along(g, t, g.approach_start) * g.normal
+        zero = not np.any(v) and float(np.linalg.norm(X.translation() - target)) > 1e-3
+        state.get_mutable_discrete_state(self._xd).set_value(np.concatenate([q, v, [t]]))
+        state.get_mutable_abstract_state(self._g).set_value(dataclasses.replace(
+            g, steps=g.steps + 1, zero_steps=g.zero_steps + int(zero)))
+        return EventStatus.Succeeded()
+
+
+@dataclass
+class DiffIkApproachRig:
+    """The scene with Drake's DiffIK and DiffIkApproachCommand in place of our integrator."""
+
+    diagram: object
+    context: object
+    simulator: Simulator
+    plant: object
+    plant_context: object
+    robot: object
+    diffik: DifferentialInverseKinematicsSystem
+    command: DiffIkApproachCommand
+    keys: tuple
+    control: object            # the RobotDiagram copy and the checker, kept alive
+    checker: object
+
+    def goal(self, p_pelvis, n_pelvis) -> None:
+        self.command.set_goal(self.command.GetMyMutableContextFromRoot(self.context),
+                              p_pelvis, n_pelvis)
+
+    def state(self) -> ApproachState:
+        return self.command.state(self.command.GetMyContextFromRoot(self.context))
+
+    def time_step_cost(self, repeats: int = 1) -> float:
+        """Wall seconds of one evaluation of DiffIK's commanded_velocity output (its QP and
+        kinematics) at the current state, on a clone of the context (the run is untouched),
+        its inputs evaluated beforehand so that only DiffIK's own calc is timed."""
+        clone = self.context.Clone()
+        dc = self.diffik.GetMyContextFromRoot(clone)
+        self.diffik.get_input_port_position().Eval(dc)
+        self.diffik.get_input_port_desired_cartesian_poses().EvalAbstract(dc)
+        start = time.perf_counter()
+        self.diffik.get_output_port_commanded_velocity().Eval(dc)
+        return time.perf_counter() - start
+
+
+def build_diffik_approach(config: Config, setup: DiffIkSetup) -> DiffIkApproachRig:
+    builder = DiagramBuilder()
+    scene = add_scene(builder, config)
+    plant = scene.plant
+    mux = builder.AddNamedSystem("joint_command", JointCommandMux(
+        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
+        arm_joints=config.reach.joints, neck_scan=config.neck_scan))
+    builder.Connect(mux.desired_state_output_port(),
+                    plant.get_desired_state_input_port(scene.robot))
+    if config.plant.gravity_feedforward:
+        raise ValueError("the approach comparison runs without gravity feed-forward, as ours")
+    zero = builder.AddNamedSystem("zero_actuation", ConstantVectorSource(
+        [0.0] * plant.num_actuated_dofs(scene.robot)))
+    builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
+
+    diffik, control, checker, keys, arm_v = make_diffik(config.reach, setup)
+    builder.AddNamedSystem("diffik", diffik)
+    cplant = control.plant()
+    # Positions of the simulated plant -> the control copy's, joint by joint (same names).
+    S = np.zeros((cplant.num_positions(), plant.num_multibody_states()))
+    for index in cplant.GetJointIndices():
+        joint = cplant.get_joint(index)
+        for k in range(joint.num_positions()):
+            S[joint.position_start() + k,
+              plant.GetJointByName(joint.name()).position_start() + k] = 1.0
+    to_q = builder.AddNamedSystem("to_control_positions", MatrixGain(S))
+    builder.Connect(plant.get_state_output_port(), to_q.get_input_port())
+    builder.Connect(to_q.get_output_port(), diffik.get_input_port_position())
+    nominal = builder.AddNamedSystem("nominal_posture", ConstantVectorSource(
+        cplant.GetPositions(cplant.CreateDefaultContext())))
+    builder.Connect(nominal.get_output_port(), diffik.get_input_port_nominal_posture())
+
+    command = builder.AddNamedSystem("approach_command", DiffIkApproachCommand(
+        plant=plant, robot=scene.robot, reach=config.reach, time_step=setup.time_step,
+        keys=keys, velocity_order=np.argsort(np.argsort(arm_v))))
+    builder.Connect(plant.get_state_output_port(), command.robot_state_input_port())
+    builder.Connect(plant.get_contact_results_output_port(),
+                    command.contact_results_input_port())
+    builder.Connect(diffik.get_output_port_commanded_velocity(),
+                    command.commanded_velocity_input_port())
+    builder.Connect(command.desired_poses_output_port(),
+                    diffik.get_input_port_desired_cartesian_poses())
+    builder.Connect(command.arm_desired_state_output_port(), mux.arm_desired_state_input_port())
+    diagram = builder.Build()
+    diagram.set_name("diffik_approach")
+
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    set_start_pose(plant, plant_context, config)
+    simulator = Simulator(diagram, context)
+    simulator.Initialize()
+    return DiffIkApproachRig(diagram, context, simulator, plant, plant_context, scene.robot,
+                             diffik, command, keys, control, checker)
