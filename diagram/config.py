@@ -125,7 +125,7 @@ class ReachConfig:
     approach_cone_deg: float = 15.0     # deg, palm axis vs -normal accepted where exact
                                         # alignment is out of reach
     pregrasp_tolerance: float = 0.01    # m, pre-grasp reached within this (and the cone)
-    approach_rotation_share: float = 0.5  # of rotation_weight while moving in: the palm keeps
+    approach_rotation_share: float = 0.7  # of rotation_weight while moving in: the palm keeps
                                         # its pre-grasp axis loosely, trading a few degrees
                                         # (within the cone) for reach
     approach_speed: float = 0.05        # m/s, the approach sub-goal's speed along -normal

@@ -501,7 +501,9 @@ class JacobianTransposeIntegrator(LeafSystem):
             arrived = phase in ("contact", "holding")
             if arrived:
                 # Touching: hold the command the touch stopped at; the press stays what the
-                # arm had on at the touch (the sub-goal at most approach_lead ahead).
+                # arm had on at the touch (the sub-goal at most a few mm ahead). (Letting the
+                # palm settle flat from here swung the forearm into the shifter at the dashboard:
+                # that needs the collision-aware reach.)
                 return commit(q_to.copy(), _replace(
                     g, p_hand=p, error=error, angle=angle, force=force, arrived=True,
                     q_free=g.q_free))
