@@ -30,15 +30,18 @@ SMALL = ["--resolution", "640x360"]
 
 
 @pytest.mark.timeout(400)
-def test_scripted_reach_on_three_named_targets_writes_report_and_pictures(tmp_path):
+def test_scripted_reach_position_only_on_three_named_targets_writes_report_and_pictures(
+        tmp_path):
+    """--approach none: the 2013 notes' reach of r_hand onto each point, one after another."""
     report_path = tmp_path / "report.json"
     code = scripted_reach.main([
         "--target", "shifter_handle", "--target", "steering_wheel",
-        "--target", "steering_wheel_hub", *SMALL, "--no-progress",
+        "--target", "steering_wheel_hub", *SMALL, "--no-progress", "--approach", "none",
         "--report", str(report_path), "--plot-dir", str(tmp_path / "plots")])
     assert code == 0
     report = json.loads(report_path.read_text())
     assert set(report["run"]) >= {"sim_seconds", "wall_seconds", "realtime_factor", "config"}
+    assert report["run"]["config"]["reach"]["approach"] == "none"
     picks = report["picks"]
     assert [p["target"] for p in picks] == ["shifter_handle", "steering_wheel",
                                             "steering_wheel_hub"]
@@ -49,10 +52,30 @@ def test_scripted_reach_on_three_named_targets_writes_report_and_pictures(tmp_pa
         assert p["pick_error"] < 0.01
         assert p["time_to_arrive"] is not None
         assert p["final_hand_error"] < 0.01
-        assert len(p["goal_pelvis"]) == 3
+        assert len(p["goal_pelvis"]) == 3 and p["phase"] == "arrived"
     for name in ("hand_error.png", "clicks.png"):
         image = cv2.imread(str(tmp_path / "plots" / name))
         assert image is not None and image.shape[0] > 100, name
+
+
+@pytest.mark.timeout(400)
+def test_scripted_reach_with_the_approach_reports_each_touch(tmp_path):
+    """The default approach, rim then hub: each pick reports its normal, phases, the angle and
+    force of the touch and the deepest penetration. (From the shifter to the rim the straight
+    way crosses the rim: that ends blocked until the reach avoids collisions.)"""
+    report_path = tmp_path / "report.json"
+    code = scripted_reach.main([
+        "--target", "steering_wheel", "--target", "steering_wheel_hub", *SMALL,
+        "--no-progress", "--report", str(report_path)])
+    assert code == 0
+    picks = json.loads(report_path.read_text())["picks"]
+    for p in picks:
+        print(p["target"], p["contact_time"], p["approach_error_deg"], p["peak_force"],
+              p["penetration_max"], p["final_palm_error"])
+        assert p["accepted"] and p["phase"] == "holding", p
+        assert len(p["normal"]) == 3 and p["pregrasp_time"] < p["contact_time"] <= 5.0
+        assert p["approach_error_deg"] <= 15.0 and p["peak_force"] <= 30.0
+        assert p["penetration_max"] <= 0.003 and p["final_palm_error"] <= 0.01
 
 
 def test_scripted_reach_explains_bad_flags(capsys):

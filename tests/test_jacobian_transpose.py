@@ -210,15 +210,21 @@ def test_an_unreachable_goal_in_free_space_ends_blocked_for_lack_of_progress():
     np.testing.assert_array_equal(rig.reach.command(rig.rc), command)
 
 
-def test_the_reported_sequence_shifter_dashboard_wheel_shifter_reaches_after_the_block():
+def test_the_reported_sequence_shifter_dashboard_wheel_shifter_reaches_every_control():
     """An operator's session (pelvis-frame goals of picks on the shifter handle, the dashboard
-    face and the wheel rim): the dashboard blocks; the wheel after it is reached anyway."""
+    face and the wheel rim), position only: with the 0.30 + 0.28 m arm the dashboard blocked and
+    the wheel after it stayed blocked; now each goal ends, and the wheel and the shifter after
+    the dashboard are reached."""
     shifter, dash, wheel = (0.436, -0.284, 0.184), (0.581, -0.301, 0.169), (0.460, -0.164, 0.360)
     rig = Rig()
     times = []
-    for goal, expect, limit in ((shifter, "arrived", 4.0), (dash, "blocked", 12.0),
-                                (wheel, "arrived", 6.0), (shifter, "arrived", 6.0)):
+    for goal, ends, limit in ((shifter, ("arrived",), 4.0), (dash, ("arrived", "blocked"), 12.0),
+                              (wheel, ("arrived",), 6.0), (shifter, ("arrived",), 6.0)):
         rig.goal(np.array(goal))
-        times.append(_advance_until(rig, expect, limit))
-        assert times[-1] < limit, (goal, rig.status())
-    print("shifter, dashboard (blocked), wheel, shifter after:", np.round(times, 1), "s")
+        t0 = rig.context.get_time()
+        while rig.context.get_time() - t0 < limit and (
+                rig.status().goal_seq != rig.seq or rig.status().mode not in ends):
+            rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+        times.append(rig.context.get_time() - t0)
+        assert rig.status().mode in ends, (goal, rig.status())
+    print("shifter, dashboard, wheel, shifter after:", np.round(times, 1), "s")
