@@ -45,7 +45,7 @@ def page_status(built: BuiltDiagram, context) -> dict:
             "palm_error", "normal_pelvis", "pregrasp_pelvis")}
         out["goal"] = rs.goal_pelvis
         out["goal_frame"] = "pelvis"
-        out["hand_error"] = rs.hand_error_norm
+        out["hand_error"] = rs.palm_error     # the controlled point to the picked point
     return out
 
 
