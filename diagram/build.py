@@ -162,6 +162,8 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
         builder.Connect(plant.get_contact_results_output_port(),
                         reach.contact_results_input_port())
+        builder.Connect(scene.scene_graph.get_query_output_port(),
+                        reach.query_object_input_port())
         builder.Connect(reach.desired_state_output_port(), mux.arm_desired_state_input_port())
         if "selector" in systems:
             builder.Connect(systems["selector"].approach_target_output_port(),

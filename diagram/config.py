@@ -136,6 +136,14 @@ class ReachConfig:
     contact_force: float = 2.0          # N on the hand: contact
     press_depth: float = 0.002          # m, the holding sub-goal lies this far into the surface
     hold_settle: float = 0.3            # s in contact before "holding"
+    # Collision avoidance in the same Jᵀ step (Khatib's potential field): arm bodies closer
+    # than influence_distance to the cabin or the robot's other bodies are pushed away, up to
+    # repulsion_gain (m) at safety_distance and 4x that inside it. Off by default until it is
+    # measured to help (it softens bumps, it does not yet find a way around the rim).
+    repulsion: bool = False
+    influence_distance: float = 0.06    # m
+    safety_distance: float = 0.01       # m
+    repulsion_gain: float = 0.03        # m of push per step at safety_distance
 
 
 @dataclass(frozen=True)

@@ -178,6 +178,9 @@ class ReachStatus:
     contact_force: float = 0.0              # N on the hand now
     pregrasp_time: float | None = None      # s from the goal to the pre-grasp pose
     contact_time: float | None = None       # s from the goal to contact
+    min_clearance: float | None = None      # m, least arm-obstacle distance seen by the
+                                            # repulsion at the last step (None: none near)
+    repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
     rejected: bool = False                  # the last goal message was rejected (goal kept)
     reason: str = ""
     arrived: bool = False

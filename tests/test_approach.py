@@ -135,3 +135,39 @@ def test_palm_alignment_is_the_smallest_rotation_and_leaves_roll_free():
         np.testing.assert_allclose(rotated, d, atol=1e-9)
     assert palm_alignment(np.array([0, 0, 1.0]), np.array([0, 0, 1.0]))[1] == 0.0
     assert palm_alignment(np.array([0, 0, 1.0]), np.array([0, 0, -1.0]))[1] == 180.0
+
+
+
+def test_with_repulsion_only_the_arm_moves_and_no_step_exceeds_max_step():
+    """The repulsion (off by default) adds Jᵀ pushes of the arm's closest points: still the
+    six arm joints only, max_step per step, and a block names the obstacle near the arm."""
+    from diagram.config import NECK_JOINTS, WAIST_JOINTS
+    from diagram.ground_truth import visible_surface_normal
+
+    rig = Rig(approach="normal", repulsion=True)
+    cam = rig.built.plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(
+        rig.pc).translation()
+    still = rig.angles(WAIST_JOINTS + NECK_JOINTS)
+    max_step = rig.built.config.reach.max_step
+    previous, biggest, clearances = rig.reach.command(rig.rc), 0.0, []
+    for name in ("shifter_handle", "steering_wheel"):
+        rig.goal(visible_surface_point(name, cam), frame="world",
+                 normal=visible_surface_normal(name, cam))
+        t0 = rig.context.get_time()
+        while rig.context.get_time() - t0 < 6.0:
+            rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+            command = rig.reach.command(rig.rc)
+            biggest = max(biggest, float(np.max(np.abs(command - previous))))
+            previous = command
+            status = rig.status()
+            if status.min_clearance is not None:
+                clearances.append(status.min_clearance)
+            if status.goal_seq == rig.seq and status.phase in ("holding", "blocked"):
+                break
+    print(f"largest step {biggest:.3f} rad, least clearance seen "
+          f"{min(clearances) if clearances else None}; wheel: {status.phase} {status.reason}")
+    assert biggest <= max_step + 1e-12
+    assert np.max(np.abs(rig.angles(WAIST_JOINTS + NECK_JOINTS) - still)) < np.radians(0.5)
+    assert clearances, "the repulsion never saw an obstacle within its influence distance"
+    if status.phase == "blocked":
+        assert "local minimum of the repulsion near" in status.reason

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import QueryObject
 from pydrake.multibody.plant import ContactResults
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
@@ -104,6 +105,8 @@ class _Goal:
     approach_axis: np.ndarray | None = None  # palm axis held during the approach (pelvis)
     depart_target: np.ndarray | None = None  # "depart": back out of the last contact to here
     depart_axis: np.ndarray | None = None    # ... keeping this palm axis
+    clearance: float | None = None           # m, least arm-to-obstacle distance (within ρ)
+    repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     hold_target: np.ndarray | None = None    # palm target while in contact
     pregrasp_time: float | None = None       # s after the goal
     contact_time: float | None = None        # s after the goal
@@ -225,6 +228,9 @@ class JacobianTransposeIntegrator(LeafSystem):
                                                        plant.num_multibody_states())
         self._contact_port = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults()))
+        self._query_port = self.DeclareAbstractInputPort(
+            "query_object", AbstractValue.Make(QueryObject()))
+        self._geometry_body: dict = {}          # filled lazily: GeometryId -> BodyIndex
         n = self._n
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(_Goal()))
@@ -255,6 +261,9 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def contact_results_input_port(self):
         return self._contact_port
+
+    def query_object_input_port(self):
+        return self._query_port
 
     def desired_state_output_port(self):
         return self._desired_port
@@ -497,6 +506,17 @@ class JacobianTransposeIntegrator(LeafSystem):
                 rot, _ = palm_alignment(X.rotation().matrix()[:, 2], axis)
             w_now = w if g.phase in ("pregrasp", "depart") else w * cfg.approach_rotation_share
             dq = self._pose_step(context, q_full, J6, rot, error, target, axis, w_now)
+            if cfg.repulsion and g.phase in ("pregrasp", "depart", "approach"):
+                # Khatib's potential field in the same Jᵀ step: each arm body within the
+                # influence distance of the cabin or the robot's other bodies is pushed away
+                # at its closest point (the hand is exempt while it approaches its target).
+                dq_rep, clearance, repelled = self._repulsion(
+                    context, q_full, exempt_hand=g.phase == "approach")
+                dq = dq + dq_rep
+                biggest = float(np.max(np.abs(dq)))
+                if biggest > cfg.max_step:
+                    dq *= cfg.max_step / biggest
+                g = _replace(g, clearance=clearance, repelled=repelled)
             phase = g.phase
             arrived = phase in ("contact", "holding")
             if arrived:
@@ -550,6 +570,9 @@ class JacobianTransposeIntegrator(LeafSystem):
                 blocked = (f"pressing on an obstacle: the command has led the measured angles "
                            f"by max_lead={cfg.max_lead:g} rad for {pinned_steps} steps and the "
                            f"error stays at {err * 1000:.1f} mm")
+            if blocked and g.repelled:
+                blocked += "; a local minimum of the repulsion near " + ", ".join(
+                    sorted({r.split("/")[1] for r in g.repelled}))
         if blocked:
             q_new = q_to.copy()         # hold: press with the bounded lead, do not integrate
         q_new = np.clip(q_new, self._lo, self._hi)
@@ -561,6 +584,51 @@ class JacobianTransposeIntegrator(LeafSystem):
             arrived=arrived, blocked_reason=blocked,
             phase="blocked" if blocked else phase,
             q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
+
+    def _body_of(self, inspector, geometry_id):
+        body = self._geometry_body.get(geometry_id)
+        if body is None:
+            body = self._plant.GetBodyFromFrameId(inspector.GetFrameId(geometry_id)).index()
+            self._geometry_body[geometry_id] = body    # a constant map, not state
+        return body
+
+    def _repulsion(self, context, q_full, exempt_hand: bool):
+        """(dq, minimum clearance m, "arm body/obstacle" of each push): Jᵀ of each arm body's
+        closest point times its push, k(d) = repulsion_gain·((ρ − d)/(ρ − d_safe))² along the
+        normal away from the other body, for d below the influence distance ρ."""
+        cfg = self._cfg
+        if not self._query_port.HasValue(context):
+            return np.zeros(self._n), None, ()
+        query = self._query_port.Eval(context)
+        inspector = query.inspector()
+        rho, safe = cfg.influence_distance, cfg.safety_distance
+        pc = scratch_context(self._scratch, context)
+        self._plant.SetPositions(pc, q_full)
+        dq = np.zeros(self._n)
+        clearance, repelled = None, set()
+        for pair in query.ComputeSignedDistancePairwiseClosestPoints(rho):
+            a, b = self._body_of(inspector, pair.id_A), self._body_of(inspector, pair.id_B)
+            p_G, normal = pair.p_ACa, pair.nhat_BA_W          # normal points from B to A
+            geometry = pair.id_A
+            if b in self._arm_bodies and a not in self._arm_bodies:
+                a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
+            if a not in self._arm_bodies or b in self._arm_bodies:
+                continue
+            if exempt_hand and a == self._hand_body:
+                continue
+            d = float(pair.distance)
+            clearance = d if clearance is None else min(clearance, d)
+            push = cfg.repulsion_gain * min(((rho - d) / (rho - safe)) ** 2, 4.0)
+            body = self._plant.get_body(a)
+            X_BG = inspector.GetPoseInFrame(geometry)
+            p_BC = X_BG @ p_G
+            J = self._plant.CalcJacobianTranslationalVelocity(
+                pc, JacobianWrtVariable.kV, body.body_frame(), p_BC, self._base, self._base)
+            R_PW = self._base.CalcPoseInWorld(pc).rotation().inverse()
+            e = (R_PW @ normal) * push
+            dq += jacobian_transpose_step(J[:, self._v_idx], e, None, cfg.max_step)
+            repelled.add(f"{body.name()}/{self._plant.get_body(b).name()}")
+        return dq, clearance, tuple(sorted(repelled))
 
     def _pose_step(self, context, q_full, J6, rot, error, target, axis, w) -> np.ndarray:
         """dq of ``iterations`` Jacobian-transpose steps towards the palm target on the model
@@ -662,6 +730,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             palm_error=float(np.linalg.norm(g.p_hand - g.p_goal)) if has_goal else None,
             approach_angle_deg=g.angle, contact_angle_deg=g.contact_angle,
             contact_force=g.force, pregrasp_time=g.pregrasp_time, contact_time=g.contact_time,
+            min_clearance=g.clearance, repelled=g.repelled,
             rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
             arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,
             num_rejected=g.num_rejected, command=vec(self.command(context))))
