@@ -41,6 +41,7 @@ from diagram.systems.stereo_depth import (  # noqa: E402
     StereoFrame,
     compute_frame,
     depth_sigma,
+    match_stereo,
 )
 from models.geometry import shifter_handle_center  # noqa: E402
 
@@ -404,6 +405,105 @@ def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> 
         ])
 
 
+# ------------------------------------------------------------------------------ table 3
+# The real pair: Middlebury 2014 "motorcycle" (Scharstein et al., GCPR 2014), quarter size as
+# scikit-image ships it with its ground truth (disparity px; +inf where there is none).
+REAL_NUM_DISPARITIES = 64          # the ground truth spans 7.2-59.9 px
+REAL_BLOCK = 3
+REAL_BAD = (0.5, 1.0, 2.0)         # px, bad-x thresholds
+REAL_TARGET_DENSITY = 0.85
+
+
+def stock_sgbm(left_rgb: np.ndarray, right_rgb: np.ndarray, num_disparities: int,
+               block_size: int = REAL_BLOCK) -> np.ndarray:
+    """Stock OpenCV StereoSGBM, 3-way, as its documentation sets it up (P1 = 8·b², P2 = 32·b²,
+    uniqueness 10, speckles 100 px / 2, left-right check 1 px), from disparity 0, on the grey
+    images: its whole-pixel/16 output, NaN where it has none. Nothing of ours."""
+    left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY)
+    right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2GRAY)
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=0, numDisparities=num_disparities, blockSize=block_size,
+        P1=8 * block_size ** 2, P2=32 * block_size ** 2, disp12MaxDiff=1, uniquenessRatio=10,
+        speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = matcher.compute(left, right)
+    out = raw.astype(np.float32) / 16.0
+    out[raw <= 0] = np.nan
+    return out
+
+
+def disparity_scores(disparity: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """density = share of the pixels with ground truth that have a disparity; bad-x = share of
+    those with |d - d_true| > x px; median |error| (px) over them."""
+    has_truth = np.isfinite(truth)
+    both = has_truth & np.isfinite(disparity)
+    err = np.abs(disparity[both] - truth[both])
+    scores = {"density": float(both.sum() / has_truth.sum()),
+              "median": float(np.median(err)) if err.size else math.nan}
+    for x in REAL_BAD:
+        scores[f"bad-{x:g}"] = float(np.mean(err > x)) if err.size else math.nan
+    return scores
+
+
+def real_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(left RGB, right RGB, ground-truth disparity with NaN where none) of the motorcycle."""
+    from skimage.data import stereo_motorcycle
+
+    left, right, truth = stereo_motorcycle()
+    truth = np.asarray(truth, np.float32).copy()
+    truth[~np.isfinite(truth)] = np.nan      # the file marks "no ground truth" with +inf
+    return left, right, truth
+
+
+def real_pair_scores(repeats: int = 3) -> dict[str, dict[str, float]]:
+    """Ours (match_stereo: the config's defaults with the pair's search range and block 3) and
+    stock SGBM, both in this run on the motorcycle pair: scores and median time (s)."""
+    left, right, truth = real_pair()
+    runs = {
+        "stock SGBM 3-way": lambda: stock_sgbm(left, right, REAL_NUM_DISPARITIES),
+        "match_stereo (ours)": lambda: match_stereo(
+            left, right, REAL_NUM_DISPARITIES, min_disparity=0, block_size=REAL_BLOCK),
+        "ours, SGBM stage only": lambda: match_stereo(
+            left, right, REAL_NUM_DISPARITIES, min_disparity=0, block_size=REAL_BLOCK,
+            texture_threshold=0, refine_iterations=0),
+    }
+    out = {}
+    for name, run in runs.items():
+        times = []
+        for _ in range(max(repeats, 1)):
+            t0 = time.perf_counter()
+            disparity = run()
+            times.append(time.perf_counter() - t0)
+        out[name] = {**disparity_scores(disparity, truth), "time": median_s(times)}
+    return out
+
+
+def real_pair_table(repeats: int) -> None:
+    progress("table 3: Middlebury 2014 motorcycle, ours against stock SGBM")
+    scores = real_pair_scores(repeats)
+    stock = scores["stock SGBM 3-way"]
+    rows = []
+    for name, s in scores.items():
+        ok = "-"
+        if name == "match_stereo (ours)":
+            passed = [s["density"] >= REAL_TARGET_DENSITY, s["bad-1"] <= stock["bad-1"],
+                      s["bad-2"] <= stock["bad-2"], s["median"] <= stock["median"]]
+            ok = "/".join("yes" if p else "NO" for p in passed)
+        rows.append([name, f"{s['density']:.3f}", *(f"{s[f'bad-{x:g}']:.2%}" for x in REAL_BAD),
+                     f"{s['median']:.3f}", f"{s['time'] * 1e3:.0f}", ok])
+    print_table(
+        f"Table 3. Real pair: Middlebury 2014 motorcycle (741x500, skimage.data), "
+        f"{REAL_NUM_DISPARITIES} disparities from 0, block {REAL_BLOCK}, both in this run",
+        ["matcher", "density", *(f"bad-{x:g}" for x in REAL_BAD), "med |err| px", "ms", "ok"],
+        rows, left=1, notes=[
+            "density = share of ground-truth pixels with a disparity; bad-x = share of those off "
+            "by more than x px;",
+            f"ok = density ≥ {REAL_TARGET_DENSITY:g} / bad-1, bad-2, median ≤ stock's. Stock: "
+            "OpenCV's documented set-up (P1 8b², P2 32b², uniqueness 10,",
+            "speckle 100/2, LR 1 px), whole pixels/16. Ours: the config's defaults, "
+            "min_disparity 0 and block 3 (the pair's).",
+        ])
+
+
 # ------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
@@ -429,6 +529,7 @@ def main(argv: list[str] | None = None) -> int:
     watch = CpuWatch()
     print_header("Stereo head benchmark: StereoDepthRenderer accuracy and cost"
                  + (" (--quick)" if args.quick else ""))
+    real_pair_table(repeats)
     accuracy_tables((StereoConfig().noise_std, 0.0))
     cost_table(sizes, repeats, retries)
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
