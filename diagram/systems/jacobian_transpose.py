@@ -398,7 +398,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         retreat = RETREAT_STEPS if (old.blocked_reason and old.q_free is not None) else 0
         if old.phase in ("contact", "holding") and old.normal is not None and not retreat:
             # Leave a touched surface the way the palm came: back out along its normal by the
-            # standoff, keeping the orientation, before heading for the new pre-grasp.
+            # standoff, keeping the orientation, then by the start pose to the new pre-grasp.
             new = _replace(new, phase="depart", depart_target=p + self._cfg.standoff *
                            old.normal, depart_axis=-old.normal)
         return _replace(new, p_hand=p, error=self._target(new) - p, retreat_steps=retreat)
@@ -664,7 +664,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         since = t - g.goal_time
         if g.phase == "depart":
             if float(np.linalg.norm(g.depart_target - p)) <= cfg.pregrasp_tolerance:
-                return _replace(g, phase="pregrasp", phase_time=t, window_start=None), {}
+                # Off the surface: back to the start pose in joint space (from there every
+                # control has a free way in), then the pre-grasp.
+                return _replace(g, phase="pregrasp", phase_time=t, window_start=None,
+                                retreat_steps=RETREAT_STEPS if g.q_free is not None else 0), {}
             return g, {}
         if g.phase == "pregrasp":
             off = float(np.linalg.norm(g.p_goal + g.standoff * g.normal - p))
