@@ -171,3 +171,27 @@ def test_with_repulsion_only_the_arm_moves_and_no_step_exceeds_max_step():
     assert clearances, "the repulsion never saw an obstacle within its influence distance"
     if status.phase == "blocked":
         assert "local minimum of the repulsion near" in status.reason
+
+
+def test_one_control_after_another_each_ends_holding():
+    """The operator's session: shifter, rim, hub, shifter. After each touch the palm departs
+    along the normal and goes by the start pose, so the rim is never in the way."""
+    from diagram.ground_truth import visible_surface_normal
+
+    rig = Rig(approach="normal")
+    cam = rig.built.plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(
+        rig.pc).translation()
+    times = []
+    for name in ("shifter_handle", "steering_wheel", "steering_wheel_hub", "shifter_handle"):
+        rig.goal(visible_surface_point(name, cam), frame="world",
+                 normal=visible_surface_normal(name, cam))
+        t0 = rig.context.get_time()
+        while rig.context.get_time() - t0 < 9.0:
+            rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+            status = rig.status()
+            if status.goal_seq == rig.seq and status.phase in ("holding", "blocked"):
+                break
+        times.append(status.contact_time)
+        assert status.phase == "holding", (name, status.reason)
+        assert all(depth <= 0.003 for _, _, depth, _ in rig.arm_contacts())
+    print("contact after the goal (s):", np.round(times, 2))
