@@ -9,12 +9,27 @@ recorded). A click on the page becomes a ``Click`` in the ``ClickQueue``, the on
 diagram; the HTTP thread waits up to ``click_timeout`` for the selector's result and answers
 with it (202 if it has not come by then; the pick still reaches the page through publish_picks).
 
+Who may ask (each refusal is JSON ``{"error": "..."}`` and counted in ``refusals``):
+
+- every request: its ``Host`` must be an address the server was bound to, ``PORT`` its port:
+  ``127.0.0.1:PORT``, ``localhost:PORT``, ``[::1]:PORT``, and with another ``host`` that one
+  (for 0.0.0.0 / :: also this machine's name and addresses); else 403, naming the Host and the
+  allowed ones (a page of another site reached through DNS rebinding sends its own name);
+- every ``/api/*`` call: the run's token, as the header ``X-Pickreach-Token`` or the query
+  parameter ``token`` (``url`` carries it: ``http://127.0.0.1:7001/?token=...``; the page keeps
+  it and sends the header); else 403. The page itself (``/``, ``/static/*``) needs no token;
+- every POST: no ``Origin`` other than the page's own (``Origin: null`` included) and no
+  ``Sec-Fetch-Site`` other than same-origin or none, else 403; ``Content-Type:
+  application/json``, else 415 (a cross-site JSON POST needs a CORS preflight, never granted).
+
 Routes (every error answer is JSON ``{"error": "..."}``, a 4xx, or 503 when busy):
 
 ====================  ======  ==========================================================
 ``/``                 GET     the page (``web/index.html``)
 ``/static/<name>``    GET     a file of ``web/`` (one path component, no traversal)
-``/api/frame``        GET     latest cloud image (PNG), stamp in ``X-Stamp``; 503 before any
+``/api/frame``        GET     latest cloud image (PNG), stamp in ``X-Stamp``; 503 before any;
+                              ``?after=S``: waits up to LONG_POLL_WAIT s for a frame other
+                              than the one stamped S (204 with the latest X-Stamp if none)
 ``/api/left``         GET     latest left camera image (JPEG), same headers
 ``/api/status``       GET     JSON: the published status, plus last_pick, last_pick_seq
                               (0 before any), picks (the last PICKS_SHOWN, oldest first), ...
@@ -31,18 +46,22 @@ as ``u = fx * x / z + cx``; both land on the pixel under the cursor.
 
 Transport: http.server, one thread per connection, at most ``max_handlers`` at once (another
 waits up to BUSY_WAIT s for one to finish, else it gets 503); a request must arrive within
-``request_deadline`` s of its first byte (else 408); idle connections close after IDLE_TIMEOUT.
+``request_deadline`` s of its first byte (else 408); idle connections close after IDLE_TIMEOUT,
+and while more than half the handlers are in use every answer closes its connection, so that
+keep-alive viewers do not hold handlers that others wait for.
 """
 
 from __future__ import annotations
 
 import collections
+import hmac
 import http.client
 import io
 import json
 import logging
 import math
 import re
+import secrets
 import select
 import socket
 import sys
@@ -74,6 +93,10 @@ REQUEST_DEADLINE = 5.0          # s from a request's first byte to its last
 IDLE_TIMEOUT = 10.0             # s a connection may wait for a request or for a read of its answer
 BUSY_WAIT = 0.25                # s a new connection waits for a free handler before a 503
 CLICK_FIELDS = ("u", "v", "stamp")
+TOKEN_HEADER = "X-Pickreach-Token"
+TOKEN_PARAMETER = "token"
+LONG_POLL_WAIT = 2.0            # s a GET /api/frame?after=S waits for a newer frame
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
 _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8", ".json": "application/json",
@@ -82,17 +105,21 @@ _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; c
 _STATIC_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 _METHOD_TOKEN = re.compile(r"[!#$%&'*+.^_`|~0-9A-Za-z-]{1,32}")
 _CONTENT_LENGTH = re.compile(r"[0-9]{1,18}")
+_TOKEN = re.compile(r"[A-Za-z0-9._~-]{1,256}")  # needs no escaping in a URL or a header
 _LINGER_BYTES = 1 << 20  # before closing, read and drop up to this much unread input
 
 
 class RequestError(Exception):
     """A request the server refuses: the HTTP status and a message naming what was wrong."""
 
-    def __init__(self, status: int, message: str, headers: Mapping[str, str] | None = None):
+    def __init__(self, status: int, message: str, headers: Mapping[str, str] | None = None,
+                 refusal: str | None = None, **details: object):
         super().__init__(message)
         self.status = int(status)
         self.message = message
         self.headers = dict(headers or {})
+        self.refusal = refusal  # "host", "token", "origin", "content-type": counted, logged
+        self.details = details  # more fields of the JSON answer
 
 
 def parse_click_body(body: bytes) -> tuple[float, float, float]:
@@ -207,11 +234,21 @@ class _ImageSlot:
         self._latest: tuple[int, float, np.ndarray] | None = None  # (version, stamp, image)
         self._encoded: tuple[int, float, bytes] | None = None
         self._lock = threading.Lock()
+        self._changed = threading.Condition()  # held for microseconds: long-polls wait on it
 
     def publish(self, image: np.ndarray, stamp: float) -> None:
-        latest = self._latest
-        version = 1 if latest is None else latest[0] + (stamp != latest[1])
-        self._latest = (version, stamp, image)  # the same stamp is the same capture
+        with self._changed:
+            latest = self._latest
+            version = 1 if latest is None else latest[0] + (stamp != latest[1])
+            self._latest = (version, stamp, image)  # the same stamp is the same capture
+            self._changed.notify_all()
+
+    def wait_for_other(self, stamp: float, timeout: float) -> bool:
+        """Wait up to ``timeout`` s until the latest image is not the one stamped ``stamp``;
+        whether it is not."""
+        with self._changed:
+            return self._changed.wait_for(
+                lambda: self._latest is not None and self._latest[1] != stamp, timeout)
 
     @property
     def stamp(self) -> float | None:
@@ -254,7 +291,7 @@ class PickServer:
                  port: int = ServerConfig.port, meshcat_url: str | None = None,
                  cloud_path: str | None = None, click_timeout: float = ServerConfig.click_timeout,
                  max_handlers: int = MAX_HANDLERS, request_deadline: float = REQUEST_DEADLINE,
-                 log_requests: bool = False) -> None:
+                 token: str | None = None, log_requests: bool = False) -> None:
         if not isinstance(click_queue, ClickQueue):
             raise TypeError(f"click_queue must be a ClickQueue, got {type(click_queue).__name__}")
         if not (isinstance(port, int) and 0 <= port <= 65535):
@@ -265,6 +302,10 @@ class PickServer:
                 raise ValueError(f"{name}={value!r} must be a finite number >= 0")
         if not (isinstance(max_handlers, int) and max_handlers >= 1):
             raise ValueError(f"max_handlers={max_handlers!r} must be an integer >= 1")
+        if token is not None and not (isinstance(token, str) and _TOKEN.fullmatch(token)):
+            raise ValueError(f"token must be 1 to 256 of the characters A-Z a-z 0-9 . _ ~ -, "
+                             f"got {token!r:.80}")
+        self.token = token if token is not None else secrets.token_urlsafe(24)
         self._queue = click_queue
         self._host, self._port = host, port
         self._meshcat_url = _check_meshcat_url(meshcat_url)
@@ -280,6 +321,10 @@ class PickServer:
         self._status: dict = {}
         self._picks: collections.deque[dict] = collections.deque(maxlen=PICKS_KEPT)
         self._internal_errors = 0
+        self._refusals: collections.Counter[str] = collections.Counter()
+        self._long_polls = threading.BoundedSemaphore(max(1, max_handlers // 4))
+        self._long_polls_waiting = 0
+        self._allowed_hosts: tuple[str, ...] = ()
         self._instance = uuid.uuid4().hex[:8]  # in ETags: a restarted server's differ
         self._httpd: _Server | None = None
         self._thread: threading.Thread | None = None
@@ -290,6 +335,7 @@ class PickServer:
         if self._httpd is not None:
             raise RuntimeError(f"PickServer is already serving at {self.url}")
         self._httpd = _Server(self)
+        self._allowed_hosts = allowed_hosts(self._host, self.port)
         self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={
             "poll_interval": 0.1}, name=f"PickServer:{self.port}", daemon=True)
         self._thread.start()
@@ -323,9 +369,41 @@ class PickServer:
         return int(self._httpd.server_address[1])
 
     @property
-    def url(self) -> str:
+    def base_url(self) -> str:
+        """The page's address without the token."""
         host = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1"}.get(self._host, self._host)
         return f"http://{f'[{host}]' if ':' in host else host}:{self.port}/"
+
+    @property
+    def url(self) -> str:
+        """The page's address with the run's token, ``http://127.0.0.1:PORT/?token=...``."""
+        return f"{self.base_url}?{TOKEN_PARAMETER}={self.token}"
+
+    @property
+    def host(self) -> str:
+        return self._host
+
+    @property
+    def loopback_only(self) -> bool:
+        """Whether only this machine can reach the server (it is bound to a loopback address)."""
+        return self._host in LOOPBACK_HOSTS or self._host.startswith("127.")
+
+    @property
+    def allowed_hosts(self) -> tuple[str, ...]:
+        """The Host headers answered (lower case, with the port); others get 403."""
+        return self._allowed_hosts or allowed_hosts(self._host, self.port)
+
+    @property
+    def long_polls_waiting(self) -> int:
+        """How many GET /api/frame?after=S are waiting for a new frame now."""
+        with self._lock:
+            return self._long_polls_waiting
+
+    @property
+    def refusals(self) -> dict[str, int]:
+        """How many requests were refused, by reason: host, token, origin, content-type."""
+        with self._lock:
+            return dict(self._refusals)
 
     @property
     def serving(self) -> bool:
@@ -424,9 +502,37 @@ class PickServer:
                 "meshcat_script_urls": scripts, "cloud_path": cloud_path,
                 "max_click_body_bytes": MAX_CLICK_BODY_BYTES}
 
+    def _note_refusal(self, kind: str) -> None:
+        with self._lock:
+            self._refusals[kind] += 1
+
     def _note_internal_error(self) -> None:
         with self._lock:
             self._internal_errors += 1
+
+
+def allowed_hosts(host: str, port: int) -> tuple[str, ...]:
+    """The Host header values (lower case) of requests to a server bound to ``host:port``: the
+    loopback names, and the bound address itself; for a wildcard bind (0.0.0.0, ::, "") also
+    this machine's name and its addresses."""
+    names = list(LOOPBACK_HOSTS)
+    host = host.strip().lower()
+    if host in ("", "0.0.0.0", "::"):
+        try:
+            hostname = socket.gethostname()
+            names += [hostname, socket.getfqdn(hostname)]
+            names += [info[4][0] for info in socket.getaddrinfo(hostname, None)]
+        except OSError:
+            pass
+    elif host not in names:
+        names.append(host)
+    out: list[str] = []
+    for name in names:
+        name = name.lower().split("%", 1)[0]  # no IPv6 zone in a Host header
+        entry = f"[{name}]:{port}" if ":" in name else f"{name}:{port}"
+        if name and entry not in out:
+            out.append(entry)
+    return tuple(out)
 
 
 def _check_meshcat_url(url: str | None) -> str | None:
@@ -487,6 +593,11 @@ class _Server(ThreadingHTTPServer):
             with self._connections_lock:
                 self._connections.discard(request)
             self._slots.release()
+
+    def crowded(self) -> bool:
+        """More than half the handlers in use: answers close their (keep-alive) connection."""
+        with self._connections_lock:
+            return len(self._connections) > self.pick.max_handlers // 2
 
     def close_connections(self) -> None:
         """End open (keep-alive) connections so their threads finish after stop()."""
@@ -642,6 +753,8 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _send(self, code: int, body: bytes, content_type: str,
               headers: Mapping[str, str] | None = None) -> None:
+        if not self.close_connection and self.server.crowded():
+            self.close_connection = True  # free this handler for a connection that waits
         self._linger = self.close_connection
         self.send_response(code)
         for key, value in {"Content-Type": content_type, "Content-Length": str(len(body)),
@@ -695,9 +808,11 @@ class _Handler(BaseHTTPRequestHandler):
             if not _METHOD_TOKEN.fullmatch(self.command):
                 raise RequestError(400, f"malformed method {self.command[:40]!r}")
             path = request_path(self.path)
+            query = self._query()
+            host = self._check_host()
             gets = {"/": self._get_page, "/index.html": self._get_page,
-                    "/api/frame": lambda: self._get_image(pick._cloud, "cloud image"),
-                    "/api/left": lambda: self._get_image(pick._left, "left camera image"),
+                    "/api/frame": lambda: self._get_image(pick._cloud, "cloud image", query),
+                    "/api/left": lambda: self._get_image(pick._left, "left camera image", query),
                     "/api/status": lambda: self._send_json(200, pick._status_snapshot()),
                     "/api/config": lambda: self._send_json(200, pick._config())}
             if path in gets or path.startswith("/static/"):
@@ -711,9 +826,18 @@ class _Handler(BaseHTTPRequestHandler):
             if self.command not in allowed:
                 raise RequestError(405, f"method {self.command} is not allowed on {path}; use "
                                         f"{' or '.join(allowed)}", {"Allow": ", ".join(allowed)})
+            if path.startswith("/api/"):
+                self._check_token(query)
+            if self.command == "POST":
+                self._check_origin(host)
             answer()
         except RequestError as error:
-            self._send_json(error.status, {"error": error.message}, error.headers)
+            if error.refusal is not None:
+                pick._note_refusal(error.refusal)
+                _log.info("PickServer: refused %r from %s: %s", self.requestline[:200],
+                          self.client_address[0], error.message)
+            self._send_json(error.status, {**error.details, "error": error.message},
+                            error.headers)
         except (_RequestTimeout, OSError):
             raise
         except Exception:  # a bug here; the serve loop must go on
@@ -723,8 +847,69 @@ class _Handler(BaseHTTPRequestHandler):
             if not self._answered:
                 self._send_json(500, {"error": "internal server error"})
 
+    # ---- who may ask -----------------------------------------------------------------------
+
+    def _query(self) -> dict[str, list[str]]:
+        query = self.path.split("#", 1)[0].partition("?")[2]
+        try:
+            return urllib.parse.parse_qs(query, keep_blank_values=True, strict_parsing=False,
+                                         encoding="utf-8", errors="strict", max_num_fields=20)
+        except (UnicodeDecodeError, ValueError) as error:
+            raise RequestError(400, f"query {query[:80]!r} can't be read: {error}") from None
+
+    def _check_host(self) -> str:
+        """The request's Host (lower case) if it is one of the server's own addresses."""
+        allowed = self.server.pick.allowed_hosts
+        values = self.headers.get_all("Host") or []
+        host = values[0].strip().lower() if len(values) == 1 else None
+        if host is not None and ":" not in host.rsplit("]", 1)[-1]:
+            host += ":80"  # a Host without a port names the default one
+        if host not in allowed:
+            shown = ", ".join(repr(v[:80]) for v in values) or "none"
+            raise RequestError(403, f"Host {shown} is not an address of this server; allowed: "
+                                    f"{', '.join(allowed)} (a page reached under another name, "
+                                    f"e.g. by DNS rebinding, may not use it)",
+                               refusal="host", host=values[0][:200] if values else None,
+                               allowed_hosts=list(allowed))
+        return host
+
+    def _check_token(self, query: Mapping[str, list[str]]) -> None:
+        given = (self.headers.get_all(TOKEN_HEADER) or []) + query.get(TOKEN_PARAMETER, [])
+        where = (f"send it as the header {TOKEN_HEADER} or the query parameter "
+                 f"{TOKEN_PARAMETER}; it is in the page's URL that the server printed")
+        if not given:
+            raise RequestError(403, f"this API call needs the run's token: {where}",
+                               refusal="token")
+        expected = self.server.pick.token.encode()
+        if not all(hmac.compare_digest(value.strip().encode("utf-8", "replace"), expected)
+                   for value in given):
+            raise RequestError(403, f"wrong token: {where}", refusal="token")
+
+    def _check_origin(self, host: str) -> None:
+        """A state-changing request must come from the page itself (or not from a page)."""
+        own = f"http://{host}"
+        origins = self.headers.get_all("Origin") or []
+        if origins and (len(origins) != 1 or origins[0].strip().lower() != own):
+            shown = ", ".join(repr(v[:80]) for v in origins)
+            raise RequestError(403, f"Origin {shown} is not this page's origin {own}: another "
+                                    f"web page may not move the arm", refusal="origin",
+                               origin=origins[0][:200])
+        site = (self.headers.get("Sec-Fetch-Site") or "").strip().lower()
+        if site not in ("", "same-origin", "none"):
+            raise RequestError(403, f"Sec-Fetch-Site {site[:40]!r}: the browser says this "
+                                    f"request comes from another site; only the page itself "
+                                    f"may move the arm", refusal="origin")
+        content_type = self.headers.get("Content-Type")
+        if content_type is None or content_type.split(";", 1)[0].strip().lower() != (
+                "application/json"):
+            got = "none" if content_type is None else repr(content_type[:80])
+            raise RequestError(415, f"Content-Type must be application/json, got {got}",
+                               refusal="content-type")
+
     def _get_page(self) -> None:
-        self._send(200, (WEB_DIR / "index.html").read_bytes(), _STATIC_TYPES[".html"])
+        # The page's URL carries the token: no Referer with it to Meshcat's or other servers.
+        self._send(200, (WEB_DIR / "index.html").read_bytes(), _STATIC_TYPES[".html"],
+                   {"Referrer-Policy": "no-referrer"})
 
     def _get_static(self, path: str) -> None:
         name = path[len("/static/"):]
@@ -736,7 +921,31 @@ class _Handler(BaseHTTPRequestHandler):
             raise RequestError(404, f"no static asset named {name[:80]!r}")
         self._send(200, file.read_bytes(), _STATIC_TYPES[suffix])
 
-    def _get_image(self, slot: _ImageSlot, what: str) -> None:
+    def _get_image(self, slot: _ImageSlot, what: str,
+                   query: Mapping[str, list[str]]) -> None:
+        after = query.get("after")
+        if after is not None:
+            try:
+                stamp = float(after[-1])
+            except ValueError:
+                stamp = math.nan
+            if len(after) != 1 or not math.isfinite(stamp):
+                raise RequestError(400, f"after={after[-1][:40]!r} must be one finite stamp in "
+                                        f"s (the X-Stamp of the frame the client has)")
+            if slot.stamp in (None, stamp) and self.server.pick._long_polls.acquire(
+                    blocking=False):
+                pick = self.server.pick
+                with pick._lock:
+                    pick._long_polls_waiting += 1
+                try:  # a bounded share of the handlers may wait
+                    slot.wait_for_other(stamp, LONG_POLL_WAIT)
+                finally:
+                    with pick._lock:
+                        pick._long_polls_waiting -= 1
+                    pick._long_polls.release()
+            if slot.stamp == stamp:
+                self._send(204, b"", slot.content_type, {"X-Stamp": repr(stamp)})
+                return
         encoded = slot.encoded()
         if encoded is None:
             raise RequestError(503, f"no {what} has been published yet", {"Retry-After": "1"})
@@ -749,10 +958,5 @@ class _Handler(BaseHTTPRequestHandler):
     def _post_click(self, body: bytes) -> None:
         if "Content-Length" not in self.headers:
             raise RequestError(411, "a Content-Length header is required")
-        content_type = self.headers.get("Content-Type")
-        if content_type is not None and content_type.split(";", 1)[0].strip().lower() != (
-                "application/json"):
-            raise RequestError(415, f"Content-Type must be application/json (or absent), got "
-                                    f"{content_type[:80]!r}")
         u, v, stamp = parse_click_body(body)
         self._send_json(*self.server.pick._submit_click(u, v, stamp))

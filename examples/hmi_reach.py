@@ -91,7 +91,14 @@ def make_parser(base: Config | None = None) -> argparse.ArgumentParser:
                         help="simulated seconds to run (default: until Ctrl-C)")
     defaults = base or Config()
     parser.add_argument("--port", type=int, default=defaults.server.port,
-                        help="pick page port on 127.0.0.1 (default %(default)s; 0 = any free)")
+                        help="pick page port (default %(default)s; 0 = any free)")
+    parser.add_argument("--host", default=defaults.server.host,
+                        help="address the pick page listens on (default %(default)s: this "
+                             "machine only; another address lets anyone on that network with "
+                             "the token move the arm)")
+    parser.add_argument("--token", default=None,
+                        help="the pick page's API token, for scripts (default: a new random "
+                             "one each run, printed in the page's URL)")
     parser.add_argument("--meshcat-port", type=int, default=defaults.meshcat.port,
                         help="Meshcat port (default: Drake's choice, 7000 or the next free)")
     parser.add_argument("--realtime-rate", type=float, default=1.0, metavar="R",
@@ -132,18 +139,26 @@ def _run(args, stop: StopSignals) -> int:
     meshcat = built.meshcat
     # Look over the robot's right shoulder at the controls.
     meshcat.SetCameraPose([-0.9, -1.1, 1.9], [0.45, -0.1, 0.8])
-    server = PickServer(click_queue=built.click_queue, host=cfg.server.host, port=args.port,
-                        meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout,
-                        cloud_path=cfg.meshcat.cloud_path)
+    try:
+        server = PickServer(click_queue=built.click_queue, host=args.host, port=args.port,
+                            meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout,
+                            cloud_path=cfg.meshcat.cloud_path, token=args.token)
+    except ValueError as e:
+        print(f"--token: {e}", file=sys.stderr)
+        return 2
     try:
         server.start()
     except OSError as e:
-        print(f"cannot serve the pick page on {cfg.server.host}:{args.port}: {e}; "
+        print(f"cannot serve the pick page on {args.host}:{args.port}: {e}; "
               f"try --port 0", file=sys.stderr)
         return 2
     stop.running()                     # from here a signal stops the loop between chunks
     print(f"Meshcat:   {meshcat.web_url()}", flush=True)
     print(f"Pick page: {server.url}", flush=True)
+    if not server.loopback_only:
+        print(f"WARNING: the pick page listens on {args.host}:{server.port}, not only on this "
+              f"machine: anyone on that network with the token can move the arm",
+              file=sys.stderr, flush=True)
     visualizer = built.systems.get("meshcat_visualizer")
     wall0 = time.perf_counter()
     context = None

@@ -69,11 +69,14 @@ def test_scripted_reach_with_the_approach_reports_each_touch(tmp_path):
         "--no-progress", "--report", str(report_path)])
     assert code == 0
     picks = json.loads(report_path.read_text())["picks"]
-    for p in picks:
+    for k, p in enumerate(picks):
         print(p["target"], p["contact_time"], p["approach_error_deg"], p["peak_force"],
               p["penetration_max"], p["final_palm_error"])
         assert p["accepted"] and p["phase"] == "holding", p
-        assert len(p["normal"]) == 3 and p["pregrasp_time"] < p["contact_time"] <= 5.0
+        # From the start pose within 5 s; after a touch the palm departs along the normal and
+        # goes by the start pose first.
+        assert len(p["normal"]) == 3 and p["pregrasp_time"] < p["contact_time"] <= (
+            5.0 if k == 0 else 8.0)
         assert p["approach_error_deg"] <= 15.0 and p["peak_force"] <= 30.0
         assert p["penetration_max"] <= 0.003 and p["final_palm_error"] <= 0.01
 
@@ -108,7 +111,9 @@ class App:
              "--duration", "300", *extra],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
-        self.page = self._wait_for_line("Pick page:").split()[-1]
+        self.url = self._wait_for_line("Pick page:").split()[-1]   # .../?token=...
+        self.page, _, self.token = self.url.partition("?token=")
+        assert self.token, self.url
         self.meshcat = next(ln for ln in self.lines if ln.startswith("Meshcat:")).split()[-1]
 
     def _wait_for_line(self, prefix: str) -> str:
@@ -119,7 +124,9 @@ class App:
         raise AssertionError("the app exited early:\n" + "\n".join(self.lines))
 
     def get(self, path: str, timeout: float = 10.0):
-        return urllib.request.urlopen(self.page.rstrip("/") + path, timeout=timeout)
+        return urllib.request.urlopen(urllib.request.Request(
+            self.page.rstrip("/") + path, headers={"X-Pickreach-Token": self.token}),
+            timeout=timeout)
 
     def wait_for_frame(self) -> float:
         deadline = time.monotonic() + 120
@@ -155,7 +162,8 @@ def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint
         stamp = app.wait_for_frame()
         body = json.dumps({"u": u, "v": v, "stamp": stamp}).encode()
         request = urllib.request.Request(app.page + "api/click", data=body, method="POST",
-                                         headers={"Content-Type": "application/json"})
+                                         headers={"Content-Type": "application/json",
+                                                  "X-Pickreach-Token": app.token})
         with urllib.request.urlopen(request, timeout=30) as r:
             result = json.loads(r.read())
         print("click result:", result)
@@ -164,7 +172,8 @@ def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint
         with pytest.raises(urllib.error.HTTPError) as bad:
             urllib.request.urlopen(urllib.request.Request(
                 app.page + "api/click", data=b"{not json", method="POST",
-                headers={"Content-Type": "application/json"}), timeout=10)
+                headers={"Content-Type": "application/json", "X-Pickreach-Token": app.token}),
+                timeout=10)
         assert bad.value.code == 400
         assert "error" in json.loads(bad.value.read())
         deadline = time.monotonic() + 60
@@ -288,7 +297,7 @@ def test_browser_click_on_the_shifter_handle_shows_the_accepted_point(tmp_path):
                 "--disable-quic", "--no-first-run", "--disable-component-update",
                 "--disable-sync"])
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
-            page.goto(app.page)
+            page.goto(app.url)
             page.wait_for_function(
                 "() => { const i = document.querySelector('#cloud');"
                 " return i && i.naturalWidth > 0; }", timeout=60000)

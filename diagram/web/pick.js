@@ -14,8 +14,37 @@
   const LOG_LENGTH = 12;
 
   const $ = (id) => document.getElementById(id);
+
+  // The run's token, from the URL the server printed (http://127.0.0.1:7001/?token=...); every
+  // /api/* call sends it as a header. Without it the API answers 403.
+  const TOKEN = new URLSearchParams(window.location.search).get("token");
+
+  function api(path, options) {
+    const init = Object.assign({ cache: "no-store" }, options || {});
+    init.headers = Object.assign({}, init.headers || {}, TOKEN ? { "X-Pickreach-Token": TOKEN } : {});
+    return fetch(path, init).then((response) => {
+      if (response.status === 403) showRefusal(response.clone());
+      return response;
+    });
+  }
+
+  // A refused API call: say why, once, where the connection state is shown.
+  let refusalShown = false;
+  async function showRefusal(response) {
+    if (refusalShown) return;
+    refusalShown = true;
+    let message = "";
+    try { message = (await response.json()).error || ""; } catch (e) { /* not JSON */ }
+    const el = $("connection");
+    el.dataset.state = "refused";
+    el.textContent = TOKEN ? `refused by the server: ${message}`
+      : "this page needs the run's token: open the URL the example printed "
+        + "(http://…/?token=…)";
+  }
   const state = {
     displayedStamp: null,   // X-Stamp of the cloud image on screen
+    displayedSize: null,    // its [width, height] in pixels (naturalWidth is 0 while a new
+                            // frame loads, and the old one is still on screen)
     status: null,           // latest /api/status
     config: null,           // /api/config
     loggedSeqs: new Set(),  // seq of every pick logged so far
@@ -94,6 +123,7 @@
 
   function setConnection(ok) {
     const el = $("connection");
+    if (refusalShown) return;
     el.dataset.state = ok ? "ok" : "lost";
     el.textContent = ok ? "connected" : "server unreachable, retrying…";
   }
@@ -101,10 +131,13 @@
   // ---- images -----------------------------------------------------------------------------
 
   // Polls an image endpoint and shows each new frame; onShown(stamp) runs once the frame is on
-  // screen, so a click always pairs the picture under the cursor with its own stamp.
-  function startImagePoller(url, img, stampEl, intervalMs, onShown) {
+  // screen, so a click always pairs the picture under the cursor with its own stamp. With
+  // longPoll, it asks for a frame after the one on screen (?after=STAMP): the server answers
+  // when a new one is published (or 204 after a while), and the next ask follows at once.
+  function startImagePoller(url, img, stampEl, intervalMs, onShown, longPoll) {
     let etag = null;
     let shownUrl = null;
+    let shownStamp = null;
 
     function display(blob, stamp) {
       return new Promise((resolve) => {
@@ -112,7 +145,7 @@
         img.onload = () => {
           if (shownUrl) URL.revokeObjectURL(shownUrl);
           shownUrl = objectUrl;
-          onShown(stamp);
+          onShown(stamp, img.naturalWidth, img.naturalHeight);
           resolve(true);
         };
         img.onerror = () => {
@@ -124,23 +157,32 @@
     }
 
     async function tick() {
+      const started = performance.now();
+      let next = intervalMs;
       try {
         const headers = etag ? { "If-None-Match": etag } : {};
-        const response = await fetch(url, { cache: "no-store", headers });
+        const query = longPoll && shownStamp !== null ? `?after=${shownStamp}` : "";
+        const response = await api(url + query, { headers });
         setConnection(true);
         if (response.status === 200) {
           const stamp = parseFloat(response.headers.get("X-Stamp"));
           const blob = await response.blob();
-          if (await display(blob, stamp)) etag = response.headers.get("ETag");
+          if (await display(blob, stamp)) {
+            etag = response.headers.get("ETag");
+            shownStamp = stamp;
+          }
+          if (longPoll) next = 0;
         } else if (response.status === 503) {
           if (!shownUrl) stampEl.textContent = "waiting for the first frame…";
+        } else if (response.status === 204) {
+          next = Math.max(0, intervalMs - (performance.now() - started));
         } else if (response.status !== 304) {
           stampEl.textContent = `frame request answered ${response.status}`;
         }
       } catch (error) {
         setConnection(false);
       }
-      setTimeout(tick, intervalMs);
+      setTimeout(tick, next);
     }
     tick();
   }
@@ -154,11 +196,10 @@
       + `${origin === "3-D" ? "cloud" : "frame"} stamped ${seconds(stamp)}…`);
     let result;
     try {
-      const response = await fetch("/api/click", {
+      const response = await api("/api/click", {
         method: "POST",
         headers: { "Content-Type": "application/json" },
         body: JSON.stringify({ u: u, v: v, stamp: stamp }),
-        cache: "no-store",
       });
       result = await response.json();
     } catch (error) {
@@ -189,7 +230,8 @@
 
   function onCloudClick(event) {
     const img = $("cloud");
-    if (state.displayedStamp === null || !img.naturalWidth || !img.clientWidth) {
+    const size = state.displayedSize;
+    if (state.displayedStamp === null || !size || !img.clientWidth) {
       showMessage("error", "No frame on screen yet; wait for the cloud image.");
       return;
     }
@@ -199,8 +241,8 @@
     const rect = img.getBoundingClientRect();
     const x = event.clientX - rect.left;
     const y = event.clientY - rect.top;
-    const u = (x / rect.width) * img.naturalWidth - 0.5;
-    const v = (y / rect.height) * img.naturalHeight - 0.5;
+    const u = (x / rect.width) * size[0] - 0.5;
+    const v = (y / rect.height) * size[1] - 0.5;
     const marker = $("cloud-marker");
     marker.style.left = `${x}px`;
     marker.style.top = `${y}px`;
@@ -333,7 +375,7 @@
 
   async function pollStatus() {
     try {
-      const response = await fetch("/api/status", { cache: "no-store" });
+      const response = await api("/api/status");
       if (response.ok) {
         const status = await response.json();
         state.status = status;
@@ -530,7 +572,7 @@
   async function fetchConfig() {
     for (;;) {
       try {
-        const response = await fetch("/api/config", { cache: "no-store" });
+        const response = await api("/api/config");
         if (response.ok) {
           state.config = await response.json();
           return state.config;
@@ -556,11 +598,12 @@
   // ---- start ------------------------------------------------------------------------------
 
   watchClicks($("cloud"), () => true, onCloudClick);
-  startImagePoller("/api/frame", $("cloud"), $("cloud-stamp"), FRAME_POLL_MS, (stamp) => {
+  startImagePoller("/api/frame", $("cloud"), $("cloud-stamp"), FRAME_POLL_MS, (stamp, width, height) => {
     state.displayedStamp = stamp;
+    state.displayedSize = [width, height];
     $("cloud-stamp").textContent = `stamp ${seconds(stamp)}`;
     $("cloud-stamp").dataset.stamp = String(stamp);
-  });
+  }, true);
   startImagePoller("/api/left", $("left"), $("left-stamp"), LEFT_POLL_MS, (stamp) => {
     $("left-stamp").textContent = `stamp ${seconds(stamp)}`;
   });
@@ -568,5 +611,5 @@
   setup3d();
 
   // For tests and the console.
-  window.pickreach = { state, findCloudObjects, cloudStamp, nearestCloudPoint, pick3d, sendClick };
+  window.pickreach = { state, api, findCloudObjects, cloudStamp, nearestCloudPoint, pick3d, sendClick };
 })();
