@@ -168,6 +168,8 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         if "selector" in systems:
             builder.Connect(systems["selector"].approach_target_output_port(),
                             reach.goal_input_port())
+            builder.Connect(systems["selector"].operator_command_output_port(),
+                            reach.operator_command_input_port())
         systems["reach"] = reach
         monitor = builder.AddNamedSystem("contact_monitor", ContactMonitor(
             plant=plant, arm_bodies=ARM_BODIES, robot=scene.robot))

@@ -14,13 +14,13 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping
 
-from diagram.types import Click
+from diagram.types import Click, OperatorCommand
 
 
 class ClickTicket:
     """A one-shot result slot that the simulation thread fills and an HTTP thread waits on."""
 
-    def __init__(self, click: Click, index: int) -> None:
+    def __init__(self, click: Click | OperatorCommand, index: int) -> None:
         self.click = click
         self.index = index
         self._done = threading.Event()
@@ -57,7 +57,8 @@ class ClickQueue:
     def maxlen(self) -> int:
         return self._maxlen
 
-    def put(self, click: Click) -> ClickTicket:
+    def put(self, click: Click | OperatorCommand) -> ClickTicket:
+        """Queue a click (or an operator's stop/undo, which takes the same door in order)."""
         with self._lock:
             self._received += 1
             ticket = ClickTicket(click, self._received)
@@ -69,7 +70,7 @@ class ClickQueue:
                                        f"waiting for the simulation"})
         return ticket
 
-    def pending(self, after: int) -> list[tuple[int, Click]]:
+    def pending(self, after: int) -> list[tuple[int, Click | OperatorCommand]]:
         """(number, click) of the clicks numbered above ``after`` that are still queued, oldest
         first. Reading removes nothing."""
         with self._lock:

@@ -35,6 +35,8 @@ Routes (every error answer is JSON ``{"error": "..."}``, a 4xx, or 503 when busy
                               (0 before any), picks (the last PICKS_SHOWN, oldest first), ...
 ``/api/config``       GET     JSON: the Meshcat URLs the page's 3-D view connects to
 ``/api/click``        POST    JSON ``{"u": col, "v": row, "stamp": s}`` -> the pick's result
+``/api/stop``         POST    the arm holds where it is now (until a new goal or undo)
+``/api/undo``         POST    the arm goes back to the goal before the current one
 ====================  ======  ==========================================================
 
 Pixel convention of a click (OpenCV's and Drake's): (u, v) are continuous image coordinates in
@@ -80,7 +82,7 @@ import numpy as np
 
 from diagram.click_queue import ClickQueue
 from diagram.config import ServerConfig
-from diagram.types import Click
+from diagram.types import Click, OperatorCommand
 
 _log = logging.getLogger(__name__)
 
@@ -470,6 +472,15 @@ class PickServer:
             snapshot = {"accepted": None, "reason": f"the selector answered {snapshot!r}"}
         return 200, snapshot
 
+    def _submit_command(self, kind: str) -> tuple[int, dict]:
+        """Stop or undo, through the same door (and order) as the clicks."""
+        ticket = self._queue.put(OperatorCommand(kind, source="page"))
+        result = ticket.wait(self.click_timeout)
+        if result is None:
+            return 202, {"accepted": None, "command": kind, "reason": (
+                f"queued; the simulation has not answered within {self.click_timeout:g} s")}
+        return 200, jsonable(result)
+
     def _status_snapshot(self) -> dict:
         with self._lock:
             status = dict(self._status)
@@ -819,10 +830,14 @@ class _Handler(BaseHTTPRequestHandler):
                 allowed, answer = ("GET", "HEAD"), gets.get(path, lambda: self._get_static(path))
             elif path == "/api/click":
                 allowed, answer = ("POST",), lambda: self._post_click(body)
+            elif path in ("/api/stop", "/api/undo"):
+                kind = path.rsplit("/", 1)[1]
+                allowed, answer = ("POST",), lambda: self._send_json(
+                    *pick._submit_command(kind))
             else:
                 raise RequestError(404, f"no resource at {path[:80]!r}; the API is /, "
                                         f"/static/<name>, /api/frame, /api/left, /api/status, "
-                                        f"/api/config, /api/click")
+                                        f"/api/config, /api/click, /api/stop, /api/undo")
             if self.command not in allowed:
                 raise RequestError(405, f"method {self.command} is not allowed on {path}; use "
                                         f"{' or '.join(allowed)}", {"Allow": ", ".join(allowed)})

@@ -135,6 +135,19 @@ class OrganizedCloud:
 
 
 @dataclass(frozen=True)
+class OperatorCommand:
+    """An operator's command to the arm: "stop" (hold where it is now) or "undo" (go back to
+    the goal before the current one). ``seq`` counts the commands the selector has passed on
+    (0 = none yet)."""
+
+    kind: str
+    seq: int = 0
+    source: str = "page"
+
+    KINDS = ("stop", "undo")
+
+
+@dataclass(frozen=True)
 class Click:
     """A pixel (u = column, v = row) clicked on the cloud image stamped ``image_stamp``."""
 

@@ -195,3 +195,37 @@ def test_one_control_after_another_each_ends_holding():
         assert status.phase == "holding", (name, status.reason)
         assert all(depth <= 0.003 for _, _, depth, _ in rig.arm_contacts())
     print("contact after the goal (s):", np.round(times, 2))
+
+
+def test_stop_holds_the_arm_where_it_is_and_undo_returns_to_the_previous_goal():
+    from diagram.types import OperatorCommand
+
+    rig = Rig(approach="none")
+    port = rig.reach.operator_command_input_port()
+    first = rig.hand() + np.array([0.0, 0.0, -0.10])
+    rig.goal(first)
+    rig.sim.AdvanceTo(2.5)
+    assert rig.status().mode == "arrived"
+    second = rig.hand() + np.array([-0.15, 0.0, 0.05])
+    rig.goal(second)
+    rig.sim.AdvanceTo(2.8)                            # on its way
+    port.FixValue(rig.rc, OperatorCommand("stop", 1))
+    rig.sim.AdvanceTo(2.85)
+    assert rig.status().mode == "stopped"
+    held = rig.hand()
+    for _ in range(30):                               # 3 s: the hand stays put
+        rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+        assert np.linalg.norm(rig.hand() - held) < 0.005
+    port.FixValue(rig.rc, OperatorCommand("undo", 2))
+    rig.sim.AdvanceTo(rig.context.get_time() + 3.0)
+    status = rig.status()
+    np.testing.assert_allclose(status.goal_pelvis, first)
+    assert status.mode == "arrived", status
+    # A second undo swaps back; with nothing before the first goal, undo says so.
+    port.FixValue(rig.rc, OperatorCommand("undo", 3))
+    rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+    np.testing.assert_allclose(rig.status().goal_pelvis, second)
+    fresh = Rig(approach="none")
+    fresh.reach.operator_command_input_port().FixValue(fresh.rc, OperatorCommand("undo", 1))
+    fresh.sim.AdvanceTo(0.1)
+    assert "nothing" in fresh.status().reason or "no earlier goal" in fresh.status().reason

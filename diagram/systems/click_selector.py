@@ -25,6 +25,7 @@ from diagram.types import (
     CameraIntrinsics,
     Click,
     Header,
+    OperatorCommand,
     OrganizedCloud,
     PointStamped,
 )
@@ -424,6 +425,8 @@ class SelectorStatus:
     next_scheduled: int = 0               # index of the next scheduled click
     # The latest accepted pick with its normal (same seq, header and point as ``picked``).
     approach: ApproachTarget = field(default_factory=lambda: _no_approach(0.08))
+    command: OperatorCommand = field(default_factory=lambda: OperatorCommand("stop", 0))
+    command_answers: tuple = ()           # (queue number, answer dict) of recent commands
 
     def __deepcopy__(self, memo):
         return self
@@ -452,6 +455,7 @@ class ClickToPointSelector(LeafSystem):
         output_ports:
         - picked_point
         - approach_target
+        - operator_command
         - status
 
     Every ``config.period`` seconds an unrestricted update (1) files the input cloud by its
@@ -513,6 +517,10 @@ class ClickToPointSelector(LeafSystem):
             "approach_target", lambda: AbstractValue.Make(initial.approach),
             lambda ctx, out: out.set_value(self._get_status(ctx).approach),
             {self.abstract_state_ticket(self._status)})
+        self._command_port = self.DeclareAbstractOutputPort(
+            "operator_command", lambda: AbstractValue.Make(initial.command),
+            lambda ctx, out: out.set_value(self._get_status(ctx).command),
+            {self.abstract_state_ticket(self._status)})
         self._status_port = self.DeclareAbstractOutputPort(
             "status", lambda: AbstractValue.Make(initial),
             lambda ctx, out: out.set_value(self._get_status(ctx)),
@@ -520,6 +528,9 @@ class ClickToPointSelector(LeafSystem):
 
     def point_cloud_input_port(self):
         return self._cloud_port
+
+    def operator_command_output_port(self):
+        return self._command_port
 
     def picked_point_output_port(self):
         return self._picked_port
@@ -588,8 +599,22 @@ class ClickToPointSelector(LeafSystem):
             return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
         seq, picked, approach = status.seq, status.picked, status.approach
         acc, rej = status.num_accepted, status.num_rejected
+        command, answers = status.command, list(status.command_answers)
         results, restored = [], {}
         for click, index in due:
+            if isinstance(click, OperatorCommand):
+                # Stop and undo take the clicks' door, in order; the integrator acts on them.
+                if click.kind in OperatorCommand.KINDS:
+                    command = OperatorCommand(click.kind, command.seq + 1, click.source)
+                    answer = {"accepted": True, "command": click.kind, "seq": command.seq,
+                              "reason": ""}
+                else:
+                    answer = {"accepted": False, "command": click.kind, "seq": None,
+                              "reason": f"unknown command {click.kind!r}; known: "
+                                        f"{', '.join(OperatorCommand.KINDS)}"}
+                if index is not None:
+                    answers.append((index, answer))
+                continue
             result = self.resolve(history, click, restored)
             seq += 1
             if result.accepted:
@@ -606,7 +631,8 @@ class ClickToPointSelector(LeafSystem):
         recent = (status.recent + tuple(results))[-RECENT_RESULTS:]
         state.get_mutable_abstract_state(self._status).set_value(SelectorStatus(
             seq=seq, num_accepted=acc, num_rejected=rej, picked=picked, recent=recent,
-            clicks_taken=taken, next_scheduled=n, approach=approach))
+            clicks_taken=taken, next_scheduled=n, approach=approach, command=command,
+            command_answers=tuple(answers[-16:])))
         return EventStatus.Succeeded()
 
     def _answer_tickets(self, context):
@@ -616,6 +642,7 @@ class ClickToPointSelector(LeafSystem):
             return EventStatus.DidNothing()
         results = {r.click_index: r.to_dict() for r in status.recent
                    if r.click_index is not None}
+        results.update(status.command_answers)
         self._queue.commit(status.clicks_taken, results)
         return EventStatus.Succeeded()
 

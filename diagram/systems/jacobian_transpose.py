@@ -23,7 +23,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from diagram.config import ReachConfig
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
-from diagram.types import ApproachTarget, Header, ReachStatus
+from diagram.types import ApproachTarget, Header, OperatorCommand, ReachStatus
 
 PELVIS = "pelvis"
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
@@ -105,6 +105,8 @@ class _Goal:
     approach_axis: np.ndarray | None = None  # palm axis held during the approach (pelvis)
     depart_target: np.ndarray | None = None  # "depart": back out of the last contact to here
     depart_axis: np.ndarray | None = None    # ... keeping this palm axis
+    previous: tuple | None = None            # (p_goal, normal, stamp, seq) of the goal before
+    command_seq: int = 0                     # seq of the last operator command handled
     clearance: float | None = None           # m, least arm-to-obstacle distance (within ρ)
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     hold_target: np.ndarray | None = None    # palm target while in contact
@@ -140,6 +142,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         - transforms
         - robot_state
         - contact_results (optional)
+        - query_object (optional)
+        - operator_command (optional)
         output_ports:
         - desired_state
         - status
@@ -230,6 +234,8 @@ class JacobianTransposeIntegrator(LeafSystem):
             "contact_results", AbstractValue.Make(ContactResults()))
         self._query_port = self.DeclareAbstractInputPort(
             "query_object", AbstractValue.Make(QueryObject()))
+        self._command_port = self.DeclareAbstractInputPort(
+            "operator_command", AbstractValue.Make(OperatorCommand("stop", 0)))
         self._geometry_body: dict = {}          # filled lazily: GeometryId -> BodyIndex
         n = self._n
         self._xd = self.DeclareDiscreteState(2 * n + 1)
@@ -264,6 +270,9 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def query_object_input_port(self):
         return self._query_port
+
+    def operator_command_input_port(self):
+        return self._command_port
 
     def desired_state_output_port(self):
         return self._desired_port
@@ -375,8 +384,18 @@ class JacobianTransposeIntegrator(LeafSystem):
                 normal = -msg.point / length
         p = X @ msg.point
         n = X.rotation() @ normal
-        return _replace(goal_state, p_goal=np.asarray(p, float), normal=n / np.linalg.norm(n),
-                        goal_seq=msg.seq, goal_stamp=msg.header.stamp,
+        return self._fresh(context, goal_state, np.asarray(p, float), n / np.linalg.norm(n),
+                           msg.header.stamp, msg.seq)
+
+    def _fresh(self, context, goal_state: _Goal, p, n, stamp, seq) -> _Goal:
+        """A goal at p with normal n (pelvis), its bookkeeping started afresh; the goal it
+        replaces is kept for undo."""
+        previous = goal_state.previous
+        if goal_state.p_goal is not None:
+            previous = (goal_state.p_goal, goal_state.normal, goal_state.goal_stamp,
+                        goal_state.goal_seq)
+        return _replace(goal_state, p_goal=p, normal=n, previous=previous,
+                        goal_seq=seq, goal_stamp=stamp,
                         goal_time=context.get_time(), rejected_reason="", blocked_reason="",
                         phase="reaching" if self._cfg.approach == "none" else "pregrasp",
                         phase_time=context.get_time(), standoff=self._cfg.standoff,
@@ -413,8 +432,44 @@ class JacobianTransposeIntegrator(LeafSystem):
             return g.depart_target
         return g.p_goal + g.standoff * g.normal
 
+    def _apply_command(self, context, state, g: _Goal) -> _Goal:
+        """The operator's stop (hold where the arm is now, until a new goal or undo) or undo
+        (back to the goal before the current one, from the start of its approach)."""
+        if not self._command_port.HasValue(context):
+            return g
+        cmd = self._command_port.Eval(context)
+        if cmd.seq <= g.command_seq:
+            return g
+        g = _replace(g, command_seq=cmd.seq)
+        n, t = self._n, context.get_time()
+        if cmd.kind == "stop":
+            x = context.get_discrete_state(self._xd).get_value()
+            q_now, _ = smooth_move(x[:n], x[n:2 * n], x[2 * n], self._cfg.move_duration, t)
+            state.get_mutable_discrete_state(self._xd).set_value(
+                np.concatenate([q_now, q_now, [t]]))
+            return _replace(g, phase="stopped", phase_time=t, blocked_reason="", retreat_steps=0,
+                            arrived=False)
+        if cmd.kind == "undo":
+            if g.previous is None:
+                return _replace(g, rejected_reason="undo: there is no earlier goal to return to",
+                                num_rejected=g.num_rejected + 1)
+            p, normal, stamp, seq = g.previous
+            undone = self._fresh(context, g, p, normal, stamp, g.goal_seq)
+            q_full, _ = self._measured(context)
+            here = self._controlled_point(context, q_full)
+            if g.phase in ("contact", "holding") and g.normal is not None:
+                undone = _replace(undone, phase="depart", depart_target=here
+                                  + self._cfg.standoff * g.normal, depart_axis=-g.normal)
+            return _replace(undone, p_hand=here, error=self._target(undone) - here,
+                            retreat_steps=RETREAT_STEPS if g.blocked_reason else 0)
+        return g
+
     def _check_goal(self, context, state):
         old = context.get_abstract_state(self._goal_state).get_value()
+        commanded = self._apply_command(context, state, old)
+        if commanded is not old:
+            state.get_mutable_abstract_state(self._goal_state).set_value(commanded)
+            return EventStatus.Succeeded()
         new = self._accept_goal(context, old)
         if new is old and old.phase == "approach" and old.retreat_steps == 0:
             # Between steps, so that the palm stops within a few millimetres of the touch.
@@ -449,8 +504,10 @@ class JacobianTransposeIntegrator(LeafSystem):
     def _update(self, context, state):
         cfg, n = self._cfg, self._n
         t = context.get_time()
-        g = self._accept_goal(context, context.get_abstract_state(self._goal_state).get_value())
-        x = context.get_discrete_state(self._xd).get_value()
+        g = self._apply_command(context, state,
+                                context.get_abstract_state(self._goal_state).get_value())
+        g = self._accept_goal(context, g)
+        x = state.get_discrete_state().get_vector(self._xd).get_value()
         q_from, q_to, t0 = x[:n], x[n:2 * n], x[2 * n]
         q_now_cmd, _ = smooth_move(q_from, q_to, t0, cfg.move_duration, t)
         q_full, q_meas = self._measured(context)
@@ -462,7 +519,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             state.get_mutable_abstract_state(self._goal_state).set_value(goal)
             return EventStatus.Succeeded()
 
-        if g.p_goal is None or g.blocked_reason:
+        if g.p_goal is None or g.blocked_reason or g.phase == "stopped":
             p = self._controlled_point(context, q_full)
             g = _replace(g, p_hand=p, force=force,
                          error=self._target(g) - p if g.p_goal is not None else g.error)
@@ -708,6 +765,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         has_goal = g.p_goal is not None
         if not has_goal:
             mode = "idle"
+        elif g.phase == "stopped":
+            mode = "stopped"
         elif g.blocked_reason:
             mode = "blocked"
         elif g.arrived:
