@@ -121,6 +121,7 @@ class EventLog:
         self._pick_seq = 0
         self._goal_seq = 0
         self._rejected = 0
+        self._goal = None
         self._mode = "idle"
         self.lines: list[str] = []
 
@@ -152,9 +153,14 @@ class EventLog:
         if r.goal_seq != self._goal_seq and r.goal_time is not None and (
                 r.goal_pelvis is not None and not r.rejected):
             self._goal_seq = r.goal_seq
+            self._goal = r.goal_pelvis
             self._mode = "reaching"
             self._say(t, f"new goal in pelvis: {_xyz(r.goal_pelvis)} m, hand error "
                          f"{r.hand_error_norm * 1000:.1f} mm")
+        elif r.goal_pelvis is not None and r.goal_pelvis != self._goal:
+            self._goal = r.goal_pelvis
+            self._mode = "reaching"
+            self._say(t, f"undo: back to the goal before, {_xyz(r.goal_pelvis)} m in pelvis")
         state = r.phase if r.approach != "none" else r.mode
         if state != self._mode and r.goal_time is not None:
             self._say(t, _phase_line(r, t - r.goal_time))
@@ -164,6 +170,8 @@ class EventLog:
 
 def _phase_line(r, since: float) -> str:
     """One line for a phase change of the reach (ReachStatus)."""
+    if r.phase == "stopped":
+        return "stopped by the operator: the arm holds where it is (a new pick or undo goes on)"
     if r.phase == "blocked" or r.mode == "blocked":
         return f"blocked {since:.1f} s after the goal: {r.reason}"
     if r.approach == "none" or r.phase in ("reaching", "arrived"):

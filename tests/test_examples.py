@@ -334,3 +334,37 @@ def test_a_report_s_config_is_loadable_and_bad_config_files_are_named(tmp_path, 
                              "shifter_handle"])
     assert e.value.code == 2
     assert "unknown field stereo.widht" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_stop_and_undo_through_the_running_example_s_api():
+    u, v = _shifter_pixel(640, 360)
+    app = App()
+
+    def post(path: str, payload: dict) -> dict:
+        request = urllib.request.Request(
+            app.page + path, data=json.dumps(payload).encode(), method="POST",
+            headers={"Content-Type": "application/json", "X-Pickreach-Token": app.token})
+        with urllib.request.urlopen(request, timeout=30) as r:
+            return json.loads(r.read())
+
+    def arm() -> dict:
+        with app.get("/api/status") as r:
+            return json.loads(r.read())["arm"] or {}
+
+    try:
+        stamp = app.wait_for_frame()
+        assert post("api/click", {"u": u, "v": v, "stamp": stamp})["accepted"]
+        nothing = post("api/undo", {})
+        assert nothing["accepted"] and nothing["command"] == "undo"
+        stopped = post("api/stop", {})
+        assert stopped["accepted"] and stopped["command"] == "stop"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and arm().get("mode") != "stopped":
+            pass
+        assert arm().get("mode") == "stopped"
+    finally:
+        code, output = app.stop()
+    assert code == 130, output
+    assert "undo: there is no earlier goal" in output
+    assert "stopped by the operator" in output

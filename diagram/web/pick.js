@@ -187,6 +187,39 @@
     tick();
   }
 
+  // ---- stop and undo ------------------------------------------------------------------------
+
+  async function sendCommand(kind) {
+    const out = document.getElementById("command-result");
+    out.textContent = `${kind}…`;
+    try {
+      const response = await api(`/api/${kind}`, {
+        method: "POST",
+        headers: { "Content-Type": "application/json" },
+        body: "{}",
+      });
+      const result = await response.json();
+      out.textContent = result.accepted ? `${kind}: sent (#${result.seq})`
+        : `${kind}: ${result.reason || result.error || "not accepted"}`;
+      out.dataset.state = result.accepted ? "accepted" : "rejected";
+    } catch (error) {
+      out.textContent = `${kind}: could not be sent (${error.message})`;
+      out.dataset.state = "rejected";
+    }
+  }
+
+  document.getElementById("stop-button").addEventListener("click", () => sendCommand("stop"));
+  document.getElementById("undo-button").addEventListener("click", () => sendCommand("undo"));
+  document.addEventListener("keydown", (event) => {
+    if (event.target && ["INPUT", "TEXTAREA"].includes(event.target.tagName)) return;
+    if (event.code === "Space") {
+      event.preventDefault();
+      sendCommand("stop");
+    } else if (event.key === "u" || event.key === "U") {
+      sendCommand("undo");
+    }
+  });
+
   // ---- clicks -----------------------------------------------------------------------------
 
   async function sendClick(u, v, stamp, origin) {
