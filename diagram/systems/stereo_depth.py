@@ -8,6 +8,7 @@ pair; ``StereoDepthRenderer`` is the Drake system that renders, matches and publ
 from __future__ import annotations
 
 import concurrent.futures
+import math
 import time
 from dataclasses import dataclass
 
@@ -55,22 +56,32 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
                  lr_max_diff: float = _DEFAULTS.lr_max_diff,
                  texture_threshold: float = _DEFAULTS.texture_threshold,
                  min_disparity: int = _DEFAULTS.min_disparity,
-                 refine_iterations: int = _DEFAULTS.refine_iterations) -> np.ndarray:
+                 refine_iterations: int = _DEFAULTS.refine_iterations,
+                 noise_sigma: float | None = None) -> np.ndarray:
     """Disparity (pixels, float32, sub-pixel) of a rectified RGB pair, NaN where untrustworthy.
 
     Usable on any rectified pair; every keyword's default is the one of ``StereoConfig``
-    (diagram/config.py), so a call with the pair alone matches as the system does.
+    (diagram/config.py), so a call with the pair alone matches as the system does. The search
+    range (``min_disparity``, ``num_disparities``) belongs to the pair: set it for other rigs.
 
     Matching is OpenCV's StereoSGBM on the grey images. A pixel is NaN when SGBM finds no
     match, when the left-right consistency check fails (more than ``lr_max_diff`` px),
-    when the best cost does not beat the second by ``uniqueness_ratio`` %, when it lies in a
-    speckle smaller than ``speckle_window`` px, or when its neighbourhood has less intensity
-    spread than ``texture_threshold`` grey levels (flat, uniform surfaces, where SGBM's smoothness
-    term would otherwise invent depth; stereo_image_proc's texture threshold does the same).
+    when the best cost does not beat the second by ``uniqueness_ratio`` %, or when it lies in a
+    speckle smaller than ``speckle_window`` px.
 
-    SGBM's parabola-fit sub-pixel disparity is biased towards whole pixels ("pixel locking");
-    ``refine_iterations`` Gauss-Newton steps of windowed intensity alignment (``refine_subpixel``)
-    remove that bias.
+    Two stages follow SGBM, each gated so that it acts only where it helps:
+
+    - Texture: a pixel is NaN where the intensity variance in the TEXTURE_WINDOW² window around
+      it is below ``texture_threshold`` times the image's noise variance σ² (at 2.0: where the
+      scene's own contrast is weaker than the noise), flat, uniform surfaces where SGBM's
+      smoothness term would otherwise invent depth. σ is ``noise_sigma`` (grey levels) or, when
+      None, estimated from the left grey image (``estimate_noise_sigma``), so the threshold
+      follows the camera's noise instead of being a fixed grey level. 0 disables the stage.
+    - Sub-pixel: SGBM's parabola-fit disparity is biased towards whole pixels ("pixel
+      locking"); ``refine_iterations`` Gauss-Newton steps of windowed intensity alignment
+      (``refine_subpixel``) remove that bias and SGBM 3-way's depth bias on surfaces whose
+      disparity changes with the row (its vertical path runs from above only). This stage is
+      not yet gated: on the Middlebury pair it raises bad-1 (see benchmarks/bench_stereo.py).
     """
     left_rgb = _check_image("left_rgb", left_rgb)
     right_rgb = _check_image("right_rgb", right_rgb)
@@ -84,6 +95,8 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
         raise ValueError(f"block_size={block_size!r} must be a positive odd number")
     if mode not in _MODES:
         raise ValueError(f"mode={mode!r} must be one of {sorted(_MODES)}")
+    if noise_sigma is not None and not noise_sigma >= 0:
+        raise ValueError(f"noise_sigma={noise_sigma!r} must be >= 0 (grey levels) or None")
     height, width = left_rgb.shape[:2]
     if width <= num_disparities:
         raise ValueError(f"image width {width} must exceed num_disparities={num_disparities}")
@@ -102,11 +115,42 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
     # SGBM marks the left border it cannot search as min_disparity - 1; also drop zero disparity.
     invalid |= disparity <= max(min_disparity, 0)
     if texture_threshold > 0:
-        invalid |= local_std(left, block_size) < texture_threshold
+        sigma = estimate_noise_sigma(left) if noise_sigma is None else float(noise_sigma)
+        sigma = max(sigma, QUANTIZATION_SIGMA)
+        std = local_std(left, TEXTURE_WINDOW)
+        invalid |= std * std < texture_threshold * sigma * sigma
     disparity[invalid] = np.nan
     if refine_iterations > 0:
         disparity = refine_subpixel(left, right, disparity, block_size, refine_iterations)
     return disparity
+
+
+# Texture stage: the window of the variance test (px; wider than SGBM's block, so that a dark,
+# weakly textured real surface still shows its contrast, narrower than a uniform panel) and the
+# least noise assumed (the 8-bit quantization's, 1/√12 grey levels), so a noise-free render's
+# flat surfaces still fail the test.
+TEXTURE_WINDOW = 13
+QUANTIZATION_SIGMA = 1.0 / math.sqrt(12.0)
+
+
+def estimate_noise_sigma(gray: np.ndarray) -> float:
+    """Robust estimate of the image noise σ (grey levels) of a grey image.
+
+    Immerkær's operator (the difference of two Laplacians, blind to intensity planes) on the
+    flattest fifth of the image (lowest Sobel gradient magnitude), where its response is mostly
+    noise and not texture: σ = √(π/2)·mean|N∗I|/6. Continuous in the data (a median of the
+    integer responses would be quantized).
+    """
+    g = np.asarray(gray, dtype=np.float32)
+    if g.ndim != 2 or min(g.shape) < 5:
+        raise ValueError(f"gray must be a 2-D image of at least 5x5, got shape {g.shape}")
+    kernel = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    response = np.abs(cv2.filter2D(g, -1, kernel))[2:-2, 2:-2]
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)[2:-2, 2:-2]
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)[2:-2, 2:-2]
+    magnitude = gx * gx + gy * gy
+    flat = magnitude <= np.percentile(magnitude, 20)
+    return float(np.mean(response[flat]) * math.sqrt(math.pi / 2) / 6.0)
 
 
 def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray,
