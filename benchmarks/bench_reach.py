@@ -85,13 +85,17 @@ from benchmarks.diffik_approach import (  # noqa: E402
     palm_angle_deg,
     palm_pose,
 )
-from benchmarks.reach_rig import TARGET_OFFSETS, Rig, reach_config  # noqa: E402
+from benchmarks.reach_rig import (  # noqa: E402
+    TARGET_OFFSETS,
+    Rig,
+    add_scene_with_command,
+    reach_config,
+)
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config  # noqa: E402
 from diagram.ground_truth import visible_surface_normal, visible_surface_point  # noqa: E402
-from diagram.scene import add_scene, set_start_pose, start_positions  # noqa: E402
+from diagram.scene import set_start_pose  # noqa: E402
 from diagram.systems.gravity_feedforward import GravityFeedForward  # noqa: E402
-from diagram.systems.joint_command import JointCommandMux  # noqa: E402
 from models import MODELS_DIR  # noqa: E402
 
 SAMPLE = 0.05          # s between hand-error samples
@@ -246,13 +250,8 @@ def diffik_parameters(control_plant, arm_joints, time_step: float, v_max: float
 
 def build_diffik_rig(config: Config, time_step: float, velocity: str) -> DiffIkRig:
     builder = DiagramBuilder()
-    scene = add_scene(builder, config)
+    scene, mux = add_scene_with_command(builder, config)
     plant = scene.plant
-    mux = builder.AddNamedSystem("joint_command", JointCommandMux(
-        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
-        arm_joints=config.reach.joints, neck_scan=config.neck_scan))
-    builder.Connect(mux.desired_state_output_port(),
-                    plant.get_desired_state_input_port(scene.robot))
     if config.plant.gravity_feedforward:
         gff = builder.AddNamedSystem("gravity_feedforward",
                                      GravityFeedForward(plant=plant, robot=scene.robot))

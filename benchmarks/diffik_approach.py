@@ -64,10 +64,10 @@ from pydrake.systems.framework import (
 )
 from pydrake.systems.primitives import ConstantVectorSource, MatrixGain
 
+from benchmarks.reach_rig import add_scene_with_command
 from diagram.config import Config, ReachConfig
-from diagram.scene import add_scene, set_start_pose, start_positions
+from diagram.scene import set_start_pose
 from diagram.systems.jacobian_transpose import ARM_BODIES, CONTACT_WINDOW, HAND_BODY, PALM_FRAME
-from diagram.systems.joint_command import JointCommandMux
 from models import MODELS_DIR
 
 ROBOT = "pickreach_robot"
@@ -468,13 +468,8 @@ class DiffIkApproachRig:
 
 def build_diffik_approach(config: Config, setup: DiffIkSetup) -> DiffIkApproachRig:
     builder = DiagramBuilder()
-    scene = add_scene(builder, config)
+    scene, mux = add_scene_with_command(builder, config)
     plant = scene.plant
-    mux = builder.AddNamedSystem("joint_command", JointCommandMux(
-        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
-        arm_joints=config.reach.joints, neck_scan=config.neck_scan))
-    builder.Connect(mux.desired_state_output_port(),
-                    plant.get_desired_state_input_port(scene.robot))
     if config.plant.gravity_feedforward:
         raise ValueError("the approach comparison runs without gravity feed-forward, as ours")
     zero = builder.AddNamedSystem("zero_actuation", ConstantVectorSource(

@@ -9,7 +9,9 @@ from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
 from diagram.config import Config
+from diagram.scene import add_scene, start_positions
 from diagram.systems.jacobian_transpose import ARM_BODIES
+from diagram.systems.joint_command import JointCommandMux
 from diagram.types import ApproachTarget, Header, ReachStatus
 
 # Reachable, collision-free targets in the cabin: offsets (m, pelvis frame) from the hand's
@@ -19,6 +21,19 @@ TARGET_OFFSETS = [
     (-0.10, -0.10, -0.20), (-0.20, 0.05, -0.20), (0.0, -0.10, -0.10), (-0.25, 0.0, -0.30),
     (0.05, -0.05, -0.10), (-0.10, -0.05, -0.30), (0.0, 0.05, -0.25), (-0.20, -0.10, -0.10),
 ]
+
+
+def add_scene_with_command(builder, config: Config):
+    """The plant and scene graph of ``config`` and the JointCommandMux that feeds the plant's
+    desired state (the start pose; the arm's command where an arm controller is connected),
+    as build_diagram wires them: the Drake controllers of the benchmarks use the same plant."""
+    scene = add_scene(builder, config)
+    mux = builder.AddNamedSystem("joint_command", JointCommandMux(
+        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
+        arm_joints=config.reach.joints, neck_scan=config.neck_scan))
+    builder.Connect(mux.desired_state_output_port(),
+                    scene.plant.get_desired_state_input_port(scene.robot))
+    return scene, mux
 
 
 def reach_config(plant: dict | None = None, **reach) -> Config:

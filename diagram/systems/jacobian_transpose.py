@@ -207,6 +207,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._base_name = base_frame
         hand = plant.GetBodyByName(HAND_BODY)
         self._hand_body = hand.index()
+        self._hand_bodies = frozenset({hand.index()})
         self._robot_bodies = frozenset(plant.GetBodyIndices(hand.model_instance()))
         self._arm_bodies = frozenset(plant.GetBodyByName(b).index() for b in ARM_BODIES)
         joints = []
@@ -308,9 +309,10 @@ class JacobianTransposeIntegrator(LeafSystem):
             pc, JacobianWrtVariable.kV, self._palm, np.zeros(3), self._base, self._base)
         return X, J[:, self._v_idx]
 
-    def _arm_force(self, context) -> float:
-        """|F| of every point contact between an arm body and a body that is not the
-        robot's (N)."""
+    def _contact_force(self, context, bodies) -> float:
+        """|F| of every point contact between one of ``bodies`` and a body that is not the
+        robot's (N; the plant's contact model is "point" by default), 0 without contact
+        results. The arm touching the robot itself is an obstacle, not the target."""
         if not self._contact_port.HasValue(context):
             return 0.0
         results = self._contact_port.Eval(context)
@@ -318,26 +320,16 @@ class JacobianTransposeIntegrator(LeafSystem):
         for i in range(results.num_point_pair_contacts()):
             info = results.point_pair_contact_info(i)
             a, b = info.bodyA_index(), info.bodyB_index()
-            if (a in self._arm_bodies and b not in self._robot_bodies) or (
-                    b in self._arm_bodies and a not in self._robot_bodies):
+            if (a in bodies and b not in self._robot_bodies) or (
+                    b in bodies and a not in self._robot_bodies):
                 total += float(np.linalg.norm(info.contact_force()))
         return total
 
     def _hand_force(self, context) -> float:
-        """|F| of every point contact between the hand and a body that is not the robot's (N;
-        the plant's contact model is "point" by default), 0 without contact results. The
-        hand touching the robot itself is an obstacle, not the target."""
-        if not self._contact_port.HasValue(context):
-            return 0.0
-        results = self._contact_port.Eval(context)
-        total = 0.0
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            a, b = info.bodyA_index(), info.bodyB_index()
-            other = b if a == self._hand_body else a if b == self._hand_body else None
-            if other is not None and other not in self._robot_bodies:
-                total += float(np.linalg.norm(info.contact_force()))
-        return total
+        return self._contact_force(context, self._hand_bodies)
+
+    def _arm_force(self, context) -> float:
+        return self._contact_force(context, self._arm_bodies)
 
     # ------------------------------------------------------------------ events
     def _measured(self, context) -> tuple[np.ndarray, np.ndarray]:
