@@ -17,7 +17,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import QueryObject
 from pydrake.multibody.plant import ContactResults
-from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
@@ -237,7 +237,11 @@ class JacobianTransposeIntegrator(LeafSystem):
             "query_object", AbstractValue.Make(QueryObject()))
         self._command_port = self.DeclareAbstractInputPort(
             "operator_command", AbstractValue.Make(OperatorCommand("stop", 0)))
-        self._geometry_body: dict = {}          # filled lazily: GeometryId -> BodyIndex
+        # Constant for the system's life: which body each collision geometry belongs to.
+        self._geometry_body = {g: plant.get_body(BodyIndex(b)).index()
+                               for b in range(plant.num_bodies())
+                               for g in plant.GetCollisionGeometriesForBody(
+                                   plant.get_body(BodyIndex(b)))}
         n = self._n
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(_Goal()))
@@ -634,13 +638,6 @@ class JacobianTransposeIntegrator(LeafSystem):
             phase="blocked" if blocked else phase,
             q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
 
-    def _body_of(self, inspector, geometry_id):
-        body = self._geometry_body.get(geometry_id)
-        if body is None:
-            body = self._plant.GetBodyFromFrameId(inspector.GetFrameId(geometry_id)).index()
-            self._geometry_body[geometry_id] = body    # a constant map, not state
-        return body
-
     def _repulsion(self, context, q_full, exempt_hand: bool):
         """(dq, minimum clearance m, "arm body/obstacle" of each push): Jᵀ of each arm body's
         closest point times its push, k(d) = repulsion_gain·((ρ − d)/(ρ − d_safe))² along the
@@ -656,7 +653,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         dq = np.zeros(self._n)
         clearance, repelled = None, set()
         for pair in query.ComputeSignedDistancePairwiseClosestPoints(rho):
-            a, b = self._body_of(inspector, pair.id_A), self._body_of(inspector, pair.id_B)
+            a, b = self._geometry_body[pair.id_A], self._geometry_body[pair.id_B]
             p_G, normal = pair.p_ACa, pair.nhat_BA_W          # normal points from B to A
             geometry = pair.id_A
             if b in self._arm_bodies and a not in self._arm_bodies:
