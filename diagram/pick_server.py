@@ -47,10 +47,13 @@ as ``u = x / w * W - 0.5``, and a 3-D pick of a cloud point (x, y, z) in the lef
 as ``u = fx * x / z + cx``; both land on the pixel under the cursor.
 
 Transport: http.server, one thread per connection, at most ``max_handlers`` at once (another
-waits up to BUSY_WAIT s for one to finish, else it gets 503); a request must arrive within
-``request_deadline`` s of its first byte (else 408); idle connections close after IDLE_TIMEOUT,
-and while more than half the handlers are in use every answer closes its connection, so that
-keep-alive viewers do not hold handlers that others wait for.
+waits, in a list and not in a thread, up to BUSY_WAIT s for one to finish, else it gets 503);
+a request must arrive within ``request_deadline`` s of its first byte (else 408, also for a
+body shorter than its Content-Length); idle connections close after IDLE_TIMEOUT, and while
+more than half the handlers are in use every answer closes its connection, so that keep-alive
+viewers do not hold handlers that others wait for. A closed connection lingers (its late
+input read and dropped, at most LINGER_TIME s, all in one thread) so that the answer is not
+lost to a reset.
 """
 
 from __future__ import annotations
@@ -64,7 +67,7 @@ import logging
 import math
 import re
 import secrets
-import select
+import selectors
 import socket
 import sys
 import threading
@@ -94,6 +97,7 @@ MAX_HANDLERS = 32               # connections served at once
 REQUEST_DEADLINE = 5.0          # s from a request's first byte to its last
 IDLE_TIMEOUT = 10.0             # s a connection may wait for a request or for a read of its answer
 BUSY_WAIT = 0.25                # s a new connection waits for a free handler before a 503
+MAX_WAITING = 256               # connections waiting for a handler (beyond: 503 at once)
 CLICK_FIELDS = ("u", "v", "stamp")
 TOKEN_HEADER = "X-Pickreach-Token"
 TOKEN_PARAMETER = "token"
@@ -108,7 +112,8 @@ _STATIC_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 _METHOD_TOKEN = re.compile(r"[!#$%&'*+.^_`|~0-9A-Za-z-]{1,32}")
 _CONTENT_LENGTH = re.compile(r"[0-9]{1,18}")
 _TOKEN = re.compile(r"[A-Za-z0-9._~-]{1,256}")  # needs no escaping in a URL or a header
-_LINGER_BYTES = 1 << 20  # before closing, read and drop up to this much unread input
+LINGER_TIME = 2.0               # s a closed connection's late input is read and dropped
+MAX_LINGERING = 256             # connections lingering at once (beyond: closed at once)
 
 
 class RequestError(Exception):
@@ -573,7 +578,9 @@ def _json_bytes(payload: object) -> bytes:
 
 
 class _Server(ThreadingHTTPServer):
-    """One daemon thread per connection, at most ``pick.max_handlers`` at once."""
+    """One daemon thread per connection, at most ``pick.max_handlers`` at once. A connection
+    that finds them all busy waits (in a list, not in a thread: the accepting thread never
+    blocks) up to BUSY_WAIT s for a handler to finish and take it, else it gets 503."""
 
     daemon_threads = True
     allow_reuse_address = True
@@ -583,27 +590,73 @@ class _Server(ThreadingHTTPServer):
         if ":" in pick._host:
             self.address_family = socket.AF_INET6
         self.pick = pick
-        self._slots = threading.BoundedSemaphore(pick.max_handlers)
+        self._active = 0  # handler threads running
+        self._waiting: collections.deque[tuple[float, socket.socket, object]] = (
+            collections.deque())
         self._connections: set[socket.socket] = set()
         self._connections_lock = threading.Lock()
+        self.closer = _LingeringCloser()
         super().__init__((pick._host, pick._port), _Handler)
 
-    def process_request(self, request, client_address) -> None:
-        if not self._slots.acquire(timeout=BUSY_WAIT):
-            _answer_busy(request, self.pick.max_handlers)
-            self.shutdown_request(request)
-            return
+    @property
+    def handlers_active(self) -> int:
         with self._connections_lock:
-            self._connections.add(request)
-        super().process_request(request, client_address)
+            return self._active
+
+    def process_request(self, request, client_address) -> None:
+        with self._connections_lock:
+            start = self._active < self.pick.max_handlers
+            if start:
+                self._active += 1
+                self._connections.add(request)
+            elif len(self._waiting) < MAX_WAITING:
+                self._waiting.append((time.monotonic() + BUSY_WAIT, request, client_address))
+                return
+        if start:
+            super().process_request(request, client_address)
+        else:
+            self._refuse(request)
 
     def process_request_thread(self, request, client_address) -> None:
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            with self._connections_lock:
-                self._connections.discard(request)
-            self._slots.release()
+        """Serves the connection, then the oldest waiting one, ... until none waits."""
+        while True:
+            try:
+                super().process_request_thread(request, client_address)
+            finally:
+                with self._connections_lock:
+                    self._connections.discard(request)
+                    nxt = self._waiting.popleft() if self._waiting else None
+                    if nxt is None:
+                        self._active -= 1
+                    else:
+                        self._connections.add(nxt[1])
+            if nxt is None:
+                return
+            _, request, client_address = nxt
+
+    def service_actions(self) -> None:
+        """On the accepting thread, every poll: 503 for the connections that waited too long."""
+        now = time.monotonic()
+        expired = []
+        with self._connections_lock:
+            while self._waiting and self._waiting[0][0] <= now:
+                expired.append(self._waiting.popleft()[1])
+        for request in expired:
+            self._refuse(request)
+
+    def _refuse(self, request) -> None:
+        _answer_busy(request, self.pick.max_handlers)
+        self.shutdown_request(request)
+
+    def shutdown_request(self, request) -> None:
+        # Closing with unread input resets the connection, which can destroy the answer before
+        # the client reads it: the closer half-closes it and drops what still comes, for at
+        # most LINGER_TIME s, in its one thread (no handler waits for a slow client to go).
+        self.closer.close(request)
+
+    def server_close(self) -> None:
+        super().server_close()
+        self.closer.stop()
 
     def crowded(self) -> bool:
         """More than half the handlers in use: answers close their (keep-alive) connection."""
@@ -614,6 +667,10 @@ class _Server(ThreadingHTTPServer):
         """End open (keep-alive) connections so their threads finish after stop()."""
         with self._connections_lock:
             connections = list(self._connections)
+            waiting = [request for _, request, _ in self._waiting]
+            self._waiting.clear()
+        for request in waiting:
+            self._refuse(request)
         for connection in connections:
             try:
                 connection.shutdown(socket.SHUT_RDWR)
@@ -629,20 +686,111 @@ class _Server(ThreadingHTTPServer):
 
 
 def _answer_busy(sock: socket.socket, limit: int) -> None:
-    """503 on the accepting thread: take what the client has sent so far (waiting at most
-    50 ms for it), so that closing does not reset the connection under the answer."""
+    """503 on the accepting thread, without waiting: the closer then drains the connection."""
     body = _json_bytes({"error": f"the server is busy: {limit} connections are being served; "
                                  f"retry shortly"})
     head = (f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
             f"Content-Length: {len(body)}\r\nRetry-After: 1\r\nConnection: close\r\n\r\n")
     try:
         sock.setblocking(False)
-        if select.select([sock], [], [], 0.05)[0]:
-            sock.recv(65536)
-        sock.send(head.encode("ascii") + body)
-        sock.shutdown(socket.SHUT_WR)
+        sock.send(head.encode("ascii") + body)  # a few hundred bytes: fits a new socket's buffer
     except OSError:
         pass
+
+
+class _LingeringCloser:
+    """Closes finished connections gracefully in one thread: shuts down their sending side,
+    reads and drops whatever the client still sends until it closes too or LINGER_TIME
+    passes, then closes. At most MAX_LINGERING at once; beyond that the oldest is closed."""
+
+    def __init__(self) -> None:
+        self._selector = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._selector.register(self._wake_r, selectors.EVENT_READ)
+        self._lock = threading.Lock()
+        self._incoming: list[socket.socket] = []
+        self._deadlines: dict[socket.socket, float] = {}  # insertion order: oldest first
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="PickServer:closer", daemon=True)
+        self._thread.start()
+
+    @property
+    def lingering(self) -> int:
+        with self._lock:
+            return len(self._deadlines) + len(self._incoming)
+
+    def close(self, sock: socket.socket) -> None:
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            return
+        with self._lock:
+            if self._stopped:
+                sock.close()
+                return
+            self._incoming.append(sock)
+        try:
+            self._wake_w.send(b"x")
+        except OSError:  # the wake-up pipe is full: the loop is awake anyway
+            pass
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass
+        self._thread.join(timeout=LINGER_TIME + 1.0)
+
+    def _drop(self, sock: socket.socket) -> None:
+        self._deadlines.pop(sock, None)
+        try:
+            self._selector.unregister(sock)
+        except (KeyError, ValueError):
+            pass
+        sock.close()
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                incoming, self._incoming = self._incoming, []
+                stopped = self._stopped
+            now = time.monotonic()
+            for sock in incoming:
+                self._deadlines[sock] = now + LINGER_TIME
+                self._selector.register(sock, selectors.EVENT_READ)
+            while len(self._deadlines) > MAX_LINGERING:
+                self._drop(next(iter(self._deadlines)))
+            for sock, deadline in list(self._deadlines.items()):
+                if stopped or deadline <= now:
+                    self._drop(sock)
+            if stopped:
+                break
+            timeout = min(self._deadlines.values(), default=now + 1.0) - now
+            for key, _ in self._selector.select(max(timeout, 0.0)):
+                sock = key.fileobj
+                if sock is self._wake_r:
+                    try:
+                        while self._wake_r.recv(4096):
+                            pass
+                    except OSError:
+                        pass
+                    continue
+                try:
+                    if not sock.recv(65536):
+                        self._drop(sock)  # the client closed too
+                except BlockingIOError:
+                    pass
+                except OSError:
+                    self._drop(sock)
+        self._selector.close()
+        self._wake_r.close()
+        self._wake_w.close()
 
 
 class _RequestTimeout(Exception):
@@ -692,7 +840,6 @@ class _Handler(BaseHTTPRequestHandler):
         self.rfile.close()  # StreamRequestHandler's reader: replaced by one with a deadline
         self._reader = _DeadlineReader(self.connection, self.server.pick.request_deadline)
         self.rfile = io.BufferedReader(self._reader)
-        self._linger = False
 
     def __getattr__(self, name: str):
         # Every method, also unknown ones, reaches _dispatch, which answers 405 or 400.
@@ -728,17 +875,6 @@ class _Handler(BaseHTTPRequestHandler):
             super().finish()
         except OSError:
             pass
-        # Closing with unread input resets the connection, which can destroy the answer
-        # before the client reads it: half-close, and read what the client still sends.
-        try:
-            if self._linger:
-                self.connection.shutdown(socket.SHUT_WR)
-                self.connection.settimeout(1.0)
-                received = 0
-                while received < _LINGER_BYTES and (chunk := self.connection.recv(65536)):
-                    received += len(chunk)
-        except OSError:
-            pass
 
     def version_string(self) -> str:
         return self.server_version
@@ -766,7 +902,6 @@ class _Handler(BaseHTTPRequestHandler):
               headers: Mapping[str, str] | None = None) -> None:
         if not self.close_connection and self.server.crowded():
             self.close_connection = True  # free this handler for a connection that waits
-        self._linger = self.close_connection
         self.send_response(code)
         for key, value in {"Content-Type": content_type, "Content-Length": str(len(body)),
                            "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",

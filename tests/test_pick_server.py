@@ -20,6 +20,7 @@ import os
 import re
 import select
 import socket
+import threading
 import time
 from dataclasses import dataclass
 
@@ -670,6 +671,63 @@ def test_a_request_dribbled_slower_than_the_deadline_gets_408_json(queue, start)
             reply = read_answer(slow)
         assert_json_error(reply, 408, mentions="not complete within 0.5 s")
         assert reply.headers["connection"] == "close"
+        assert request(server, "GET", "/api/status").status == 200
+        assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(30)
+def test_a_body_shorter_than_its_content_length_gets_408_json_at_the_deadline(queue):
+    with PickServer(click_queue=queue, port=0, request_deadline=0.3) as server:
+        wait_until_serving(server)
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as short:
+            # 100 bytes announced, one sent, the socket kept open: only the deadline ends it.
+            short.sendall(b"POST /api/click HTTP/1.1\r\n" + allowed(server)
+                          + b"Content-Length: 100\r\n\r\n{")
+            reply = read_answer(short)
+        assert_json_error(reply, 408, mentions="not complete within 0.3 s")
+        assert reply.headers["connection"] == "close"
+        assert len(queue) == 0
+        assert request(server, "GET", "/api/status").status == 200
+        assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(60)
+def test_a_trickle_flood_holds_no_more_threads_than_the_pool_and_each_gets_json(queue):
+    """96 sockets each trickle header lines (the next one only after reading that no answer has
+    come): the handler threads stay within max_handlers, every socket is answered with JSON,
+    408 past the deadline or 503 when no handler came free, none is closed silently."""
+    n, limit = 96, 16
+    with PickServer(click_queue=queue, port=0, max_handlers=limit,
+                    request_deadline=0.3) as server:
+        wait_until_serving(server)
+        threads_before = threading.active_count()
+        socks = [socket.create_connection(("127.0.0.1", server.port), timeout=10)
+                 for _ in range(n)]
+        answers: dict[socket.socket, Reply] = {}
+        most_handlers = most_threads = 0
+        try:
+            for sock in socks:
+                sock.sendall(b"GET /api/status HTTP/1.1\r\n")
+            while len(answers) < n:
+                waiting = [sock for sock in socks if sock not in answers]
+                most_handlers = max(most_handlers, server._httpd.handlers_active)
+                most_threads = max(most_threads, threading.active_count() - threads_before)
+                for sock in select.select(waiting, [], [], 0.2)[0]:
+                    answers[sock] = read_answer(sock)
+                for sock in waiting:  # one more header line to those not answered
+                    if sock not in answers and not select.select([sock], [], [], 0)[0]:
+                        sock.sendall(b"X-Trickle: 1\r\n")
+        finally:
+            for sock in socks:
+                sock.close()
+        statuses = collections.Counter(reply.status for reply in answers.values())
+        print("answers:", dict(statuses), "most handlers:", most_handlers, "most threads:",
+              most_threads)
+        for reply in answers.values():
+            assert_json_error(reply, 408, 503)
+        assert statuses[408] >= limit and statuses[408] + statuses[503] == n
+        assert most_handlers <= limit
+        assert most_threads <= limit  # the closer thread was started with the server
         assert request(server, "GET", "/api/status").status == 200
         assert server.internal_errors == 0
 
