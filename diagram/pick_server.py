@@ -34,6 +34,10 @@ Routes (every error answer is JSON ``{"error": "..."}``, a 4xx, or 503 when busy
 ``/api/status``       GET     JSON: the published status, plus last_pick, last_pick_seq
                               (0 before any), picks (the last PICKS_SHOWN, oldest first), ...
 ``/api/config``       GET     JSON: the Meshcat URLs the page's 3-D view connects to
+``/api/probe``        GET     ``?u=&v=&stamp=``: what a click there would pick, computed by the
+                              selector's own ``robust_pick`` in the published cloud of that
+                              stamp, with the point in ``pelvis`` through the published
+                              X_pelvis_camera of that stamp (the page's hover readout)
 ``/api/click``        POST    JSON ``{"u": col, "v": row, "stamp": s}`` -> the pick's result
 ``/api/stop``         POST    the arm holds where it is now (until a new goal or undo)
 ``/api/undo``         POST    the arm goes back to the goal before the current one
@@ -84,8 +88,9 @@ import cv2
 import numpy as np
 
 from diagram.click_queue import ClickQueue
-from diagram.config import ServerConfig
-from diagram.types import Click, OperatorCommand
+from diagram.config import SelectorConfig, ServerConfig
+from diagram.systems.click_selector import STAMP_TOLERANCE, robust_pick
+from diagram.types import Click, OperatorCommand, OrganizedCloud
 
 _log = logging.getLogger(__name__)
 
@@ -103,6 +108,8 @@ TOKEN_HEADER = "X-Pickreach-Token"
 TOKEN_PARAMETER = "token"
 LONG_POLL_WAIT = 2.0            # s a GET /api/frame?after=S waits for a newer frame
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+PROBE_FRAMES = 30               # frames kept for GET /api/probe (3 s at 10 Hz)
+MAX_PROBES = 2                  # probes computed at once (beyond: 503)
 
 _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8", ".json": "application/json",
@@ -298,7 +305,9 @@ class PickServer:
                  port: int = ServerConfig.port, meshcat_url: str | None = None,
                  cloud_path: str | None = None, click_timeout: float = ServerConfig.click_timeout,
                  max_handlers: int = MAX_HANDLERS, request_deadline: float = REQUEST_DEADLINE,
-                 token: str | None = None, log_requests: bool = False) -> None:
+                 token: str | None = None, log_requests: bool = False,
+                 selector_config: SelectorConfig | None = None, block_size: int = 5,
+                 standoff: float = 0.08) -> None:
         if not isinstance(click_queue, ClickQueue):
             raise TypeError(f"click_queue must be a ClickQueue, got {type(click_queue).__name__}")
         if not (isinstance(port, int) and 0 <= port <= 65535):
@@ -322,6 +331,12 @@ class PickServer:
         self.max_handlers = max_handlers
         self.request_deadline = float(request_deadline)
         self.log_requests = log_requests
+        # The probe picks exactly as the selector does: its config, the stereo block size.
+        self._selector_config = selector_config or SelectorConfig()
+        self._block_size = int(block_size)
+        self._standoff = float(standoff)
+        self._frames: collections.deque[_FrameRecord] = collections.deque(maxlen=PROBE_FRAMES)
+        self._probes = threading.BoundedSemaphore(MAX_PROBES)
         self._lock = threading.Lock()
         self._cloud = _ImageSlot(".png", [cv2.IMWRITE_PNG_COMPRESSION, 1], "image/png")
         self._left = _ImageSlot(".jpg", [cv2.IMWRITE_JPEG_QUALITY, 85], "image/jpeg")
@@ -425,17 +440,34 @@ class PickServer:
     # ---- called from the simulation thread -------------------------------------------------
 
     def publish_frame(self, cloud_image_rgba: np.ndarray, stamp: float,
-                      left_image_rgb: np.ndarray | None = None) -> None:
+                      left_image_rgb: np.ndarray | None = None, *,
+                      cloud: OrganizedCloud | None = None, X_WC: object = None,
+                      X_pelvis_camera: object = None) -> None:
         """Store the latest cloud image (RGBA or RGB uint8), its capture stamp (simulation
         seconds) and optionally the left camera image (RGB, RGBA or gray uint8) of that stamp.
-        The arrays are copied; encoding happens later in the HTTP threads."""
+        The arrays are copied; encoding happens later in the HTTP threads.
+
+        ``cloud`` (the OrganizedCloud the image shows, not modified afterwards), ``X_WC`` and
+        ``X_pelvis_camera`` (the camera's pose in world and in pelvis at ``stamp``, as a
+        RigidTransform or 4x4 array) let GET /api/probe answer what a click would pick; the
+        last PROBE_FRAMES are kept."""
         stamp = float(stamp)
         if not math.isfinite(stamp):
             raise ValueError(f"stamp={stamp!r} must be a finite number of seconds")
-        cloud = _as_image("cloud_image_rgba", cloud_image_rgba, (4, 3))
+        cloud_image = _as_image("cloud_image_rgba", cloud_image_rgba, (4, 3))
         left = None if left_image_rgb is None else _as_image(
             "left_image_rgb", left_image_rgb, (3, 4, 1))
-        self._cloud.publish(cloud, stamp)
+        if cloud is not None:
+            if not isinstance(cloud, OrganizedCloud):
+                raise TypeError(f"cloud must be an OrganizedCloud, got {type(cloud).__name__}")
+            if abs(cloud.header.stamp - stamp) > STAMP_TOLERANCE:
+                raise ValueError(f"cloud is stamped {cloud.header.stamp!r}, the frame {stamp!r}")
+            record = _FrameRecord(stamp, cloud, _pose_matrix("X_WC", X_WC),
+                                  _pose_matrix("X_pelvis_camera", X_pelvis_camera))
+            with self._lock:
+                if not self._frames or abs(self._frames[-1].stamp - stamp) > STAMP_TOLERANCE:
+                    self._frames.append(record)
+        self._cloud.publish(cloud_image, stamp)
         if left is not None:
             self._left.publish(left, stamp)
 
@@ -486,6 +518,52 @@ class PickServer:
                 f"queued; the simulation has not answered within {self.click_timeout:g} s")}
         return 200, jsonable(result)
 
+    def _frame_record(self, stamp: float) -> _FrameRecord | None:
+        with self._lock:
+            frames = list(self._frames)
+        best = min(frames, key=lambda f: abs(f.stamp - stamp), default=None)
+        return best if best is not None and abs(best.stamp - stamp) <= STAMP_TOLERANCE else None
+
+    def probe(self, u: float, v: float, stamp: float) -> dict:
+        """What a click at (u, v) on the image stamped ``stamp`` would pick: ``robust_pick`` in
+        that published cloud (the selector's function and settings), the point and normal also
+        in pelvis. RequestError for a stamp not kept or a pixel outside the image."""
+        record = self._frame_record(stamp)
+        if record is None:
+            with self._lock:
+                kept = [f.stamp for f in self._frames]
+            if not kept:
+                raise RequestError(503, "no stereo cloud has been published for probing yet",
+                                   {"Retry-After": "1"})
+            raise RequestError(404, f"no cloud stamped {stamp!r} is kept for probing: the "
+                                    f"{len(kept)} kept cover [{kept[0]!r}, {kept[-1]!r}] s")
+        cloud = record.cloud
+        w, h = cloud.width, cloud.height
+        if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+            raise RequestError(400, f"pixel (u={u!r}, v={v!r}) is outside the {w}x{h} image: u "
+                                    f"must be in [-0.5, {w - 0.5}), v in [-0.5, {h - 0.5})")
+        result = robust_pick(cloud, Click(u, v, image_stamp=stamp, source="probe"),
+                             self._selector_config, self._block_size)
+        iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
+        out: dict = {"u": u, "v": v, "stamp": record.stamp, "pixel": [iu, iv],
+                     "stereo_here": bool(np.isfinite(cloud.xyz[iv, iu, 2])),
+                     "accepted": result.accepted, "reason": result.reason,
+                     "frame": cloud.header.frame_id, "point": None, "depth": None,
+                     "uncertainty": result.uncertainty, "support": result.support,
+                     "normal": None, "normal_source": result.normal_source,
+                     "normal_sigma_deg": result.normal_sigma_deg, "standoff": self._standoff,
+                     "pelvis_frame": "pelvis", "point_pelvis": None, "normal_pelvis": None,
+                     "X_WC": record.X_WC, "X_pelvis_camera": record.X_pelvis_camera}
+        if result.accepted:
+            p = np.asarray(result.point.point, dtype=float)
+            n = np.asarray(result.normal, dtype=float)
+            out.update(point=p, depth=float(p[2]), normal=n / np.linalg.norm(n))
+            if record.X_pelvis_camera is not None:
+                X = record.X_pelvis_camera
+                out["point_pelvis"] = X[:3, :3] @ p + X[:3, 3]
+                out["normal_pelvis"] = X[:3, :3] @ out["normal"]
+        return jsonable(out)  # type: ignore[return-value]
+
     def _status_snapshot(self) -> dict:
         with self._lock:
             status = dict(self._status)
@@ -525,6 +603,22 @@ class PickServer:
     def _note_internal_error(self) -> None:
         with self._lock:
             self._internal_errors += 1
+
+
+class _FrameRecord(collections.namedtuple("_FrameRecord", "stamp cloud X_WC X_pelvis_camera")):
+    """A published frame's cloud and camera poses (4x4 or None), for probing."""
+
+
+def _pose_matrix(name: str, X: object) -> np.ndarray | None:
+    """A 4x4 float copy of a RigidTransform (or 4x4 array), or None."""
+    if X is None:
+        return None
+    as_matrix = getattr(X, "GetAsMatrix4", None)
+    matrix = np.array(as_matrix() if callable(as_matrix) else X, dtype=float)
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        raise ValueError(f"{name} must be a RigidTransform or a finite 4x4 array, got shape "
+                         f"{matrix.shape}")
+    return matrix
 
 
 def allowed_hosts(host: str, port: int) -> tuple[str, ...]:
@@ -960,7 +1054,8 @@ class _Handler(BaseHTTPRequestHandler):
                     "/api/frame": lambda: self._get_image(pick._cloud, "cloud image", query),
                     "/api/left": lambda: self._get_image(pick._left, "left camera image", query),
                     "/api/status": lambda: self._send_json(200, pick._status_snapshot()),
-                    "/api/config": lambda: self._send_json(200, pick._config())}
+                    "/api/config": lambda: self._send_json(200, pick._config()),
+                    "/api/probe": lambda: self._get_probe(query)}
             if path in gets or path.startswith("/static/"):
                 allowed, answer = ("GET", "HEAD"), gets.get(path, lambda: self._get_static(path))
             elif path == "/api/click":
@@ -972,7 +1067,8 @@ class _Handler(BaseHTTPRequestHandler):
             else:
                 raise RequestError(404, f"no resource at {path[:80]!r}; the API is /, "
                                         f"/static/<name>, /api/frame, /api/left, /api/status, "
-                                        f"/api/config, /api/click, /api/stop, /api/undo")
+                                        f"/api/config, /api/probe, /api/click, /api/stop, "
+                                        f"/api/undo")
             if self.command not in allowed:
                 raise RequestError(405, f"method {self.command} is not allowed on {path}; use "
                                         f"{' or '.join(allowed)}", {"Allow": ", ".join(allowed)})
@@ -1102,8 +1198,34 @@ class _Handler(BaseHTTPRequestHandler):
         version, stamp, body = encoded
         etag = f'"{self.server.pick._instance}-{version}"'
         headers = {"X-Stamp": repr(stamp), "ETag": etag}
+        record = self.server.pick._frame_record(stamp) if slot is self.server.pick._cloud else None
+        if record is not None and record.X_WC is not None:  # the view: X_WC, row-major 3x4
+            headers["X-Camera-Pose"] = ",".join(f"{x:.6g}" for x in record.X_WC[:3].ravel())
         fresh = etag in (self.headers.get("If-None-Match") or "")
         self._send(304 if fresh else 200, b"" if fresh else body, slot.content_type, headers)
+
+    def _get_probe(self, query: Mapping[str, list[str]]) -> None:
+        values = []
+        for name, what in (("u", "column"), ("v", "row"), ("stamp", "the image's X-Stamp, s")):
+            given = query.get(name)
+            try:
+                value = float(given[-1]) if given and len(given) == 1 else math.nan
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                shown = "missing" if not given else repr(given[-1][:40])
+                raise RequestError(400, f"{name}={shown}: /api/probe needs ?u=&v=&stamp=, each one "
+                                        f"finite number ({name} = {what})")
+            values.append(value)
+        pick = self.server.pick
+        if not pick._probes.acquire(blocking=False):
+            raise RequestError(503, f"{MAX_PROBES} probes are being computed; ask again after "
+                                    f"the answer to the last one", {"Retry-After": "1"})
+        try:
+            answer = pick.probe(*values)
+        finally:
+            pick._probes.release()
+        self._send_json(200, answer)
 
     def _post_click(self, body: bytes) -> None:
         if "Content-Length" not in self.headers:

@@ -10,14 +10,17 @@ stereo cloud in the 3-D view): the right hand reaches for that point.
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import time
 
+import numpy as np
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import BuiltDiagram, build_diagram
 from diagram.config import Config
 from diagram.pick_server import PickServer
+from diagram.systems.transform_store import TransformError
 from examples.common import (
     EventLog,
     StopSignals,
@@ -26,15 +29,27 @@ from examples.common import (
     config_from_flags,
 )
 
+CAMERA_FRAME = "left_camera_optical_frame"
+BASE_FRAME = "pelvis"
+RATE_WINDOW = 2.0   # wall seconds over which the page's achieved rates are measured
 
-def page_status(built: BuiltDiagram, context) -> dict:
+
+def _transforms(built: BuiltDiagram, context):
+    store = built.systems.get("transforms")
+    return None if store is None else store.transforms_output_port().Eval(
+        store.GetMyContextFromRoot(context))
+
+
+def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict:
     """What the page's /api/status shows, read from the diagram's output ports."""
     out: dict = {"sim_time": context.get_time(), "cloud_path": built.config.meshcat.cloud_path}
+    if rates is not None:
+        out["rates"] = rates
     stereo = built.systems.get("stereo")
     if stereo is not None:
         k = stereo.intrinsics
         out["camera"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
-                         "height": k.height}
+                         "height": k.height, "frame": CAMERA_FRAME}
     reach = built.systems.get("reach")
     if reach is not None:
         rs = reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
@@ -43,20 +58,48 @@ def page_status(built: BuiltDiagram, context) -> dict:
             "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
             "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
             "palm_error", "normal_pelvis", "pregrasp_pelvis")}
+        out["arm"]["arrive_tolerance"] = built.config.reach.arrive_tolerance
         out["goal"] = rs.goal_pelvis
-        out["goal_frame"] = "pelvis"
+        out["goal_frame"] = BASE_FRAME
+        out["goal_stamp"] = rs.goal_stamp
         out["hand_error"] = rs.palm_error     # the controlled point to the picked point
+        # The goal in the camera frame as the frames stood at the goal's stamp (the pick's).
+        buffer = _transforms(built, context)
+        if rs.goal_pelvis is not None and rs.goal_stamp is not None and buffer is not None:
+            try:
+                X = buffer.lookup(CAMERA_FRAME, BASE_FRAME, rs.goal_stamp)
+                out["goal_camera"] = X.multiply(np.asarray(rs.goal_pelvis, float))
+                out["goal_camera_frame"] = CAMERA_FRAME
+            except TransformError:
+                pass
     return out
 
 
 class PagePublisher:
-    """Hands the page the newest stereo frame, every new pick result (in order) and the status
-    after each chunk of simulated time."""
+    """Hands the page the newest stereo frame (with its cloud and the camera's pose in world
+    and pelvis at its stamp, for the hover probe), every new pick result (in order) and the
+    status after each chunk of simulated time, with the achieved stereo rate and realtime
+    factor over the last RATE_WINDOW wall seconds."""
 
     def __init__(self, built: BuiltDiagram, server: PickServer) -> None:
         self._built = built
         self._server = server
         self._frame_index = None
+        self._samples: collections.deque = collections.deque()  # (wall, sim, frames)
+        self._frames = 0
+
+    def rates(self, sim_time: float, wall: float | None = None) -> dict:
+        wall = time.perf_counter() if wall is None else wall
+        samples = self._samples
+        samples.append((wall, sim_time, self._frames))
+        while len(samples) > 2 and wall - samples[1][0] >= RATE_WINDOW:
+            samples.popleft()
+        w0, t0, f0 = samples[0]
+        span = wall - w0
+        if span <= 0:
+            return {"stereo_hz": None, "realtime_factor": None, "window_s": 0.0}
+        return {"stereo_hz": (self._frames - f0) / span,
+                "realtime_factor": (sim_time - t0) / span, "window_s": span}
 
     def publish(self, context, new_picks: list[dict]) -> None:
         built, server = self._built, self._server
@@ -65,11 +108,30 @@ class PagePublisher:
             frame = stereo.frame(stereo.GetMyContextFromRoot(context))
             if frame.index >= 0 and frame.index != self._frame_index:
                 self._frame_index = frame.index
-                server.publish_frame(frame.cloud_rgba, frame.cloud.header.stamp,
-                                     frame.left_rgba[:, :, :3])
+                self._frames += 1
+                stamp = frame.cloud.header.stamp
+                X_pelvis_camera = None
+                buffer = _transforms(built, context)
+                if buffer is not None:
+                    try:
+                        X_pelvis_camera = buffer.lookup(BASE_FRAME, CAMERA_FRAME, stamp)
+                    except TransformError:
+                        pass
+                server.publish_frame(frame.cloud_rgba, stamp, frame.left_rgba[:, :, :3],
+                                     cloud=frame.cloud, X_WC=frame.X_WC,
+                                     X_pelvis_camera=X_pelvis_camera)
         if new_picks:
             server.publish_picks(new_picks)
-        server.publish_status(page_status(built, context))
+        server.publish_status(page_status(built, context, self.rates(context.get_time())))
+
+
+def look_from_the_head_camera(built: BuiltDiagram, context) -> None:
+    """Meshcat's view from just in front of the left camera, along its optical axis, so that a
+    shift-click on what the cameras see lands where the operator looks."""
+    plant = built.plant
+    X_WC = plant.GetFrameByName(CAMERA_FRAME).CalcPoseInWorld(plant.GetMyContextFromRoot(context))
+    p, z_axis = X_WC.translation(), X_WC.rotation().matrix()[:, 2]
+    built.meshcat.SetCameraPose(camera_in_world=p + 0.05 * z_axis, target_in_world=p + z_axis)
 
 
 def statuses(built: BuiltDiagram, context):
@@ -137,12 +199,12 @@ def _run(args, stop: StopSignals) -> int:
           f"{cfg.stereo.rate_hz:g} Hz)", flush=True)
     built = build_diagram(cfg, pipelined_stereo=not args.synchronous_stereo)
     meshcat = built.meshcat
-    # Look over the robot's right shoulder at the controls.
-    meshcat.SetCameraPose([-0.9, -1.1, 1.9], [0.45, -0.1, 0.8])
     try:
         server = PickServer(click_queue=built.click_queue, host=args.host, port=args.port,
                             meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout,
-                            cloud_path=cfg.meshcat.cloud_path, token=args.token)
+                            cloud_path=cfg.meshcat.cloud_path, token=args.token,
+                            selector_config=cfg.selector, block_size=cfg.stereo.block_size,
+                            standoff=cfg.reach.standoff)
     except ValueError as e:
         print(f"--token: {e}", file=sys.stderr)
         return 2
@@ -169,6 +231,7 @@ def _run(args, stop: StopSignals) -> int:
         if args.record and visualizer is not None:
             visualizer.StartRecording()
         simulator.Initialize()
+        look_from_the_head_camera(built, context)
         publisher = PagePublisher(built, server)
         log = EventLog()
         chunk = 0.05

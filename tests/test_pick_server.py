@@ -63,6 +63,11 @@ STATUS = {"goal": {"frame": "pelvis", "xyz": [0.45, -0.25, 0.1]}, "hand_error": 
                      "cy": INTRINSICS.cy, "width": W, "height": H}}
 
 
+# The camera in pelvis: 90° about z, then a shift (what the examples' loop publishes).
+X_PELVIS_CAMERA = np.array([[0.0, -1.0, 0.0, 0.1], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.3],
+                            [0.0, 0.0, 0.0, 1.0]])
+
+
 # ---- a synthetic stereo head ---------------------------------------------------------------
 
 def synthetic_cloud(stamp: float) -> OrganizedCloud:
@@ -157,7 +162,8 @@ class StereoSim:
             self._last_frame = k
             cloud = synthetic_cloud(t)
             self.consumer.remember(cloud)
-            self.server.publish_frame(cloud_image(cloud), t, left_image(cloud))
+            self.server.publish_frame(cloud_image(cloud), t, left_image(cloud), cloud=cloud,
+                                      X_pelvis_camera=X_PELVIS_CAMERA)
         picks = self.consumer.resolve_clicks(self.queue)
         if picks:
             self.server.publish_picks(picks)
@@ -770,6 +776,39 @@ CLICK = b'{"u": 40, "v": 20, "stamp": 0.1}'
 
 
 @pytest.mark.timeout(30)
+def test_probe_answers_what_the_selectors_robust_pick_gives_with_the_point_in_pelvis(server,
+                                                                                    sim):
+    from diagram.config import SelectorConfig
+    from diagram.systems.click_selector import robust_pick
+
+    sim.step(2)
+    stamp = sim.time
+    reply = request(server, "GET", f"/api/probe?u=40.3&v=20.6&stamp={stamp!r}")
+    assert reply.status == 200, reply.body
+    probe = reply.json()
+    expected = robust_pick(synthetic_cloud(stamp), Click(40.3, 20.6, image_stamp=stamp),
+                           SelectorConfig())
+    assert probe["accepted"] and probe["stereo_here"] and probe["pixel"] == [40, 21]
+    assert probe["point"] == pytest.approx(expected.point.point.tolist(), abs=1e-12)
+    assert probe["support"] == expected.support and probe["depth"] == probe["point"][2]
+    assert probe["frame"] == FRAME and probe["pelvis_frame"] == "pelvis"
+    p = np.array(probe["point"])
+    assert probe["point_pelvis"] == pytest.approx(
+        (X_PELVIS_CAMERA[:3, :3] @ p + X_PELVIS_CAMERA[:3, 3]).tolist())
+    red = request(server, "GET", f"/api/probe?u=2&v=20&stamp={stamp!r}").json()
+    assert red["stereo_here"] is False and red["accepted"] is False
+    assert_json_error(request(server, "GET", f"/api/probe?u={W}&v=1&stamp={stamp!r}"), 400,
+                      mentions=f"u must be in [-0.5, {W - 0.5})")
+    assert_json_error(request(server, "GET", "/api/probe?u=1&v=1&stamp=0.05"), 404,
+                      mentions="no cloud stamped 0.05")
+    assert_json_error(request(server, "GET", f"/api/probe?u=1&stamp={stamp!r}"), 400,
+                      mentions="v=missing")
+    assert_json_error(request(server, "GET", f"/api/probe?u=nan&v=1&stamp={stamp!r}"), 400,
+                      mentions="u='nan'")
+    assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(30)
 def test_a_rebinding_host_is_refused_for_the_page_the_api_and_a_click(server, sim, queue):
     sim.step()
     port = server.port
@@ -924,7 +963,8 @@ def test_request_path_and_click_body_rules():
 
 # ---- a property test: 1000+ generated malformed requests ----------------------------------
 
-GET_ROUTES = ["/", "/index.html", "/api/frame", "/api/left", "/api/status", "/api/config"]
+GET_ROUTES = ["/", "/index.html", "/api/frame", "/api/left", "/api/status", "/api/config",
+              "/api/probe"]
 STATIC_FILES = sorted(f"/static/{p.name}" for p in WEB_DIR.iterdir() if p.is_file())
 KNOWN_PATHS = GET_ROUTES + STATIC_FILES + ["/api/click"]
 OTHER_METHODS = ["PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT", "PROPFIND", "BREW",
