@@ -49,6 +49,40 @@ def test_synthetic_shifted_plane_recovers_its_disparity_within_a_quarter_pixel(d
     assert ok.mean() >= 0.95
 
 
+def _slanted_plane_pair(h: int = 240, w: int = 400):
+    """A textured plane whose disparity d = 30.2 + 0.004·u + 0.006·v px takes every fractional
+    part across the image (left pixel u sees texture(u); the right camera sees that point at
+    u - d), and its true disparity per left pixel."""
+    big = _texture(h, w + 120, seed=5)
+    u = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    v = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    a, b, c = 0.004, 0.006, 30.2
+    left = cv2.remap(big, u, v, cv2.INTER_CUBIC)
+    right = cv2.remap(big, (u + c + b * v) / np.float32(1 - a), v, cv2.INTER_CUBIC)
+    return left, right, c + a * u + b * v
+
+
+def test_refinement_removes_pixel_locking_on_a_slanted_plane():
+    left, right, truth = _slanted_plane_pair()
+    inner = (slice(10, -10), slice(80, -10))
+    true_hist = np.histogram(truth[inner] % 1, 10, (0, 1))[0] / truth[inner].size
+    seen = {}
+    for name, iterations in (("sgbm", 0), ("refined", 1)):
+        d = match_stereo(left, right, 64, block_size=5, refine_iterations=iterations)[inner]
+        ok = np.isfinite(d)
+        err = np.abs(d - truth[inner])[ok]
+        hist = np.histogram(d[ok] % 1, 10, (0, 1))[0] / ok.sum()
+        seen[name] = (ok.mean(), np.mean(err <= 0.25), 0.5 * np.abs(hist - true_hist).sum())
+        print(f"{name}: valid {ok.mean():.1%}, within 0.25 px {seen[name][1]:.1%}, fractional "
+              f"parts {np.round(hist, 3)}, distance to the truth's {seen[name][2]:.3f}")
+    (_, sgbm_within, sgbm_tv), (valid, within, tv) = seen["sgbm"], seen["refined"]
+    assert valid >= 0.99
+    assert within >= 0.98 and within >= sgbm_within + 0.05
+    # Fractional parts as flat as the truth's: SGBM's pile up near whole pixels.
+    assert sgbm_tv > 0.3
+    assert tv < 0.1
+
+
 def test_uniform_pair_gives_nan_almost_everywhere():
     grey = np.full((200, 320, 3), 140, np.uint8)
     disp = match_stereo(grey, grey.copy(), 64)

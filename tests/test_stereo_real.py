@@ -65,12 +65,20 @@ def test_ours_keeps_the_density_and_bad_2_of_stock_sgbm(scores):
     assert ours["bad-2"] <= stock["bad-2"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15: the sub-pixel refinement is not gated yet; "
-                   "it moves pixels by up to 1 px and doubles bad-1 on this pair")
 def test_ours_does_no_harm_against_stock_sgbm_on_the_motorcycle(scores):
+    """Issue 15's targets, all in one run: the gated sub-pixel refinement included."""
     stock, ours = scores["stock"], scores["ours"]
+    assert ours["density"] >= REAL_TARGET_DENSITY
     assert ours["bad-1"] <= stock["bad-1"]
+    assert ours["bad-2"] <= stock["bad-2"]
     assert ours["median"] <= stock["median"]
+
+
+def test_the_gated_refinement_keeps_the_texture_stage_errors(scores):
+    """Where the refinement acts it must not add gross errors: bad-1 within 0.2 points of the
+    texture stage alone (7.00%; ungated it was 20.4%)."""
+    assert scores["ours"]["bad-1"] <= scores["texture only"]["bad-1"] + 0.002
+    assert scores["ours"]["median"] <= scores["texture only"]["median"]
 
 
 def test_noise_estimate_follows_added_noise_not_texture(pair):

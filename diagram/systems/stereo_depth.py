@@ -80,8 +80,11 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
     - Sub-pixel: SGBM's parabola-fit disparity is biased towards whole pixels ("pixel
       locking"); ``refine_iterations`` Gauss-Newton steps of windowed intensity alignment
       (``refine_subpixel``) remove that bias and SGBM 3-way's depth bias on surfaces whose
-      disparity changes with the row (its vertical path runs from above only). This stage is
-      not yet gated: on the Middlebury pair it raises bad-1 (see benchmarks/bench_stereo.py).
+      disparity changes with the row (its vertical path runs from above only). A pixel keeps
+      the refined value only where the step stays in SGBM's basin (≤ REFINE_BASIN px), lowers
+      the window's cost, and the window's gradients are strong enough that noise σ moves the
+      step by at most REFINE_MAX_STD px; elsewhere SGBM's own value stays. On the Middlebury
+      motorcycle this does no harm against stock SGBM (benchmarks/bench_stereo.py, table 3).
     """
     left_rgb = _check_image("left_rgb", left_rgb)
     right_rgb = _check_image("right_rgb", right_rgb)
@@ -114,14 +117,17 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
     invalid = raw < (min_disparity * 16)
     # SGBM marks the left border it cannot search as min_disparity - 1; also drop zero disparity.
     invalid |= disparity <= max(min_disparity, 0)
-    if texture_threshold > 0:
+    sigma = None
+    if texture_threshold > 0 or refine_iterations > 0:
         sigma = estimate_noise_sigma(left) if noise_sigma is None else float(noise_sigma)
         sigma = max(sigma, QUANTIZATION_SIGMA)
+    if texture_threshold > 0:
         std = local_std(left, TEXTURE_WINDOW)
         invalid |= std * std < texture_threshold * sigma * sigma
     disparity[invalid] = np.nan
     if refine_iterations > 0:
-        disparity = refine_subpixel(left, right, disparity, block_size, refine_iterations)
+        disparity = refine_subpixel(left, right, disparity, REFINE_WINDOW, refine_iterations,
+                                    noise_sigma=sigma)
     return disparity
 
 
@@ -131,6 +137,15 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
 # flat surfaces still fail the test.
 TEXTURE_WINDOW = 13
 QUANTIZATION_SIGMA = 1.0 / math.sqrt(12.0)
+
+# Sub-pixel stage: its window (px; its own, not SGBM's block: 3x3 is too few pixels for a
+# sub-pixel fit on a real pair), and its gates: the refined value may move at most REFINE_BASIN
+# px from SGBM's (the parabola's half-width: beyond it SGBM's cost curve had another minimum),
+# and noise of σ may move the step by at most REFINE_MAX_STD px (σ·√(2/Σg'²), g' the window's
+# zero-mean gradients), well below SGBM's own sub-pixel error.
+REFINE_WINDOW = 7
+REFINE_BASIN = 0.5
+REFINE_MAX_STD = 0.05
 
 
 def estimate_noise_sigma(gray: np.ndarray) -> float:
@@ -154,44 +169,66 @@ def estimate_noise_sigma(gray: np.ndarray) -> float:
 
 
 def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray,
-                    block_size: int = 5, iterations: int = 1) -> np.ndarray:
+                    window: int = REFINE_WINDOW, iterations: int = 1, *,
+                    noise_sigma: float | None = None, max_step: float = REFINE_BASIN,
+                    max_std: float = REFINE_MAX_STD) -> np.ndarray:
     """Gauss-Newton refinement of a disparity map by 1-D intensity alignment in a window.
 
-    For each pixel, δ = −Σ g·r / Σ g² over the block, with r = L(u) − R(u − d) and g the
-    horizontal gradient of the warped right image; d += δ (|δ| ≤ 1 px per step). A refinement
-    is kept only where it fits the window better than SGBM's value (at depth edges and on
-    strongly slanted patches the fronto-parallel model does not hold); NaN stays NaN.
+    Per pixel, over the window² block, with r = L(u) − R(u − d) and g the horizontal gradient
+    of the warped right image, both less their block means (so a brightness offset between the
+    cameras does not bias the step): δ = −Σ g·r / Σ g², d += δ (|δ| ≤ 1 px per step).
+
+    The refined value is kept only where it helps, otherwise the input value stays (NaN stays
+    NaN): it is at most ``max_step`` px from the input, the block's zero-mean squared
+    difference is lower than at the input, and image noise of ``noise_sigma`` grey levels
+    (estimated from the left image when None) moves δ by at most ``max_std`` px
+    (σ·√(2/Σg²)): weak gradients give a noisy step, worse than SGBM's parabola.
     """
     left = left_gray.astype(np.float32)
     right = right_gray.astype(np.float32)
     h, w = left.shape
     valid = np.isfinite(disparity)
+    if iterations <= 0 or not valid.any():
+        return disparity
+    if noise_sigma is None:
+        noise_sigma = max(estimate_noise_sigma(left_gray), QUANTIZATION_SIGMA)
     d = np.where(valid, disparity, 0).astype(np.float32)
+    start = d
     xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
-    k = (block_size, block_size)
-    grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     # Rectified pair: rows map to themselves; only the column map changes.
     ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    k = (window, window)
+    n = float(window * window)
+    grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+
+    def block_sum(x: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(x, -1, k, normalize=False)
+
+    def residual(disp: np.ndarray) -> np.ndarray:
+        warped = cv2.remap(right, xs - disp, ys, cv2.INTER_CUBIC,
+                           borderMode=cv2.BORDER_REPLICATE)
+        return left - warped
+
+    def cost(r: np.ndarray) -> np.ndarray:      # zero-mean sum of squared differences
+        sr = block_sum(r)
+        return block_sum(r * r) - sr * sr / n
+
     start_cost = None
-    start = d
     for _ in range(iterations):
-        map_x = xs - d
-        warped = cv2.remap(right, map_x, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        g = cv2.remap(grad_right, map_x, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        r = left - warped
+        r = residual(d)
+        g = cv2.remap(grad_right, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if start_cost is None:
-            start_cost = cv2.boxFilter(r * r, -1, k, normalize=False)
-        num = cv2.boxFilter(g * r, -1, k, normalize=False)
-        den = cv2.boxFilter(g * g, -1, k, normalize=False)
+            start_cost = cost(r)
+        sg = block_sum(g)
+        num = block_sum(g * r) - sg * block_sum(r) / n
+        den = block_sum(g * g) - sg * sg / n
         with np.errstate(divide="ignore", invalid="ignore"):
             # R(u - d - δ) ≈ R(u - d) - δ·g, so minimising Σ(r + δ·g)² gives δ = -Σg·r/Σg².
             step = np.where(den > 1e-3, -num / den, 0.0).astype(np.float32)
         d = d + np.clip(step, -1.0, 1.0)
-    if start_cost is None:
-        return disparity
-    warped = cv2.remap(right, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    end_cost = cv2.boxFilter((left - warped) ** 2, -1, k, normalize=False)
-    better = (np.abs(d - start) <= 1.0) & (end_cost < start_cost)
+    step_std = noise_sigma * np.sqrt(2.0 / np.maximum(den, 1e-6))
+    better = ((np.abs(d - start) <= max_step) & (step_std <= max_std)
+              & (cost(residual(d)) < start_cost))
     return np.where(valid & better, d, disparity).astype(np.float32)
 
 
