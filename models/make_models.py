@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from models.geometry import (
@@ -43,11 +42,9 @@ from models.geometry import (
     shifter_handle_center,
     wheel_point,
 )
+from models.textures import make_textures
 
 HERE = Path(__file__).resolve().parent
-TEXTURES = HERE / "textures"
-# Texture side (px). 256 renders ~25% faster than 512 in VTK here, with the same stereo yield.
-TEXTURE_SIZE = 256
 MESHES = HERE / "meshes"
 
 # Robot dimensions (m, kg).
@@ -57,45 +54,6 @@ UPPER_ARM = 0.34
 FOREARM = 0.34
 BASELINE = 0.07                      # MultiSense SL stereo baseline
 CAMERA_IN_HEAD = (0.10, 0.0, 0.08)   # the point midway between the two optical centres
-
-
-# ----------------------------------------------------------------------------------- textures
-def _noise_texture(rng: np.random.Generator, size: int, base_bgr: tuple[int, int, int],
-                   contrast: float) -> np.ndarray:
-    """Multi-scale blob noise around a base colour: features at several scales for matching."""
-    acc = np.zeros((size, size), np.float32)
-    for cells, weight in ((8, 0.5), (32, 0.8), (96, 1.0), (size // 2, 0.6)):
-        small = rng.standard_normal((cells, cells)).astype(np.float32)
-        acc += weight * cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
-    acc = (acc - acc.mean()) / (acc.std() + 1e-6)
-    img = np.empty((size, size, 3), np.float32)
-    for c in range(3):
-        img[..., c] = base_bgr[c] * (1.0 + contrast * acc)
-    return np.clip(img, 0, 255).astype(np.uint8)
-
-
-def make_textures() -> dict[str, str]:
-    TEXTURES.mkdir(exist_ok=True)
-    rng = np.random.default_rng(2013)
-    # Grey noise: the SDF's diffuse colour multiplies the texture in the camera image, and is what
-    # Meshcat shows (it draws primitives untextured), so the colour lives in the SDF.
-    specs = {
-        # name: (grey level, relative contrast)
-        "dash_panel": (190, 0.40),
-        "wheel_grip": (210, 0.45),
-        "shifter_brown": (200, 0.35),
-        "pedal_rubber": (190, 0.45),
-        "robot_knee": (200, 0.30),
-        "robot_arm": (200, 0.30),
-        "console": (190, 0.35),
-    }
-    out = {}
-    for name, (grey, contrast) in specs.items():
-        bgr = (grey, grey, grey)
-        path = TEXTURES / f"{name}.png"
-        cv2.imwrite(str(path), _noise_texture(rng, TEXTURE_SIZE, bgr, contrast))
-        out[name] = f"textures/{name}.png"
-    return out
 
 
 # ----------------------------------------------------------------------------------- meshes
@@ -114,7 +72,7 @@ def make_steering_wheel_mesh(ring_radius: float = WHEEL_RIM_RADIUS,
                          f"{tube_radius * math.sin(b):.6f}")
     for i in range(n_major + 1):
         for j in range(n_minor + 1):
-            lines.append(f"vt {4.0 * i / n_major:.6f} {j / n_minor:.6f}")
+            lines.append(f"vt {i / n_major:.6f} {j / n_minor:.6f}")   # once around (no wrap)
     for i in range(n_major + 1):
         a = 2 * math.pi * i / n_major
         for j in range(n_minor + 1):
@@ -330,15 +288,16 @@ def make_robot(tex: dict[str, str]) -> str:
 # The controls' positions (WHEEL_CENTER, SHIFTER_BASE, ...) are in models/geometry.py, shared
 # with the scene's named targets.
 def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
-    uniform = (0.62, 0.62, 0.6, 1)      # untextured: stereo fails here, as in the seed
+    uniform = (0.62, 0.62, 0.6, 1)      # untextured on purpose: stereo fails here, as in the seed
     roof = (0.85, 0.85, 0.83, 1)
     parts = []
     g = parts.append
-    g(_geom("floor", "box", (1.6, 1.6, 0.04), ((0.3, 0, -0.02), (0, 0, 0)), uniform))
+    mat, fabric = (0.30, 0.30, 0.31, 1), (0.45, 0.47, 0.52, 1)     # textured (models/textures.py)
+    g(_geom("floor", "box", (1.6, 1.6, 0.04), ((0.3, 0, -0.02), (0, 0, 0)), mat, tex["floor_mat"]))
     g(_geom("seat_base", "box", (0.5, 0.5, SEAT_TOP_Z), ((-0.05, 0, SEAT_TOP_Z / 2), (0, 0, 0)),
-            uniform))
+            fabric, tex["seat_fabric"]))
     g(_geom("seat_back", "box", (0.08, 0.5, 0.6), ((-0.30, 0, SEAT_TOP_Z + 0.3), (0, 0, 0)),
-            uniform))
+            fabric, tex["seat_fabric"]))
     dash_depth, dash_z0, dash_z1 = 0.30, DASH_BOTTOM_Z, DASH_TOP_Z
     g(_geom("dash_top", "box", (0.45, 1.4, 0.03),
             ((DASH_FACE_X + 0.2, 0, dash_z1 + 0.015), (0, 0, 0)), uniform))
@@ -380,7 +339,7 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
     g(_geom("steering_column", "cylinder", (0.03, col_len), (col_center, wheel_rpy),
             (0.3, 0.3, 0.32, 1), tex["console"]))
     g(_geom("wheel_hub", "cylinder", (WHEEL_HUB_RADIUS, WHEEL_HUB_LENGTH),
-            (WHEEL_CENTER, wheel_rpy), (0.35, 0.35, 0.37, 1), tex["wheel_grip"]))
+            (WHEEL_CENTER, wheel_rpy), (0.35, 0.35, 0.37, 1), tex["console"]))
     for k, ang in enumerate((0.0, 2.2, 4.1)):
         g(_geom(f"wheel_spoke{k}", "box", (0.17, 0.025, 0.012),
                 (wheel_point(ang, 0.085), _rpy_of_ry_rz(WHEEL_PITCH, ang)),
