@@ -43,17 +43,18 @@ from diagram.systems.stereo_depth import (  # noqa: E402
     depth_sigma,
     match_stereo,
 )
-from models.geometry import shifter_handle_center  # noqa: E402
+from models.geometry import SEAT_TOP_Z, shifter_handle_center  # noqa: E402
 
-TEXTURED_BODIES = ("dashboard", "steering_wheel")
-TEXTURELESS_BODIES = ("cabin",)
+TEXTURED_BODIES = ("dashboard", "steering_wheel")   # with the cabin's floor mat and seat
+TEXTURELESS_BODIES = ("cabin",)                     # less its floor mat and seat: the dash top,
+                                                    # firewall, roof and pillars (uniform)
 SHIFTER_BODY = "shifter"
 SHIFTER_HANDLE_RADIUS = 0.035      # m, the textured sphere on top of the untextured lever
 ERODE_PX = 5                       # px dropped along every label border (table 1)
 RANGE_BINS = ((0.5, 0.75), (0.75, 1.0), (1.0, 1.5))  # m, true depth
 EXTRA_BINS = ((0.4, 0.5),)         # m, nearer than the bins above (most of the steering wheel)
 DISPARITY_ERROR = 0.25             # px, Δd of the stereo limit Δz ≈ z²·Δd/(f·B)
-TARGET_VALID_TEXTURED = 0.80
+TARGET_VALID_TEXTURED = 0.85       # where the right camera sees the point within the search range
 TARGET_VALID_TEXTURELESS = 0.10
 TARGET_MEDIAN_REL = 0.005          # median |Δz| / z
 TARGET_FRAME_S = 0.100             # whole stereo frame at 1024x544
@@ -105,6 +106,50 @@ def body_masks(built: BuiltDiagram, labels: np.ndarray, names: Sequence[str],
             mask = cv2.erode(mask.astype(np.uint8), kernel) > 0
         out |= mask
     return out
+
+
+def cabin_textured(built: BuiltDiagram, xyz_true: np.ndarray, X_WC, labels: np.ndarray
+                   ) -> np.ndarray:
+    """Cabin pixels on its textured parts, told by the true point in the vehicle frame (the
+    world here): the floor mat (the floor's top face, z = 0) and the seat."""
+    cabin = labels == int(built.plant.GetBodyByName("cabin").index())
+    R, t = X_WC.rotation().matrix(), X_WC.translation()
+    p = xyz_true @ R.T + t
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    with np.errstate(invalid="ignore"):
+        floor = np.abs(z) < 0.005
+        seat = (x < 0.21) & (np.abs(y) < 0.26) & (z < SEAT_TOP_Z + 0.61) & ~floor
+    return cabin & (floor | seat)
+
+
+def surface_masks(built: BuiltDiagram, xyz_true: np.ndarray, X_WC, labels: np.ndarray,
+                  erode_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(textured, uniform) pixels, each part eroded by ``erode_px`` on its own."""
+    kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+
+    def erode(mask: np.ndarray) -> np.ndarray:
+        return cv2.erode(mask.astype(np.uint8), kernel) > 0 if erode_px > 0 else mask
+
+    mat = cabin_textured(built, xyz_true, X_WC, labels)
+    cabin = body_masks(built, labels, TEXTURELESS_BODIES, 0)
+    textured = body_masks(built, labels, TEXTURED_BODIES, erode_px) | erode(mat)
+    return textured, erode(cabin & ~mat)
+
+
+def seen_by_right(z_true: np.ndarray, focal: float, baseline: float, min_disparity: int,
+                  num_disparities: int) -> np.ndarray:
+    """Left pixels whose true point the right camera sees (not hidden behind a nearer surface:
+    no pixel further right in the row lands on or left of its right-image column) with a true
+    disparity inside the search range."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.where(np.isfinite(z_true) & (z_true > 0), focal * baseline / z_true, 0.0)
+    u = np.arange(z_true.shape[1], dtype=np.float64)[None, :]
+    right_u = u - d
+    # The least right-image column of the pixels to the right of each pixel.
+    after = np.minimum.accumulate(right_u[:, ::-1], axis=1)[:, ::-1]
+    nearest_after = np.concatenate([after[:, 1:], np.full((d.shape[0], 1), np.inf)], axis=1)
+    in_range = (d >= min_disparity) & (d < min_disparity + num_disparities) & (right_u >= 0)
+    return in_range & (right_u < nearest_after)
 
 
 class CpuWatch:
@@ -165,16 +210,18 @@ def coverage_rows(built: BuiltDiagram, frame: StereoFrame, xyz_true, labels, noi
     valid = np.isfinite(frame.cloud.xyz[..., 2])
     searchable = np.zeros(valid.shape, bool)
     searchable[:, cfg.min_disparity + cfg.num_disparities:] = True
+    k = camera_intrinsics(cfg)
+    seen = seen_by_right(xyz_true[..., 2], k.fx, cfg.baseline, cfg.min_disparity,
+                         cfg.num_disparities)
     raw_shifter = body_masks(built, labels, (SHIFTER_BODY,), 0)
     eroded_shifter = body_masks(built, labels, (SHIFTER_BODY,), ERODE_PX)
     raw_handle, raw_lever = shifter_parts(built, xyz_true, frame.X_WC, raw_shifter)
     er_handle, er_lever = shifter_parts(built, xyz_true, frame.X_WC, eroded_shifter)
+    raw_tex, raw_uni = surface_masks(built, xyz_true, frame.X_WC, labels, 0)
+    er_tex, er_uni = surface_masks(built, xyz_true, frame.X_WC, labels, ERODE_PX)
     surfaces = [
-        ("textured (dashboard+wheel)", body_masks(built, labels, TEXTURED_BODIES, 0),
-         body_masks(built, labels, TEXTURED_BODIES, ERODE_PX), "≥", TARGET_VALID_TEXTURED),
-        ("textureless (cabin)", body_masks(built, labels, TEXTURELESS_BODIES, 0),
-         body_masks(built, labels, TEXTURELESS_BODIES, ERODE_PX), "≤",
-         TARGET_VALID_TEXTURELESS),
+        ("textured (dash, wheel, mat)", raw_tex, er_tex, "≥", TARGET_VALID_TEXTURED),
+        ("uniform (cabin panels)", raw_uni, er_uni, "≤", TARGET_VALID_TEXTURELESS),
         ("shifter (all)", raw_shifter, eroded_shifter, "", None),
         ("  shifter handle (textured)", raw_handle, er_handle, "", None),
         ("  shifter lever (untextured)", raw_lever, er_lever, "", None),
@@ -182,16 +229,19 @@ def coverage_rows(built: BuiltDiagram, frame: StereoFrame, xyz_true, labels, noi
     rows = []
     for name, raw, eroded, sense, target in surfaces:
         inner = eroded & searchable
+        visible = eroded & seen
         f_all = valid[raw].mean() if raw.any() else math.nan
         f_inner = valid[inner].mean() if inner.any() else math.nan
+        f_seen = valid[visible].mean() if visible.any() else math.nan
         if target is None:
             tgt, ok = "-", "-"
         else:
             tgt = f"{sense} {target:.0%}"
-            passed = [(f >= target) if sense == "≥" else (f <= target) for f in (f_all, f_inner)]
+            passed = [(f >= target) if sense == "≥" else (f <= target)
+                      for f in (f_all, f_inner, f_seen)]
             ok = "/".join("yes" if p else "NO" for p in passed)
         rows.append([f"{noise:g}", name, f"{int(raw.sum())}", f"{f_all:.1%}", f"{int(inner.sum())}",
-                     f"{f_inner:.1%}", tgt, ok])
+                     f"{f_inner:.1%}", f"{int(visible.sum())}", f"{f_seen:.1%}", tgt, ok])
     return rows
 
 
@@ -201,7 +251,7 @@ def error_rows(built: BuiltDiagram, frame: StereoFrame, xyz_true, labels, noise:
     k = camera_intrinsics(cfg)
     z_st = frame.cloud.xyz[..., 2].astype(np.float64)
     z_tr = xyz_true[..., 2]
-    textured = body_masks(built, labels, TEXTURED_BODIES, ERODE_PX) & np.isfinite(z_tr)
+    textured = surface_masks(built, xyz_true, frame.X_WC, labels, ERODE_PX)[0] & np.isfinite(z_tr)
     use = textured & np.isfinite(z_st)
     rows = []
     everything = (EXTRA_BINS[0][0], RANGE_BINS[-1][1])
@@ -248,18 +298,23 @@ def accuracy_tables(noises: Sequence[float]) -> None:
         f"Table 1a. Valid stereo pixels per surface, {cfg.width}x{cfg.height}, "
         f"{cfg.mode}, block {cfg.block_size}, disparities {cfg.min_disparity}.."
         f"{band - 1}, texture threshold {cfg.texture_threshold:g}",
-        ["noise", "surface", "px all", "valid all", "px inner", "valid inner", "target", "ok"],
+        ["noise", "surface", "px all", "valid all", "px inner", "valid inner", "px seen",
+         "valid seen", "target", "ok"],
         coverage, left=2, notes=[
-            "'all': every pixel with the label; 'inner': the label eroded "
-            f"{ERODE_PX} px (11x11 square, per body)",
+            "'all': every pixel of the surface; 'inner': the surface eroded "
+            f"{ERODE_PX} px (11x11 square, per part)",
             f"and u >= {band} (SGBM cannot search the left {band} columns, so they are never "
-            "valid). ok = all/inner.",
+            "valid); 'seen': eroded, and the right camera",
+            "sees the true point (not hidden by a nearer surface) at a true disparity inside "
+            "the search range. ok = all/inner/seen.",
+            "Textured: dashboard body (face, console, pedals), wheel, the cabin's floor mat and "
+            "seat; uniform: the rest of the cabin.",
             "Shifter handle/lever split by the true point's distance to the handle sphere "
             "(no target).",
         ])
     print_table(
-        f"Table 1b. |Δz| = |z_stereo - z_true| on valid textured pixels (dashboard+wheel, each "
-        f"eroded {ERODE_PX} px), by true depth",
+        f"Table 1b. |Δz| = |z_stereo - z_true| on valid textured pixels (dashboard, wheel, "
+        f"floor mat, each eroded {ERODE_PX} px), by true depth",
         ["noise", "z bin (m)", "px textured", "px valid", "median z", "med |Δz| mm", "med rel",
          "p95 |Δz| mm", "p95 rel", "bias mm", "limit mm", "limit rel", "target", "ok"],
         errors, left=2, notes=[
