@@ -63,6 +63,7 @@ lost to a reset.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import hmac
 import http.client
 import io
@@ -90,6 +91,7 @@ import numpy as np
 from diagram.click_queue import ClickQueue
 from diagram.config import SelectorConfig, ServerConfig
 from diagram.systems.click_selector import STAMP_TOLERANCE, robust_pick
+from diagram.systems.stereo_depth import cloud_from_disparity
 from diagram.types import Click, OperatorCommand, OrganizedCloud
 
 _log = logging.getLogger(__name__)
@@ -108,7 +110,7 @@ TOKEN_HEADER = "X-Pickreach-Token"
 TOKEN_PARAMETER = "token"
 LONG_POLL_WAIT = 2.0            # s a GET /api/frame?after=S waits for a newer frame
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
-PROBE_FRAMES = 30               # frames kept for GET /api/probe (3 s at 10 Hz)
+PROBE_FRAMES = 200              # frames kept for GET /api/probe at most (and selector.history s)
 MAX_PROBES = 2                  # probes computed at once (beyond: 503)
 
 _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
@@ -337,6 +339,7 @@ class PickServer:
         self._standoff = float(standoff)
         self._frames: collections.deque[_FrameRecord] = collections.deque(maxlen=PROBE_FRAMES)
         self._probes = threading.BoundedSemaphore(MAX_PROBES)
+        self._restored: tuple[float, OrganizedCloud] | None = None  # the last probed cloud
         self._lock = threading.Lock()
         self._cloud = _ImageSlot(".png", [cv2.IMWRITE_PNG_COMPRESSION, 1], "image/png")
         self._left = _ImageSlot(".jpg", [cv2.IMWRITE_JPEG_QUALITY, 85], "image/jpeg")
@@ -449,8 +452,10 @@ class PickServer:
 
         ``cloud`` (the OrganizedCloud the image shows, not modified afterwards), ``X_WC`` and
         ``X_pelvis_camera`` (the camera's pose in world and in pelvis at ``stamp``, as a
-        RigidTransform or 4x4 array) let GET /api/probe answer what a click would pick; the
-        last PROBE_FRAMES are kept."""
+        RigidTransform or 4x4 array) let GET /api/probe answer what a click would pick. They are
+        kept as long as the selector keeps its clouds (``selector_config.history``), as it
+        keeps them: the disparity instead of the xyz (sharing the selector's arrays),
+        triangulated again, exactly, when probed."""
         stamp = float(stamp)
         if not math.isfinite(stamp):
             raise ValueError(f"stamp={stamp!r} must be a finite number of seconds")
@@ -462,11 +467,16 @@ class PickServer:
                 raise TypeError(f"cloud must be an OrganizedCloud, got {type(cloud).__name__}")
             if abs(cloud.header.stamp - stamp) > STAMP_TOLERANCE:
                 raise ValueError(f"cloud is stamped {cloud.header.stamp!r}, the frame {stamp!r}")
-            record = _FrameRecord(stamp, cloud, _pose_matrix("X_WC", X_WC),
+            kept = cloud if cloud.disparity is None else dataclasses.replace(
+                cloud, xyz=_NO_XYZ)
+            record = _FrameRecord(stamp, kept, _pose_matrix("X_WC", X_WC),
                                   _pose_matrix("X_pelvis_camera", X_pelvis_camera))
+            horizon = stamp - self._selector_config.history - STAMP_TOLERANCE
             with self._lock:
                 if not self._frames or abs(self._frames[-1].stamp - stamp) > STAMP_TOLERANCE:
                     self._frames.append(record)
+                while self._frames and self._frames[0].stamp < horizon:
+                    self._frames.popleft()
         self._cloud.publish(cloud_image, stamp)
         if left is not None:
             self._left.publish(left, stamp)
@@ -527,17 +537,18 @@ class PickServer:
     def probe(self, u: float, v: float, stamp: float) -> dict:
         """What a click at (u, v) on the image stamped ``stamp`` would pick: ``robust_pick`` in
         that published cloud (the selector's function and settings), the point and normal also
-        in pelvis. RequestError for a stamp not kept or a pixel outside the image."""
+        in pelvis; ``available`` False (with a reason) for a stamp not kept. RequestError(400)
+        for a pixel outside the image."""
         record = self._frame_record(stamp)
-        if record is None:
+        if record is None:  # an answer, not an error: the page may ask about any frame it shows
             with self._lock:
                 kept = [f.stamp for f in self._frames]
-            if not kept:
-                raise RequestError(503, "no stereo cloud has been published for probing yet",
-                                   {"Retry-After": "1"})
-            raise RequestError(404, f"no cloud stamped {stamp!r} is kept for probing: the "
-                                    f"{len(kept)} kept cover [{kept[0]!r}, {kept[-1]!r}] s")
-        cloud = record.cloud
+            reason = ("no stereo cloud has been published for probing yet" if not kept else
+                      f"no cloud stamped {stamp!r} is kept for probing: the {len(kept)} kept "
+                      f"cover [{kept[0]!r}, {kept[-1]!r}] s")
+            return {"u": u, "v": v, "stamp": stamp, "available": False, "accepted": False,
+                    "reason": reason}
+        cloud = self._restore(record)
         w, h = cloud.width, cloud.height
         if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
             raise RequestError(400, f"pixel (u={u!r}, v={v!r}) is outside the {w}x{h} image: u "
@@ -545,7 +556,7 @@ class PickServer:
         result = robust_pick(cloud, Click(u, v, image_stamp=stamp, source="probe"),
                              self._selector_config, self._block_size)
         iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
-        out: dict = {"u": u, "v": v, "stamp": record.stamp, "pixel": [iu, iv],
+        out: dict = {"u": u, "v": v, "stamp": record.stamp, "available": True, "pixel": [iu, iv],
                      "stereo_here": bool(np.isfinite(cloud.xyz[iv, iu, 2])),
                      "accepted": result.accepted, "reason": result.reason,
                      "frame": cloud.header.frame_id, "point": None, "depth": None,
@@ -563,6 +574,19 @@ class PickServer:
                 out["point_pelvis"] = X[:3, :3] @ p + X[:3, 3]
                 out["normal_pelvis"] = X[:3, :3] @ out["normal"]
         return jsonable(out)  # type: ignore[return-value]
+
+    def _restore(self, record: _FrameRecord) -> OrganizedCloud:
+        """The record's cloud with its xyz (the selector's triangulation, bit for bit)."""
+        c = record.cloud
+        if c.disparity is None:
+            return c
+        restored = self._restored
+        if restored is not None and restored[0] == record.stamp:
+            return restored[1]
+        cloud = cloud_from_disparity(c.header, c.disparity, c.rgb, c.intrinsics, c.baseline,
+                                     c.disparity_sigma)
+        self._restored = (record.stamp, cloud)
+        return cloud
 
     def _status_snapshot(self) -> dict:
         with self._lock:
@@ -603,6 +627,9 @@ class PickServer:
     def _note_internal_error(self) -> None:
         with self._lock:
             self._internal_errors += 1
+
+
+_NO_XYZ = np.empty((0, 0, 3), np.float32)
 
 
 class _FrameRecord(collections.namedtuple("_FrameRecord", "stamp cloud X_WC X_pelvis_camera")):

@@ -19,10 +19,15 @@ import math
 import os
 import re
 import select
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
+import urllib.parse
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -799,8 +804,8 @@ def test_probe_answers_what_the_selectors_robust_pick_gives_with_the_point_in_pe
     assert red["stereo_here"] is False and red["accepted"] is False
     assert_json_error(request(server, "GET", f"/api/probe?u={W}&v=1&stamp={stamp!r}"), 400,
                       mentions=f"u must be in [-0.5, {W - 0.5})")
-    assert_json_error(request(server, "GET", "/api/probe?u=1&v=1&stamp=0.05"), 404,
-                      mentions="no cloud stamped 0.05")
+    old = request(server, "GET", "/api/probe?u=1&v=1&stamp=0.05").json()
+    assert old["available"] is False and "no cloud stamped 0.05" in old["reason"]
     assert_json_error(request(server, "GET", f"/api/probe?u=1&stamp={stamp!r}"), 400,
                       mentions="v=missing")
     assert_json_error(request(server, "GET", f"/api/probe?u=nan&v=1&stamp={stamp!r}"), 400,
@@ -1268,6 +1273,14 @@ def page(browser):
     context.close()
 
 
+def open_page(page, url: str, preview: bool = True) -> None:
+    """Open the pick page; preview=False unticks "preview before executing" (a click is sent
+    at once, as scripts and the API do)."""
+    page.goto(url)
+    if not preview:
+        page.locator("#preview-toggle").uncheck()
+
+
 def shown_numbers(text: str) -> list[float]:
     return [float(x) for x in re.findall(r"[xyz] (-?\d+\.\d) mm", text)]
 
@@ -1278,7 +1291,7 @@ def test_browser_click_on_the_cloud_image_shows_the_accepted_point(server, sim, 
     from playwright.sync_api import expect
 
     sim.step(3)
-    page.goto(server.url)
+    open_page(page, server.url, preview=False)
     page.wait_for_function("() => window.pickreach && window.pickreach.state.displayedStamp"
                            " !== null && document.getElementById('cloud').naturalWidth > 0")
     shown = page.evaluate("() => window.pickreach.state.displayedStamp")
@@ -1348,7 +1361,7 @@ def test_browser_logs_a_pick_once_whether_its_answer_or_its_publication_comes_fi
     cloud = synthetic_cloud(0.1)
     server.publish_frame(cloud_image(cloud), 0.1, left_image(cloud))
     server.publish_status({"sim_time": 0.0, **STATUS})
-    page.goto(server.url)
+    open_page(page, server.url, preview=False)
     page.wait_for_function("() => document.getElementById('cloud').naturalWidth > 0")
     box = page.locator("#cloud").bounding_box()
     page.mouse.click(box["x"] + 40.5 * box["width"] / W, box["y"] + 20.5 * box["height"] / H)
@@ -1446,7 +1459,8 @@ def test_browser_shows_the_approach_phase_angle_force_and_times_in_words(server,
     box = phase.bounding_box()
     assert box["y"] + box["height"] <= 720 and box["x"] + box["width"] <= 1280
     cloud_box = page.locator("#cloud").bounding_box()
-    assert cloud_box["width"] > 400 and cloud_box["y"] + cloud_box["height"] < box["y"]
+    assert cloud_box["width"] > 400 and cloud_box["y"] + cloud_box["height"] <= 720
+    assert cloud_box["x"] + cloud_box["width"] <= box["x"]  # side by side, apart
 
     # The palm presses: the words, the angle at contact, the force and both times.
     server.publish_status({**STATUS, "sim_time": 4.0, "arm": {
@@ -1540,7 +1554,7 @@ def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, cons
                    point_size=0.01, stride=1)
         meshcat.SetCameraPose(camera_in_world=[-0.7, 0.0, 1.0], target_in_world=[1.0, 0.0, 1.0])
 
-        page.goto(server.url)
+        open_page(page, server.url, preview=False)
         page.wait_for_function(
             "(path) => window.pickreach && window.pickreach.findCloudObjects(path).length > 0"
             " && window.pickreach.cloudStamp(window.pickreach.findCloudObjects(path)[0]) !== null"
@@ -1636,7 +1650,7 @@ def test_browser_shift_click_on_the_real_stereo_cloud_is_accepted(page):
                                   valid.shape)
         assert density[v0, u0] > 0.9
 
-        page.goto(server.url)
+        open_page(page, server.url, preview=False)
         page.wait_for_function(
             "([path, stamp]) => { const c = window.pickreach.findCloudObjects(path);"
             " return c.length > 0 && window.pickreach.cloudStamp(c[0]) === stamp"
@@ -1791,3 +1805,217 @@ def test_browser_a_rebound_name_gets_neither_the_page_nor_the_api(server, sim, b
         chromium.close()
     refusals = server.refusals  # the four, and the browser's favicon requests
     assert set(refusals) == {"host"} and refusals["host"] >= 4, refusals
+
+
+# ---- the operator's page on the running example --------------------------------------------
+
+ROOT = Path(__file__).resolve().parent.parent
+SCREENSHOT_DIR = ROOT / "build" / "test-output"
+
+
+class RunningExample:
+    """python -m examples.hmi_reach as a child process, small images, any free port."""
+
+    def __init__(self) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "examples.hmi_reach", "--port", "0", "--resolution",
+             "640x360", "--duration", "300"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+            if line.startswith("Pick page:"):
+                self.url = line.split()[-1]
+                break
+        else:
+            raise AssertionError("the example exited early:\n" + "\n".join(self.lines))
+        # Keep reading its output so that a full pipe never stalls it.
+        self._reader = threading.Thread(target=lambda: self.lines.extend(
+            line.rstrip() for line in self.proc.stdout), daemon=True)
+        self._reader.start()
+        self.token = urllib.parse.parse_qs(urllib.parse.urlsplit(self.url).query)["token"][0]
+
+    def wait_for_frame(self) -> None:
+        """Until /api/frame has a frame (each try waits on the server's long poll)."""
+        parts = urllib.parse.urlsplit(self.url)
+        for _ in range(600):
+            connection = http.client.HTTPConnection(parts.hostname, parts.port, timeout=30)
+            try:
+                connection.request("GET", "/api/frame?after=-1", headers={
+                    TOKEN_HEADER: self.token})
+                if connection.getresponse().status == 200:
+                    return
+            finally:
+                connection.close()
+            assert self.proc.poll() is None, "\n".join(self.lines)
+        raise AssertionError("no frame reached the page")
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._reader.join(timeout=10)
+        return "\n".join(self.lines)
+
+
+def sim_time_reached(page, t: float) -> None:
+    """Wait (on the page's own status polls) until the simulation is at t s."""
+    page.wait_for_function("(t) => window.pickreach.state.status.sim_time >= t", arg=t,
+                           timeout=60_000)
+
+
+def mouse_at_pixel(page, u: float, v: float, size: tuple[int, int]) -> tuple[float, float]:
+    """The screen point over the centre of image pixel (u, v) of the cloud image."""
+    box = page.locator("#cloud").bounding_box()
+    return (box["x"] + (u + 0.5) * box["width"] / size[0],
+            box["y"] + (v + 0.5) * box["height"] / size[1])
+
+
+@pytest.mark.timeout(240)
+def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(browser):
+    """On the real example at 1280x720: the hover readout gives the point that a click on that
+    pixel then picks (within 1 mm, camera frame and pelvis); a previewed click shows its
+    target and is not sent; Esc drops it and the goal stays; Enter sends it and the arm moves;
+    accepted and rejected picks get their own markers; a screenshot is saved."""
+    from playwright.sync_api import expect
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from diagram.cameras import project_to_pixel
+    from diagram.ground_truth import visible_surface_point
+    from diagram.types import CameraIntrinsics
+
+    app = RunningExample()
+    app.wait_for_frame()
+    t_start = time.monotonic()
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    page = context.new_page()
+    page.set_default_timeout(60_000)
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
+    page.on("console", lambda m: errors.append(f"console {m.type}: {m.text}")
+            if m.type == "error" else None)
+    clicks: list[dict] = []
+    page.on("request", lambda r: clicks.append(r.post_data_json)
+            if r.url.endswith("/api/click") else None)
+    page.on("response", lambda r: errors.append(f"{r.status} {r.url}") if r.status >= 400
+            else None)
+    try:
+        page.goto(app.url)
+        page.wait_for_function(
+            "() => { const s = window.pickreach.state; return s.displayedStamp !== null"
+            " && s.displayedPose && s.status && s.status.camera && s.status.arm; }")
+        camera = page.evaluate("() => window.pickreach.state.status.camera")
+        size = (camera["width"], camera["height"])
+        pose = np.array(page.evaluate("() => window.pickreach.state.displayedPose")).reshape(3, 4)
+        X_WC = RigidTransform(RotationMatrix(pose[:, :3]), pose[:, 3])
+        k = CameraIntrinsics(width=camera["width"], height=camera["height"], fx=camera["fx"],
+                             fy=camera["fy"], cx=camera["cx"], cy=camera["cy"])
+
+        def pixel_of(target: str) -> tuple[int, int]:
+            u, v, _ = project_to_pixel(
+                X_WC, visible_surface_point(target, X_WC.translation()), k)
+            return math.floor(u + 0.5), math.floor(v + 0.5)
+
+        u0, v0 = pixel_of("shifter_handle")
+
+        # Hold the image still: the page's next frame request answers "no newer frame".
+        page.route("**/api/frame?*", lambda route: route.fulfill(status=204, headers={
+            "X-Stamp": urllib.parse.parse_qs(urllib.parse.urlsplit(route.request.url).query)[
+                "after"][0]}))
+        held: list[float] = []
+        for _ in range(2):  # the request already on its way may still bring a new frame
+            page.wait_for_event("requestfinished", lambda r: "/api/frame?" in r.url)
+            held.append(page.evaluate("() => window.pickreach.state.displayedStamp"))
+        stamp = held[-1]
+
+        x, y = mouse_at_pixel(page, u0, v0, size)
+        page.mouse.move(x, y)
+        page.wait_for_function(
+            "([u, v, s]) => { const h = window.pickreach.state.hover;"
+            " return h && h.pixel && h.pixel[0] === u && h.pixel[1] === v && h.stamp === s; }",
+            arg=[u0, v0, stamp])
+        hover = page.evaluate("() => window.pickreach.state.hover")
+        assert hover["accepted"] and hover["stereo_here"], hover
+        readout = page.locator("#hover-readout")
+        expect(readout).to_have_attribute("data-state", "point")
+        expect(readout).to_contain_text("left_camera_optical_frame: (")
+        expect(readout).to_contain_text("pelvis: (")
+        expect(page.locator("#magnifier")).to_be_visible()
+        print("hover:", hover["pixel"], hover["point"], hover["point_pelvis"],
+              hover["uncertainty"], hover["support"])
+
+        # Preview, then Esc: nothing is sent and the goal stays.
+        goal_seq = page.evaluate("() => window.pickreach.state.status.arm.goal_seq")
+        page.mouse.click(x, y)
+        panel = page.locator("#preview-panel")
+        expect(panel).to_have_attribute("data-state", "preview")
+        expect(page.locator("#preview-text")).to_contain_text("Enter executes")
+        page.keyboard.press("Escape")
+        expect(panel).to_have_attribute("data-state", "none")
+        t_esc = page.evaluate("() => window.pickreach.state.status.sim_time")
+        sim_time_reached(page, t_esc + 1.0)
+        assert page.evaluate("() => window.pickreach.state.status.arm.goal_seq") == goal_seq
+        assert clicks == []
+
+        # Preview, then Enter: the click is sent, picks the hovered point, the arm moves.
+        page.mouse.click(x, y)
+        expect(panel).to_have_attribute("data-state", "preview")
+        with page.expect_response("**/api/click") as answer:
+            page.keyboard.press("Enter")
+        result = answer.value.json()
+        assert clicks == [{"u": pytest.approx(u0, abs=0.05), "v": pytest.approx(v0, abs=0.05),
+                           "stamp": stamp}]
+        assert result["accepted"], result
+        gap_camera = np.linalg.norm(np.subtract(result["point"]["xyz"], hover["point"]))
+        page.wait_for_function("(n) => window.pickreach.state.status.arm.goal_seq > n",
+                               arg=goal_seq)
+        status = page.evaluate("() => window.pickreach.state.status")
+        gap_pelvis = np.linalg.norm(np.subtract(status["goal"], hover["point_pelvis"]))
+        print(f"hover vs click: {gap_camera * 1000:.4f} mm in the camera frame, "
+              f"{gap_pelvis * 1000:.4f} mm in pelvis")
+        assert gap_camera < 1e-3 and gap_pelvis < 1e-3
+        error0 = status["hand_error"]
+        page.wait_for_function(  # in simulated time: the error falls by 3 cm
+            "(e) => window.pickreach.state.status.hand_error < e - 0.03", arg=error0)
+        expect(page.locator("#arm-state")).to_have_text(re.compile("reaching|arrived"))
+        expect(page.locator("#arm-goal")).to_contain_text("pelvis:")
+        expect(page.locator("#arm-goal")).to_contain_text("left_camera_optical_frame:")
+        expect(page.locator("#arm-goal")).to_contain_text("s since the goal")
+        expect(page.locator("#rates")).to_have_text(re.compile(r"stereo \d+\.\d Hz"))
+
+        # A click beside the image's unmatched left border is rejected: an orange cross.
+        page.locator("#preview-toggle").uncheck()
+        with page.expect_response("**/api/click") as answer:
+            page.mouse.click(*mouse_at_pixel(page, 2, size[1] // 2, size))
+        assert answer.value.json()["accepted"] is False
+        marks = page.evaluate("() => window.pickreach.state.marks")
+        assert [m["accepted"] for m in marks] == [True, False]
+        page.locator("#preview-toggle").check()
+
+        # The screenshot: hover readout and magnifier over the pick, a new target previewed.
+        page.unroute("**/api/frame?*")
+        page.wait_for_function("(s) => window.pickreach.state.displayedStamp > s", arg=stamp)
+        page.mouse.click(*mouse_at_pixel(page, *pixel_of("steering_wheel_hub"), size))
+        rim = pixel_of("steering_wheel")
+        page.mouse.move(*mouse_at_pixel(page, rim[0], rim[1], size))
+        page.wait_for_function("() => window.pickreach.state.hover && "
+                               "window.pickreach.state.preview.probe")
+        SCREENSHOT_DIR.mkdir(parents=True, exist_ok=True)
+        shot = SCREENSHOT_DIR / "pick_page_1280x720.png"
+        page.screenshot(path=str(shot))
+        print(f"screenshot: {shot}; the page's part took {time.monotonic() - t_start:.1f} s")
+        assert page.evaluate("() => document.documentElement.scrollWidth") <= 1280
+        for selector in ("#cloud", "#hover-readout", "#preview-panel", "#arm-headline",
+                         "#error-plot", "#stop-button"):
+            box = page.locator(selector).bounding_box()
+            assert box["y"] + box["height"] <= 720, selector
+        assert errors == []
+    finally:
+        context.close()
+        output = app.stop()
+    assert "Traceback" not in output, output[-3000:]

@@ -11,7 +11,12 @@
   const PICK_TOLERANCE_PX = 6;    // a 3-D pick takes the cloud point nearest the cursor within this
   const FRONT_MARGIN_M = 0.05;    // ... among the points at most this far behind the nearest one
   const DRAG_PIXELS = 4;          // a pointer that moved further is a drag, not a click
-  const LOG_LENGTH = 12;
+  const LOG_LENGTH = 30;
+  const MARKS_SHOWN = 6;          // the last picks drawn on the image, fading with age
+  const VIEWS_KEPT = 100;         // camera poses of the frames shown, by stamp
+  const SAME_VIEW = 1e-3;         // poses closer than this (m, and rotation entries) are one view
+  const PLOT_SECONDS = 20;        // simulated seconds of hand error in the plot
+  const MAGNIFY = 8;              // magnifier: screen pixels per image pixel
 
   const $ = (id) => document.getElementById(id);
 
@@ -52,6 +57,12 @@
     instance: null,         // /api/status server_instance the picks belong to
     clicksSent: 0,
     viewer: null,
+    displayedPose: null,    // X_WC of the frame on screen (12 numbers, row-major 3x4) or null
+    views: new Map(),       // stamp -> X_WC of the frames shown
+    hover: null,            // the last /api/probe answer under the cursor
+    preview: null,          // {u, v, stamp, origin, probe}: a target waiting for Enter
+    marks: [],              // {u, v, stamp, accepted, seq}, newest last
+    errorSeries: [],        // [sim_time, hand_error] for the plot
   };
 
   // ---- formatting -------------------------------------------------------------------------
@@ -106,6 +117,7 @@
   function recordPick(pick) {
     if (!pick || !Number.isInteger(pick.seq) || state.loggedSeqs.has(pick.seq)) return;
     state.loggedSeqs.add(pick.seq);
+    addMark(pick);
     const [kind, text] = describePick(pick);
     const log = $("pick-log");
     const item = document.createElement("li");
@@ -139,13 +151,13 @@
     let shownUrl = null;
     let shownStamp = null;
 
-    function display(blob, stamp) {
+    function display(blob, stamp, pose) {
       return new Promise((resolve) => {
         const objectUrl = URL.createObjectURL(blob);
         img.onload = () => {
           if (shownUrl) URL.revokeObjectURL(shownUrl);
           shownUrl = objectUrl;
-          onShown(stamp, img.naturalWidth, img.naturalHeight);
+          onShown(stamp, img.naturalWidth, img.naturalHeight, pose);
           resolve(true);
         };
         img.onerror = () => {
@@ -166,8 +178,9 @@
         setConnection(true);
         if (response.status === 200) {
           const stamp = parseFloat(response.headers.get("X-Stamp"));
+          const pose = parsePose(response.headers.get("X-Camera-Pose"));
           const blob = await response.blob();
-          if (await display(blob, stamp)) {
+          if (await display(blob, stamp, pose)) {
             etag = response.headers.get("ETag");
             shownStamp = stamp;
           }
@@ -211,17 +224,27 @@
   document.getElementById("stop-button").addEventListener("click", () => sendCommand("stop"));
   document.getElementById("undo-button").addEventListener("click", () => sendCommand("undo"));
   document.addEventListener("keydown", (event) => {
-    if (event.target && ["INPUT", "TEXTAREA"].includes(event.target.tagName)) return;
+    const target = event.target;
+    if (target && ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName)
+        && target.type !== "checkbox") return;
     if (event.code === "Space") {
       event.preventDefault();
       sendCommand("stop");
     } else if (event.key === "u" || event.key === "U") {
       sendCommand("undo");
+    } else if (event.key === "Enter") {
+      if (target && target.tagName === "BUTTON") return;  // the focused button's own click
+      event.preventDefault();
+      executePreview();
+    } else if (event.key === "Escape") {
+      discardPreview();
     }
   });
 
   // ---- clicks -----------------------------------------------------------------------------
 
+  // The one place a pick is posted: a click on the image, a shift-click in the 3-D view, or an
+  // executed preview all end here.
   async function sendClick(u, v, stamp, origin) {
     const n = ++state.clicksSent;
     const [pu, pv] = pixelOf(u, v);
@@ -245,6 +268,75 @@
     }
   }
 
+  // A pick: sent at once, or, with "preview before executing", shown first (target, approach
+  // arrow, ghost palm in the 3-D view) until Enter / Execute sends it or Esc / Discard drops it.
+  function pick(u, v, stamp, origin) {
+    if ($("preview-toggle").checked) {
+      startPreview(u, v, stamp, origin);
+    } else {
+      sendClick(u, v, stamp, origin);
+    }
+  }
+
+  async function startPreview(u, v, stamp, origin) {
+    const preview = { u, v, stamp, origin, probe: null };
+    state.preview = preview;
+    showPreview();
+    const probe = await fetchProbe(u, v, stamp);
+    if (state.preview !== preview) return;  // replaced or discarded meanwhile
+    preview.probe = probe;
+    showPreview();
+  }
+
+  function executePreview() {
+    const preview = state.preview;
+    if (!preview) return;
+    state.preview = null;
+    showPreview();
+    sendClick(preview.u, preview.v, preview.stamp, preview.origin);
+  }
+
+  function discardPreview() {
+    if (!state.preview) return;
+    state.preview = null;
+    showPreview();
+    $("cloud-marker").hidden = true;
+  }
+
+  $("execute-button").addEventListener("click", executePreview);
+  $("discard-button").addEventListener("click", discardPreview);
+  $("preview-toggle").addEventListener("change", () => {
+    if (!$("preview-toggle").checked) discardPreview();
+  });
+
+  function showPreview() {
+    const preview = state.preview;
+    const panel = $("preview-panel");
+    $("execute-button").disabled = $("discard-button").disabled = !preview;
+    panel.dataset.state = preview ? "preview" : "none";
+    if (!preview) {
+      $("preview-text").textContent = $("preview-toggle").checked
+        ? "no target: click the cloud image (Enter then executes it)"
+        : "preview off: a click moves the arm at once";
+    } else {
+      const [pu, pv] = pixelOf(preview.u, preview.v);
+      const head = `target: pixel (${pu}, ${pv}) of ${seconds(preview.stamp)}`;
+      const probe = preview.probe;
+      let text;
+      if (!probe) text = `${head}, computing…`;
+      else if (probe.error) text = `${head}: ${probe.error}`;
+      else if (probe.available === false) text = `${head} (no preview: ${probe.reason}); Enter executes`;
+      else if (probe.accepted) {
+        text = `${head} → ${xyzText(probe.point_pelvis)} in ${probe.pelvis_frame}`
+          + `\napproach along ${vecText(probe.normal_pelvis)} (${probe.normal_source}), `
+          + `pre-grasp ${mm(probe.standoff)} mm out. Enter executes, Esc discards.`;
+      } else text = `${head}: would be rejected: ${probe.reason}`;
+      $("preview-text").textContent = text;
+    }
+    drawOverlay();
+    drawGhost();
+  }
+
   // A click: pointerdown and pointerup of the primary button close together. Pointer events
   // carry the cursor's fractional CSS position (a click event's offsetX is rounded).
   function watchClicks(element, wanted, onClick) {
@@ -261,26 +353,306 @@
     }, true);
   }
 
-  function onCloudClick(event) {
+  // Image coordinates of a pointer event, whatever the CSS scaling (the image has no border
+  // or padding): the cursor x CSS pixels from the left edge is x / width * naturalWidth pixels
+  // in, and pixel k spans [k, k + 1) of that, so u = that - 0.5 has pixel centres at integers.
+  function imageCoordinates(event) {
     const img = $("cloud");
     const size = state.displayedSize;
-    if (state.displayedStamp === null || !size || !img.clientWidth) {
-      showMessage("error", "No frame on screen yet; wait for the cloud image.");
-      return;
-    }
-    // Image coordinates whatever the CSS scaling (the image has no border or padding): the
-    // cursor x CSS pixels from the left edge is x / width * naturalWidth pixels in, and pixel
-    // k spans [k, k + 1) of that, so u = that - 0.5 has pixel centres at integers.
+    if (state.displayedStamp === null || !size || !img.clientWidth) return null;
     const rect = img.getBoundingClientRect();
     const x = event.clientX - rect.left;
     const y = event.clientY - rect.top;
-    const u = (x / rect.width) * size[0] - 0.5;
-    const v = (y / rect.height) * size[1] - 0.5;
+    // Within [-0.5, W - 0.5): the cursor on the last CSS pixel's far edge is still inside.
+    const inside = (c, n) => Math.min(Math.max(c, -0.5), n - 0.5 - 1e-6);
+    return { x, y, u: inside((x / rect.width) * size[0] - 0.5, size[0]),
+      v: inside((y / rect.height) * size[1] - 0.5, size[1]), rect };
+  }
+
+  function onCloudClick(event) {
+    const at = imageCoordinates(event);
+    if (!at) {
+      showMessage("error", "No frame on screen yet; wait for the cloud image.");
+      return;
+    }
     const marker = $("cloud-marker");
-    marker.style.left = `${x}px`;
-    marker.style.top = `${y}px`;
+    marker.style.left = `${at.x}px`;
+    marker.style.top = `${at.y}px`;
     marker.hidden = false;
-    sendClick(u, v, state.displayedStamp, "image");
+    pick(at.u, at.v, state.displayedStamp, "image");
+  }
+
+  // ---- hover: what a click there would pick -------------------------------------------------
+
+  async function fetchProbe(u, v, stamp) {
+    try {
+      const response = await api(`/api/probe?u=${u}&v=${v}&stamp=${stamp}`);
+      return await response.json();
+    } catch (error) {
+      return { error: `the probe could not be sent (${error.message})` };
+    }
+  }
+
+  // One probe in flight at a time; a move meanwhile is remembered and asked for next.
+  let probeBusy = false;
+  let probeWanted = null;
+  async function requestProbe(u, v, stamp) {
+    probeWanted = { u, v, stamp };
+    if (probeBusy) return;
+    probeBusy = true;
+    while (probeWanted) {
+      const ask = probeWanted;
+      probeWanted = null;
+      const probe = await fetchProbe(ask.u, ask.v, ask.stamp);
+      if (state.hoverActive) showHover(probe);
+    }
+    probeBusy = false;
+  }
+
+  function xyzText(p) {
+    return Array.isArray(p) && p.length === 3
+      ? `(${p.map((c) => (c * 1000).toFixed(1)).join(", ")}) mm` : "?";
+  }
+
+  function vecText(n) {
+    return Array.isArray(n) && n.length === 3 ? `(${n.map((c) => c.toFixed(3)).join(", ")})` : "?";
+  }
+
+  function showHover(probe) {
+    state.hover = probe;
+    const box = $("hover-readout");
+    if (!probe || probe.error || probe.available === false) {
+      box.dataset.state = "none";
+      box.textContent = probe ? probe.error || probe.reason : "";
+      return;
+    }
+    const [pu, pv] = probe.pixel;
+    const head = `pixel (${pu}, ${pv}) of ${seconds(probe.stamp)}`;
+    if (!probe.stereo_here) {
+      box.dataset.state = "nostereo";
+      box.textContent = `${head}\nno stereo here (red)`
+        + (probe.accepted ? `\na click would take the surface around it: ${xyzText(probe.point)} `
+          + `in ${probe.frame}, support ${probe.support}` : `\n${probe.reason}`);
+      return;
+    }
+    if (!probe.accepted) {
+      box.dataset.state = "rejected";
+      box.textContent = `${head}\na click here would be rejected:\n${probe.reason}`;
+      return;
+    }
+    box.dataset.state = "point";
+    const sigma = Number.isFinite(probe.normal_sigma_deg) ? ` ±${probe.normal_sigma_deg.toFixed(1)}°` : "";
+    box.textContent = [
+      `${head}, support ${probe.support} points`,
+      `${probe.frame}: ${xyzText(probe.point)}`,
+      `${probe.pelvis_frame}: ${probe.point_pelvis ? xyzText(probe.point_pelvis) : "? (no transform)"}`,
+      `depth ${mm(probe.depth)} ± ${mm(probe.uncertainty)} mm · normal ${vecText(probe.normal)} `
+        + `(${probe.normal_source}${sigma})`,
+    ].join("\n");
+  }
+
+  function drawMagnifier(at) {
+    const canvas = $("magnifier");
+    const img = $("cloud");
+    const size = state.displayedSize;
+    if (!at || !size) {
+      canvas.hidden = true;
+      return;
+    }
+    const [pu, pv] = pixelOf(at.u, at.v);
+    const half = Math.floor(canvas.width / MAGNIFY / 2);  // image pixels each side
+    const ctx = canvas.getContext("2d");
+    ctx.imageSmoothingEnabled = false;
+    ctx.fillStyle = "#000";
+    ctx.fillRect(0, 0, canvas.width, canvas.height);
+    const span = 2 * half + 1;
+    const offset = (canvas.width - span * MAGNIFY) / 2;
+    ctx.drawImage(img, pu - half, pv - half, span, span, offset, offset, span * MAGNIFY,
+      span * MAGNIFY);
+    ctx.strokeStyle = "#f0e442";
+    ctx.lineWidth = 2;
+    ctx.strokeRect(offset + half * MAGNIFY, offset + half * MAGNIFY, MAGNIFY, MAGNIFY);
+    // Beside the cursor, on the side with room.
+    const w = at.rect.width;
+    const left = at.x + 24 + canvas.width < w ? at.x + 24 : at.x - 24 - canvas.width;
+    const top = Math.max(0, Math.min(at.y - canvas.height / 2, at.rect.height - canvas.height));
+    canvas.style.left = `${left}px`;
+    canvas.style.top = `${top}px`;
+    canvas.hidden = false;
+  }
+
+  $("cloud").addEventListener("pointermove", (event) => {
+    const at = imageCoordinates(event);
+    if (!at) return;
+    state.hoverActive = true;
+    drawMagnifier(at);
+    requestProbe(at.u, at.v, state.displayedStamp);
+  });
+  $("cloud").addEventListener("pointerleave", () => {
+    state.hoverActive = false;
+    $("magnifier").hidden = true;
+  });
+
+  // ---- markers on the image ----------------------------------------------------------------
+
+  function parsePose(text) {
+    if (!text) return null;
+    const values = text.split(",").map(Number);
+    return values.length === 12 && values.every(Number.isFinite) ? values : null;
+  }
+
+  function sameView(a, b) {
+    return !!a && !!b && a.every((x, i) => Math.abs(x - b[i]) <= SAME_VIEW);
+  }
+
+  function rememberView(stamp, pose) {
+    state.views.set(stamp, pose);
+    while (state.views.size > VIEWS_KEPT) state.views.delete(state.views.keys().next().value);
+  }
+
+  // A pick's marker, drawn only on frames of the view (camera pose) of the image it was made
+  // on: with the head still, every new frame shows the same scene at the same pixel.
+  function addMark(pick) {
+    const pixel = pick.pixel;
+    if (!Array.isArray(pixel) || pixel.length !== 2 || !Number.isFinite(pick.image_stamp)) return;
+    if (state.marks.some((m) => m.seq === pick.seq)) return;
+    state.marks.push({ u: Number(pixel[0]), v: Number(pixel[1]), stamp: pick.image_stamp,
+      accepted: pick.accepted === true, seq: pick.seq });
+    state.marks.sort((a, b) => a.seq - b.seq);
+    while (state.marks.length > MARKS_SHOWN) state.marks.shift();
+    drawOverlay();
+  }
+
+  function viewOf(stamp) {
+    for (const [s, pose] of state.views) if (Math.abs(s - stamp) <= 1e-3) return pose;
+    return undefined;
+  }
+
+  // Image pixel (u, v) to overlay canvas coordinates.
+  function toCanvas(canvas, u, v) {
+    const size = state.displayedSize;
+    return [(u + 0.5) / size[0] * canvas.width, (v + 0.5) / size[1] * canvas.height];
+  }
+
+  function drawOverlay() {
+    const canvas = $("cloud-overlay");
+    const img = $("cloud");
+    const size = state.displayedSize;
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.round(img.clientWidth * dpr);
+    const h = Math.round(img.clientHeight * dpr);
+    if (canvas.width !== w || canvas.height !== h) {
+      canvas.width = w;
+      canvas.height = h;
+    }
+    const ctx = canvas.getContext("2d");
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    if (!size || !w) return;
+    const r = 7 * dpr;
+    const shown = state.marks.filter((m) => {
+      const view = viewOf(m.stamp);
+      return view === undefined ? m.stamp === state.displayedStamp
+        : (view === null ? m.stamp === state.displayedStamp : sameView(view, state.displayedPose));
+    });
+    shown.forEach((m, i) => {
+      const age = shown.length - 1 - i;                       // 0 = newest
+      ctx.globalAlpha = Math.max(0.25, 1 - 0.15 * age);
+      const [x, y] = toCanvas(canvas, m.u, m.v);
+      ctx.lineWidth = 4 * dpr;
+      ctx.strokeStyle = "#000";                               // an outline on any colour
+      if (m.accepted) {
+        ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.stroke();
+        ctx.lineWidth = 2 * dpr; ctx.strokeStyle = "#56b4e9";
+        ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.stroke();
+      } else {
+        const cross = () => {
+          ctx.beginPath();
+          ctx.moveTo(x - r, y - r); ctx.lineTo(x + r, y + r);
+          ctx.moveTo(x + r, y - r); ctx.lineTo(x - r, y + r);
+          ctx.stroke();
+        };
+        cross();
+        ctx.lineWidth = 2 * dpr; ctx.strokeStyle = "#e69f00";
+        cross();
+      }
+    });
+    ctx.globalAlpha = 1;
+    drawPreviewArrow(canvas, ctx, dpr);
+  }
+
+  // The previewed target and its approach: from the pre-grasp point (standoff out along the
+  // normal) to the point, projected with the camera's intrinsics.
+  function drawPreviewArrow(canvas, ctx, dpr) {
+    const preview = state.preview;
+    const camera = state.status && state.status.camera;
+    if (!preview || preview.stamp !== state.displayedStamp && !sameView(
+      viewOf(preview.stamp), state.displayedPose)) return;
+    const [x, y] = toCanvas(canvas, preview.u, preview.v);
+    ctx.strokeStyle = "#f0e442";
+    ctx.lineWidth = 2 * dpr;
+    ctx.setLineDash([4 * dpr, 3 * dpr]);
+    ctx.beginPath(); ctx.arc(x, y, 10 * dpr, 0, 2 * Math.PI); ctx.stroke();
+    ctx.setLineDash([]);
+    const probe = preview.probe;
+    if (!probe || !probe.accepted || !camera || !Array.isArray(probe.normal)) return;
+    const p = probe.point;
+    const q = p.map((c, i) => c + probe.standoff * probe.normal[i]);
+    if (!(q[2] > 0)) return;
+    const project = (pt) => toCanvas(canvas, camera.fx * pt[0] / pt[2] + camera.cx,
+      camera.fy * pt[1] / pt[2] + camera.cy);
+    const [x0, y0] = project(q);
+    const [x1, y1] = project(p);
+    ctx.beginPath(); ctx.moveTo(x0, y0); ctx.lineTo(x1, y1); ctx.stroke();
+    const angle = Math.atan2(y1 - y0, x1 - x0);
+    const head = 9 * dpr;
+    if (Math.hypot(x1 - x0, y1 - y0) > 2) {
+      ctx.beginPath();
+      ctx.moveTo(x1, y1);
+      ctx.lineTo(x1 - head * Math.cos(angle - 0.4), y1 - head * Math.sin(angle - 0.4));
+      ctx.lineTo(x1 - head * Math.cos(angle + 0.4), y1 - head * Math.sin(angle + 0.4));
+      ctx.closePath();
+      ctx.fillStyle = "#f0e442";
+      ctx.fill();
+    }
+    ctx.beginPath(); ctx.arc(x0, y0, 4 * dpr, 0, 2 * Math.PI); ctx.stroke();
+  }
+
+  // The ghost of the previewed approach in this page's 3-D view only (it is not sent to the
+  // Meshcat server): an arrow from the pre-grasp point to the target and a translucent palm
+  // at the pre-grasp, its face towards the surface.
+  function drawGhost() {
+    const viewer = state.viewer;
+    if (!viewer || typeof MeshCat === "undefined") return;
+    const path = ["pickreach", "preview"];
+    const THREE = MeshCat.THREE;
+    const preview = state.preview;
+    const probe = preview && preview.probe;
+    const X = probe && probe.X_WC;
+    if (!probe || !probe.accepted || !Array.isArray(X)) {
+      try { viewer.scene_tree.find(path).set_property("visible", false); } catch (e) { /* none */ }
+      viewer.set_dirty();
+      return;
+    }
+    const toWorld = (v, w) => new THREE.Vector3(
+      X[0][0] * v[0] + X[0][1] * v[1] + X[0][2] * v[2] + w * X[0][3],
+      X[1][0] * v[0] + X[1][1] * v[1] + X[1][2] * v[2] + w * X[1][3],
+      X[2][0] * v[0] + X[2][1] * v[1] + X[2][2] * v[2] + w * X[2][3]);
+    const p = toWorld(probe.point, 1);
+    const n = toWorld(probe.normal, 0).normalize();
+    const q = p.clone().addScaledVector(n, probe.standoff);
+    const group = new THREE.Group();
+    const arrow = new THREE.ArrowHelper(n.clone().negate(), q, probe.standoff, 0xf0e442,
+      0.025, 0.012);
+    group.add(arrow);
+    const palm = new THREE.Mesh(new THREE.BoxGeometry(0.08, 0.08, 0.015),
+      new THREE.MeshBasicMaterial({ color: 0xf0e442, transparent: true, opacity: 0.35,
+        depthWrite: false }));
+    palm.position.copy(q);
+    palm.quaternion.setFromUnitVectors(new THREE.Vector3(0, 0, 1), n);
+    group.add(palm);
+    viewer.set_object(path, group);
+    viewer.scene_tree.find(path).set_property("visible", true);
+    viewer.set_dirty();
   }
 
   // ---- status -----------------------------------------------------------------------------
@@ -315,6 +687,8 @@
       case "reaching": return [phase, "reaching: the hand to the point (position only)"];
       case "arrived": return [phase, "arrived: the hand is at the point"];
       case "blocked": return [phase, `blocked: ${reason || "no reason given"}`];
+      case "stopped": return [phase, "stopped: the arm holds where it is (a new pick or Undo goes on)"];
+      case "depart": return [phase, "departing: backing the palm out along the last contact's normal"];
       default: return [phase, `phase: ${phase}`];
     }
   }
@@ -322,7 +696,7 @@
   // Keys of status.arm that showArm puts in words; the others are listed as they come.
   const ARM_SHOWN = new Set(["mode", "phase", "reason", "approach", "approach_angle_deg",
     "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time", "palm_error",
-    "normal_pelvis", "pregrasp_pelvis"]);
+    "normal_pelvis", "pregrasp_pelvis", "arrive_tolerance", "goal_time"]);
 
   // The approach's measures, each only when known: [key, label, text].
   function approachFacts(arm) {
@@ -353,11 +727,118 @@
     return facts;
   }
 
+  // The arm's state in one word: idle, reaching, arrived, blocked or stopped.
+  function armState(arm, phase, blocked) {
+    if (blocked) return "blocked";
+    if (phase === "stopped") return "stopped";
+    if (phase === "" || phase === "idle") return phase === "" ? "?" : "idle";
+    if (arm.mode === "arrived" || ["arrived", "contact", "holding"].includes(phase)) return "arrived";
+    return "reaching";
+  }
+
+  function showGoal(status, arm) {
+    const lines = [];
+    const goal = vectorOf(status.goal);
+    if (!goal) {
+      $("arm-goal").textContent = "goal: none yet";
+      return;
+    }
+    const since = Number.isFinite(arm.goal_time) && Number.isFinite(status.sim_time)
+      ? `${(status.sim_time - arm.goal_time).toFixed(1)} s since the goal` : "time since the goal: ?";
+    lines.push(`goal #${arm.goal_seq ?? "?"}: ${since}`);
+    const base = status.goal_frame || "pelvis";
+    const camera = vectorOf(status.goal_camera);
+    const cameraFrame = status.goal_camera_frame || "left_camera_optical_frame";
+    const width = Math.max(base.length, cameraFrame.length) + 1;
+    lines.push(`  ${(base + ":").padEnd(width)} ${xyzText(goal)}`);
+    lines.push(`  ${(cameraFrame + ":").padEnd(width)} ${camera ? xyzText(camera) : "?"}`
+      + (Number.isFinite(status.goal_stamp) ? ` at stamp ${seconds(status.goal_stamp)}` : ""));
+    $("arm-goal").textContent = lines.join("\n");
+  }
+
+  // Hand error against simulated time, the arrival tolerance dashed, the goal's time marked.
+  function drawErrorPlot(status, arm) {
+    const series = state.errorSeries;
+    const t = status.sim_time;
+    if (Number.isFinite(t)) {
+      if (series.length && t < series[series.length - 1][0]) series.length = 0;  // a new run
+      if (!series.length || t > series[series.length - 1][0]) {
+        series.push([t, Number.isFinite(status.hand_error) ? status.hand_error : null]);
+      }
+      while (series.length && series[0][0] < t - PLOT_SECONDS) series.shift();
+    }
+    const canvas = $("error-plot");
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.round(canvas.clientWidth * dpr);
+    const h = Math.round(canvas.clientHeight * dpr);
+    if (!w || !h) return;
+    if (canvas.width !== w || canvas.height !== h) {
+      canvas.width = w;
+      canvas.height = h;
+    }
+    const ctx = canvas.getContext("2d");
+    ctx.clearRect(0, 0, w, h);
+    const tol = Number.isFinite(arm.arrive_tolerance) ? arm.arrive_tolerance : null;
+    const values = series.map((p) => p[1]).filter(Number.isFinite);
+    const top = Math.max(tol ? 3 * tol : 0.01, ...values.map((e) => 1.1 * e));
+    const t1 = Number.isFinite(t) ? t : 0;
+    const t0 = t1 - PLOT_SECONDS;
+    const pad = 4 * dpr;
+    const x = (time) => pad + (time - t0) / PLOT_SECONDS * (w - 2 * pad);
+    const y = (e) => h - pad - e / top * (h - 2 * pad);
+    ctx.font = `${10 * dpr}px ui-monospace, monospace`;
+    if (tol) {
+      ctx.strokeStyle = "#009e73";
+      ctx.setLineDash([5 * dpr, 4 * dpr]);
+      ctx.lineWidth = dpr;
+      ctx.beginPath(); ctx.moveTo(pad, y(tol)); ctx.lineTo(w - pad, y(tol)); ctx.stroke();
+      ctx.setLineDash([]);
+      ctx.fillStyle = "#009e73";
+      ctx.fillText(`arrival tolerance ${mm(tol)} mm`, pad + 2 * dpr, y(tol) - 3 * dpr);
+    }
+    if (Number.isFinite(arm.goal_time) && arm.goal_time >= t0) {
+      ctx.strokeStyle = "#a0a0a8";
+      ctx.beginPath(); ctx.moveTo(x(arm.goal_time), pad); ctx.lineTo(x(arm.goal_time), h - pad);
+      ctx.stroke();
+    }
+    ctx.strokeStyle = "#56b4e9";
+    ctx.lineWidth = 1.5 * dpr;
+    ctx.beginPath();
+    let drawing = false;
+    for (const [time, e] of series) {
+      if (!Number.isFinite(e)) { drawing = false; continue; }
+      if (drawing) ctx.lineTo(x(time), y(e)); else ctx.moveTo(x(time), y(e));
+      drawing = true;
+    }
+    ctx.stroke();
+    ctx.fillStyle = "#c0c0c8";
+    ctx.textAlign = "right";
+    const last = values.length ? values[values.length - 1] : null;
+    ctx.fillText(`hand error ${last === null ? "?" : mm(last) + " mm"} · ${mm(top)} mm top · last `
+      + `${PLOT_SECONDS} s`, w - pad, pad + 10 * dpr);
+    ctx.textAlign = "left";
+  }
+
+  function showRates(status) {
+    const rates = status.rates || {};
+    const hz = Number.isFinite(rates.stereo_hz) ? rates.stereo_hz.toFixed(1) : "?";
+    const rtf = Number.isFinite(rates.realtime_factor) ? rates.realtime_factor.toFixed(2) : "?";
+    const el = $("rates");
+    el.textContent = `stereo ${hz} Hz · realtime ${rtf}×`;
+    el.dataset.slow = String(Number.isFinite(rates.realtime_factor) && rates.realtime_factor < 0.8);
+  }
+
   function showArm(status) {
     const arm = status.arm && typeof status.arm === "object" ? status.arm : {};
     const mode = typeof arm.mode === "string" ? arm.mode : "";
     const [phase, words] = describePhase(arm, status);
     const blocked = mode === "blocked" || phase === "blocked";
+    const word = armState(arm, phase, blocked);
+    $("arm-state").dataset.state = word;
+    $("arm-state").textContent = word;
+    showGoal(status, arm);
+    drawErrorPlot(status, arm);
+    showRates(status);
     const phaseEl = $("arm-phase");
     phaseEl.dataset.phase = blocked ? "blocked" : phase;
     phaseEl.textContent = words;
@@ -417,6 +898,7 @@
           if (state.instance !== null) {
             state.loggedSeqs.clear();
             state.newestSeq = 0;
+            state.marks = [];
             $("pick-log").replaceChildren();
           }
           state.instance = status.server_instance;
@@ -536,7 +1018,7 @@
       return;
     }
     // Pinhole projection; integer (u, v) are pixel centres, as for image clicks.
-    sendClick(camera.fx * p.x / p.z + camera.cx, camera.fy * p.y / p.z + camera.cy, stamp, "3-D");
+    pick(camera.fx * p.x / p.z + camera.cx, camera.fy * p.y / p.z + camera.cy, stamp, "3-D");
   }
 
   function connectViewer(isReconnect) {
@@ -631,18 +1113,24 @@
   // ---- start ------------------------------------------------------------------------------
 
   watchClicks($("cloud"), () => true, onCloudClick);
-  startImagePoller("/api/frame", $("cloud"), $("cloud-stamp"), FRAME_POLL_MS, (stamp, width, height) => {
+  startImagePoller("/api/frame", $("cloud"), $("cloud-stamp"), FRAME_POLL_MS, (stamp, width, height, pose) => {
     state.displayedStamp = stamp;
     state.displayedSize = [width, height];
+    state.displayedPose = pose;
+    rememberView(stamp, pose);
+    drawOverlay();
     $("cloud-stamp").textContent = `stamp ${seconds(stamp)}`;
     $("cloud-stamp").dataset.stamp = String(stamp);
   }, true);
   startImagePoller("/api/left", $("left"), $("left-stamp"), LEFT_POLL_MS, (stamp) => {
     $("left-stamp").textContent = `stamp ${seconds(stamp)}`;
   });
+  window.addEventListener("resize", drawOverlay);
+  showPreview();
   pollStatus();
   setup3d();
 
   // For tests and the console.
-  window.pickreach = { state, api, findCloudObjects, cloudStamp, nearestCloudPoint, pick3d, sendClick };
+  window.pickreach = { state, api, findCloudObjects, cloudStamp, nearestCloudPoint, pick3d, sendClick,
+    pick, executePreview, discardPreview, fetchProbe };
 })();
