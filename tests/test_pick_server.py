@@ -1415,6 +1415,72 @@ def test_browser_shows_the_arms_reason_and_a_blocked_arm_in_red(server, page):
     assert page.errors == []
 
 
+@pytest.mark.timeout(120)
+def test_browser_arm_panel_says_the_state_in_a_word_plots_the_error_and_does_not_jump(
+        server, page):
+    """idle, reaching, arrived, blocked (with its reason), stopped; the hand error plotted
+    against time with the tolerance; the goal in both frames with their names, the time since
+    it; the achieved rates; and a log of 30 picks moves nothing else on the page."""
+    from playwright.sync_api import expect
+
+    cloud = synthetic_cloud(0.0)
+    server.publish_frame(cloud_image(cloud), 0.0, left_image(cloud))
+    base = {**STATUS, "goal": [0.45, -0.25, 0.1], "goal_frame": "pelvis",
+            "goal_camera": [0.1, 0.05, 0.5], "goal_camera_frame": FRAME, "goal_stamp": 1.0,
+            "rates": {"stereo_hz": 9.84, "realtime_factor": 0.97}}
+    arm = {"approach": "normal", "goal_seq": 1, "goal_time": 1.0, "arrive_tolerance": 0.01,
+           "reason": ""}
+    server.publish_status({**base, "goal": None, "goal_camera": None, "sim_time": 0.5,
+                           "arm": {**arm, "mode": "idle", "phase": "idle", "goal_time": None}})
+    open_page(page, server.url)
+    word = page.locator("#arm-state")
+    expect(word).to_have_text("idle")
+    expect(page.locator("#arm-goal")).to_have_text("goal: none yet")
+    expect(page.locator("#rates")).to_have_text("stereo 9.8 Hz · realtime 0.97×")
+    reason = "pressing on an obstacle"
+    for k, (mode, phase, expected) in enumerate([
+            ("reaching", "pregrasp", "reaching"), ("reaching", "approach", "reaching"),
+            ("arrived", "holding", "arrived"), ("blocked", "blocked", "blocked"),
+            ("reaching", "stopped", "stopped")]):
+        t = 2.0 + k
+        server.publish_status({**base, "sim_time": t, "hand_error": 0.2 / (k + 1), "arm": {
+            **arm, "mode": mode, "phase": phase, "reason": reason if mode == "blocked" else ""}})
+        page.wait_for_function("(t) => window.pickreach.state.status.sim_time === t", arg=t)
+        expect(word).to_have_text(expected)
+        if expected == "blocked":
+            expect(page.locator("#arm-phase")).to_have_text(f"blocked: {reason}")
+        if expected == "stopped":
+            expect(page.locator("#arm-phase")).to_contain_text("stopped: the arm holds")
+    goal = page.locator("#arm-goal")
+    expect(goal).to_contain_text("goal #1: 5.0 s since the goal")
+    expect(goal).to_contain_text("pelvis:")
+    expect(goal).to_contain_text("(450.0, -250.0, 100.0) mm")
+    expect(goal).to_contain_text(f"{FRAME}: (100.0, 50.0, 500.0) mm at stamp 1.000 s")
+    assert page.evaluate("() => window.pickreach.state.errorSeries.length") >= 5
+    # The plot drew something: the tolerance line in bluish green is among its pixels.
+    assert page.evaluate("""() => { const c = document.getElementById('error-plot');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        for (let i = 0; i < d.length; i += 4) {
+          if (d[i] < 40 && d[i + 1] > 130 && d[i + 1] < 175 && d[i + 2] > 95 && d[i + 2] < 135)
+            return true; }
+        return false; }""")
+
+    def boxes() -> dict:
+        return {s: page.locator(s).bounding_box() for s in (
+            "#cloud", "#hover-readout", "#preview-panel", "#arm-panel", "#meshcat-note")}
+
+    before = boxes()
+    for first in (1, 16):  # /api/status lists the last 20
+        server.publish_picks([{"seq": n, "accepted": n % 3 != 0, "reason": "r",
+                               "pixel": [n, 10], "image_stamp": 0.0, "source": "page"}
+                              for n in range(first, first + 15)])
+        expect(page.locator("#pick-log li")).to_have_count(first + 14)
+    assert boxes() == before
+    marks = page.evaluate("() => window.pickreach.state.marks.map(m => m.seq)")
+    assert marks == list(range(25, 31))  # the last six
+    assert page.errors == []
+
+
 def red_green_blue(page, selector: str) -> tuple[int, int, int]:
     color = page.eval_on_selector(selector, "e => getComputedStyle(e).color")
     r, g, b = (int(c) for c in re.findall(r"\d+", color)[:3])
