@@ -36,10 +36,10 @@ class Photo:
 
 
 PHOTOS = {
-    "brick": Photo("brick", "https://cc0textures.com/view.php?tex=Bricks25", "CC0 1.0"),
+    "brick": Photo("brick", "https://cc0textures.com/view.php?tex=Bricks25", "CC0"),
     "grass": Photo("grass", "https://www.deviantart.com/linolafett/art/Grass-01-434853879",
-                   "CC0 1.0"),
-    "gravel": Photo("gravel", "https://cc0textures.com/view.php?tex=Gravel04", "CC0 1.0"),
+                   "CC0"),
+    "gravel": Photo("gravel", "https://cc0textures.com/view.php?tex=Gravel04", "CC0"),
 }
 
 
@@ -63,13 +63,13 @@ CABIN = {
     # Dashboard face, 1.4 m x 0.34 m: fine stippled plastic.
     "dash_panel": PhotoTexture("gravel", "grained dark plastic", (1024, 256), (8, 2), 170,
                                0.30, (0.97, 1.0, 1.05), blur=0.8),
-    # Centre console: the same plastic, coarser.
-    "console": PhotoTexture("gravel", "grained plastic", (256, 256), (1, 1), 170, 0.30,
-                            (0.97, 1.0, 1.05), blur=1.0),
+    # Centre console, steering column and hub: the same plastic, coarser.
+    "console": PhotoTexture("gravel", "grained plastic (console, column, hub)", (256, 256),
+                            (1, 1), 170, 0.30, (0.97, 1.0, 1.05), blur=1.0),
     # Rim wrap, once around the rim (1.07 m) and the tube (0.1 m): rubber.
     "wheel_grip": PhotoTexture("grass", "rubber grip", (1600, 160), (10, 1), 180, 0.35,
                                (1.0, 0.98, 0.95), rotate=True),
-    "pedal_rubber": PhotoTexture("gravel", "ribbed rubber", (256, 256), (2, 2), 170, 0.35,
+    "pedal_rubber": PhotoTexture("gravel", "rubber pedal pad", (256, 256), (2, 2), 170, 0.35,
                                  (1.0, 0.98, 0.96)),
     "floor_mat": PhotoTexture("gravel", "rubber floor mat", (512, 512), (4, 4), 150, 0.35,
                               (1.0, 0.98, 0.96), blur=0.6),
@@ -139,7 +139,7 @@ def licences_text() -> str:
         lines.append(f"| {name}.png | {spec.material} | `skimage.data.{photo.function}()`, "
                      f"tiled, scaled, high-passed, tinted | {photo.source} | {photo.licence} |")
     for name in NOISE:
-        lines.append(f"| {name}.png | (robot, shifter handle) | seeded noise "
+        lines.append(f"| {name}.png | (the robot, the shifter handle) | seeded noise "
                      f"(seed {NOISE_SEED}) | generated here | as the project |")
     lines += ["", "The photos' licences are as stated in scikit-image's docstrings of "
               "`skimage.data.brick`, `grass` and `gravel` (\"licensed under the Creative "
