@@ -1663,6 +1663,21 @@ def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, cons
         page.mouse.click(screen["x"], screen["y"])
         sim.step(3)
         assert len(consumer.handled) == 1
+
+        # With the preview, a shift-click is shown first and sent by Enter, unchanged.
+        page.locator("#preview-toggle").check()
+        page.keyboard.down("Shift")
+        page.mouse.click(screen["x"] + 0.35 * dx, screen["y"] - 0.35 * dy)
+        page.keyboard.up("Shift")
+        expect(page.locator("#preview-panel")).to_have_attribute("data-state", "preview")
+        expect(page.locator("#preview-text")).to_contain_text(f"pixel ({u0}, {v0})")
+        sim.step(3)
+        assert len(consumer.handled) == 1 and len(queue) == 0
+        page.keyboard.press("Enter")
+        assert sim.run_until(lambda: len(consumer.handled) >= 2)
+        click = consumer.handled[1][0]
+        assert click.u == pytest.approx(u0, abs=0.01) and click.v == pytest.approx(v0, abs=0.01)
+        assert click.image_stamp == drawn_stamp
         assert server.internal_errors == 0
     assert page.errors == []
 
