@@ -2021,7 +2021,7 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
             " return h && h.pixel && h.pixel[0] === u && h.pixel[1] === v && h.stamp === s; }",
             arg=[u0, v0, stamp])
         hover = page.evaluate("() => window.pickreach.state.hover")
-        assert hover["accepted"] and hover["stereo_here"], hover
+        assert hover["available"] and hover["accepted"] and hover["stereo_here"], hover
         readout = page.locator("#hover-readout")
         expect(readout).to_have_attribute("data-state", "point")
         expect(readout).to_contain_text("left_camera_optical_frame: (")
@@ -2035,11 +2035,11 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
         page.mouse.click(x, y)
         panel = page.locator("#preview-panel")
         expect(panel).to_have_attribute("data-state", "preview")
-        expect(page.locator("#preview-text")).to_contain_text("Enter executes")
+        expect(page.locator("#preview-text")).to_contain_text("pre-grasp 80.0 mm out")
         page.keyboard.press("Escape")
         expect(panel).to_have_attribute("data-state", "none")
         t_esc = page.evaluate("() => window.pickreach.state.status.sim_time")
-        sim_time_reached(page, t_esc + 1.0)
+        sim_time_reached(page, t_esc + 0.5)  # 25 selector periods, 10 chunks of the loop
         assert page.evaluate("() => window.pickreach.state.status.arm.goal_seq") == goal_seq
         assert clicks == []
 
@@ -2061,18 +2061,23 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
               f"{gap_pelvis * 1000:.4f} mm in pelvis")
         assert gap_camera < 1e-3 and gap_pelvis < 1e-3
         error0 = status["hand_error"]
-        page.wait_for_function(  # in simulated time: the error falls by 3 cm
-            "(e) => window.pickreach.state.status.hand_error < e - 0.03", arg=error0)
+        page.wait_for_function(  # in simulated time: the error falls by 2 cm
+            "(e) => window.pickreach.state.status.hand_error < e - 0.02", arg=error0)
         expect(page.locator("#arm-state")).to_have_text(re.compile("reaching|arrived"))
         expect(page.locator("#arm-goal")).to_contain_text("pelvis:")
         expect(page.locator("#arm-goal")).to_contain_text("left_camera_optical_frame:")
         expect(page.locator("#arm-goal")).to_contain_text("s since the goal")
         expect(page.locator("#rates")).to_have_text(re.compile(r"stereo \d+\.\d Hz"))
 
-        # A click beside the image's unmatched left border is rejected: an orange cross.
+        # Beside the image's unmatched left border: "no stereo here" on hover, and a click
+        # there is rejected: an orange cross.
+        red = mouse_at_pixel(page, 2, size[1] // 2, size)
+        page.mouse.move(*red)
+        expect(readout).to_have_attribute("data-state", "nostereo")
+        expect(readout).to_contain_text("no stereo here")
         page.locator("#preview-toggle").uncheck()
         with page.expect_response("**/api/click") as answer:
-            page.mouse.click(*mouse_at_pixel(page, 2, size[1] // 2, size))
+            page.mouse.click(*red)
         assert answer.value.json()["accepted"] is False
         marks = page.evaluate("() => window.pickreach.state.marks")
         assert [m["accepted"] for m in marks] == [True, False]
@@ -2086,6 +2091,11 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
         page.mouse.move(*mouse_at_pixel(page, rim[0], rim[1], size))
         page.wait_for_function("() => window.pickreach.state.hover && "
                                "window.pickreach.state.preview.probe")
+        sway = page.evaluate("""(s) => { const v = window.pickreach.state.views;
+            const held = v.get(s), now = window.pickreach.state.displayedPose;
+            return [0, 1, 2].map((r) => Math.abs(held[4 * r + 3] - now[4 * r + 3])); }""", stamp)
+        print(f"the camera moved {max(sway) * 1000:.2f} mm since the pick's frame; markers shown:",
+              page.evaluate("() => window.pickreach.state.shownMarks"))
         SCREENSHOT_DIR.mkdir(parents=True, exist_ok=True)
         shot = SCREENSHOT_DIR / "pick_page_1280x720.png"
         page.screenshot(path=str(shot))

@@ -14,7 +14,10 @@
   const LOG_LENGTH = 30;
   const MARKS_SHOWN = 6;          // the last picks drawn on the image, fading with age
   const VIEWS_KEPT = 100;         // camera poses of the frames shown, by stamp
-  const SAME_VIEW = 1e-3;         // poses closer than this (m, and rotation entries) are one view
+  // Camera poses closer than this are one view: 3 mm and 3 mrad move a marker by about 2 px
+  // at 0.6 m (a seated robot's head sways that much while the arm moves; a neck scan, more).
+  const SAME_VIEW_M = 3e-3;
+  const SAME_VIEW_ROTATION = 3e-3;
   const PLOT_SECONDS = 20;        // simulated seconds of hand error in the plot
   const MAGNIFY = 8;              // magnifier: screen pixels per image pixel
 
@@ -321,16 +324,17 @@
     } else {
       const [pu, pv] = pixelOf(preview.u, preview.v);
       const head = `target: pixel (${pu}, ${pv}) of ${seconds(preview.stamp)}`;
+      const keys = "Enter executes, Esc discards";
       const probe = preview.probe;
       let text;
       if (!probe) text = `${head}, computing…`;
       else if (probe.error) text = `${head}: ${probe.error}`;
-      else if (probe.available === false) text = `${head} (no preview: ${probe.reason}); Enter executes`;
+      else if (probe.available === false) text = `${head} (no preview: ${probe.reason}); ${keys}`;
       else if (probe.accepted) {
-        text = `${head} → ${xyzText(probe.point_pelvis)} in ${probe.pelvis_frame}`
+        text = `${head} → ${probe.pelvis_frame} ${xyzText(probe.point_pelvis)}`
           + `\napproach along ${vecText(probe.normal_pelvis)} (${probe.normal_source}), `
-          + `pre-grasp ${mm(probe.standoff)} mm out. Enter executes, Esc discards.`;
-      } else text = `${head}: would be rejected: ${probe.reason}`;
+          + `pre-grasp ${mm(probe.standoff)} mm out; ${keys}`;
+      } else text = `${head}: would be rejected: ${probe.reason}; ${keys}`;
       $("preview-text").textContent = text;
     }
     drawOverlay();
@@ -459,6 +463,7 @@
       canvas.hidden = true;
       return;
     }
+    if (!img.complete || !img.naturalWidth) return;  // a new frame is loading: keep the last
     const [pu, pv] = pixelOf(at.u, at.v);
     const half = Math.floor(canvas.width / MAGNIFY / 2);  // image pixels each side
     const ctx = canvas.getContext("2d");
@@ -481,13 +486,21 @@
     canvas.hidden = false;
   }
 
-  $("cloud").addEventListener("pointermove", (event) => {
-    const at = imageCoordinates(event);
+  // The readout is live: it follows the cursor and each new frame under a resting cursor.
+  function hoverAt(clientX, clientY) {
+    const at = imageCoordinates({ clientX, clientY });
     if (!at) return;
     state.hoverActive = true;
+    state.hoverClient = [clientX, clientY];
     drawMagnifier(at);
     requestProbe(at.u, at.v, state.displayedStamp);
-  });
+  }
+
+  function refreshHover() {
+    if (state.hoverActive && state.hoverClient) hoverAt(...state.hoverClient);
+  }
+
+  $("cloud").addEventListener("pointermove", (event) => hoverAt(event.clientX, event.clientY));
   $("cloud").addEventListener("pointerleave", () => {
     state.hoverActive = false;
     $("magnifier").hidden = true;
@@ -502,7 +515,9 @@
   }
 
   function sameView(a, b) {
-    return !!a && !!b && a.every((x, i) => Math.abs(x - b[i]) <= SAME_VIEW);
+    // a, b: X_WC row-major 3x4; entries 3, 7, 11 are the translation.
+    return !!a && !!b && a.every((x, i) => Math.abs(x - b[i])
+      <= (i % 4 === 3 ? SAME_VIEW_M : SAME_VIEW_ROTATION));
   }
 
   function rememberView(stamp, pose) {
@@ -554,6 +569,7 @@
       return view === undefined ? m.stamp === state.displayedStamp
         : (view === null ? m.stamp === state.displayedStamp : sameView(view, state.displayedPose));
     });
+    state.shownMarks = shown.map((m) => m.seq);
     shown.forEach((m, i) => {
       const age = shown.length - 1 - i;                       // 0 = newest
       ctx.globalAlpha = Math.max(0.25, 1 - 0.15 * age);
@@ -1119,6 +1135,7 @@
     state.displayedPose = pose;
     rememberView(stamp, pose);
     drawOverlay();
+    refreshHover();
     $("cloud-stamp").textContent = `stamp ${seconds(stamp)}`;
     $("cloud-stamp").dataset.stamp = String(stamp);
   }, true);
