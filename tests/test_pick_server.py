@@ -2110,3 +2110,17 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
         context.close()
         output = app.stop()
     assert "Traceback" not in output, output[-3000:]
+
+
+def test_the_loops_rates_are_frames_and_simulated_seconds_per_wall_second():
+    from examples.hmi_reach import RATE_WINDOW, PagePublisher
+
+    publisher = PagePublisher(built=None, server=None)  # type: ignore[arg-type]
+    rates = publisher.rates(0.0, wall=100.0)
+    assert rates["stereo_hz"] is None and rates["realtime_factor"] is None
+    for k in range(1, 21):  # 0.25 s of wall per chunk: 0.2 s simulated, a frame every other
+        publisher._frames += k % 2
+        rates = publisher.rates(0.2 * k, wall=100.0 + 0.25 * k)
+    assert rates["realtime_factor"] == pytest.approx(0.8)
+    assert rates["stereo_hz"] == pytest.approx(2.0, abs=0.25)
+    assert RATE_WINDOW <= rates["window_s"] <= RATE_WINDOW + 0.25
