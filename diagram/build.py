@@ -30,6 +30,7 @@ from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.cloud_visualizer import CloudVisualizer
 from diagram.systems.contact_monitor import ContactMonitor
 from diagram.systems.gravity_feedforward import GravityFeedForward
+from diagram.systems.hand_controller import HandController
 from diagram.systems.jacobian_transpose import ARM_BODIES, JacobianTransposeIntegrator
 from diagram.systems.joint_command import JointCommandMux
 from diagram.systems.markers import MeshcatMarkers
@@ -111,7 +112,9 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     # Joint commands: start pose, neck scan, and the arm controller's command.
     mux = builder.AddNamedSystem("joint_command", JointCommandMux(
         joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
-        arm_joints=config.reach.joints, neck_scan=config.neck_scan))
+        arm_joints=config.reach.joints,
+        hand_joints=(config.hand.joint,) if config.with_reach else (),
+        neck_scan=config.neck_scan))
     builder.Connect(mux.desired_state_output_port(), plant.get_desired_state_input_port(
         scene.robot))
     systems["joint_command"] = mux
@@ -151,8 +154,10 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     if stereo is not None and config.with_selector:
         selector = builder.AddNamedSystem("selector", ClickToPointSelector(
             config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
-            block_size=config.stereo.block_size, standoff=config.reach.standoff))
+            block_size=config.stereo.block_size, standoff=config.reach.standoff,
+            grasp=config.grasp))
         builder.Connect(stereo.point_cloud_output_port(), selector.point_cloud_input_port())
+        builder.Connect(store.transforms_output_port(), selector.transforms_input_port())
         systems["selector"] = selector
 
     if config.with_reach:
@@ -171,6 +176,18 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
             builder.Connect(systems["selector"].operator_command_output_port(),
                             reach.operator_command_input_port())
         systems["reach"] = reach
+        # The hand closes once a grasp's palm touches, and opens on command or for a new goal.
+        hand = builder.AddNamedSystem("hand", HandController(plant=plant, config=config.hand))
+        builder.Connect(plant.get_state_output_port(), hand.robot_state_input_port())
+        builder.Connect(plant.get_contact_results_output_port(),
+                        hand.contact_results_input_port())
+        builder.Connect(reach.status_output_port(), hand.reach_status_input_port())
+        builder.Connect(hand.desired_state_output_port(), mux.hand_desired_state_input_port())
+        builder.Connect(hand.status_output_port(), reach.hand_status_input_port())
+        if "selector" in systems:
+            builder.Connect(systems["selector"].operator_command_output_port(),
+                            hand.operator_command_input_port())
+        systems["hand"] = hand
         monitor = builder.AddNamedSystem("contact_monitor", ContactMonitor(
             plant=plant, arm_bodies=ARM_BODIES, robot=scene.robot))
         builder.Connect(plant.get_contact_results_output_port(),
@@ -210,6 +227,8 @@ def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: 
     if "selector" in systems:
         builder.Connect(systems["selector"].picked_point_output_port(),
                         markers.picked_point_input_port())
+        builder.Connect(systems["selector"].approach_target_output_port(),
+                        markers.approach_target_input_port())
     if "reach" in systems:
         builder.Connect(systems["reach"].status_output_port(), markers.reach_status_input_port())
     systems["markers"] = markers

@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from models.geometry import FINGER_CLOSED, FINGER_OPEN
+
 RIGHT_ARM_JOINTS = ("r_arm_shy", "r_arm_shx", "r_arm_shz", "r_arm_ely", "r_arm_wrz", "r_arm_wry")
 WAIST_JOINTS = ("back_bkz", "back_bky")
 NECK_JOINTS = ("neck_ry",)
@@ -29,6 +31,7 @@ class PoseConfig:
         "back_bkz": 0.0, "back_bky": 0.0, "neck_ry": 0.85,
         "r_arm_shy": -0.35, "r_arm_shx": -0.15, "r_arm_shz": 0.0,
         "r_arm_ely": -1.70, "r_arm_wrz": 0.0, "r_arm_wry": 0.0,
+        "r_finger_a": FINGER_OPEN, "r_finger_b": FINGER_OPEN,
     })
 
 
@@ -40,12 +43,14 @@ class GainsConfig:
         "back_bkz": 3000.0, "back_bky": 3000.0, "neck_ry": 300.0,
         "r_arm_shy": 400.0, "r_arm_shx": 400.0, "r_arm_shz": 150.0,
         "r_arm_ely": 250.0, "r_arm_wrz": 40.0, "r_arm_wry": 40.0,
+        "r_finger_a": 4.0,
     })
     # About critical damping for the reflected inertias at the start pose.
     kd: dict = field(default_factory=lambda: {
         "back_bkz": 150.0, "back_bky": 150.0, "neck_ry": 8.0,
         "r_arm_shy": 27.0, "r_arm_shx": 27.0, "r_arm_shz": 5.5,
         "r_arm_ely": 9.0, "r_arm_wrz": 1.3, "r_arm_wry": 1.3,
+        "r_finger_a": 0.03,
     })
 
 
@@ -147,6 +152,45 @@ class ReachConfig:
 
 
 @dataclass(frozen=True)
+class HandConfig:
+    """The two-finger hand (models/geometry.py): one actuated joint, the other coupled to it."""
+
+    joint: str = "r_finger_a"           # the actuated finger joint
+    follower: str = "r_finger_b"        # coupled to it (same angle)
+    period: float = 0.01                # s, the hand controller's update
+    open_angle: float = FINGER_OPEN     # rad, swept back along the hand's sides
+    closed_angle: float = FINGER_CLOSED  # rad, fully closed (on nothing)
+    closing_speed: float = 4.0          # rad/s of the closing command
+    touch_force: float = 0.5            # N between a finger and the object: that side touches
+    squeeze: float = 0.15               # rad the command leads the fingers once both touch
+                                        # (about 13 N per finger at the default gain)
+    settle: float = 0.2                 # s both sides in contact before "grasped"
+    open_tolerance: float = 0.15        # rad from open_angle: the hand is open
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """Grasp in context (docs/architecture.md): shape fits seeded by clicks, and the grasp
+    poses derived from them."""
+
+    pool_window: float = 4.0            # s: wheel-mode clicks this close to the first pool
+    max_seeds: int = 3                  # ... at most this many
+    roi_margin: float = 0.03            # m beyond the shape's size around the seeds
+    pixel_stride: int = 2               # use every n-th pixel of the region of interest
+    normal_radius: int = 3              # px, half-step of the finite differences for normals
+    ransac_iterations: int = 200
+    inlier_distance: float = 0.004      # m from the surface: an inlier
+    seed_distance: float = 0.012        # m: the fitted surface must pass this close to a seed
+    min_inliers: int = 150              # points on the fitted shape needed to accept it
+    max_residual: float = 0.004         # m, RMS distance of the inliers after refinement
+    radius_tolerance: float = 0.12      # relative: a free-radius fit must agree this well
+    max_clutter: float = 0.5            # points 6-25 mm off the fitted surface per inlier
+                                        # (a rim: 0.06; a torus fitted into a plane: 1.3-1.8)
+    seed: int = 0                       # RANSAC's random seed (deterministic)
+    handle_from: str = "above"          # "above" or "driver": the ball's approach direction
+
+
+@dataclass(frozen=True)
 class MeshcatConfig:
     enabled: bool = True                # start Meshcat (tests turn it off)
     port: int | None = None             # None: Drake picks (7000 or the next free)
@@ -173,6 +217,8 @@ class Config:
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     transforms: TransformConfig = field(default_factory=TransformConfig)
     reach: ReachConfig = field(default_factory=ReachConfig)
+    hand: HandConfig = field(default_factory=HandConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
     meshcat: MeshcatConfig = field(default_factory=MeshcatConfig)
     server: ServerConfig = field(default_factory=ServerConfig)
     # Which parts build_diagram adds (tests build smaller diagrams).

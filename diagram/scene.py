@@ -88,17 +88,24 @@ def add_scene(builder, config: Config) -> Scene:
     names = []
     for joint_index in plant.GetJointIndices(robot):
         joint = plant.get_joint(joint_index)
-        if not isinstance(joint, RevoluteJoint):
-            continue
+        if not isinstance(joint, RevoluteJoint) or not plant.HasJointActuatorNamed(
+                joint.name(), robot):
+            continue      # welds, and the coupled finger (its <effort> is 0: no actuator)
         name = joint.name()
         if name not in config.gains.kp:
             raise ValueError(f"joint {name!r} has no PD gain in GainsConfig.kp "
                              f"(known: {sorted(config.gains.kp)})")
-        # The SDF's <effort> limit already made an actuator for every revolute joint.
+        # The SDF's <effort> limit already made an actuator for every actuated joint.
         actuator = plant.GetJointActuatorByName(name, robot)
         actuator.set_controller_gains(PdControllerGains(p=config.gains.kp[name],
                                                         d=config.gains.kd[name]))
         names.append(name)
+    # The second finger follows the actuated one (SAP's coupler constraint): one command
+    # closes both.
+    hand = config.hand
+    plant.AddCouplerConstraint(joint0=plant.GetJointByName(hand.follower, robot),
+                               joint1=plant.GetJointByName(hand.joint, robot),
+                               gear_ratio=1.0, offset=0.0)
     plant.Finalize()
 
     if config.reach.approach == "none":
@@ -112,7 +119,8 @@ def _filter_hand_controls(plant, scene_graph, robot, vehicle) -> None:
     wheel rim and the shifter, and still collide with the dashboard, console, cabin and robot.
     With an approach the palm stops on the surface by contact, unfiltered."""
     hand_geoms = GeometrySet()
-    for body_name in ("r_hand_link", "r_wrist", "r_larm"):
+    for body_name in ("r_hand_link", "r_wrist", "r_larm", "r_finger_a_link",
+                      "r_finger_b_link"):
         hand_geoms.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, robot)))
     controls = GeometrySet()
     for body_name in ("steering_wheel", "shifter"):

@@ -66,6 +66,12 @@ class ApproachTarget:
     normal_sigma_deg: float | None = None
     standoff: float = 0.08
     seq: int = 0
+    # A grasp (issue 12): "wheel" or "handle" ("" for a point pick), the palm's x axis (along
+    # the finger hinges) that the grasp needs, unit and perpendicular to the normal (None:
+    # roll free), and the shape fit it came from (ShapeFit.to_dict(), in this frame).
+    grasp: str = ""
+    palm_x: np.ndarray | None = None
+    fit: dict | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.point, dtype=float).reshape(-1)
@@ -78,6 +84,13 @@ class ApproachTarget:
             raise ValueError(f"normal={n.tolist()} must be a finite non-zero vector")
         object.__setattr__(self, "point", p)
         object.__setattr__(self, "normal", n / length)
+        if self.palm_x is not None:
+            x = np.asarray(self.palm_x, dtype=float).reshape(-1)
+            x = x - (x @ self.normal) * self.normal
+            if x.shape != (3,) or not float(np.linalg.norm(x)) > 1e-6:
+                raise ValueError(f"palm_x={np.asarray(self.palm_x).tolist()} must be a 3-vector "
+                                 f"not parallel to the normal")
+            object.__setattr__(self, "palm_x", x / np.linalg.norm(x))
 
     def as_point(self) -> PointStamped:
         return PointStamped(self.header, self.point, self.seq)
@@ -87,7 +100,9 @@ class ApproachTarget:
                 "xyz": [float(x) for x in self.point],
                 "normal": [float(x) for x in self.normal], "normal_source": self.normal_source,
                 "normal_sigma_deg": self.normal_sigma_deg, "standoff": self.standoff,
-                "seq": self.seq}
+                "seq": self.seq, "grasp": self.grasp,
+                "palm_x": [float(x) for x in self.palm_x] if self.palm_x is not None else None,
+                "fit": self.fit}
 
 
 @dataclass(frozen=True)
@@ -136,26 +151,57 @@ class OrganizedCloud:
 
 @dataclass(frozen=True)
 class OperatorCommand:
-    """An operator's command to the arm: "stop" (hold where it is now) or "undo" (go back to
-    the goal before the current one). ``seq`` counts the commands the selector has passed on
-    (0 = none yet)."""
+    """An operator's command: "stop" (hold the arm where it is now), "undo" (go back to the
+    goal before the current one), "open" or "close" (the hand; "open" after a grasp also backs
+    the palm off to the pre-grasp pose). ``seq`` counts the commands the selector has passed
+    on (0 = none yet)."""
 
     kind: str
     seq: int = 0
     source: str = "page"
 
-    KINDS = ("stop", "undo")
+    KINDS = ("stop", "undo", "open", "close")
 
 
 @dataclass(frozen=True)
 class Click:
-    """A pixel (u = column, v = row) clicked on the cloud image stamped ``image_stamp``."""
+    """A pixel (u = column, v = row) clicked on the cloud image stamped ``image_stamp``.
+
+    ``mode``: "point" (pick the surface there), "wheel" or "handle" (seed a fit of that
+    shape and grasp it; see CLICK_MODES)."""
 
     u: float
     v: float
     image_stamp: float | None = None
     source: str = "page"
     extra: dict = field(default_factory=dict)
+    mode: str = "point"
+
+
+CLICK_MODES = ("point", "wheel", "handle")
+
+
+@dataclass(frozen=True)
+class HandStatus:
+    """What the hand controller's ``status`` port carries.
+
+    ``state``: "open", "closing", "grasped" (both fingers on the object for the settle time),
+    "missed" (closed without both sides touching, or lost the contact), "opening".
+    ``goal_seq``: the reach goal the hand closed for (0: a manual close or none)."""
+
+    state: str = "open"
+    command: str = "open"
+    angle: float = 0.0                      # rad, the actuated finger, measured
+    target: float = 0.0                     # rad, commanded
+    touching: tuple = (False, False)        # finger a, finger b on something not the robot
+    finger_forces: tuple = (0.0, 0.0)       # N
+    closed_on_object: bool = False
+    goal_seq: int = 0
+    since: float | None = None              # s, when the state began
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -171,7 +217,11 @@ class ReachStatus:
 
     mode: str = "idle"
     phase: str = "idle"                     # idle, pregrasp, approach, contact, holding,
-                                            # blocked; approach "none": reaching, arrived
+                                            # blocked, stopped, depart; a grasp also
+                                            # release and retreated; approach "none":
+                                            # reaching, arrived
+    grasp: str = ""                         # the goal is a grasp of this ("wheel", "handle")
+    palm_x_pelvis: tuple | None = None      # a grasp's palm x axis (along the finger hinges)
     approach: str = "normal"                # "normal", "ray" or "none"
     control_mode: str = "commanded"
     anti_windup: bool = True

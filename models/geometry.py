@@ -70,3 +70,16 @@ HAND_SIZE = (0.05, 0.09, 0.08)          # m: thickness (x), width (y), length (z
 HAND_CENTER_Z = -0.05                   # m, box centre below the wrist axis
 PALM_POINT_Z = -0.10                    # m, the r_hand point (the 2013 notes' /right_f1_base)
 
+
+# The hand's two fingers: plates hinged on the palm face's long edges (along the hand's length,
+# the r_palm frame's x), one on each side (y = ±HAND_SIZE[1]/2). Angle 0 points a finger
+# straight out of the palm; positive angles turn its tip inwards, towards the other finger.
+# Open, they lie swept back along the hand's sides, so the palm is still a flat face that can
+# touch a surface; closed, they wrap the rim's tube (about 0.9 rad) or the shifter's ball
+# (about 0.25 rad). One joint is actuated, the other follows it (a coupler constraint).
+FINGER_LENGTH = 0.05                    # m, hinge to tip (tips meet at 0.9 rad, past the tube)
+FINGER_WIDTH = 0.025                    # m, along the hinge (narrow: a straight finger
+                                        # meets the curved rim near one point)
+FINGER_THICKNESS = 0.008                # m
+FINGER_OPEN = -3.1                      # rad (flat along the sides: 5 mm proud of them)
+FINGER_CLOSED = 1.3                     # rad, the joint's upper limit

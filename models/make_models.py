@@ -22,6 +22,11 @@ from models.geometry import (
     DASH_BOTTOM_Z,
     DASH_FACE_X,
     DASH_TOP_Z,
+    FINGER_CLOSED,
+    FINGER_LENGTH,
+    FINGER_OPEN,
+    FINGER_THICKNESS,
+    FINGER_WIDTH,
     HAND_CENTER_Z,
     HAND_SIZE,
     PALM_POINT_Z,
@@ -100,6 +105,16 @@ def _rpy_of_ry_rz(pitch: float, yaw: float) -> tuple[float, float, float]:
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     r = ry @ rz
+    return (math.atan2(r[2, 1], r[2, 2]), -math.asin(r[2, 0]), math.atan2(r[1, 0], r[0, 0]))
+
+
+def _rpy_of_ry_rz_rx(pitch: float, yaw: float, roll: float) -> tuple[float, float, float]:
+    """SDF roll-pitch-yaw of Ry(pitch)·Rz(yaw)·Rx(roll)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    r = (np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+         @ np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ rx)
     return (math.atan2(r[2, 1], r[2, 2]), -math.asin(r[2, 0]), math.atan2(r[1, 0], r[0, 0]))
 
 
@@ -204,8 +219,10 @@ def make_robot(tex: dict[str, str]) -> str:
          _geom("ltorso", "cylinder", (0.06, 0.08), collision=False, rgba=dark),
          _inertia(2.0, "cylinder", (0.06, 0.08)))
     joints.append(_joint("back_bkz", "pelvis", "ltorso", (0, 0, 1), -0.66, 0.66, 120, 12))
-    torso = _geom("utorso", "box", (0.26, 0.40, 0.46), ((0, 0, 0.30), (0, 0, 0)), grey,
-                  collision_shape=("box", (0.22, 0.30, 0.44)))
+    # It collides as a box narrower than it looks (0.24 m against 0.34): the upper arm, on a
+    # shoulder 0.22 m out, can then roll in to about 0.15 rad, as a rim grasp needs.
+    torso = _geom("utorso", "box", (0.26, 0.34, 0.46), ((0, 0, 0.30), (0, 0, 0)), grey,
+                  collision_shape=("box", (0.22, 0.24, 0.44)))
     torso += _geom("neck", "cylinder", (0.04, 0.12), ((NECK[0], 0, NECK[2] - 0.05), (0, 0, 0)),
                    dark, collision=False)
     link("utorso", "ltorso", (0, 0, 0.0), torso, _inertia(25.0, "box", (0.26, 0.40, 0.46),
@@ -252,6 +269,18 @@ def make_robot(tex: dict[str, str]) -> str:
     link("r_hand_link", "r_wrist", (0, 0, 0), hand, _inertia(1.0, "box", HAND_SIZE,
                                                              (0, 0, HAND_CENTER_Z)))
     joints.append(_joint("r_arm_wry", "r_wrist", "r_hand_link", (0, 1, 0), -1.7, 1.7, 40, 6))
+    # Two fingers hinged on the palm face's long edges (models/geometry.py): r_finger_a is
+    # actuated, r_finger_b follows it through a coupler constraint (diagram/scene.py), so the
+    # hand closes symmetrically on one command.
+    finger = (FINGER_LENGTH, FINGER_THICKNESS, FINGER_WIDTH)
+    for side, y, axis, effort in (("a", 1, (0, 0, 1), 3), ("b", -1, (0, 0, -1), 0)):
+        name = f"r_finger_{side}"
+        hinge = (-HAND_SIZE[0] / 2, y * HAND_SIZE[1] / 2, HAND_CENTER_Z)
+        link(f"{name}_link", "r_hand_link", hinge,
+             _geom(name, "box", finger, ((-FINGER_LENGTH / 2, 0, 0), (0, 0, 0)), orange),
+             _inertia(0.02, "box", finger, (-FINGER_LENGTH / 2, 0, 0)))
+        joints.append(_joint(name, "r_hand_link", f"{name}_link", axis, FINGER_OPEN - 0.1,
+                             FINGER_CLOSED, effort, 8, damping=0.01))
 
     # Left arm, held still: welded to the torso in a resting pose (upper arm and forearm).
     larm_xml = _geom("l_uarm", "cylinder", (0.045, UPPER_ARM - 0.06),
@@ -327,11 +356,20 @@ def make_vehicle(tex: dict[str, str], wheel_mesh: str) -> str:
     g(f"<visual name='steering_wheel_visual'>{_pose(WHEEL_CENTER, wheel_rpy)}"
       f"<geometry>{_shape('mesh', wheel_mesh)}</geometry>"
       f"{_material((0.32, 0.32, 0.34, 1), tex['wheel_grip'])}</visual>")
-    # Rim collision: spheres around the ring (a mesh would collide as its convex hull, a disc).
-    for k in range(16):
-        g(f"<collision name='steering_wheel_rim{k}_collision'>"
-          f"{_pose(wheel_point(2 * math.pi * k / 16))}"
-          f"<geometry>{_shape('sphere', (0.02,))}</geometry>{CONTACT}</collision>")
+    # Rim collision: capsules of the tube's radius along the chords of a 32-gon around the
+    # ring (a mesh would collide as its convex hull, a disc): within 0.8 mm of the torus, with
+    # no gap where fingers closing on the tube could find nothing.
+    n_rim = 32
+    for k in range(n_rim):
+        a0, a1 = 2 * math.pi * k / n_rim, 2 * math.pi * (k + 1) / n_rim
+        p0, p1 = np.array(wheel_point(a0)), np.array(wheel_point(a1))
+        chord = float(np.linalg.norm(p1 - p0))
+        # Capsule axis = its frame's z: the chord's direction, a spin then the wheel's pitch.
+        mid_angle = (a0 + a1) / 2
+        rpy = _rpy_of_ry_rz_rx(WHEEL_PITCH, mid_angle, math.pi / 2)
+        g(f"<collision name='steering_wheel_rim{k}_collision'>{_pose((p0 + p1) / 2, rpy)}"
+          f"<geometry>{_shape('capsule', (WHEEL_TUBE_RADIUS, chord))}</geometry>{CONTACT}"
+          f"</collision>")
     # Column from the hub into the dashboard, along the wheel's axis.
     axis = (math.sin(WHEEL_PITCH), 0.0, math.cos(WHEEL_PITCH))    # wheel-frame z, vehicle frame
     col_len = 0.32

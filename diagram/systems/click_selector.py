@@ -18,9 +18,12 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.click_queue import ClickQueue
-from diagram.config import SelectorConfig
+from diagram.config import GraspConfig, SelectorConfig
+from diagram.systems import shape_fit
 from diagram.systems.stereo_depth import LEFT_FRAME, cloud_from_disparity, depth_sigma
+from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import (
+    CLICK_MODES,
     ApproachTarget,
     CameraIntrinsics,
     Click,
@@ -29,6 +32,7 @@ from diagram.types import (
     OrganizedCloud,
     PointStamped,
 )
+from models import geometry as model
 
 # A click's image stamp matches a kept cloud's capture stamp within this (s): far below any
 # stereo period, far above the rounding of a stamp that went through JSON or a text field.
@@ -45,6 +49,10 @@ MIN_PLANE_POINTS = 6
 MIN_RESIDUAL_STD = 1e-4         # m, fit_plane's floor for σr (as the MAD scale's)
 # The normal's window (robust_pick step 6) is this many times window_radius.
 NORMAL_WINDOW = 2.5
+PELVIS = "pelvis"
+# The shifter ball's approach directions (GraspConfig.handle_from), in pelvis: the palm comes
+# down onto its top, or from the driver's side (behind it).
+HANDLE_DIRECTIONS = {"above": np.array([0.0, 0.0, 1.0]), "driver": np.array([-1.0, 0.0, 0.0])}
 
 
 @dataclass(frozen=True)
@@ -67,10 +75,16 @@ class PickResult:
     normal: np.ndarray | None = None
     normal_source: str = ""
     normal_sigma_deg: float | None = None
+    mode: str = "point"                  # the click's mode (Click.mode)
+    fit: dict | None = None              # wheel/handle: ShapeFit.to_dict(), accepted or not
+    grasp: ApproachTarget | None = None  # wheel/handle accepted: the grasp it gave
 
     def to_dict(self) -> dict:
         return {
             "seq": self.seq,
+            "mode": self.mode,
+            "fit": self.fit,
+            "grasp": self.grasp.to_dict() if self.grasp is not None else None,
             "accepted": self.accepted,
             "reason": self.reason,
             "pixel": [float(p) for p in self.pixel],
@@ -427,6 +441,7 @@ class SelectorStatus:
     approach: ApproachTarget = field(default_factory=lambda: _no_approach(0.08))
     command: OperatorCommand = field(default_factory=lambda: OperatorCommand("stop", 0))
     command_answers: tuple = ()           # (queue number, answer dict) of recent commands
+    seeds: tuple = ()                     # wheel-mode seeds pooled: (time, stamp, frame, xyz)
 
     def __deepcopy__(self, memo):
         return self
@@ -480,8 +495,12 @@ class ClickToPointSelector(LeafSystem):
 
     def __init__(self, *, config: SelectorConfig, click_queue: ClickQueue | None = None,
                  scheduled_clicks=(), block_size: int = 5, standoff: float = 0.08,
-                 normal_radius: int | None = None) -> None:
+                 normal_radius: int | None = None, grasp: GraspConfig | None = None) -> None:
         super().__init__()
+        self._grasp_cfg = grasp or GraspConfig()
+        if self._grasp_cfg.handle_from not in HANDLE_DIRECTIONS:
+            raise ValueError(f"handle_from={self._grasp_cfg.handle_from!r} must be one of "
+                             f"{sorted(HANDLE_DIRECTIONS)}")
         if config.window_radius < 0 or config.min_support < 1 or config.depth_gate <= 0:
             raise ValueError(
                 f"window_radius={config.window_radius!r} must be >= 0, min_support="
@@ -501,6 +520,10 @@ class ClickToPointSelector(LeafSystem):
         self._block = block_size
         self._cloud_port = self.DeclareAbstractInputPort(
             "point_cloud", AbstractValue.Make(_placeholder_cloud()))
+        # Optional: pooled wheel seeds from older clouds are moved into the newest cloud's frame
+        # through it, and the handle's approach direction ("above") is a pelvis direction.
+        self._transforms_port = self.DeclareAbstractInputPort(
+            "transforms", AbstractValue.Make(TransformBuffer()))
         self._history = self.DeclareAbstractState(AbstractValue.Make(_History()))
         self._status = self.DeclareAbstractState(AbstractValue.Make(initial))
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0, self._update)
@@ -528,6 +551,9 @@ class ClickToPointSelector(LeafSystem):
 
     def point_cloud_input_port(self):
         return self._cloud_port
+
+    def transforms_input_port(self):
+        return self._transforms_port
 
     def operator_command_output_port(self):
         return self._command_port
@@ -570,6 +596,78 @@ class ClickToPointSelector(LeafSystem):
                            f"{newest:.4f}] s (history={self._cfg.history} s)", click)
         return robust_pick(cloud, click, self._cfg, self._block, self._normal_radius)
 
+    def _cloud_of(self, history: _History, result: PickResult, restored: dict) -> OrganizedCloud:
+        return history.find(result.image_stamp, restored)
+
+    def resolve_grasp(self, cloud: OrganizedCloud, click: Click, result: PickResult,
+                      seeds: tuple, buffer: TransformBuffer | None, now: float
+                      ) -> tuple[PickResult, tuple]:
+        """A wheel or handle click: the shape fitted around its robust pick (and, for the
+        wheel, the seeds pooled from earlier wheel clicks within pool_window), and the grasp it
+        gives, or the pick rejected with the fit's reason. Returns (result, seeds to keep)."""
+        gc = self._grasp_cfg
+        header = cloud.header
+        seed = result.point.point
+        if click.mode == "wheel":
+            pooled = [sd for sd in seeds if now - sd[0] <= gc.pool_window + 1e-9]
+            pooled = pooled[-(gc.max_seeds - 1):] if gc.max_seeds > 1 else []
+            moved = []
+            for _, stamp, frame, xyz in pooled:
+                if frame == header.frame_id and abs(stamp - header.stamp) <= STAMP_TOLERANCE:
+                    moved.append(xyz)
+                    continue
+                if buffer is None:
+                    continue
+                try:
+                    X = buffer.lookup(header.frame_id, PELVIS, header.stamp) @ buffer.lookup(
+                        PELVIS, frame, stamp)
+                except TransformError:
+                    continue
+                moved.append(X @ xyz)
+            all_seeds = np.array([seed, *moved])
+            R, r = model.WHEEL_RIM_RADIUS, model.WHEEL_TUBE_RADIUS
+            radius = 2 * (R + r) + gc.roi_margin
+        else:
+            all_seeds = seed[None]
+            R = r = model.SHIFTER_HANDLE_RADIUS
+            radius = 2 * R + gc.roi_margin
+        pts, normals = shape_fit.region_of_interest(cloud, all_seeds, radius, gc.pixel_stride,
+                                                    gc.normal_radius)
+        common = dict(iterations=gc.ransac_iterations, inlier_distance=gc.inlier_distance,
+                      seed_distance=gc.seed_distance, min_inliers=gc.min_inliers,
+                      max_residual=gc.max_residual, radius_tolerance=gc.radius_tolerance,
+                      max_clutter=gc.max_clutter, rng_seed=gc.seed)
+        if click.mode == "wheel":
+            fit = shape_fit.fit_torus(pts, normals, all_seeds, R, r, **common)
+        else:
+            fit = shape_fit.fit_sphere(pts, normals, seed, R, **common)
+        if not fit.accepted:
+            return dataclasses.replace(result, accepted=False, mode=click.mode,
+                                       fit=fit.to_dict(),
+                                       reason=f"{click.mode} fit rejected: {fit.reason}"), seeds
+        if click.mode == "wheel":
+            point, normal, palm_x = shape_fit.torus_grasp(fit, seed)
+            seeds = tuple(sd for sd in seeds if now - sd[0] <= gc.pool_window + 1e-9)[
+                -(gc.max_seeds - 1):] + ((now, header.stamp, header.frame_id, seed),)
+            if gc.max_seeds <= 1:
+                seeds = ()
+        else:
+            direction = -fit.center / np.linalg.norm(fit.center)     # towards the camera
+            if buffer is not None:
+                try:
+                    R_CP = buffer.lookup(header.frame_id, PELVIS, header.stamp).rotation()
+                    direction = R_CP @ HANDLE_DIRECTIONS[gc.handle_from]
+                except TransformError:
+                    pass
+            point, normal = shape_fit.sphere_grasp(fit, direction)
+            palm_x, seeds = None, ()
+        grasp = ApproachTarget(header, point, normal, f"{fit.shape} fit", None, self._standoff,
+                               0, grasp=click.mode, palm_x=palm_x, fit=fit.to_dict())
+        return dataclasses.replace(result, mode=click.mode, fit=fit.to_dict(), grasp=grasp,
+                                   point=PointStamped(header, point), normal=grasp.normal,
+                                   normal_source=grasp.normal_source,
+                                   normal_sigma_deg=None), seeds
+
     def _update(self, context, state):
         history = context.get_abstract_state(self._history).get_value()
         status = self._get_status(context)
@@ -600,6 +698,9 @@ class ClickToPointSelector(LeafSystem):
         seq, picked, approach = status.seq, status.picked, status.approach
         acc, rej = status.num_accepted, status.num_rejected
         command, answers = status.command, list(status.command_answers)
+        seeds = status.seeds
+        buffer = (self._transforms_port.Eval(context)
+                  if self._transforms_port.HasValue(context) else None)
         results, restored = [], {}
         for click, index in due:
             if isinstance(click, OperatorCommand):
@@ -615,14 +716,27 @@ class ClickToPointSelector(LeafSystem):
                 if index is not None:
                     answers.append((index, answer))
                 continue
-            result = self.resolve(history, click, restored)
+            mode = getattr(click, "mode", "point")
+            if mode not in CLICK_MODES:
+                result = _reject(f"mode={mode!r} must be one of {', '.join(CLICK_MODES)}",
+                                 click)
+            else:
+                result = self.resolve(history, click, restored)
+            if result.accepted and mode != "point":
+                result, seeds = self.resolve_grasp(self._cloud_of(history, result, restored),
+                                                   click, result, seeds, buffer, now)
+            elif mode != "point":
+                result = dataclasses.replace(result, mode=mode)
             seq += 1
             if result.accepted:
                 acc += 1
                 picked = PointStamped(result.point.header, result.point.point, acc)
-                approach = ApproachTarget(picked.header, picked.point, result.normal,
-                                          result.normal_source, result.normal_sigma_deg,
-                                          self._standoff, acc)
+                if result.grasp is not None:
+                    approach = dataclasses.replace(result.grasp, seq=acc)
+                else:
+                    approach = ApproachTarget(picked.header, picked.point, result.normal,
+                                              result.normal_source, result.normal_sigma_deg,
+                                              self._standoff, acc)
                 # The normal as the port carries it (ApproachTarget normalizes it again).
                 result = dataclasses.replace(result, point=picked, normal=approach.normal)
             else:
@@ -632,7 +746,7 @@ class ClickToPointSelector(LeafSystem):
         state.get_mutable_abstract_state(self._status).set_value(SelectorStatus(
             seq=seq, num_accepted=acc, num_rejected=rej, picked=picked, recent=recent,
             clicks_taken=taken, next_scheduled=n, approach=approach, command=command,
-            command_answers=tuple(answers[-16:])))
+            command_answers=tuple(answers[-16:]), seeds=seeds))
         return EventStatus.Succeeded()
 
     def _answer_tickets(self, context):

@@ -14,8 +14,10 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import QueryObject
+from pydrake.math import RotationMatrix
 from pydrake.multibody.plant import ContactResults
 from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
@@ -23,7 +25,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from diagram.config import ReachConfig
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
-from diagram.types import ApproachTarget, Header, OperatorCommand, ReachStatus
+from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
 
 PELVIS = "pelvis"
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
@@ -33,7 +35,11 @@ APPROACHES = ("normal", "ray", "none")
 CONTACT_WINDOW = 0.02       # m: a touch farther than this before the picked surface is an obstacle
 PALM_FRAME = "r_palm"
 HAND_BODY = "r_hand_link"
-ARM_BODIES = ("r_uarm", "r_larm", "r_wrist", "r_hand_link")
+ARM_BODIES = ("r_uarm", "r_larm", "r_wrist", "r_hand_link", "r_finger_a_link",
+              "r_finger_b_link")
+RELEASE_TIMEOUT = 3.0       # s for the hand to open before a grasp's release ends blocked
+CENTRING_STEP = 0.0005      # m per step the palm gives way towards the one touching finger
+CENTRING_LIMIT = 0.008      # m, at most this far from where it touched
 
 
 def jacobian_transpose_step(J: np.ndarray, error: np.ndarray, gain: float | None,
@@ -76,6 +82,23 @@ def palm_alignment(z_palm: np.ndarray, direction: np.ndarray) -> tuple[np.ndarra
     return cross / sin * angle, float(np.degrees(angle))
 
 
+def palm_pose_error(R_palm: np.ndarray, z_target: np.ndarray, x_target: np.ndarray | None
+                    ) -> tuple[np.ndarray, float]:
+    """The rotation (rotation vector, rad, in the frame of R_palm's columns) taking the palm's
+    frame onto the target's, and its angle in degrees: with ``x_target`` None only the palm
+    axis is aligned with ``z_target`` (``palm_alignment``, roll free); else the whole frame,
+    x along ``x_target`` (made perpendicular to z), as a grasp needs."""
+    if x_target is None:
+        return palm_alignment(R_palm[:, 2], z_target)
+    z = z_target / np.linalg.norm(z_target)
+    x = x_target - (x_target @ z) * z
+    x /= np.linalg.norm(x)
+    R_target = np.column_stack([x, np.cross(z, x), z])
+    aa = AngleAxis(RotationMatrix(R_target @ R_palm.T).matrix())
+    angle = float(aa.angle())
+    return np.asarray(aa.axis()) * angle, float(np.degrees(angle))
+
+
 def smooth_move(q_from: np.ndarray, q_to: np.ndarray, t0: float, duration: float, t: float
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Minimum-jerk interpolation from q_from (at t0) to q_to (at t0 + duration): (q, v)."""
@@ -106,10 +129,15 @@ class _Goal:
     depart_target: np.ndarray | None = None  # "depart": back out of the last contact to here
     depart_axis: np.ndarray | None = None    # ... keeping this palm axis
     previous: tuple | None = None            # (p_goal, normal, stamp, seq) of the goal before
+    grasp: str = ""                          # a grasp goal ("wheel", "handle"), "" a point
+    palm_x: np.ndarray | None = None         # a grasp's palm x axis (pelvis), None: roll free
+    after_depart: str = "pregrasp"           # where "depart" leads: the goal's pre-grasp, or
+                                             # "retreated" (held at the pre-grasp pose)
     command_seq: int = 0                     # seq of the last operator command handled
     clearance: float | None = None           # m, least arm-to-obstacle distance (within ρ)
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     hold_target: np.ndarray | None = None    # palm target while in contact
+    touch_point: np.ndarray | None = None    # the hold target before a grasp's centring
     pregrasp_time: float | None = None       # s after the goal
     contact_time: float | None = None        # s after the goal
     contact_angle: float | None = None       # deg, palm axis vs -normal at contact
@@ -237,6 +265,8 @@ class JacobianTransposeIntegrator(LeafSystem):
             "query_object", AbstractValue.Make(QueryObject()))
         self._command_port = self.DeclareAbstractInputPort(
             "operator_command", AbstractValue.Make(OperatorCommand("stop", 0)))
+        self._hand_port = self.DeclareAbstractInputPort(
+            "hand_status", AbstractValue.Make(HandStatus()))
         # Constant for the system's life: which body each collision geometry belongs to.
         self._geometry_body = {g: plant.get_body(BodyIndex(b)).index()
                                for b in range(plant.num_bodies())
@@ -278,6 +308,9 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def operator_command_input_port(self):
         return self._command_port
+
+    def hand_status_input_port(self):
+        return self._hand_port
 
     def desired_state_output_port(self):
         return self._desired_port
@@ -380,23 +413,34 @@ class JacobianTransposeIntegrator(LeafSystem):
                 normal = -msg.point / length
         p = X @ msg.point
         n = X.rotation() @ normal
+        palm_x = None
+        if msg.palm_x is not None and self._cfg.approach != "none":
+            # Either sense of the hinge axis closes the fingers around the same tube: take the
+            # one nearer the palm's x now (less wrist roll to reach).
+            palm_x = X.rotation() @ msg.palm_x
+            q_full, _ = self._measured(context)
+            x_now = self.palm_and_jacobian(context, q_full)[0].rotation().matrix()[:, 0]
+            if float(palm_x @ x_now) < 0:
+                palm_x = -palm_x
         return self._fresh(context, goal_state, np.asarray(p, float), n / np.linalg.norm(n),
-                           msg.header.stamp, msg.seq)
+                           msg.header.stamp, msg.seq, grasp=msg.grasp, palm_x=palm_x)
 
-    def _fresh(self, context, goal_state: _Goal, p, n, stamp, seq) -> _Goal:
+    def _fresh(self, context, goal_state: _Goal, p, n, stamp, seq, grasp: str = "",
+               palm_x=None) -> _Goal:
         """A goal at p with normal n (pelvis), its bookkeeping started afresh; the goal it
         replaces is kept for undo."""
         previous = goal_state.previous
         if goal_state.p_goal is not None:
             previous = (goal_state.p_goal, goal_state.normal, goal_state.goal_stamp,
-                        goal_state.goal_seq)
-        return _replace(goal_state, p_goal=p, normal=n, previous=previous,
+                        goal_state.goal_seq, goal_state.grasp, goal_state.palm_x)
+        return _replace(goal_state, p_goal=p, normal=n, previous=previous, grasp=grasp,
+                        palm_x=palm_x, after_depart="pregrasp",
                         goal_seq=seq, goal_stamp=stamp,
                         goal_time=context.get_time(), rejected_reason="", blocked_reason="",
                         phase="reaching" if self._cfg.approach == "none" else "pregrasp",
                         phase_time=context.get_time(), standoff=self._cfg.standoff,
                         approach_axis=None, depart_target=None, depart_axis=None,
-                        hold_target=None, pregrasp_time=None, contact_time=None,
+                        hold_target=None, touch_point=None, pregrasp_time=None, contact_time=None,
                         contact_angle=None, last_error=None, pinned_steps=0, window_error=None,
                         window_start=None, arrived=False, num_goals=goal_state.num_goals + 1)
 
@@ -411,11 +455,15 @@ class JacobianTransposeIntegrator(LeafSystem):
         q_full, _ = self._measured(context)
         p = self._controlled_point(context, q_full)
         retreat = RETREAT_STEPS if (old.blocked_reason and old.q_free is not None) else 0
-        if old.phase in ("contact", "holding") and old.normal is not None and not retreat:
+        if old.phase in ("contact", "holding", "release") and old.normal is not None and \
+                not retreat:
             # Leave a touched surface the way the palm came: back out along its normal by the
             # standoff, keeping the orientation, then by the start pose to the new pre-grasp.
-            new = _replace(new, phase="depart", depart_target=p + self._cfg.standoff *
-                           old.normal, depart_axis=-old.normal)
+            # From a grasp, the hand opens first ("release").
+            new = _replace(new, phase="release" if old.grasp else "depart",
+                           phase_time=context.get_time(),
+                           depart_target=p + self._cfg.standoff * old.normal,
+                           depart_axis=-old.normal)
         return _replace(new, p_hand=p, error=self._target(new) - p, retreat_steps=retreat)
 
     def _target(self, g: _Goal) -> np.ndarray:
@@ -424,7 +472,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             return g.p_goal
         if g.phase in ("contact", "holding") and g.hold_target is not None:
             return g.hold_target
-        if g.phase == "depart" and g.depart_target is not None:
+        if g.phase in ("depart", "release", "retreated") and g.depart_target is not None:
             return g.depart_target
         return g.p_goal + g.standoff * g.normal
 
@@ -438,6 +486,13 @@ class JacobianTransposeIntegrator(LeafSystem):
             return g
         g = _replace(g, command_seq=cmd.seq)
         n, t = self._n, context.get_time()
+        if cmd.kind == "open" and g.grasp and g.phase in ("contact", "holding"):
+            # Let go: wait for the fingers to open, then back off to the pre-grasp pose.
+            return _replace(g, phase="release", phase_time=t, after_depart="retreated",
+                            depart_target=g.p_goal + self._cfg.standoff * g.normal,
+                            depart_axis=-g.normal)
+        if cmd.kind in ("open", "close"):
+            return g                    # the hand controller's
         if cmd.kind == "stop":
             x = context.get_discrete_state(self._xd).get_value()
             q_now, _ = smooth_move(x[:n], x[n:2 * n], x[2 * n], self._cfg.move_duration, t)
@@ -449,13 +504,14 @@ class JacobianTransposeIntegrator(LeafSystem):
             if g.previous is None:
                 return _replace(g, rejected_reason="undo: there is no earlier goal to return to",
                                 num_rejected=g.num_rejected + 1)
-            p, normal, stamp, seq = g.previous
-            undone = self._fresh(context, g, p, normal, stamp, g.goal_seq)
+            p, normal, stamp, seq, grasp, palm_x = g.previous
+            undone = self._fresh(context, g, p, normal, stamp, g.goal_seq, grasp, palm_x)
             q_full, _ = self._measured(context)
             here = self._controlled_point(context, q_full)
-            if g.phase in ("contact", "holding") and g.normal is not None:
-                undone = _replace(undone, phase="depart", depart_target=here
-                                  + self._cfg.standoff * g.normal, depart_axis=-g.normal)
+            if g.phase in ("contact", "holding", "release") and g.normal is not None:
+                undone = _replace(undone, phase="release" if g.grasp else "depart",
+                                  depart_target=here + self._cfg.standoff * g.normal,
+                                  depart_axis=-g.normal)
             return _replace(undone, p_hand=here, error=self._target(undone) - here,
                             retreat_steps=RETREAT_STEPS if g.blocked_reason else 0)
         return g
@@ -515,6 +571,19 @@ class JacobianTransposeIntegrator(LeafSystem):
             state.get_mutable_abstract_state(self._goal_state).set_value(goal)
             return EventStatus.Succeeded()
 
+        if g.phase == "release":
+            # Holding still while the fingers open; then away ("depart").
+            hand = self._hand_port.Eval(context) if self._hand_port.HasValue(context) else None
+            if hand is None or hand.state == "open":
+                g = _replace(g, phase="depart", phase_time=t, window_start=None)
+            elif t - g.phase_time > RELEASE_TIMEOUT:
+                g = _replace(g, blocked_reason=(
+                    f"the hand did not open within {RELEASE_TIMEOUT:g} s (it is {hand.state}, "
+                    f"at {hand.angle:.2f} rad)"), phase="blocked")
+            else:
+                p = self._controlled_point(context, q_full)
+                return commit(q_to.copy(), _replace(g, p_hand=p, force=force,
+                                                    error=self._target(g) - p))
         if g.p_goal is None or g.blocked_reason or g.phase == "stopped":
             p = self._controlled_point(context, q_full)
             g = _replace(g, p_hand=p, force=force,
@@ -544,7 +613,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         else:
             X, J6 = self.palm_and_jacobian(context, q_full)
             p = X.translation()
-            rot, angle = palm_alignment(X.rotation().matrix()[:, 2], -g.normal)
+            rot, angle = palm_pose_error(X.rotation().matrix(), -g.normal, g.palm_x)
             g, updates = self._advance_phase(g, t, p, angle, force, X.rotation().matrix()[:, 2])
             target = self._target(g)
             error = target - p
@@ -553,12 +622,15 @@ class JacobianTransposeIntegrator(LeafSystem):
             # Once within the cone, the approach keeps the palm axis it had at the pre-grasp:
             # the last degrees (often against a wrist limit) must not slow the way in.
             axis = -g.normal if g.approach_axis is None else g.approach_axis
+            palm_x = g.palm_x
             if g.phase == "depart":
                 axis = g.depart_axis
+                if g.after_depart != "retreated":
+                    palm_x = None           # leaving for another goal: only the axis kept
             if g.approach_axis is not None or g.phase == "depart":
-                rot, _ = palm_alignment(X.rotation().matrix()[:, 2], axis)
+                rot, _ = palm_pose_error(X.rotation().matrix(), axis, palm_x)
             w_now = w if g.phase in ("pregrasp", "depart") else w * cfg.approach_rotation_share
-            dq = self._pose_step(context, q_full, J6, rot, error, target, axis, w_now)
+            dq = self._pose_step(context, q_full, J6, rot, error, target, axis, w_now, palm_x)
             if cfg.repulsion and g.phase in ("pregrasp", "depart", "approach"):
                 # Khatib's potential field in the same Jᵀ step: each arm body within the
                 # influence distance of the cabin or the robot's other bodies is pushed away
@@ -571,8 +643,22 @@ class JacobianTransposeIntegrator(LeafSystem):
                     dq *= cfg.max_step / biggest
                 g = _replace(g, clearance=clearance, repelled=repelled)
             phase = g.phase
-            arrived = phase in ("contact", "holding")
+            arrived = phase in ("contact", "holding", "retreated")
             if arrived:
+                shifted = self._centre_on_object(context, g, X)
+                if shifted is not None:
+                    # Closing with one finger on the object: the hand gives way towards it
+                    # (the compliance a fixed object needs from a hand whose fingers close
+                    # together), a bounded step per period.
+                    g = shifted
+                    target = self._target(g)
+                    rot, _ = palm_pose_error(X.rotation().matrix(), -g.normal, g.palm_x)
+                    dq = self._pose_step(context, q_full, J6, rot, target - p, target,
+                                         -g.normal, w * cfg.approach_rotation_share, g.palm_x)
+                    q_new = np.clip(q_to + dq, q_meas - cfg.contact_lead,
+                                    q_meas + cfg.contact_lead)
+                    return commit(np.clip(q_new, self._lo, self._hi), _replace(
+                        g, p_hand=p, error=target - p, angle=angle, force=force, arrived=True))
                 # Touching: hold the command the touch stopped at; the press stays what the
                 # arm had on at the touch (the sub-goal at most a few mm ahead). (Letting the
                 # palm settle flat from here swung the forearm into the shifter at the dashboard:
@@ -638,6 +724,25 @@ class JacobianTransposeIntegrator(LeafSystem):
             phase="blocked" if blocked else phase,
             q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
 
+    def _centre_on_object(self, context, g: _Goal, X) -> _Goal | None:
+        """A grasp closing with exactly one finger on the object: the hold target moved
+        CENTRING_STEP towards that finger's side (the palm's +y for finger a), at most
+        CENTRING_LIMIT from where the palm touched; None otherwise."""
+        if not (g.grasp and g.hold_target is not None and self._hand_port.HasValue(context)):
+            return None
+        hand = self._hand_port.Eval(context)
+        if hand.state != "closing" or hand.touching[0] == hand.touching[1]:
+            return None
+        side = 1.0 if hand.touching[0] else -1.0
+        y = X.rotation().matrix()[:, 1]
+        moved = g.hold_target + side * CENTRING_STEP * y
+        origin = g.touch_point if g.touch_point is not None else g.hold_target
+        offset = moved - origin
+        if float(np.linalg.norm(offset)) > CENTRING_LIMIT:
+            return None
+        return _replace(g, hold_target=moved,
+                        touch_point=origin if g.touch_point is not None else g.hold_target)
+
     def _repulsion(self, context, q_full, exempt_hand: bool):
         """(dq, minimum clearance m, "arm body/obstacle" of each push): Jᵀ of each arm body's
         closest point times its push, k(d) = repulsion_gain·((ρ − d)/(ρ − d_safe))² along the
@@ -676,7 +781,8 @@ class JacobianTransposeIntegrator(LeafSystem):
             repelled.add(f"{body.name()}/{self._plant.get_body(b).name()}")
         return dq, clearance, tuple(sorted(repelled))
 
-    def _pose_step(self, context, q_full, J6, rot, error, target, axis, w) -> np.ndarray:
+    def _pose_step(self, context, q_full, J6, rot, error, target, axis, w, palm_x=None
+                   ) -> np.ndarray:
         """dq of ``iterations`` Jacobian-transpose steps towards the palm target on the model
         (the first from the measured pose, each next one from where the last would put the
         arm), scaled as a whole to max|dq| ≤ max_step. One iteration is the plain Jᵀ step;
@@ -687,7 +793,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         for i in range(cfg.iterations):
             if i:
                 X, J6 = self.palm_and_jacobian(context, q)
-                rot, _ = palm_alignment(X.rotation().matrix()[:, 2], axis)
+                rot, _ = palm_pose_error(X.rotation().matrix(), axis, palm_x)
                 error = target - X.translation()
             Jw = np.vstack([w * J6[:3], J6[3:]])
             e = np.concatenate([w * rot, error])
@@ -710,6 +816,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         since = t - g.goal_time
         if g.phase == "depart":
             if float(np.linalg.norm(g.depart_target - p)) <= cfg.pregrasp_tolerance:
+                if g.after_depart == "retreated":
+                    return _replace(g, phase="retreated", phase_time=t), {}
                 # Off the surface: back to the start pose in joint space (from there every
                 # control has a free way in), then the pre-grasp.
                 return _replace(g, phase="pregrasp", phase_time=t, window_start=None,
@@ -718,8 +826,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         if g.phase == "pregrasp":
             off = float(np.linalg.norm(g.p_goal + g.standoff * g.normal - p))
             if off <= cfg.pregrasp_tolerance and angle <= cfg.approach_cone_deg:
+                # A grasp keeps its whole target orientation on the way in.
                 return _replace(g, phase="approach", phase_time=t, pregrasp_time=since,
-                                window_start=None, approach_axis=z_palm.copy()), {}
+                                window_start=None,
+                                approach_axis=None if g.grasp else z_palm.copy()), {}
             return g, {}
         if g.phase == "approach":
             if force > cfg.contact_force:
@@ -769,7 +879,9 @@ class JacobianTransposeIntegrator(LeafSystem):
 
         err = float(np.linalg.norm(g.error)) if has_goal else None
         out.set_value(ReachStatus(
-            mode=mode, phase=g.phase if has_goal else "idle", approach=self._cfg.approach,
+            mode=mode, phase=g.phase if has_goal else "idle", grasp=g.grasp,
+            palm_x_pelvis=vec(g.palm_x),
+            approach=self._cfg.approach,
             control_mode=self._cfg.mode, anti_windup=self._cfg.anti_windup,
             goal_pelvis=vec(g.p_goal), normal_pelvis=vec(g.normal) if approach else None,
             pregrasp_pelvis=vec(g.p_goal + self._cfg.standoff * g.normal)

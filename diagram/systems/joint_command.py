@@ -1,5 +1,6 @@
 """Assembles the plant's desired-state input: the start pose for every actuated joint, the
-neck's optional scan, and the arm command where an arm controller is connected."""
+neck's optional scan, the arm command where an arm controller is connected, and the hand's
+where a hand controller is."""
 
 from __future__ import annotations
 
@@ -19,32 +20,41 @@ class JointCommandMux(LeafSystem):
         name: JointCommandMux
         input_ports:
         - arm_desired_state (optional)
+        - hand_desired_state (optional)
         output_ports:
         - desired_state
 
-    Joints not in ``arm_joints`` hold ``q_start``; the neck follows a slow sine around its
-    start angle when the scan is enabled (a pure function of time, so no state is needed).
+    Joints not in ``arm_joints`` or ``hand_joints`` hold ``q_start``; the neck follows a slow
+    sine around its start angle when the scan is enabled (a pure function of time, so no state
+    is needed).
     """
 
-    def __init__(self, *, joint_names, q_start, arm_joints, neck_joint: str = "neck_ry",
-                 neck_scan: NeckScanConfig | None = None) -> None:
+    def __init__(self, *, joint_names, q_start, arm_joints, hand_joints=(),
+                 neck_joint: str = "neck_ry", neck_scan: NeckScanConfig | None = None) -> None:
         super().__init__()
         self._names = tuple(joint_names)
         self._q0 = np.asarray(q_start, float).copy()
         if self._q0.shape != (len(self._names),):
             raise ValueError(f"q_start has {self._q0.size} values for {len(self._names)} joints")
-        missing = [n for n in arm_joints if n not in self._names]
+        missing = [n for n in (*arm_joints, *hand_joints) if n not in self._names]
         if missing:
-            raise ValueError(f"arm joints {missing} are not actuated joints {self._names}")
+            raise ValueError(f"arm or hand joints {missing} are not actuated joints "
+                             f"{self._names}")
         self._arm = np.array([self._names.index(n) for n in arm_joints], int)
+        self._hand = np.array([self._names.index(n) for n in hand_joints], int)
         self._neck = self._names.index(neck_joint) if neck_joint in self._names else None
         self._scan = neck_scan or NeckScanConfig()
         n = len(self._names)
         self._arm_port = self.DeclareVectorInputPort("arm_desired_state", 2 * len(self._arm))
+        self._hand_port = self.DeclareVectorInputPort("hand_desired_state",
+                                                      2 * len(self._hand))
         self._out = self.DeclareVectorOutputPort("desired_state", BasicVector(2 * n), self._calc)
 
     def arm_desired_state_input_port(self):
         return self._arm_port
+
+    def hand_desired_state_input_port(self):
+        return self._hand_port
 
     def desired_state_output_port(self):
         return self._out
@@ -68,4 +78,9 @@ class JointCommandMux(LeafSystem):
             m = len(self._arm)
             x[self._arm] = arm[:m]
             x[n + self._arm] = arm[m:]
+        if len(self._hand) and self._hand_port.HasValue(context):
+            hand = self._hand_port.Eval(context)
+            m = len(self._hand)
+            x[self._hand] = hand[:m]
+            x[n + self._hand] = hand[m:]
         output.SetFromVector(x)

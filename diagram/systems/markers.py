@@ -1,5 +1,6 @@
 """Meshcat markers: the picked point, the goal, the hand's trail, and the approach: the normal
-as an arrow at the pick, the pre-grasp pose as a ghost palm and the palm's frame."""
+as an arrow at the pick, the pre-grasp pose as a ghost palm and the palm's frame; for a grasp,
+the fitted shape's outline and the grasp frame."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer
-from diagram.types import Header, PointStamped, ReachStatus
+from diagram.types import ApproachTarget, Header, PointStamped, ReachStatus
 from models.geometry import HAND_SIZE
 
 TRAIL_POINTS = 400
@@ -31,6 +32,8 @@ TRIAD_LENGTH = 0.06                     # m, each axis of the palm and pre-grasp
 TRIAD_RADIUS = 0.0025
 GHOST_ALPHA = 0.3                       # the pre-grasp ghost palm's opacity
 GHOST_TRIAD_ALPHA = 0.6
+OUTLINE_POINTS = 64                     # per circle of a fitted shape's outline
+YELLOW = (0.941, 0.894, 0.259)          # #F0E442 the fitted shape
 
 # In r_palm (+z out of the palm face, +x along the hand towards the wrist): the hand box, behind
 # the palm face. HAND_SIZE is (thickness, width, length) in the hand link.
@@ -75,6 +78,11 @@ class MeshcatMarkers(LeafSystem):
         - picked_point (optional)
         - transforms (optional)
         - reach_status (optional)
+        - approach_target (optional)
+
+    For a grasp target (``approach_target.fit``), ``fit/outline`` draws the fitted torus (its
+    centre line and the tube's inner and outer edges) or sphere (three great circles) in
+    yellow, and ``fit/grasp`` the grasp frame (palm +z along -normal, x along palm_x).
 
     Meshcat paths (under ``prefix``): ``picked_point``, ``goal``, ``hand_trail``,
     ``approach/normal`` (origin at the picked point, +z along the normal; children ``shaft``
@@ -104,6 +112,9 @@ class MeshcatMarkers(LeafSystem):
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._status_port = self.DeclareAbstractInputPort("reach_status",
                                                           AbstractValue.Make(ReachStatus()))
+        self._target_port = self.DeclareAbstractInputPort(
+            "approach_target", AbstractValue.Make(ApproachTarget(
+                Header(-1.0, ""), np.zeros(3), np.array([0.0, 0.0, 1.0]))))
         self._trail = self.DeclareAbstractState(AbstractValue.Make(np.zeros((0, 3))))
         # At t = 0 only the initialization creates the objects; sampling and drawing start one
         # period later.
@@ -124,6 +135,9 @@ class MeshcatMarkers(LeafSystem):
 
     def reach_status_input_port(self):
         return self._status_port
+
+    def approach_target_input_port(self):
+        return self._target_port
 
     def path(self, name: str) -> str:
         """The Meshcat path of marker ``name`` (e.g. "approach/normal", "palm_frame")."""
@@ -159,7 +173,8 @@ class MeshcatMarkers(LeafSystem):
         m.SetTransform(path("approach/pregrasp/palm"), X_PALM_BOX)
         self._create_triad(path("approach/pregrasp"), GHOST_TRIAD_ALPHA)
         self._create_triad(path("palm_frame"), 1.0)
-        for name in ("picked_point", "goal", "approach", "palm_frame"):
+        self._create_triad(path("fit/grasp"), 1.0)
+        for name in ("picked_point", "goal", "approach", "palm_frame", "fit"):
             m.SetProperty(path(name), "visible", False)
 
     def _create_triad(self, path: str, alpha: float) -> None:
@@ -184,6 +199,8 @@ class MeshcatMarkers(LeafSystem):
             picked = self._picked_port.Eval(context)
             if picked.seq > 0:
                 self._place(path("picked_point"), buffer, picked)
+        if buffer is not None and self._target_port.HasValue(context):
+            self._draw_fit(self._target_port.Eval(context), buffer)
         status = (self._status_port.Eval(context)
                   if self._status_port.HasValue(context) else None)
         X_WP = None
@@ -232,6 +249,45 @@ class MeshcatMarkers(LeafSystem):
         R_W_palm = X_W_palm.rotation()
         R = align_axis(R_W_palm.col(2), -n).multiply(R_W_palm)
         m.SetTransform(path("approach/pregrasp"), RigidTransform(R, p_pre))
+
+    def _draw_fit(self, target: ApproachTarget, buffer: TransformBuffer) -> None:
+        """The grasp target's fitted shape and grasp frame, placed through tf at its stamp."""
+        m, path = self._meshcat, self.path
+        fit = target.fit
+        if not fit or not fit.get("accepted") or target.seq <= 0:
+            m.SetProperty(path("fit"), "visible", False)
+            return
+        try:
+            X_WC = buffer.lookup("world", target.header.frame_id, target.header.stamp)
+        except LookupError:
+            return
+        c = np.array(fit["center"])
+        circles = []
+        angles = np.linspace(0.0, 2 * np.pi, OUTLINE_POINTS + 1)
+        if fit["shape"] == "torus":
+            a = np.array(fit["axis"])
+            e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(a, e1)
+            for radius in (fit["radius"] - fit["tube_radius"], fit["radius"],
+                           fit["radius"] + fit["tube_radius"]):
+                circles.append(c + radius * (np.outer(np.cos(angles), e1)
+                                             + np.outer(np.sin(angles), e2)))
+        else:
+            r = fit["radius"]
+            for i, j in ((0, 1), (1, 2), (0, 2)):
+                ring = np.zeros((len(angles), 3))
+                ring[:, i], ring[:, j] = r * np.cos(angles), r * np.sin(angles)
+                circles.append(c + ring)
+        for k, ring in enumerate(circles):
+            m.SetLine(path(f"fit/outline/{k}"), X_WC.multiply(ring.T), 3.0, _rgba(YELLOW))
+        z = -target.normal
+        x = target.palm_x if target.palm_x is not None else np.cross(
+            z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+        x = x / np.linalg.norm(x)
+        R = RotationMatrix(np.column_stack([x, np.cross(z, x), z]))
+        m.SetTransform(path("fit/grasp"), X_WC.multiply(RigidTransform(R, target.point)))
+        m.SetProperty(path("fit"), "visible", True)
 
     def _place(self, path: str, buffer: TransformBuffer, point: PointStamped) -> None:
         """Puts a marker at ``point`` (any frame, its own stamp) in the world, if tf can."""
