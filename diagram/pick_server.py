@@ -883,8 +883,12 @@ class _LingeringCloser:
                 stopped = self._stopped
             now = time.monotonic()
             for sock in incoming:
+                try:
+                    self._selector.register(sock, selectors.EVENT_READ)
+                except (OSError, ValueError):  # closed meanwhile
+                    sock.close()
+                    continue
                 self._deadlines[sock] = now + LINGER_TIME
-                self._selector.register(sock, selectors.EVENT_READ)
             while len(self._deadlines) > MAX_LINGERING:
                 self._drop(next(iter(self._deadlines)))
             for sock, deadline in list(self._deadlines.items()):
