@@ -205,6 +205,8 @@ class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 7001
     click_timeout: float = 2.0          # s an HTTP click waits for the simulation's answer
+    max_handlers: int = 32              # connections served at once (others wait, then 503)
+    request_deadline: float = 5.0       # s from a request's first byte to its last (else 408)
 
 
 @dataclass(frozen=True)

@@ -202,6 +202,8 @@ def _run(args, stop: StopSignals) -> int:
     try:
         server = PickServer(click_queue=built.click_queue, host=args.host, port=args.port,
                             meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout,
+                            max_handlers=cfg.server.max_handlers,
+                            request_deadline=cfg.server.request_deadline,
                             cloud_path=cfg.meshcat.cloud_path, token=args.token,
                             selector_config=cfg.selector, block_size=cfg.stereo.block_size,
                             standoff=cfg.reach.standoff)
