@@ -38,9 +38,13 @@ Routes (every error answer is JSON ``{"error": "..."}``, a 4xx, or 503 when busy
                               selector's own ``robust_pick`` in the published cloud of that
                               stamp, with the point in ``pelvis`` through the published
                               X_pelvis_camera of that stamp (the page's hover readout)
-``/api/click``        POST    JSON ``{"u": col, "v": row, "stamp": s}`` -> the pick's result
+``/api/click``        POST    JSON ``{"u": col, "v": row, "stamp": s}`` -> the pick's result;
+                              optional ``"mode"``: "point" (default), "wheel" or "handle"
+                              (seed a fit of that shape and grasp it; the result has the fit)
 ``/api/stop``         POST    the arm holds where it is now (until a new goal or undo)
 ``/api/undo``         POST    the arm goes back to the goal before the current one
+``/api/hand``         POST    JSON ``{"command": "open" | "close"}``: the hand (open after a
+                              grasp also backs the palm off to the pre-grasp pose)
 ====================  ======  ==========================================================
 
 Pixel convention of a click (OpenCV's and Drake's): (u, v) are continuous image coordinates in
@@ -92,7 +96,7 @@ from diagram.click_queue import ClickQueue
 from diagram.config import SelectorConfig, ServerConfig
 from diagram.systems.click_selector import STAMP_TOLERANCE, robust_pick
 from diagram.systems.stereo_depth import cloud_from_disparity
-from diagram.types import Click, OperatorCommand, OrganizedCloud
+from diagram.types import CLICK_MODES, Click, OperatorCommand, OrganizedCloud
 
 _log = logging.getLogger(__name__)
 
@@ -106,6 +110,7 @@ IDLE_TIMEOUT = 10.0             # s a connection may wait for a request or for a
 BUSY_WAIT = 0.25                # s a new connection waits for a free handler before a 503
 MAX_WAITING = 256               # connections waiting for a handler (beyond: 503 at once)
 CLICK_FIELDS = ("u", "v", "stamp")
+HAND_COMMANDS = ("open", "close")
 TOKEN_HEADER = "X-Pickreach-Token"
 TOKEN_PARAMETER = "token"
 LONG_POLL_WAIT = 2.0            # s a GET /api/frame?after=S waits for a newer frame
@@ -139,7 +144,43 @@ class RequestError(Exception):
 
 
 def parse_click_body(body: bytes) -> tuple[float, float, float]:
-    """(u, v, stamp) from a POST /api/click body, or RequestError(400) naming the bad field."""
+    """(u, v, stamp) from a POST /api/click body, or RequestError(400) naming the bad field
+    (an optional "mode" is read by ``parse_click_mode``)."""
+    data = _json_object(body)
+    unknown = sorted(set(data) - set(CLICK_FIELDS) - {"mode"})
+    if unknown:
+        raise RequestError(400, f"unknown field {unknown[0]!r}; allowed fields are u, v, stamp "
+                                f"and mode")
+    missing = [name for name in CLICK_FIELDS if name not in data]
+    if missing:
+        raise RequestError(400, f"missing field {missing[0]!r}: expected a finite number "
+                                f"(u = column, v = row in image pixels, stamp = image stamp in s)")
+    return tuple(_finite_number(name, data[name]) for name in CLICK_FIELDS)  # type: ignore
+
+
+def parse_click_mode(body: bytes) -> str:
+    """The click's "mode" (default "point"), or RequestError(400) naming it and the modes."""
+    mode = _json_object(body).get("mode", "point")
+    if not isinstance(mode, str) or mode not in CLICK_MODES:
+        raise RequestError(400, f"field 'mode' must be one of {', '.join(CLICK_MODES)}; got "
+                                f"{mode!r}"[:200])
+    return mode
+
+
+def parse_hand_body(body: bytes) -> str:
+    """The "command" of a POST /api/hand body ("open" or "close"), or RequestError(400)."""
+    data = _json_object(body)
+    unknown = sorted(set(data) - {"command"})
+    if unknown:
+        raise RequestError(400, f"unknown field {unknown[0]!r}; the only field is command")
+    command = data.get("command")
+    if not isinstance(command, str) or command not in HAND_COMMANDS:
+        raise RequestError(400, f"field 'command' must be one of {', '.join(HAND_COMMANDS)}; "
+                                f"got {command!r}"[:200])
+    return command
+
+
+def _json_object(body: bytes) -> dict:
     try:
         data = json.loads(body.decode("utf-8"))
     except UnicodeDecodeError as error:
@@ -155,14 +196,7 @@ def parse_click_body(body: bytes) -> tuple[float, float, float]:
     if not isinstance(data, dict):
         raise RequestError(400, f"body must be a JSON object with fields u, v, stamp; "
                                 f"got a JSON {_json_kind(data)}")
-    unknown = sorted(set(data) - set(CLICK_FIELDS))
-    if unknown:
-        raise RequestError(400, f"unknown field {unknown[0]!r}; allowed fields are u, v, stamp")
-    missing = [name for name in CLICK_FIELDS if name not in data]
-    if missing:
-        raise RequestError(400, f"missing field {missing[0]!r}: expected a finite number "
-                                f"(u = column, v = row in image pixels, stamp = image stamp in s)")
-    return tuple(_finite_number(name, data[name]) for name in CLICK_FIELDS)  # type: ignore
+    return data
 
 
 def _finite_number(name: str, value: object) -> float:
@@ -507,8 +541,9 @@ class PickServer:
 
     # ---- used by the HTTP threads ----------------------------------------------------------
 
-    def _submit_click(self, u: float, v: float, stamp: float) -> tuple[int, dict]:
-        ticket = self._queue.put(Click(u, v, image_stamp=stamp, source="page"))
+    def _submit_click(self, u: float, v: float, stamp: float, mode: str = "point"
+                      ) -> tuple[int, dict]:
+        ticket = self._queue.put(Click(u, v, image_stamp=stamp, source="page", mode=mode))
         result = ticket.wait(self.click_timeout)
         if result is None:
             return 202, {"accepted": None, "seq": None, "reason": (
@@ -520,7 +555,7 @@ class PickServer:
         return 200, snapshot
 
     def _submit_command(self, kind: str) -> tuple[int, dict]:
-        """Stop or undo, through the same door (and order) as the clicks."""
+        """Stop, undo, open or close, through the same door (and order) as the clicks."""
         ticket = self._queue.put(OperatorCommand(kind, source="page"))
         result = ticket.wait(self.click_timeout)
         if result is None:
@@ -1095,11 +1130,14 @@ class _Handler(BaseHTTPRequestHandler):
                 kind = path.rsplit("/", 1)[1]
                 allowed, answer = ("POST",), lambda: self._send_json(
                     *pick._submit_command(kind))
+            elif path == "/api/hand":
+                allowed, answer = ("POST",), lambda: self._send_json(
+                    *pick._submit_command(parse_hand_body(body)))
             else:
                 raise RequestError(404, f"no resource at {path[:80]!r}; the API is /, "
                                         f"/static/<name>, /api/frame, /api/left, /api/status, "
                                         f"/api/config, /api/probe, /api/click, /api/stop, "
-                                        f"/api/undo")
+                                        f"/api/undo, /api/hand")
             if self.command not in allowed:
                 raise RequestError(405, f"method {self.command} is not allowed on {path}; use "
                                         f"{' or '.join(allowed)}", {"Allow": ", ".join(allowed)})
@@ -1262,4 +1300,4 @@ class _Handler(BaseHTTPRequestHandler):
         if "Content-Length" not in self.headers:
             raise RequestError(411, "a Content-Length header is required")
         u, v, stamp = parse_click_body(body)
-        self._send_json(*self.server.pick._submit_click(u, v, stamp))
+        self._send_json(*self.server.pick._submit_click(u, v, stamp, parse_click_mode(body)))

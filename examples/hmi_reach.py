@@ -57,7 +57,7 @@ def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict
             "mode", "phase", "approach", "reason", "control_mode", "anti_windup", "goal_seq",
             "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
             "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
-            "palm_error", "normal_pelvis", "pregrasp_pelvis")}
+            "palm_error", "normal_pelvis", "pregrasp_pelvis", "grasp", "palm_x_pelvis")}
         out["arm"]["arrive_tolerance"] = built.config.reach.arrive_tolerance
         out["goal"] = rs.goal_pelvis
         out["goal_frame"] = BASE_FRAME
@@ -72,6 +72,9 @@ def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict
                 out["goal_camera_frame"] = CAMERA_FRAME
             except TransformError:
                 pass
+    hand = built.systems.get("hand")
+    if hand is not None:
+        out["hand"] = hand.status_output_port().Eval(hand.GetMyContextFromRoot(context)).to_dict()
     return out
 
 

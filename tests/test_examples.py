@@ -284,7 +284,7 @@ def test_hundreds_of_malformed_requests_to_the_running_app_get_4xx_and_it_keeps_
 @pytest.mark.timeout(300)
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser at {CHROMIUM}; "
                     "install Debian's chromium (.ci/run does)")
-def test_browser_click_on_the_shifter_handle_shows_the_accepted_point(tmp_path):
+def test_browser_click_on_the_shifter_handle_shows_the_accepted_point_and_grasps_it(tmp_path):
     from playwright.sync_api import sync_playwright
 
     u, v = _shifter_pixel(640, 360)
@@ -303,17 +303,31 @@ def test_browser_click_on_the_shifter_handle_shows_the_accepted_point(tmp_path):
                 " return i && i.naturalWidth > 0; }", timeout=60000)
             box = page.locator("#cloud").bounding_box()
             scale = box["width"] / 640.0
+            # Handle mode (key 3): the click seeds the ball's fit, the hand grasps it; then
+            # Open hand.
+            page.keyboard.press("3")
             page.locator("#cloud").click(position={"x": (u + 0.5) * scale,
                                                    "y": (v + 0.5) * scale})
+            page.keyboard.press("Enter")              # the preview's Execute
             page.wait_for_function(
                 "() => document.querySelector('#pick-result').dataset.state === 'accepted'",
                 timeout=60000)
             text = page.locator("#pick-result").inner_text()
-            page.screenshot(path=str(tmp_path / "pick_page.png"))
+            page.wait_for_function(
+                "() => document.querySelector('#hand-state').dataset.state === 'grasped'",
+                timeout=180000)
+            hand_text = page.locator("#hand-state").inner_text()
+            page.screenshot(path=str(tmp_path / "pick_page_grasp.png"))
+            page.locator("#open-hand-button").click()
+            page.wait_for_function(
+                "() => document.querySelector('#hand-state').dataset.state === 'open'",
+                timeout=60000)
             browser.close()
-        print("page shows:", text)
+        print("page shows:", text, "|", hand_text)
         assert "left_camera_optical_frame" in text, text
         assert re.search(r"[-+]?\d+(\.\d+)? mm", text), text
+        assert "Handle (sphere) grasp" in text and "inliers" in text, text
+        assert "both fingers on the object" in hand_text, hand_text
     finally:
         code, output = app.stop()
     assert code == 130, output          # stopped by SIGINT

@@ -2050,7 +2050,7 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
             page.keyboard.press("Enter")
         result = answer.value.json()
         assert clicks == [{"u": pytest.approx(u0, abs=0.05), "v": pytest.approx(v0, abs=0.05),
-                           "stamp": stamp}]
+                           "stamp": stamp, "mode": "point"}]
         assert result["accepted"], result
         gap_camera = np.linalg.norm(np.subtract(result["point"]["xyz"], hover["point"]))
         page.wait_for_function("(n) => window.pickreach.state.status.arm.goal_seq > n",

@@ -65,6 +65,7 @@
     hover: null,            // the last /api/probe answer under the cursor
     preview: null,          // {u, v, stamp, origin, probe}: a target waiting for Enter
     marks: [],              // {u, v, stamp, accepted, seq}, newest last
+    fit: null,              // the newest accepted grasp: {fit, grasp, stamp} (camera frame)
     errorSeries: [],        // [sim_time, hand_error] for the plot
   };
 
@@ -102,6 +103,14 @@
         text += `, pixel (${pixelOf(Number(result.pixel[0]), Number(result.pixel[1])).join(", ")})`;
       }
       if (Number.isFinite(result.support)) text += `, support ${result.support}`;
+      const fit = result.fit;
+      if (fit && fit.accepted) {
+        const what = result.mode === "wheel" ? "Wheel (torus)" : "Handle (sphere)";
+        const c = Array.isArray(fit.center) ? fit.center : [];
+        text = `${what} grasp: fit centre x ${mm(c[0])} mm, y ${mm(c[1])} mm, z ${mm(c[2])} mm, `
+          + `residual ${mm(fit.residual)} mm, ${fit.inliers} inliers from ${fit.seeds} click(s)`
+          + `\ngrasp point ${text.slice("Accepted: ".length)}`;
+      }
       return ["accepted", text];
     }
     if (result.accepted === false) return ["rejected", `Rejected: ${result.reason || "no reason given"}`];
@@ -121,6 +130,10 @@
     if (!pick || !Number.isInteger(pick.seq) || state.loggedSeqs.has(pick.seq)) return;
     state.loggedSeqs.add(pick.seq);
     addMark(pick);
+    if (pick.accepted === true && pick.fit && pick.fit.accepted && pick.grasp
+        && (!state.fit || pick.seq > state.fit.seq)) {
+      state.fit = { fit: pick.fit, grasp: pick.grasp, stamp: pick.image_stamp, seq: pick.seq };
+    }
     const [kind, text] = describePick(pick);
     const log = $("pick-log");
     const item = document.createElement("li");
@@ -205,14 +218,16 @@
 
   // ---- stop and undo ------------------------------------------------------------------------
 
+  // Stop and undo (POST /api/stop, /api/undo); "open" and "close" go to POST /api/hand.
   async function sendCommand(kind) {
     const out = document.getElementById("command-result");
     out.textContent = `${kind}…`;
+    const hand = kind === "open" || kind === "close";
     try {
-      const response = await api(`/api/${kind}`, {
+      const response = await api(hand ? "/api/hand" : `/api/${kind}`, {
         method: "POST",
         headers: { "Content-Type": "application/json" },
-        body: "{}",
+        body: hand ? JSON.stringify({ command: kind }) : "{}",
       });
       const result = await response.json();
       out.textContent = result.accepted ? `${kind}: sent (#${result.seq})`
@@ -226,6 +241,18 @@
 
   document.getElementById("stop-button").addEventListener("click", () => sendCommand("stop"));
   document.getElementById("undo-button").addEventListener("click", () => sendCommand("undo"));
+  document.getElementById("open-hand-button").addEventListener("click", () => sendCommand("open"));
+
+  // What a click picks: a point, or a seed of the wheel's or the handle's shape fit.
+  function clickMode() {
+    const checked = document.querySelector('input[name="mode"]:checked');
+    return checked ? checked.value : "point";
+  }
+
+  function setMode(mode) {
+    const input = document.querySelector(`input[name="mode"][value="${mode}"]`);
+    if (input) input.checked = true;
+  }
   document.addEventListener("keydown", (event) => {
     const target = event.target;
     if (target && ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName)
@@ -235,6 +262,10 @@
       sendCommand("stop");
     } else if (event.key === "u" || event.key === "U") {
       sendCommand("undo");
+    } else if (event.key === "o" || event.key === "O") {
+      sendCommand("open");
+    } else if (["1", "2", "3"].includes(event.key)) {
+      setMode(["point", "wheel", "handle"][Number(event.key) - 1]);
     } else if (event.key === "Enter") {
       if (target && target.tagName === "BUTTON") return;  // the focused button's own click
       event.preventDefault();
@@ -258,7 +289,7 @@
       const response = await api("/api/click", {
         method: "POST",
         headers: { "Content-Type": "application/json" },
-        body: JSON.stringify({ u: u, v: v, stamp: stamp }),
+        body: JSON.stringify({ u: u, v: v, stamp: stamp, mode: clickMode() }),
       });
       result = await response.json();
     } catch (error) {
@@ -593,7 +624,73 @@
       }
     });
     ctx.globalAlpha = 1;
+    drawFit(canvas, ctx, dpr);
     drawPreviewArrow(canvas, ctx, dpr);
+  }
+
+  // The newest grasp's fitted shape (yellow: the torus's centre line and tube edges, or the
+  // sphere's outline) and its grasp frame (x vermillion, y green, z = into the palm, blue),
+  // projected with the camera's intrinsics, on frames of the view it was fitted in.
+  function drawFit(canvas, ctx, dpr) {
+    const item = state.fit;
+    const camera = state.status && state.status.camera;
+    if (!item || !camera) return;
+    if (item.stamp !== state.displayedStamp && !sameView(viewOf(item.stamp), state.displayedPose)) {
+      return;
+    }
+    const project = (pt) => (pt[2] > 0 ? toCanvas(canvas, camera.fx * pt[0] / pt[2] + camera.cx,
+      camera.fy * pt[1] / pt[2] + camera.cy) : null);
+    const polyline = (points, color, width) => {
+      ctx.strokeStyle = color;
+      ctx.lineWidth = width * dpr;
+      ctx.beginPath();
+      let started = false;
+      for (const pt of points) {
+        const xy = project(pt);
+        if (!xy) { started = false; continue; }
+        if (started) ctx.lineTo(...xy); else ctx.moveTo(...xy);
+        started = true;
+      }
+      ctx.stroke();
+    };
+    const fit = item.fit;
+    const c = fit.center;
+    const add = (a, b, k) => a.map((x, i) => x + k * b[i]);
+    const circle = (centre, e1, e2, radius) => Array.from({ length: 65 }, (_, i) => {
+      const t = (2 * Math.PI * i) / 64;
+      return add(add(centre, e1, radius * Math.cos(t)), e2, radius * Math.sin(t));
+    });
+    const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+      a[0] * b[1] - a[1] * b[0]];
+    const unit = (a) => { const n = Math.hypot(...a); return a.map((x) => x / n); };
+    ctx.globalAlpha = 0.9;
+    if (fit.shape === "torus" && Array.isArray(fit.axis)) {
+      const a = unit(fit.axis);
+      const e1 = unit(cross(a, Math.abs(a[0]) < 0.9 ? [1, 0, 0] : [0, 1, 0]));
+      const e2 = cross(a, e1);
+      for (const radius of [fit.radius - fit.tube_radius, fit.radius, fit.radius + fit.tube_radius]) {
+        polyline(circle(c, e1, e2, radius), "#000", 3);
+        polyline(circle(c, e1, e2, radius), "#f0e442", 1.5);
+      }
+    } else {
+      // The sphere's outline: the circle perpendicular to the viewing ray.
+      const ray = unit(c);
+      const e1 = unit(cross(ray, [0, 1, 0]));
+      const e2 = cross(ray, e1);
+      polyline(circle(c, e1, e2, fit.radius), "#000", 3);
+      polyline(circle(c, e1, e2, fit.radius), "#f0e442", 1.5);
+    }
+    const g = item.grasp;
+    if (g && Array.isArray(g.xyz) && Array.isArray(g.normal)) {
+      const z = g.normal.map((x) => -x);
+      const x = Array.isArray(g.palm_x) ? g.palm_x
+        : unit(cross(z, Math.abs(z[0]) < 0.9 ? [1, 0, 0] : [0, 1, 0]));
+      const y = cross(z, x);
+      for (const [axis, color] of [[x, "#d55e00"], [y, "#009e73"], [z, "#0072b2"]]) {
+        polyline([g.xyz, add(g.xyz, axis, 0.04)], color, 2.5);
+      }
+    }
+    ctx.globalAlpha = 1;
   }
 
   // The previewed target and its approach: from the pre-grasp point (standoff out along the
@@ -705,6 +802,8 @@
       case "blocked": return [phase, `blocked: ${reason || "no reason given"}`];
       case "stopped": return [phase, "stopped: the arm holds where it is (a new pick or Undo goes on)"];
       case "depart": return [phase, "departing: backing the palm out along the last contact's normal"];
+      case "release": return [phase, "releasing: holding still while the hand opens"];
+      case "retreated": return [phase, "retreated: the open hand is back at the pre-grasp pose"];
       default: return [phase, `phase: ${phase}`];
     }
   }
@@ -748,7 +847,9 @@
     if (blocked) return "blocked";
     if (phase === "stopped") return "stopped";
     if (phase === "" || phase === "idle") return phase === "" ? "?" : "idle";
-    if (arm.mode === "arrived" || ["arrived", "contact", "holding"].includes(phase)) return "arrived";
+    if (arm.mode === "arrived" || ["arrived", "contact", "holding", "retreated"].includes(phase)) {
+      return "arrived";
+    }
     return "reaching";
   }
 
@@ -844,6 +945,24 @@
     el.dataset.slow = String(Number.isFinite(rates.realtime_factor) && rates.realtime_factor < 0.8);
   }
 
+  // The hand: open, closing, grasped (both fingers on the object) or missed, with why.
+  function showHand(hand) {
+    const el = $("hand-state");
+    if (!hand || typeof hand !== "object") {
+      el.dataset.state = "";
+      el.textContent = "hand: ?";
+      return;
+    }
+    const forces = Array.isArray(hand.finger_forces)
+      ? hand.finger_forces.map((f) => `${Number(f).toFixed(1)} N`).join(" / ") : "?";
+    let text = `hand: ${hand.state}`;
+    if (hand.state === "grasped") text += ` — both fingers on the object (${forces})`;
+    else if (hand.state === "closing") text += ` — fingers at ${Number(hand.angle).toFixed(2)} rad (${forces})`;
+    else if (hand.state === "missed") text += ` — ${hand.reason || "no reason given"}`;
+    el.dataset.state = hand.state;
+    el.textContent = text;
+  }
+
   function showArm(status) {
     const arm = status.arm && typeof status.arm === "object" ? status.arm : {};
     const mode = typeof arm.mode === "string" ? arm.mode : "";
@@ -853,6 +972,7 @@
     $("arm-state").dataset.state = word;
     $("arm-state").textContent = word;
     showGoal(status, arm);
+    showHand(status.hand);
     drawErrorPlot(status, arm);
     showRates(status);
     const phaseEl = $("arm-phase");
