@@ -7,8 +7,8 @@ import importlib
 import sys
 import time
 
-BENCHMARKS = ("bench_stereo", "bench_picking", "bench_transform_store", "bench_reach",
-              "bench_realtime")
+BENCHMARKS = ("bench_stereo", "bench_picking", "bench_grasp", "bench_transform_store",
+              "bench_reach", "bench_realtime")
 
 
 def main(argv: list[str] | None = None) -> int:

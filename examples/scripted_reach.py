@@ -4,6 +4,7 @@ another, run as fast as the machine allows, write a JSON report and PNG pictures
     python -m examples.scripted_reach --target shifter_handle --target steering_wheel \\
         --report out/report.json --plot-dir out/
     python -m examples.scripted_reach --pick 840 380 --at 0.5 --duration 6
+    python -m examples.scripted_reach --grasp wheel --target steering_wheel
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from diagram.cameras import pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
 from diagram.ground_truth import ground_truth, named_target_points, visible_surface_point
 from diagram.systems.click_selector import STAMP_TOLERANCE
+from diagram.systems.shape_fit import angle_between_deg
 from diagram.types import Click
 from examples.common import (
     EventLog,
@@ -34,6 +36,7 @@ from examples.common import (
     base_config,
     config_from_flags,
 )
+from models import geometry as model
 
 CHUNK = 0.05          # s of simulated time between looks at the diagram
 
@@ -68,6 +71,13 @@ class PickRecord:
     arrived_at: float | None = None
     final_hand_error: float | None = None
     done_at: float | None = None
+    grasp: str = ""                     # "wheel" or "handle" for a grasp, "" for a pick
+    fit: dict | None = None
+    fit_error: dict | None = None
+    grasp_pose: dict | None = None
+    closed_on_object: bool | None = None
+    time_to_grasp: float | None = None
+    hand_state: str | None = None
 
     def report(self) -> dict:
         r = self.result or {}
@@ -97,6 +107,10 @@ class PickRecord:
             "penetration_max": self.penetration_max,
             "peak_force": self.peak_force,
             "final_palm_error": self.final_palm_error,
+            **({"grasp": self.grasp, "fit": self.fit, "fit_error": self.fit_error,
+                "grasp_pose": self.grasp_pose, "closed_on_object": self.closed_on_object,
+                "time_to_grasp": self.time_to_grasp, "hand_state": self.hand_state}
+               if self.grasp else {}),
         }
 
 
@@ -112,6 +126,10 @@ def _parse(argv):
     parser.add_argument("--target", action="append", default=[], choices=names,
                         help="pick a named scene target (projected into the camera at the "
                              "time of the click); repeatable, picked one after another")
+    parser.add_argument("--grasp", choices=("wheel", "handle"), default=None,
+                        help="grasp instead of pick: each --target or --pick seeds a fit of "
+                             "the wheel's torus or the shifter ball's sphere, and the hand "
+                             "closes on it")
     parser.add_argument("--first-at", type=float, default=0.5, metavar="T",
                         help="when the first --target is clicked (default %(default)s s)")
     parser.add_argument("--timeout", type=float, default=8.0, metavar="S",
@@ -184,6 +202,8 @@ def run(args, stop: StopSignals | None = None) -> dict:
     targets = [PickPlan(name) for name in args.target]
     reach = built.systems["reach"]
     reach_ctx = reach.GetMyContextFromRoot(context)
+    hand = built.systems["hand"]
+    hand_ctx = hand.GetMyContextFromRoot(context)
     selector = built.systems["selector"]
     monitor = built.systems["contact_monitor"]
     tol = cfg.reach.arrive_tolerance
@@ -207,9 +227,11 @@ def run(args, stop: StopSignals | None = None) -> dict:
             u, v, _ = project_to_pixel(frame.X_WC, p_W, frame.cloud.intrinsics)
         else:
             u, v = plan.pixel
-        ticket = queue.put(Click(float(u), float(v), frame.cloud.header.stamp, "script"))
+        ticket = queue.put(Click(float(u), float(v), frame.cloud.header.stamp, "script",
+                                 mode=args.grasp or "point"))
         return PickRecord(plan, t, (u, v), frame.cloud.header.stamp, ticket,
-                          image=np.ascontiguousarray(frame.cloud_rgba[:, :, :3]))
+                          image=np.ascontiguousarray(frame.cloud_rgba[:, :, :3]),
+                          grasp=args.grasp or "")
 
     while stop is None or not stop.requested:
         t = context.get_time()
@@ -240,7 +262,10 @@ def run(args, stop: StopSignals | None = None) -> dict:
         if rec.result is None and rec.ticket.done():
             rec.result = rec.ticket.wait(0)
             frame = _frame_with_stamp(built, context, rec.image_stamp)
-            if rec.result.get("accepted") and frame is not None:
+            if rec.result.get("fit") and frame is not None:
+                rec.fit = rec.result["fit"]
+                rec.fit_error = _fit_error(rec.fit, frame.X_WC)
+            if rec.result.get("accepted") and frame is not None and not rec.grasp:
                 truth = _truth_at_pixel(built, context, frame, *rec.pixel)
                 if truth is not None:
                     rec.pick_error = float(np.linalg.norm(np.array(
@@ -261,6 +286,22 @@ def run(args, stop: StopSignals | None = None) -> dict:
             rec.contact_time = status.contact_time
             rec.approach_error_deg = status.contact_angle_deg
             rec.final_palm_error = status.palm_error
+            if rec.grasp:
+                hand_status = hand.status_output_port().Eval(hand_ctx)
+                rec.hand_state = hand_status.state
+                rec.grasp_pose = {"frame": "pelvis", "point": rec.goal_pelvis,
+                                  "normal": rec.normal,
+                                  "palm_x": list(status.palm_x_pelvis)
+                                  if status.palm_x_pelvis else None}
+                if hand_status.goal_seq == status.goal_seq:
+                    rec.closed_on_object = hand_status.closed_on_object
+                    if hand_status.state == "grasped" and rec.time_to_grasp is None:
+                        rec.time_to_grasp = round(t - rec.at, 3)
+                    if hand_status.state == "missed":
+                        rec.blocked_reason = f"missed: {hand_status.reason}"
+                # A grasp has arrived when the hand holds the object, not at the touch.
+                rec.arrived_at = (rec.at + rec.time_to_grasp if rec.time_to_grasp is not None
+                                  else None)
             stats = monitor.stats_output_port().Eval(monitor.GetMyContextFromRoot(context))
             if stats.goal_seq == status.goal_seq:
                 rec.penetration_max = stats.goal_max_depth
@@ -288,6 +329,23 @@ def run(args, stop: StopSignals | None = None) -> dict:
     if args.plot_dir:
         _plots(Path(args.plot_dir), built, context, records, errors_t, tol)
     return report
+
+
+def _fit_error(fit: dict, X_WC) -> dict | None:
+    """The fit against the model's true shape, in the cloud's frame: centre (mm) and, for the
+    wheel, axis (degrees)."""
+    if not fit.get("accepted") or fit.get("center") is None:
+        return None
+    X_CW = X_WC.inverse()
+    if fit["shape"] == "torus":
+        centre = X_CW @ np.array(model.WHEEL_CENTER)
+        axis = X_CW.rotation() @ np.array(model.wheel_axis())
+        angle = angle_between_deg(np.array(fit["axis"]), axis)
+        return {"centre_mm": round(float(np.linalg.norm(np.array(fit["center"]) - centre))
+                                   * 1000, 3), "axis_deg": round(min(angle, 180 - angle), 3)}
+    centre = X_CW @ np.array(model.shifter_handle_center())
+    return {"centre_mm": round(float(np.linalg.norm(np.array(fit["center"]) - centre)) * 1000,
+                               3)}
 
 
 def _frame_with_stamp(built, context, stamp):
@@ -391,6 +449,16 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         stop.restore()
     for p in report["picks"]:
+        if p.get("grasp"):
+            fit, fe = p.get("fit") or {}, p.get("fit_error") or {}
+            print(f"{p['grasp']} grasp from {p['target'] or p['pixel']}: "
+                  + (f"fit {fit.get('inliers')} inliers, residual "
+                     f"{(fit.get('residual') or 0) * 1000:.2f} mm, error {fe}; " if fe else
+                     f"rejected: {p['reason']}; ")
+                  + (f"grasped in {p['time_to_grasp']:.2f} s, peak force "
+                     f"{p['peak_force']:.1f} N" if p.get("time_to_grasp") else
+                     f"hand {p.get('hand_state')}, {p.get('blocked_reason') or 'not grasped'}"))
+            continue
         err = p["final_hand_error"]
         print(f"{p['target'] or 'pixel'} at {p['pixel']}: "
               f"{'accepted' if p['accepted'] else 'rejected: ' + p['reason']}"
