@@ -15,7 +15,12 @@ from pydrake.geometry import (
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from diagram.cameras import camera_intrinsics, camera_poses_in_head, render_cameras
+from diagram.cameras import (
+    add_stereo_renderer,
+    camera_intrinsics,
+    camera_poses_in_head,
+    render_cameras,
+)
 from diagram.click_queue import ClickQueue
 from diagram.config import Config, MeshcatConfig
 from diagram.scene import (
@@ -27,8 +32,10 @@ from diagram.scene import (
     welded_edges,
 )
 from diagram.systems.click_selector import ClickToPointSelector
-from diagram.systems.cloud_visualizer import CloudVisualizer
+from diagram.systems.cloud_visualizer import CloudVisualizer, cloud_stride_for
 from diagram.systems.contact_monitor import ContactMonitor
+from diagram.systems.feasibility import PregraspFeasibility
+from diagram.systems.frame_gate import FrameGate, WallClock
 from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.hand_controller import HandController
 from diagram.systems.jacobian_transpose import ARM_BODIES, JacobianTransposeIntegrator
@@ -94,13 +101,16 @@ def start_meshcat(config: MeshcatConfig) -> Meshcat:
 
 def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,
                   click_queue: ClickQueue | None = None, pipelined_stereo: bool = False,
-                  scheduled_clicks=()) -> BuiltDiagram:
+                  scheduled_clicks=(), wall_clock: WallClock | None = None) -> BuiltDiagram:
     """Builds the plant, the stereo renderer, the transform store, the click selector and the
     Jacobian-transpose integrator (each as ``config`` enables), wired together.
 
     ``meshcat``: draw into this Meshcat (None with config.meshcat.enabled starts one).
     ``click_queue``: where the pick page's clicks arrive (None makes one).
     ``scheduled_clicks``: (time, Click) pairs the selector resolves when due (tests, scripts).
+    ``wall_clock``: real-time mode (diagram/systems/frame_gate.py): a FrameGate reads this
+    clock and the stereo system drops captures while the simulation is behind it or still
+    matching. None (the default) is deterministic: no frame is dropped.
     """
     config = config or Config()
     _quiet_drake_texture_warning()
@@ -139,15 +149,20 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
 
     stereo = None
     if config.with_stereo:
+        add_stereo_renderer(scene.scene_graph, config.stereo)
         color_camera, _ = render_cameras(config.stereo)
         X_HL, X_HR = camera_poses_in_head(plant)
         stereo = builder.AddNamedSystem("stereo", StereoDepthRenderer(
             plant=plant, config=config.stereo, intrinsics=camera_intrinsics(config.stereo),
             color_camera=color_camera, X_HeadLeft=X_HL, X_HeadRight=X_HR,
-            cloud_stride=config.meshcat.cloud_stride, pipelined=pipelined_stereo))
+            cloud_stride=_cloud_stride(config), pipelined=pipelined_stereo))
         builder.Connect(scene.scene_graph.get_query_output_port(),
                         stereo.query_object_input_port())
         systems["stereo"] = stereo
+        if wall_clock is not None:
+            gate = FrameGate.AddToBuilder(builder, clock=wall_clock, name="stereo.frame_gate")
+            builder.Connect(gate.frame_gate_output_port(), stereo.frame_gate_input_port())
+            systems["stereo.frame_gate"] = gate
 
     if click_queue is None:
         click_queue = ClickQueue()
@@ -161,8 +176,10 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         systems["selector"] = selector
 
     if config.with_reach:
+        feasibility = (PregraspFeasibility(config=config, arm_joints=config.reach.joints)
+                       if config.reach.feasibility_check else None)
         reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
-            plant=plant, config=config.reach))
+            plant=plant, config=config.reach, feasibility=feasibility))
         builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
         builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
         builder.Connect(plant.get_contact_results_output_port(),
@@ -206,6 +223,12 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
                         meshcat=meshcat, click_queue=click_queue)
 
 
+def _cloud_stride(config: Config) -> int:
+    """The Meshcat cloud's stride for the stereo resolution (MeshcatConfig)."""
+    return cloud_stride_for(config.stereo.width, config.stereo.height,
+                            config.meshcat.cloud_stride, config.meshcat.cloud_max_points)
+
+
 def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: Meshcat) -> None:
     params = MeshcatVisualizerParams(role=Role.kIllustration,
                                      publish_period=config.meshcat.publish_period)
@@ -215,12 +238,13 @@ def _add_meshcat(builder, config: Config, scene: Scene, systems: dict, meshcat: 
     if stereo is not None:
         cloud_viz = builder.AddNamedSystem("stereo.cloud_visualizer", CloudVisualizer(
             meshcat=meshcat, path=config.meshcat.cloud_path, period=config.meshcat.cloud_period,
-            point_size=0.004, stride=config.meshcat.cloud_stride))
+            point_size=0.004, stride=_cloud_stride(config)))
         builder.Connect(stereo.point_cloud_output_port(), cloud_viz.point_cloud_input_port())
         builder.Connect(stereo.camera_pose_output_port(), cloud_viz.camera_pose_input_port())
         systems["stereo.cloud_visualizer"] = cloud_viz
     markers = builder.AddNamedSystem("markers", MeshcatMarkers(
-        meshcat=meshcat, plant=scene.plant, publish_period=config.meshcat.publish_period))
+        meshcat=meshcat, plant=scene.plant, publish_period=config.meshcat.publish_period,
+        scene_graph=scene.scene_graph))
     builder.Connect(scene.plant.get_state_output_port(), markers.robot_state_input_port())
     builder.Connect(systems["transforms"].transforms_output_port(),
                     markers.transforms_input_port())

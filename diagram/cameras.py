@@ -4,6 +4,7 @@ poses in the head, and projection between the world and pixels."""
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from pydrake.geometry import (
@@ -11,7 +12,9 @@ from pydrake.geometry import (
     ColorRenderCamera,
     DepthRange,
     DepthRenderCamera,
+    MakeRenderEngineGl,
     RenderCameraCore,
+    RenderEngineGlParams,
 )
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
@@ -28,11 +31,40 @@ def camera_intrinsics(stereo: StereoConfig) -> CameraIntrinsics:
                             cx=(stereo.width - 1) / 2.0, cy=(stereo.height - 1) / 2.0)
 
 
+RENDERERS = ("vtk", "gl")
+"""The stereo cameras' render engines: "vtk" (RenderEngineVtk, the scene's own, headless) or
+"gl" (RenderEngineGl, about twice as fast here; it needs an X display, e.g. Xvfb)."""
+
+
+def default_renderer() -> str:
+    """"gl" where there is an X display ($DISPLAY set), else "vtk"."""
+    return "gl" if os.environ.get("DISPLAY") else "vtk"
+
+
+def add_stereo_renderer(scene_graph, stereo: StereoConfig) -> str:
+    """Adds the render engine ``stereo.renderer`` names to ``scene_graph`` unless the scene has
+    it already (VTK, which the ground-truth depth renders use); returns its name. The engine
+    takes every perception geometry registered so far."""
+    name = stereo.renderer
+    if name not in RENDERERS:
+        raise ValueError(f"renderer={name!r} must be one of {RENDERERS}")
+    if name == "gl" and not scene_graph.HasRenderer(name):
+        if not os.environ.get("DISPLAY"):
+            raise ValueError("renderer='gl' needs an X display and $DISPLAY is not set: run "
+                             "under Xvfb (e.g. `xvfb-run -a python -m examples.hmi_reach "
+                             "--renderer gl`) or use renderer='vtk'")
+        scene_graph.AddRenderer(name, MakeRenderEngineGl(RenderEngineGlParams()))
+    return name
+
+
 def render_cameras(stereo: StereoConfig) -> tuple[ColorRenderCamera, DepthRenderCamera]:
+    """The colour and depth (ground truth) cameras, both on ``stereo.renderer``'s engine: in a
+    process where RenderEngineGl has rendered, VTK's depth images come out upside down (seen
+    with Drake 1.51 under Xvfb), while GL's own depth agrees with VTK's elsewhere to 1e-7 m."""
     k = camera_intrinsics(stereo)
     info = CameraInfo(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
-    core = RenderCameraCore(RENDERER, info, ClippingRange(stereo.near, stereo.far),
-                            RigidTransform())
+    core = RenderCameraCore(stereo.renderer or RENDERER, info,
+                            ClippingRange(stereo.near, stereo.far), RigidTransform())
     return (ColorRenderCamera(core, False),
             DepthRenderCamera(core, DepthRange(stereo.near * 1.01, stereo.far * 0.99)))
 

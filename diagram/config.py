@@ -83,6 +83,17 @@ class StereoConfig:
     noise_std: float = 1.5              # grey levels of Gaussian image noise (0 = clean)
     disparity_sigma: float = 0.25       # px, the matcher's sub-pixel error, used for σz
     seed: int = 0                       # noise seed (per frame: seed + frame index)
+    renderer: str = "vtk"               # "vtk" (RenderEngineVtk, headless) or "gl"
+                                        # (RenderEngineGl: needs an X display, e.g. Xvfb)
+    still_tolerance: float = 2e-5       # m (and rotation-matrix entries): no body nor camera
+                                        # moved more since the last render -> reuse that pair
+                                        # with fresh noise (0.01 px at 1 m; -1 = always render)
+    poll_period: float = 0.01           # s, real-time mode: how often a finished match is
+                                        # looked for (published at once, not a period later)
+    min_rate_hz: float = 2.0            # real-time mode: a late capture is still made when
+                                        # the last one is 1/min_rate_hz old (the operator's
+                                        # view never freezes; 0 = drop every late capture)
+
 
 
 @dataclass(frozen=True)
@@ -196,7 +207,9 @@ class MeshcatConfig:
     port: int | None = None             # None: Drake picks (7000 or the next free)
     publish_period: float = 0.05        # s, robot visualisation
     cloud_period: float = 0.1           # s, stereo cloud visualisation
-    cloud_stride: int = 2               # draw every n-th pixel of the cloud
+    cloud_stride: int = 2               # draw every n-th pixel of the cloud, at least ...
+    cloud_max_points: int = 64_000      # ... and a larger stride where that would draw more
+                                        # pixels (1024x544: every 3rd, 2048x1088: every 6th)
     cloud_path: str = "/drake/stereo_cloud"
 
 
@@ -207,6 +220,18 @@ class ServerConfig:
     click_timeout: float = 2.0          # s an HTTP click waits for the simulation's answer
     max_handlers: int = 32              # connections served at once (others wait, then 503)
     request_deadline: float = 5.0       # s from a request's first byte to its last (else 408)
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Real-time mode (hmi_reach; docs/architecture.md, Threads): the simulation is paced to the
+    wall clock and the stereo system drops captures instead of slowing it down."""
+
+    rate: float = 1.0                   # simulated seconds per wall second
+    max_lag: float = 0.05               # s behind the wall clock: the next capture is dropped
+    slip_lag: float = 0.5               # s behind: that time is given up (the pace restarts
+                                        # from now), so the world never fast-forwards to catch up
+    gate_period: float = 0.01           # s, how often FrameGate reads the wall clock
 
 
 @dataclass(frozen=True)
@@ -223,6 +248,7 @@ class Config:
     grasp: GraspConfig = field(default_factory=GraspConfig)
     meshcat: MeshcatConfig = field(default_factory=MeshcatConfig)
     server: ServerConfig = field(default_factory=ServerConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     # Which parts build_diagram adds (tests build smaller diagrams).
     with_stereo: bool = True
     with_selector: bool = True

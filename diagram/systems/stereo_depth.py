@@ -8,6 +8,7 @@ pair; ``StereoDepthRenderer`` is the Drake system that renders, matches and publ
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
+from pydrake.multibody.tree import BodyIndex
 from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.systems.framework import EventStatus, LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
@@ -403,6 +405,44 @@ class _Pending:
         return self
 
 
+@dataclass(frozen=True)
+class StereoStats:
+    """What the stereo system has done since the start: captures, renders, published frames
+    and (real-time mode only) the captures it dropped, with their reason."""
+
+    captured: int = 0           # captures made (rendered, or the last pair reused)
+    rendered: int = 0           # ... of them rendered (the others: nothing in view had moved)
+    published: int = 0          # frames published on the output ports
+    dropped_busy: int = 0       # captures skipped: the previous frame was still being matched
+    dropped_late: int = 0       # captures skipped: the simulation was behind the wall clock
+    last_stamp: float = -1.0    # capture stamp of the newest published frame
+    last_capture: float = -1.0  # simulated time of the newest capture
+
+    @property
+    def dropped(self) -> int:
+        return self.dropped_busy + self.dropped_late
+
+    def to_dict(self) -> dict:
+        return {**dataclasses.asdict(self), "dropped": self.dropped}
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class _Rendered:
+    """The last rendered pair (noise-free) and the poses of every moving body at its render,
+    so that a capture with nothing moved reuses it."""
+
+    poses: np.ndarray             # (bodies, 12): each moving body's X_WB, 3x4, row-major
+    left: np.ndarray
+    right: np.ndarray
+    X_WC: RigidTransform
+
+    def __deepcopy__(self, memo):
+        return self
+
+
 class StereoDepthRenderer(LeafSystem):
     """Renders the head's stereo pair, matches it, publishes an organized stamped cloud.
 
@@ -411,25 +451,39 @@ class StereoDepthRenderer(LeafSystem):
         name: StereoDepthRenderer
         input_ports:
         - query_object
+        - frame_gate (optional)
         output_ports:
         - point_cloud
         - cloud_image
         - left_image
         - drake_point_cloud
         - X_WC
+        - stats
 
-    At initialization and every 1/rate_hz seconds after it an unrestricted update renders the left
-    and right colour images at the head body's current pose (the cameras move with the neck),
-    adds image noise, matches with ``match_stereo``, triangulates and stores the frame in the
-    Context. ``point_cloud`` is an OrganizedCloud stamped with the capture time in
+    At initialization and every 1/rate_hz seconds after it an unrestricted update captures the
+    left and right colour images at the head body's current pose (the cameras move with the
+    neck), adds image noise, matches with ``match_stereo``, triangulates and stores the frame in
+    the Context. ``point_cloud`` is an OrganizedCloud stamped with the capture time in
     ``left_camera_optical_frame``; ``cloud_image`` (RGBA) is its colour where valid and pure red
     where not; ``left_image`` is the (noisy) left camera image; ``drake_point_cloud`` holds the
     valid points (every cloud_stride-th pixel) for MeshcatPointCloudVisualizer, to be drawn at
-    ``X_WC``, the left optical frame's world pose at capture time.
+    ``X_WC``, the left optical frame's world pose at capture time; ``stats`` is a StereoStats.
+
+    A capture renders only when something may look different: when no moving body (the
+    robot's, the camera's head among them) moved by more than ``still_tolerance`` since the
+    last render, it reuses that pair with the frame's own fresh noise.
 
     With ``pipelined=True`` the matching of frame k runs in a worker thread while the
     simulation advances, and frame k is published one period later (its stamp stays the
     capture time): the cloud is one period older, the simulation is faster on two cores.
+
+    Real-time mode: with ``frame_gate`` connected (FrameGate, diagram/systems/frame_gate.py:
+    ``[late, lag]``, the simulation's lag behind the wall clock) a capture is dropped, and
+    counted, when the previous frame is still being matched (the worker's future, read at the
+    capture: the one other datum from outside the Context) or when the gate says late (unless
+    the last capture is 1/``min_rate_hz`` old); a finished match is published at the next
+    ``poll_period`` tick instead of a period later.
+    Unconnected, nothing is dropped and the results depend only on the Context.
     """
 
     def __init__(self, *, plant, config: StereoConfig, intrinsics: CameraIntrinsics,
@@ -441,6 +495,8 @@ class StereoDepthRenderer(LeafSystem):
             raise ValueError(f"rate_hz={config.rate_hz!r} must be positive")
         if cloud_stride < 1:
             raise ValueError(f"cloud_stride={cloud_stride!r} must be >= 1")
+        if not config.poll_period > 0:
+            raise ValueError(f"poll_period={config.poll_period!r} must be positive")
         self._cfg = config
         self._k = intrinsics
         self._camera = color_camera
@@ -450,6 +506,13 @@ class StereoDepthRenderer(LeafSystem):
         self._X_HR = X_HeadRight
         self._stride = cloud_stride
         self._pipelined = pipelined
+        # The geometry frames that can move (every body not welded to the world): a capture
+        # with none of them moved since the last render reuses that render.
+        self._moving_frames = tuple(
+            fid for fid in (plant.GetBodyFrameIdIfExists(BodyIndex(i))
+                            for i in range(1, plant.num_bodies())
+                            if not plant.IsAnchored(plant.get_body(BodyIndex(i))))
+            if fid is not None)
         # Constant for the system's life (drawn from config.seed), not state.
         self._noise = NoiseBank(intrinsics.height, intrinsics.width, 3, config.noise_std,
                                 config.seed)
@@ -459,14 +522,20 @@ class StereoDepthRenderer(LeafSystem):
 
         self._query_port = self.DeclareAbstractInputPort(
             "query_object", AbstractValue.Make(_query_object_model()))
+        self._gate_port = self.DeclareVectorInputPort("frame_gate", 2)
         empty = _empty_frame(intrinsics, config)
         self._frame_index = self.DeclareAbstractState(AbstractValue.Make(empty))
         self._pending_index = self.DeclareAbstractState(AbstractValue.Make(None))
+        self._stats_index = self.DeclareAbstractState(AbstractValue.Make(StereoStats()))
+        self._rendered_index = self.DeclareAbstractState(AbstractValue.Make(None))
         period = 1.0 / config.rate_hz
         # One capture at t = 0, by the initialization event (so a frame exists right after
         # Simulator.Initialize()); the periodic captures start one period later.
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, period, self._update)
+        if pipelined:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(config.poll_period, config.poll_period,
+                                                        self._poll)
 
         state_ticket = {self.abstract_state_ticket(self._frame_index)}
         self._cloud_port = self.DeclareAbstractOutputPort(
@@ -486,10 +555,17 @@ class StereoDepthRenderer(LeafSystem):
         self._pose_port = self.DeclareAbstractOutputPort(
             "X_WC", lambda: AbstractValue.Make(RigidTransform()),
             lambda ctx, out: out.set_value(self._frame(ctx).X_WC), state_ticket)
+        self._stats_port = self.DeclareAbstractOutputPort(
+            "stats", lambda: AbstractValue.Make(StereoStats()),
+            lambda ctx, out: out.set_value(self.stats(ctx)),
+            {self.abstract_state_ticket(self._stats_index)})
 
     # ------------------------------------------------------------------ accessors
     def query_object_input_port(self):
         return self._query_port
+
+    def frame_gate_input_port(self):
+        return self._gate_port
 
     def point_cloud_output_port(self):
         return self._cloud_port
@@ -506,6 +582,9 @@ class StereoDepthRenderer(LeafSystem):
     def camera_pose_output_port(self):
         return self._pose_port
 
+    def stats_output_port(self):
+        return self._stats_port
+
     @property
     def intrinsics(self) -> CameraIntrinsics:
         return self._k
@@ -518,6 +597,9 @@ class StereoDepthRenderer(LeafSystem):
     def frame(self, context) -> StereoFrame:
         """The latest published frame (for tests, benchmarks and the page)."""
         return self._frame(context)
+
+    def stats(self, context) -> StereoStats:
+        return context.get_abstract_state(self._stats_index).get_value()
 
     # ------------------------------------------------------------------ events
     def _frame(self, context) -> StereoFrame:
@@ -532,31 +614,96 @@ class StereoDepthRenderer(LeafSystem):
         return (np.array(left.data[:, :, :3]), np.array(right.data[:, :, :3]),
                 X_WH @ self._X_HL, render_s)
 
+    def _capture(self, context, state) -> tuple[np.ndarray, np.ndarray, RigidTransform, float]:
+        """The pair to match now: rendered, or the last render's when nothing moved since."""
+        query_object = self._query_port.Eval(context)
+        poses = np.array([query_object.GetPoseInWorld(f).GetAsMatrix34().ravel()
+                          for f in self._moving_frames]).reshape(len(self._moving_frames), 12)
+        last: _Rendered | None = context.get_abstract_state(self._rendered_index).get_value()
+        tol = self._cfg.still_tolerance
+        if last is not None and tol >= 0 and (
+                not len(poses) or float(np.max(np.abs(poses - last.poses))) <= tol):
+            return last.left, last.right, last.X_WC, 0.0
+        left, right, X_WC, render_s = self.render_pair(query_object)
+        _freeze(left, right)
+        state.get_mutable_abstract_state(self._rendered_index).set_value(
+            _Rendered(poses, left, right, X_WC))
+        return left, right, X_WC, render_s
+
+    def _count(self, state, stats: StereoStats, **changes) -> StereoStats:
+        stats = dataclasses.replace(stats, **{k: getattr(stats, k) + v
+                                              for k, v in changes.items()})
+        state.get_mutable_abstract_state(self._stats_index).set_value(stats)
+        return stats
+
+    def _publish(self, state, stats: StereoStats, frame: StereoFrame) -> StereoStats:
+        state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+        stats = dataclasses.replace(stats, published=stats.published + 1,
+                                    last_stamp=frame.cloud.header.stamp)
+        state.get_mutable_abstract_state(self._stats_index).set_value(stats)
+        return stats
+
     def _initialize(self, context, state):
         """The first frame, matched at once even when pipelined."""
-        left, right, X_WC, render_s = self.render_pair(self._query_port.Eval(context))
+        left, right, X_WC, render_s = self._capture(context, state)
         frame = compute_frame(0, context.get_time(), left, right, X_WC, self._k, self._cfg,
                               render_s, self._noise)
-        state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+        stats = StereoStats(captured=1, rendered=int(render_s > 0),
+                            last_capture=context.get_time())
+        self._publish(state, stats, frame)
         state.get_mutable_abstract_state(self._pending_index).set_value(None)
         return EventStatus.Succeeded()
 
+    @staticmethod
+    def _current(state, index):
+        """A state value as the events at this time left it so far (the capture and the poll
+        may fire at the same time, on the same State)."""
+        return state.get_mutable_abstract_state(index).get_value()
+
     def _update(self, context, state):
-        query_object = self._query_port.Eval(context)
-        pending = context.get_abstract_state(self._pending_index).get_value()  # pipelined only
-        index = (pending.index if pending is not None else self._frame(context).index) + 1
-        left, right, X_WC, render_s = self.render_pair(query_object)
+        pending: _Pending | None = self._current(state, self._pending_index)
+        stats: StereoStats = self._current(state, self._stats_index)
+        if self._gate_port.HasValue(context):        # real-time mode: drop, never wait
+            if pending is not None and pending.future.done():
+                stats = self._publish(state, stats, pending.future.result())
+                state.get_mutable_abstract_state(self._pending_index).set_value(None)
+                pending = None
+            if pending is not None:
+                self._count(state, stats, dropped_busy=1)
+                return EventStatus.Succeeded()
+            min_rate = self._cfg.min_rate_hz
+            overdue = min_rate > 0 and (
+                context.get_time() - stats.last_capture >= 1.0 / min_rate - 1e-9)
+            if self._gate_port.Eval(context)[0] > 0.5 and not overdue:
+                self._count(state, stats, dropped_late=1)
+                return EventStatus.Succeeded()
+        index = stats.captured
+        left, right, X_WC, render_s = self._capture(context, state)
         stamp = context.get_time()
+        stats = dataclasses.replace(self._count(state, stats, captured=1,
+                                                rendered=int(render_s > 0)), last_capture=stamp)
+        state.get_mutable_abstract_state(self._stats_index).set_value(stats)
         if not self._pipelined:
             frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s,
                                   self._noise)
-            state.get_mutable_abstract_state(self._frame_index).set_value(frame)
+            self._publish(state, stats, frame)
             return EventStatus.Succeeded()
         future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
                                        self._cfg, render_s, self._noise)
         if pending is not None:
-            state.get_mutable_abstract_state(self._frame_index).set_value(pending.future.result())
+            self._publish(state, stats, pending.future.result())
         state.get_mutable_abstract_state(self._pending_index).set_value(_Pending(future, index))
+        return EventStatus.Succeeded()
+
+    def _poll(self, context, state):
+        """Real-time mode: a finished match is published at once (pipelined only)."""
+        if not self._gate_port.HasValue(context):
+            return EventStatus.DidNothing()
+        pending: _Pending | None = self._current(state, self._pending_index)
+        if pending is None or not pending.future.done():
+            return EventStatus.DidNothing()
+        self._publish(state, self._current(state, self._stats_index), pending.future.result())
+        state.get_mutable_abstract_state(self._pending_index).set_value(None)
         return EventStatus.Succeeded()
 
     # ------------------------------------------------------------------ outputs
