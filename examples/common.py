@@ -7,6 +7,7 @@ import argparse
 import signal
 import sys
 
+from diagram.cameras import RENDERERS, default_renderer
 from diagram.config import Config
 
 
@@ -56,6 +57,10 @@ def add_config_flags(parser: argparse.ArgumentParser, d: Config | None = None) -
                    help="stereo frames per simulated second (default %(default)s)")
     g.add_argument("--stereo-mode", choices=("sgbm", "sgbm3way", "hh", "hh4"),
                    default=d.stereo.mode, help="OpenCV StereoSGBM mode (default %(default)s)")
+    g.add_argument("--renderer", choices=RENDERERS, default=None,
+                   help="the stereo cameras' render engine: vtk (headless) or gl "
+                        "(RenderEngineGl, faster; needs an X display, e.g. xvfb-run); default "
+                        "gl when $DISPLAY is set, else vtk")
     g.add_argument("--noise", type=float, default=d.stereo.noise_std, metavar="STD",
                    help="camera image noise, grey levels (default %(default)s)")
     g.add_argument("--mode", choices=("commanded", "actual"), default=d.reach.mode,
@@ -87,7 +92,8 @@ def config_from_flags(args: argparse.Namespace, base: Config | None = None,
     w, h = args.resolution
     cfg = (base or Config()).with_overrides(
         stereo={"width": w, "height": h, "rate_hz": args.stereo_rate, "mode": args.stereo_mode,
-                "noise_std": args.noise},
+                "noise_std": args.noise,
+                "renderer": args.renderer if args.renderer is not None else default_renderer()},
         reach={"mode": args.mode, "anti_windup": args.anti_windup, "approach": args.approach,
                "max_step": args.max_step, "period": 1.0 / args.reach_rate},
         neck_scan={"enabled": args.neck_scan},

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import sys
 import time
 
@@ -20,6 +21,7 @@ from pydrake.systems.analysis import Simulator
 from diagram.build import BuiltDiagram, build_diagram
 from diagram.config import Config
 from diagram.pick_server import PickServer
+from diagram.systems.frame_gate import WallClock
 from diagram.systems.transform_store import TransformError
 from examples.common import (
     EventLog,
@@ -47,6 +49,8 @@ def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict
         out["rates"] = rates
     stereo = built.systems.get("stereo")
     if stereo is not None:
+        out["stereo"] = stereo.stats(stereo.GetMyContextFromRoot(context)).to_dict()
+        out["stereo"]["realtime"] = "stereo.frame_gate" in built.systems
         k = stereo.intrinsics
         out["camera"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
                          "height": k.height, "frame": CAMERA_FRAME}
@@ -92,6 +96,8 @@ class PagePublisher:
         self._frames = 0
 
     def rates(self, sim_time: float, wall: float | None = None) -> dict:
+        """``stereo_hz`` frames per wall second, ``stereo_hz_sim`` frames per simulated second
+        (what the stereo system achieved, the issue's measure) and ``realtime_factor``."""
         wall = time.perf_counter() if wall is None else wall
         samples = self._samples
         samples.append((wall, sim_time, self._frames))
@@ -100,9 +106,12 @@ class PagePublisher:
         w0, t0, f0 = samples[0]
         span = wall - w0
         if span <= 0:
-            return {"stereo_hz": None, "realtime_factor": None, "window_s": 0.0}
+            return {"stereo_hz": None, "stereo_hz_sim": None, "realtime_factor": None,
+                    "window_s": 0.0}
+        sim_span = sim_time - t0
         return {"stereo_hz": (self._frames - f0) / span,
-                "realtime_factor": (sim_time - t0) / span, "window_s": span}
+                "stereo_hz_sim": (self._frames - f0) / sim_span if sim_span > 0 else None,
+                "realtime_factor": sim_span / span, "window_s": span}
 
     def publish(self, context, new_picks: list[dict]) -> None:
         built, server = self._built, self._server
@@ -126,6 +135,19 @@ class PagePublisher:
         if new_picks:
             server.publish_picks(new_picks)
         server.publish_status(page_status(built, context, self.rates(context.get_time())))
+
+
+def stereo_summary(stats, sim_time: float, clock: WallClock | None) -> str:
+    """The terminal's stereo line: frames per simulated second, renders, drops."""
+    rate = stats.published / sim_time if sim_time > 0 else 0.0
+    line = (f"stereo: {stats.published} frames in {sim_time:.2f} simulated s ({rate:.1f} Hz), "
+            f"{stats.rendered} of {stats.captured} captures rendered (the others: nothing moved)")
+    if clock is None:
+        return line + "; deterministic: no frame dropped"
+    lost = clock.stats
+    return (line + f"; real time: dropped {stats.dropped} ({stats.dropped_busy} matcher busy, "
+            f"{stats.dropped_late} simulation late), {lost['slips']} slips "
+            f"({lost['lost_s']:.2f} s given up)")
 
 
 def look_from_the_head_camera(built: BuiltDiagram, context) -> None:
@@ -169,6 +191,12 @@ def make_parser(base: Config | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--realtime-rate", type=float, default=1.0, metavar="R",
                         help="target simulated seconds per wall second (default %(default)s; "
                              "0 = as fast as possible)")
+    parser.add_argument("--deterministic", action="store_true",
+                        help="never drop a stereo frame: every capture is matched, the "
+                             "simulation waits for it, and a run repeats itself bit for bit "
+                             "(default: real-time mode, where the stereo system drops captures "
+                             "while the matcher is busy or the simulation is behind the wall "
+                             "clock)")
     parser.add_argument("--synchronous-stereo", action="store_true",
                         help="match each stereo frame before the simulation goes on (default: "
                              "match in a worker thread while physics runs, publish one period "
@@ -200,7 +228,10 @@ def _run(args, stop: StopSignals) -> int:
                             meshcat={"port": args.meshcat_port})
     print(f"building the diagram ({cfg.stereo.width}x{cfg.stereo.height} stereo at "
           f"{cfg.stereo.rate_hz:g} Hz)", flush=True)
-    built = build_diagram(cfg, pipelined_stereo=not args.synchronous_stereo)
+    realtime = not args.deterministic and args.realtime_rate > 0
+    clock = WallClock(dataclasses.replace(cfg.realtime, rate=args.realtime_rate)) \
+        if realtime else None
+    built = build_diagram(cfg, pipelined_stereo=not args.synchronous_stereo, wall_clock=clock)
     meshcat = built.meshcat
     try:
         server = PickServer(click_queue=built.click_queue, host=args.host, port=args.port,
@@ -236,6 +267,8 @@ def _run(args, stop: StopSignals) -> int:
         if args.record and visualizer is not None:
             visualizer.StartRecording()
         simulator.Initialize()
+        if clock is not None:
+            clock.attach(simulator)
         look_from_the_head_camera(built, context)
         publisher = PagePublisher(built, server)
         log = EventLog()
@@ -248,6 +281,8 @@ def _run(args, stop: StopSignals) -> int:
             if args.duration is not None:
                 t_next = min(t_next, args.duration)
             simulator.AdvanceTo(t_next)
+            if clock is not None:
+                clock.pace(simulator)
             new_picks = log.update(context.get_time(), *statuses(built, context))
             publisher.publish(context, new_picks)
     finally:
@@ -259,6 +294,9 @@ def _run(args, stop: StopSignals) -> int:
         t = context.get_time() if context is not None else 0.0
         print(f"simulated {t:.2f} s in {wall:.2f} s wall (realtime factor "
               f"{t / wall if wall > 0 else 0:.2f})", flush=True)
+        if stereo is not None and context is not None:
+            print(stereo_summary(stereo.stats(stereo.GetMyContextFromRoot(context)), t, clock),
+                  flush=True)
         if args.record and visualizer is not None:
             visualizer.StopRecording()
             visualizer.PublishRecording()
