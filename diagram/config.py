@@ -70,8 +70,11 @@ class StereoConfig:
     rate_hz: float = 10.0               # stereo frames per simulated second
     near: float = 0.15                  # m, render clipping
     far: float = 8.0
-    num_disparities: int = 128          # SGBM search range, a positive multiple of 16
-    min_disparity: int = 16             # px; 16..144 px covers 0.30-2.7 m at f=610, B=0.07
+    num_disparities: int = 112          # SGBM search range, a positive multiple of 16
+    min_disparity: int = 16             # px; 16..128 px covers 0.33-2.7 m at f=610, B=0.07
+                                        # (1024x544; the cabin's views need 29-132 px, the
+                                        # nearest 1% is the robot's own shoulder), 0.21-1.7 m
+                                        # at 640x360
     block_size: int = 5                 # SGBM matching window (odd)
     mode: str = "sgbm3way"              # "sgbm", "sgbm3way", "hh" (OpenCV StereoSGBM modes)
     uniqueness_ratio: int = 15          # % margin the best match must win by

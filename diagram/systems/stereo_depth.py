@@ -186,19 +186,28 @@ def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np
     (estimated from the left image when None) moves δ by at most ``max_std`` px
     (σ·√(2/Σg²)): weak gradients give a noisy step, worse than SGBM's parabola.
     """
-    left = left_gray.astype(np.float32)
-    right = right_gray.astype(np.float32)
-    h, w = left.shape
     valid = np.isfinite(disparity)
     if iterations <= 0 or not valid.any():
         return disparity
     if noise_sigma is None:
         noise_sigma = max(estimate_noise_sigma(left_gray), QUANTIZATION_SIGMA)
-    d = np.where(valid, disparity, 0).astype(np.float32)
+    # Work on the box around the valid pixels only (a margin beyond the window's half-width,
+    # so every valid pixel's window sums hold image data, as on the whole image): SGBM leaves
+    # the left min+num disparity columns and uniform borders empty.
+    h, w = valid.shape
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
+    margin = window // 2 + 1
+    r0, r1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, h)
+    c0, c1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, w)
+    box = (slice(r0, r1), slice(c0, c1))
+    left = left_gray[box].astype(np.float32)
+    right = right_gray.astype(np.float32)            # whole: the warp reads left of the box
+    valid_box = valid[box]
+    d = np.where(valid_box, disparity[box], 0).astype(np.float32)
     start = d
-    xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    xs = np.arange(c0, c1, dtype=np.float32)[None, :].repeat(r1 - r0, 0)
     # Rectified pair: rows map to themselves; only the column map changes.
-    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    ys = np.arange(r0, r1, dtype=np.float32)[:, None].repeat(c1 - c0, 1)
     k = (window, window)
     n = float(window * window)
     grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
@@ -211,27 +220,29 @@ def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np
                            borderMode=cv2.BORDER_REPLICATE)
         return left - warped
 
-    def cost(r: np.ndarray) -> np.ndarray:      # zero-mean sum of squared differences
-        sr = block_sum(r)
-        return block_sum(r * r) - sr * sr / n
-
     start_cost = None
     for _ in range(iterations):
         r = residual(d)
         g = cv2.remap(grad_right, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if start_cost is None:
-            start_cost = cost(r)
+        sr = block_sum(r)
+        if start_cost is None:                  # zero-mean sum of squared differences
+            start_cost = block_sum(r * r) - sr * sr / n
         sg = block_sum(g)
-        num = block_sum(g * r) - sg * block_sum(r) / n
+        num = block_sum(g * r) - sg * sr / n
         den = block_sum(g * g) - sg * sg / n
         with np.errstate(divide="ignore", invalid="ignore"):
             # R(u - d - δ) ≈ R(u - d) - δ·g, so minimising Σ(r + δ·g)² gives δ = -Σg·r/Σg².
             step = np.where(den > 1e-3, -num / den, 0.0).astype(np.float32)
         d = d + np.clip(step, -1.0, 1.0)
-    step_std = noise_sigma * np.sqrt(2.0 / np.maximum(den, 1e-6))
-    better = ((np.abs(d - start) <= max_step) & (step_std <= max_std)
-              & (cost(residual(d)) < start_cost))
-    return np.where(valid & better, d, disparity).astype(np.float32)
+    # Noise σ moves the step by σ·√(2/Σg²) <= max_std  <=>  Σg² >= 2σ²/max_std².
+    candidate = valid_box & (np.abs(d - start) <= max_step) & (
+        den >= 2.0 * noise_sigma ** 2 / max_std ** 2)
+    r = residual(d)
+    sr = block_sum(r)
+    better = candidate & (block_sum(r * r) - sr * sr / n < start_cost)
+    out = disparity.astype(np.float32, copy=True)
+    out[box][better] = d[better]
+    return out
 
 
 def local_std(gray: np.ndarray, block_size: int) -> np.ndarray:
