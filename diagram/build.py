@@ -39,7 +39,7 @@ from diagram.systems.frame_gate import FrameGate, WallClock
 from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.hand_controller import HandController
 from diagram.systems.jacobian_transpose import ARM_BODIES, JacobianTransposeIntegrator
-from diagram.systems.joint_command import JointCommandMux
+from diagram.systems.joint_command import JointCommand
 from diagram.systems.markers import MeshcatMarkers
 from diagram.systems.stereo_depth import StereoDepthRenderer
 from diagram.systems.transform_store import StampedTransformStore
@@ -119,10 +119,11 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     plant = scene.plant
     systems: dict = {"plant": plant, "scene_graph": scene.scene_graph}
 
-    # Joint commands: start pose, neck scan, and the arm controller's command.
-    mux = builder.AddNamedSystem("joint_command", JointCommandMux(
+    # Joint commands: start pose, neck scan, and the arm and hand controllers' commands (Drake
+    # primitives; the inputs exist, and are connected below, exactly when with_reach).
+    mux = builder.AddNamedSystem("joint_command", JointCommand(
         joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
-        arm_joints=config.reach.joints,
+        arm_joints=config.reach.joints if config.with_reach else (),
         hand_joints=(config.hand.joint,) if config.with_reach else (),
         neck_scan=config.neck_scan))
     builder.Connect(mux.desired_state_output_port(), plant.get_desired_state_input_port(
