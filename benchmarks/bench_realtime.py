@@ -1,207 +1,480 @@
-"""Whole-diagram speed: realtime factor and where the time goes, at three resolutions; and the
-click-to-goal latency of the live page.
+"""Whole-diagram speed: the interactive loop in real-time mode (per renderer, idle or with the arm
+moving between three targets, with the pick page open in Chromium or not), with its achieved
+stereo rate, dropped frames, click-to-goal latency and the CPU split per thread; then the
+deterministic loop at three resolutions.
 
-    python -m benchmarks.bench_realtime [--quick] [--seconds S]
+    python -m benchmarks.bench_realtime [--quick] [--seconds S] [--renderers vtk,gl]
 
-Profile split: physics is the bare plant's cost per simulated second (measured alone, same
-step); render and match come from each stereo frame's own timings (render on the simulation
-thread; match in the worker thread when pipelined, where it overlaps physics); the rest is what
-remains of the wall time (store, selector, integrator, Meshcat publishing, Python overhead).
+Each live case runs in its own process (RenderEngineGl and VTK do not share one well, and the
+thread accounting wants a clean process), as hmi_reach's loop does: 50 ms chunks, WallClock
+pacing, the page publisher, a PickServer; clicks come over HTTP as the page sends them. GL runs
+under $DISPLAY, or an Xvfb this benchmark starts.
+
+CPU split (CPU ms per simulated second, from /proc per thread): main = the simulation thread
+less its render time and the page publishing; render = the render calls' wall time on the
+simulation thread plus the renderer's own threads (Mesa's llvmpipe); match = the stereo worker
+and OpenCV's thread pool; page = the PickServer's HTTP threads plus the loop's publishing;
+browser = every Chromium process; rest = Meshcat's server and every other thread.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import json
+import os
+import shutil
+import subprocess
 import sys
 import threading
 import time
 import urllib.request
 
 import numpy as np
-from pydrake.geometry import Meshcat
-from pydrake.systems.analysis import Simulator
 
 from benchmarks.report import print_header, print_table, progress
-from diagram.build import build_diagram, start_meshcat
-from diagram.cameras import camera_intrinsics, project_to_pixel
-from diagram.config import Config, MeshcatConfig
-from diagram.ground_truth import visible_surface_point
 
 RESOLUTIONS = ((640, 360), (1024, 544), (2048, 1088))
+TARGETS = ("shifter_handle", "steering_wheel_hub", "dashboard")
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-quic", "--no-first-run", "--disable-component-update",
+                 "--disable-sync"]
+TICK = os.sysconf("SC_CLK_TCK")
 
 
-def _run(cfg: Config, seconds: float, *, pipelined: bool, meshcat: Meshcat | None) -> dict:
-    built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=pipelined)
+# ------------------------------------------------------------------------------ CPU accounting
+def _task_cpu() -> dict[int, float]:
+    """CPU seconds (user + system) of every thread of this process, by native thread id."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / TICK
+    return out
+
+
+def _process_cpu() -> float:
+    """CPU seconds of this whole process (with its threads that have ended)."""
+    with open("/proc/self/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def _process_tree_cpu(root: int) -> float:
+    """CPU seconds of ``root`` and all its descendants (the browser's processes)."""
+    parents: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(pid)] = int(fields[1])
+        cpu[int(pid)] = (int(fields[11]) + int(fields[12]) + int(fields[13])
+                         + int(fields[14])) / TICK
+    total, stack = 0.0, [root]
+    while stack:
+        pid = stack.pop()
+        total += cpu.get(pid, 0.0)
+        stack.extend(p for p, parent in parents.items() if parent == pid)
+    return total
+
+
+_BROWSER = r"""
+import sys, time
+from playwright.sync_api import sync_playwright
+with sync_playwright() as p:
+    browser = p.chromium.launch(executable_path=sys.argv[2], args=sys.argv[3:])
+    page = browser.new_page(viewport={"width": 1280, "height": 720})
+    page.goto(sys.argv[1])
+    page.wait_for_function("() => { const i = document.querySelector('#cloud');"
+                           " return i && i.naturalWidth > 0; }", timeout=120000)
+    print("open", flush=True)
+    sys.stdin.read()           # until the benchmark closes our stdin
+    browser.close()
+"""
+
+
+# ------------------------------------------------------------------------------ one live case
+def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int = 1024,
+             height: int = 544, overrides: dict | None = None) -> dict:
+    """hmi_reach's real-time loop for ``seconds`` simulated seconds after a 1 s warm-up."""
+    import cv2
+    from pydrake.systems.analysis import Simulator
+
+    from diagram.build import build_diagram, start_meshcat
+    from diagram.cameras import camera_intrinsics, project_to_pixel
+    from diagram.config import Config
+    from diagram.ground_truth import visible_surface_point
+    from diagram.pick_server import PickServer
+    from diagram.systems.frame_gate import WallClock
+    from diagram.systems.stereo_depth import match_stereo
+    from examples.common import EventLog
+    from examples.hmi_reach import PagePublisher, statuses
+
+    groups: dict[int, str] = {tid: "main" for tid in _task_cpu()}
+    rng = np.random.default_rng(0)
+    tiny = rng.integers(0, 255, (64, 200, 3), dtype=np.uint8)
+    match_stereo(tiny, np.roll(tiny, -20, axis=1))             # OpenCV's pool starts here
+    groups.update({t: "match" for t in _task_cpu() if t not in groups})
+    overrides = dict(overrides or {})
+    cfg = Config().with_overrides(**{**overrides, "stereo": {
+        "width": width, "height": height, "renderer": renderer, **overrides.get("stereo", {})}})
+    meshcat = start_meshcat(cfg.meshcat)
+    groups.update({t: "rest" for t in _task_cpu() if t not in groups})
+    clock = WallClock(cfg.realtime)
+    built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=True, wall_clock=clock)
+    server = PickServer(click_queue=built.click_queue, port=0, meshcat_url=meshcat.web_url(),
+                        cloud_path=cfg.meshcat.cloud_path, selector_config=cfg.selector,
+                        block_size=cfg.stereo.block_size, standoff=cfg.reach.standoff).start()
+    groups.update({t: "page" for t in _task_cpu() if t not in groups})
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sim.Initialize()                                            # the first render
+    groups.update({t: "render" for t in _task_cpu() if t not in groups})
+    clock.attach(sim)
+    stereo, reach = built.systems["stereo"], built.systems["reach"]
+    sc, rc = stereo.GetMyContextFromRoot(context), reach.GetMyContextFromRoot(context)
+    publisher = PagePublisher(built, server)
+    with contextlib.redirect_stdout(io.StringIO()):
+        log = EventLog(stream=io.StringIO())
+    main_tid = threading.main_thread().native_id
+    browser = None
+    if page:
+        browser = subprocess.Popen([sys.executable, "-c", _BROWSER, server.url, CHROMIUM,
+                                    *CHROMIUM_ARGS], stdin=subprocess.PIPE,
+                                   stdout=subprocess.PIPE, text=True)
+    samples: list[tuple[float, float]] = []                     # (wall, sim) per chunk
+    publish_cpu = [0.0]
+    render = {"seen": -1, "wall": 0.0}              # the published frames' render time
+
+    def advance(until: float) -> None:
+        while context.get_time() < until - 1e-9:
+            sim.AdvanceTo(min(context.get_time() + 0.05, until))
+            clock.pace(sim)
+            t0 = time.thread_time()
+            publisher.publish(context, log.update(context.get_time(),
+                                                  *statuses(built, context)))
+            publish_cpu[0] += time.thread_time() - t0
+            samples.append((time.perf_counter(), context.get_time()))
+            frame = stereo.frame(sc)
+            if frame.index != render["seen"]:
+                render["seen"] = frame.index
+                render["wall"] += frame.timing.get("render", 0.0)
+
+    # Warm-up (and, with the page, until it shows a frame), then the measured window.
+    advance(1.0)
+    if browser is not None:
+        deadline = time.perf_counter() + 120
+        while browser.stdout.readline().strip() != "open":
+            if time.perf_counter() > deadline or browser.poll() is not None:
+                raise RuntimeError("the browser did not open the page")
+        advance(context.get_time() + 0.5)
+    k = camera_intrinsics(cfg.stereo)
+    X_WC = stereo.frame(sc).X_WC
+    pixels = [project_to_pixel(X_WC, visible_surface_point(n, X_WC.translation()), k)[:2]
+              for n in TARGETS]
+    clicks: list[dict] = []
+    stop = threading.Event()
+
+    def client() -> None:
+        i = 0
+        while not stop.is_set():
+            with urllib.request.urlopen(server.base_url + f"api/status?token={server.token}",
+                                        timeout=10) as r:
+                stamp = json.loads(r.read()).get("frame_stamp")
+            u, v = pixels[i % len(pixels)]
+            body = json.dumps({"u": u, "v": v, "stamp": stamp}).encode()
+            req = urllib.request.Request(
+                server.base_url + "api/click", data=body, method="POST",
+                headers={"Content-Type": "application/json",
+                         "X-Pickreach-Token": server.token})
+            posted = time.perf_counter()
+            with urllib.request.urlopen(req, timeout=30) as r:
+                result = json.loads(r.read())
+            clicks.append({"posted": posted, "answered": time.perf_counter(),
+                           "accepted": bool(result.get("accepted")),
+                           "reason": result.get("reason")})
+            i += 1
+            stop.wait(3.5)                          # the next target once this one is reached
+
+    cpu0, browser0 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else 0.0
+    total0 = _process_cpu()
+    stats0, sim0, wall0 = stereo.stats(sc), context.get_time(), time.perf_counter()
+    publish_cpu[0] = render["wall"] = 0.0
+    thread = threading.Thread(target=client, daemon=True) if moving else None
+    if thread is not None:
+        thread.start()
+    goal_times: list[float] = []                    # simulated times the goal changed
+    last_seq = reach.status_output_port().Eval(rc).goal_seq
+    start = context.get_time()
+    while context.get_time() < start + seconds - 1e-9:
+        advance(context.get_time() + 0.05)
+        status = reach.status_output_port().Eval(rc)
+        if status.goal_seq != last_seq and status.goal_time is not None:
+            goal_times.append(status.goal_time)
+            last_seq = status.goal_seq
+    wall = time.perf_counter() - wall0
+    sim_s = context.get_time() - sim0
+    cpu1, browser1 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else 0.0
+    total1 = _process_cpu()
+    stats1 = stereo.stats(sc)
+    python = {t.native_id: t.name for t in threading.enumerate()}
+    stop.set()
+    if browser is not None:
+        browser.stdin.close()
+        browser.wait(timeout=30)
+    server.stop()
+    stereo.close()
+
+    # Render wall time on the simulation thread: the published frames' own timings.
+    render_main = render["wall"]
+    split = {g: 0.0 for g in ("main", "render", "match", "page", "rest")}
+    for tid, c in cpu1.items():
+        used = c - cpu0.get(tid, 0.0)
+        if tid == main_tid:
+            group = "main"
+        elif tid in groups and groups[tid] != "main":
+            group = groups[tid]
+        elif python.get(tid, "").startswith("stereo"):
+            group = "match"
+        elif tid in python:
+            group = "page"
+        else:
+            group = "rest"
+        split[group] += used
+    # Threads that ended in the window (HTTP connections) were the page's.
+    split["page"] += (total1 - total0) - sum(split.values())
+    split["main"] -= render_main + publish_cpu[0]
+    split["render"] += render_main
+    split["page"] += publish_cpu[0]
+    split["browser"] = browser1 - browser0
+
+    # Click to goal: POST to the integrator taking the goal (its simulated goal_time, mapped
+    # to wall time through the loop's chunk samples): the first goal after each accepted POST.
+    walls, sims = np.array([s[0] for s in samples]), np.array([s[1] for s in samples])
+    goal_walls = [float(np.interp(t, sims, walls)) for t in goal_times]
+    latency = []
+    for c in clicks:
+        later = [w for w in goal_walls if w >= c["posted"] - 0.06]   # within one chunk's error
+        if c["accepted"] and later:
+            latency.append(later[0] - c["posted"])
+    return {"renderer": renderer, "moving": moving, "page": page, "sim_s": sim_s,
+            "wall_s": wall, "rtf": sim_s / wall,
+            "frames": stats1.published - stats0.published,
+            "captured": stats1.captured - stats0.captured,
+            "rendered": stats1.rendered - stats0.rendered,
+            "busy": stats1.dropped_busy - stats0.dropped_busy,
+            "late": stats1.dropped_late - stats0.dropped_late, "slips": clock.stats["slips"],
+            "cpu": {g: v / sim_s for g, v in split.items()},
+            "clicks": len(clicks), "rejected": [c["reason"] for c in clicks
+                                                if not c["accepted"]],
+            "answered_ms": [1000 * (c["answered"] - c["posted"]) for c in clicks],
+            "to_goal_ms": [1000 * x for x in latency],
+            "cv_threads": cv2.getNumThreads()}
+
+
+# ------------------------------------------------------------------------------ the tables
+class _Xvfb:
+    """$DISPLAY if set, else an Xvfb started for the GL cases (None when it cannot start)."""
+
+    def __init__(self) -> None:
+        self.display = os.environ.get("DISPLAY")
+        self.proc = None
+        if self.display or shutil.which("Xvfb") is None:
+            return
+        for n in range(90, 140):
+            if not os.path.exists(f"/tmp/.X11-unix/X{n}") and not os.path.exists(
+                    f"/tmp/.X{n}-lock"):
+                break
+        self.proc = subprocess.Popen(["Xvfb", f":{n}", "-screen", "0", "1280x1024x24",
+                                      "-nolisten", "tcp"], stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 10
+        while not os.path.exists(f"/tmp/.X11-unix/X{n}") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self.display = f":{n}" if os.path.exists(f"/tmp/.X11-unix/X{n}") else None
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(timeout=10)
+
+
+def _case_in_subprocess(case: dict, display: str | None) -> dict:
+    env = dict(os.environ)
+    env.pop("DISPLAY", None)
+    if case["renderer"] == "gl":
+        env["DISPLAY"] = display
+    out = subprocess.run([sys.executable, "-m", "benchmarks.bench_realtime", "--case",
+                          json.dumps(case)], env=env, capture_output=True, text=True,
+                         timeout=600)
+    if out.returncode != 0:
+        raise RuntimeError(f"case {case} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def live_table(seconds: float, renderers, pages) -> None:
+    xvfb = _Xvfb() if "gl" in renderers else None
+    rows, latency_rows = [], []
+    try:
+        for renderer in renderers:
+            if renderer == "gl" and (xvfb is None or xvfb.display is None):
+                progress("gl: no $DISPLAY and Xvfb did not start: skipped")
+                continue
+            for page in pages:
+                for moving in (False, True):
+                    case = {"renderer": renderer, "moving": moving, "page": page,
+                            "seconds": seconds}
+                    progress(f"live: {case}")
+                    r = _case_in_subprocess(case, xvfb.display if xvfb else None)
+                    c = r["cpu"]
+                    rows.append([renderer, "moving" if moving else "idle",
+                                 "open" if page else "-", f"{r['rtf']:.2f}",
+                                 f"{r['frames'] / r['sim_s']:.1f}",
+                                 f"{r['rendered']}/{r['captured']}", f"{r['busy']}",
+                                 f"{r['late']}", f"{r['slips']}",
+                                 *(f"{c[g] * 1000:.0f}" for g in (
+                                     "main", "render", "match", "page", "browser", "rest"))])
+                    if moving:
+                        lat, ans = r["to_goal_ms"], r["answered_ms"]
+                        latency_rows.append([
+                            renderer, "open" if page else "-", f"{len(lat)}",
+                            f"{np.median(ans):.0f}" if ans else "-",
+                            f"{np.median(lat):.0f}" if lat else "-",
+                            f"{np.max(lat):.0f}" if lat else "-",
+                            f"{len(r['rejected'])}" + (f" {r['rejected']}"
+                                                       if r["rejected"] else "")])
+    finally:
+        if xvfb is not None:
+            xvfb.close()
+    print_table(
+        f"Table 1. Real-time mode (hmi_reach's loop, 1024x544, {seconds:g} simulated s per row "
+        "after a 1 s warm-up)",
+        ["renderer", "arm", "page", "RTF", "stereo Hz", "rendered", "busy", "late", "slips",
+         "main", "render", "match", "page", "browser", "rest"], rows, left=3, notes=[
+            "stereo Hz = frames published per simulated second; rendered = captures rendered "
+            "of those made (the others reused the last pair: nothing had moved); busy / late = "
+            "captures dropped",
+            "because the previous frame was still being matched / the simulation was behind "
+            "the wall clock; slips = times the lost time was given up (> 0.5 s behind);",
+            "CPU ms per simulated second: main = simulation thread less render and page work "
+            "(physics, control, events), render = render calls + renderer threads, match = "
+            "stereo worker + OpenCV pool,",
+            "page = HTTP threads + the loop's publishing, browser = all Chromium processes, "
+            "rest = Meshcat and the other threads. 2 cores = 2000 ms per wall second.",
+            "moving: a click over HTTP every 3.5 s, cycling shifter_handle, steering_wheel, "
+            "dashboard. Targets: RTF >= 0.95 with stereo >= 5 Hz (vtk) / >= 8 Hz (gl), page "
+            "open, arm moving.",
+        ])
+    if latency_rows:
+        print_table(
+            "Table 2. Click to goal in real-time mode (wall ms)",
+            ["renderer", "page", "clicks", "POST answered", "to goal median", "to goal worst",
+             "rejected"], latency_rows, left=2, notes=[
+                "POST answered = POST /api/click to its answer (the selector resolved it); to "
+                "goal = POST to the integrator taking the goal (its simulated goal_time, mapped "
+                "to wall",
+                "time through the loop's chunks). Target: <= 100 ms.",
+            ])
+
+
+def _deterministic_run(cfg, seconds: float, *, pipelined: bool) -> dict:
+    from pydrake.systems.analysis import Simulator
+
+    from diagram.build import build_diagram
+
+    built = build_diagram(cfg, pipelined_stereo=pipelined)
     context = built.create_context()
     sim = Simulator(built.diagram, context)
     sim.Initialize()
     sim.AdvanceTo(0.3)                              # warm-up: first renders, caches
     stereo = built.systems.get("stereo")
-    seen, render, match = set(), 0.0, 0.0
+    sc = stereo.GetMyContextFromRoot(context) if stereo is not None else None
+    s0 = stereo.stats(sc) if stereo is not None else None
+    cpu0 = time.thread_time()
     t0 = context.get_time()
     wall0 = time.perf_counter()
-    while context.get_time() < t0 + seconds - 1e-9:
-        sim.AdvanceTo(min(context.get_time() + 0.1, t0 + seconds))
-        if stereo is not None:
-            frame = stereo.frame(stereo.GetMyContextFromRoot(context))
-            if frame.index not in seen and frame.timing:
-                seen.add(frame.index)
-                render += frame.timing["render"]
-                match += frame.timing["match"] + frame.timing["triangulate"]
+    sim.AdvanceTo(t0 + seconds)
     wall = time.perf_counter() - wall0
+    main = time.thread_time() - cpu0
+    out = {"wall": wall, "rtf": seconds / wall, "main": main / seconds}
     if stereo is not None:
-        stereo.close()              # a match still in the worker would run into the next row
-    return {"wall": wall, "rtf": seconds / wall, "render": render / seconds,
-            "match": match / seconds, "frames": len(seen)}
+        s1 = stereo.stats(sc)
+        out.update(frames=s1.published - s0.published, rendered=s1.rendered - s0.rendered,
+                   captured=s1.captured - s0.captured)
+        stereo.close()
+    return out
 
 
-def realtime_table(seconds: float, resolutions, with_meshcat: bool) -> None:
+def deterministic_table(seconds: float, resolutions) -> None:
+    from diagram.config import Config
+
     base = Config().with_overrides(meshcat={"enabled": False})
-    meshcat = start_meshcat(MeshcatConfig()) if with_meshcat else None
     bare = dataclasses.replace(base, with_stereo=False, with_selector=False, with_reach=False)
-    progress(f"bare plant alone, {seconds:g} simulated s")
-    physics = _run(bare, seconds, pipelined=False, meshcat=None)
-    phys_per_s = physics["wall"] / seconds
+    progress(f"deterministic: bare plant, {seconds:g} simulated s")
+    physics = _deterministic_run(bare, seconds, pipelined=False)
     rows = []
     for w, h in resolutions:
-        cfg = base.with_overrides(stereo={"width": w, "height": h})
+        cfg = base.with_overrides(stereo={"width": w, "height": h}, neck_scan={"enabled": True})
         for pipelined in (False, True):
             mode = "pipelined" if pipelined else "synchronous"
-            progress(f"{w}x{h} {mode}, {seconds:g} simulated s")
-            r = _run(cfg, seconds, pipelined=pipelined, meshcat=meshcat)
-            per_s = r["wall"] / seconds
-            on_main = phys_per_s + r["render"] + (0.0 if pipelined else r["match"])
-            rows.append([f"{w}x{h}", mode, f"{r['rtf']:.2f}", f"{per_s * 1000:.0f}",
-                         f"{phys_per_s * 1000:.0f}", f"{r['render'] * 1000:.0f}",
-                         f"{r['match'] * 1000:.0f}" + ("*" if pipelined else ""),
-                         f"{(per_s - on_main) * 1000:.0f}", f"{r['frames']}"])
+            progress(f"deterministic: {w}x{h} {mode}, {seconds:g} simulated s")
+            r = _deterministic_run(cfg, seconds, pipelined=pipelined)
+            rows.append([f"{w}x{h}", mode, f"{r['rtf']:.2f}", f"{r['wall'] / seconds * 1000:.0f}",
+                         f"{r['main'] * 1000:.0f}", f"{r['frames']}",
+                         f"{r['rendered']}/{r['captured']}"])
     print_table(
-        f"Realtime factor (RTF) and ms of wall time per simulated second, {seconds:g} simulated "
-        "s per row" + ("" if with_meshcat else ", without Meshcat"),
-        ["resolution", "stereo", "RTF", "wall", "physics", "render", "match", "rest", "frames"],
+        f"Table 3. Deterministic mode (no frame dropped; scripted_reach, tests, hmi_reach "
+        f"--deterministic), neck scanning, {seconds:g} simulated s per row, without Meshcat",
+        ["resolution", "stereo", "RTF", "wall ms/s", "main CPU ms/s", "frames", "rendered"],
         rows, left=2, notes=[
-            f"physics = the bare plant alone ({base.plant.time_step * 1000:.0f} ms SAP step, "
-            f"realtime factor {physics['rtf']:.2f} by itself); * = in the worker thread, "
-            "overlapping the simulation;",
-            "target: RTF >= 1.0 at 1024x544, 10 Hz.",
+            f"the bare plant alone: {physics['wall'] / seconds * 1000:.0f} ms per simulated s "
+            f"(RTF {physics['rtf']:.2f}); main CPU = the simulation thread's CPU per simulated "
+            "second.",
         ])
-
-
-def latency_row(clicks: int, resolution) -> list[str]:
-    """Wall time from POST /api/click to the integrator's goal changing, running in real time."""
-    from diagram.pick_server import PickServer
-    from examples.common import EventLog
-    from examples.hmi_reach import PagePublisher, statuses
-
-    w, h = resolution
-    cfg = Config().with_overrides(meshcat={"enabled": False}, stereo={"width": w, "height": h})
-    built = build_diagram(cfg, pipelined_stereo=True)
-    server = PickServer(click_queue=built.click_queue, port=0).start()
-    context = built.create_context()
-    sim = Simulator(built.diagram, context)
-    sim.set_target_realtime_rate(1.0)
-    sim.Initialize()
-    publisher = PagePublisher(built, server)
-    log = EventLog()                                # only for its new_picks: prints nothing
-    reach = built.systems["reach"]
-    rc = reach.GetMyContextFromRoot(context)
-    plant = built.plant
-    X_WC = plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(
-        plant.GetMyContextFromRoot(context))
-    k = camera_intrinsics(cfg.stereo)
-    pixels = []
-    for name in ("shifter_handle", "steering_wheel", "dashboard"):
-        u, v, _ = project_to_pixel(X_WC, visible_surface_point(name, X_WC.translation()), k)
-        pixels.append((u, v))
-    posted: list[float] = []
-    rejected: list[str] = []
-    answered: list[float] = []
-    goal_seen: dict[int, float] = {}
-    done = threading.Event()
-
-    def client() -> None:
-        for i in range(clicks):
-            stamp = None
-            while stamp is None:
-                with urllib.request.urlopen(server.url + "api/status", timeout=5) as r:
-                    stamp = json.loads(r.read()).get("frame_stamp")
-            u, v = pixels[i % len(pixels)]
-            body = json.dumps({"u": u, "v": v, "stamp": stamp}).encode()
-            req = urllib.request.Request(server.url + "api/click", data=body, method="POST",
-                                         headers={"Content-Type": "application/json"})
-            posted.append(time.perf_counter())
-            with urllib.request.urlopen(req, timeout=10) as r:
-                result = json.loads(r.read())
-            answered.append(time.perf_counter())
-            if not result.get("accepted"):
-                rejected.append(result.get("reason"))
-                posted.pop()
-                answered.pop()
-                continue
-            target = len(posted)
-            while target not in goal_seen:          # wait for the goal before the next click
-                time.sleep(0.01)
-            time.sleep(0.3)
-        done.set()
-
-    thread = threading.Thread(target=client, daemon=True)
-    sim.AdvanceTo(0.5)
-    thread.start()
-    wall0 = time.perf_counter()
-    last_seq = 0
-    while not done.is_set() and time.perf_counter() - wall0 < 60:
-        sim.AdvanceTo(context.get_time() + 0.01)
-        publisher.publish(context, log.new_picks(statuses(built, context)[0]))
-        seq = reach.status_output_port().Eval(rc).goal_seq
-        if seq != last_seq:
-            goal_seen[seq] = time.perf_counter()
-            last_seq = seq
-    server.stop()
-    built.systems["stereo"].close()
-    lat = [goal_seen[i + 1] - posted[i] for i in range(len(posted)) if i + 1 in goal_seen]
-    ans = [answered[i] - posted[i] for i in range(len(answered))]
-    period = 1.0 / cfg.stereo.rate_hz
-
-    def ms(values: list[float], stat) -> str:
-        return f"{stat(values) * 1000:.0f}" if values else "-"
-
-    return [f"{w}x{h}", f"{len(lat)}", ms(ans, np.median), ms(lat, np.median), ms(lat, np.max),
-            f"{period * 1000:.0f}", f"{len(rejected)}" + (f" {rejected}" if rejected else "")]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_realtime",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="1024x544 only, shorter runs")
-    parser.add_argument("--seconds", type=float, default=None,
-                        help="simulated s per run (default 4, --quick 2)")
-    parser.add_argument("--no-meshcat", action="store_true",
-                        help="leave Meshcat out of the timed diagram (default: included)")
-    parser.add_argument("--clicks", type=int, default=None,
-                        help="clicks per resolution for the latency table (default 6, --quick 3)")
-    parser.add_argument("--latency-only", action="store_true", help="only the latency table")
+    parser.add_argument("--quick", action="store_true",
+                        help="vtk only, page open only, 10 s rows, 1024x544 deterministic")
+    parser.add_argument("--seconds", type=float, default=10.0,
+                        help="simulated s per row (default %(default)s; at least 10 for the "
+                             "issue's measurements)")
+    parser.add_argument("--renderers", default="vtk,gl",
+                        help="comma-separated renderers for table 1 (default %(default)s)")
+    parser.add_argument("--no-page", action="store_true", help="never open the page")
+    parser.add_argument("--live-only", action="store_true", help="only tables 1 and 2")
+    parser.add_argument("--case", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    seconds = args.seconds if args.seconds is not None else (2.0 if args.quick else 4.0)
-    clicks = args.clicks if args.clicks is not None else (3 if args.quick else 6)
-    if seconds <= 0 or clicks < 1:
-        parser.error("--seconds must be positive and --clicks at least 1")
+    if args.case is not None:                        # one live case, in this process
+        case = json.loads(args.case)
+        with contextlib.redirect_stdout(sys.stderr):
+            result = run_case(case["renderer"], case["moving"], case["page"], case["seconds"],
+                              overrides=case.get("overrides"))
+        print(json.dumps(result))
+        return 0
+    if args.seconds <= 0:
+        parser.error("--seconds must be positive")
+    renderers = ("vtk",) if args.quick else tuple(args.renderers.split(","))
+    have_browser = os.path.exists(CHROMIUM)
+    pages = (False,) if args.no_page or not have_browser else \
+        ((True,) if args.quick else (True, False))
     print_header("pickreach whole-diagram speed" + (" (--quick)" if args.quick else ""))
-    resolutions = ((1024, 544),) if args.quick else RESOLUTIONS
-    if not args.latency_only:
-        realtime_table(seconds, resolutions, not args.no_meshcat)
-    rows = []
-    for w, h in ((640, 360), (1024, 544)):
-        progress(f"latency: {w}x{h}, {clicks} clicks in real time")
-        rows.append(latency_row(clicks, (w, h)))
-    print_table(
-        "Click-to-goal latency (wall time, ms; real time, pipelined stereo)",
-        ["resolution", "clicks", "POST answered", "to goal median", "to goal worst",
-         "target", "rejected"], rows, notes=[
-            "POST answered = POST /api/click to its answer; to goal = POST to the integrator's "
-            "goal changing; target = one stereo period.",
-        ])
+    live_table(args.seconds, renderers, pages)
+    if not args.live_only:
+        deterministic_table(args.seconds, ((1024, 544),) if args.quick else RESOLUTIONS)
     return 0
 
 

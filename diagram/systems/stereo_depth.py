@@ -490,10 +490,11 @@ class StereoDepthRenderer(LeafSystem):
 
     Real-time mode: with ``frame_gate`` connected (FrameGate, diagram/systems/frame_gate.py:
     ``[late, lag]``, the simulation's lag behind the wall clock) a capture is dropped, and
-    counted, when the previous frame is still being matched (the worker's future, read at the
-    capture: the one other datum from outside the Context) or when the gate says late (unless
-    the last capture is 1/``min_rate_hz`` old); a finished match is published at the next
-    ``poll_period`` tick instead of a period later.
+    counted, when the previous frame is still being matched (the worker's futures, read at
+    the capture: the one other datum from outside the Context; with ``queue`` = 1, when one
+    capture already waits behind it) or when the gate says late (unless the last capture is
+    1/``min_rate_hz`` old); a finished match is published at the next ``poll_period`` tick
+    instead of a period later.
     Unconnected, nothing is dropped and the results depend only on the Context.
     """
 
@@ -536,7 +537,8 @@ class StereoDepthRenderer(LeafSystem):
         self._gate_port = self.DeclareVectorInputPort("frame_gate", 2)
         empty = _empty_frame(intrinsics, config)
         self._frame_index = self.DeclareAbstractState(AbstractValue.Make(empty))
-        self._pending_index = self.DeclareAbstractState(AbstractValue.Make(None))
+        # The frames in the matching worker, oldest first (pipelined only).
+        self._pending_index = self.DeclareAbstractState(AbstractValue.Make(()))
         self._stats_index = self.DeclareAbstractState(AbstractValue.Make(StereoStats()))
         self._rendered_index = self.DeclareAbstractState(AbstractValue.Make(None))
         period = 1.0 / config.rate_hz
@@ -662,7 +664,7 @@ class StereoDepthRenderer(LeafSystem):
         stats = StereoStats(captured=1, rendered=int(render_s > 0),
                             last_capture=context.get_time())
         self._publish(state, stats, frame)
-        state.get_mutable_abstract_state(self._pending_index).set_value(None)
+        state.get_mutable_abstract_state(self._pending_index).set_value(())
         return EventStatus.Succeeded()
 
     @staticmethod
@@ -671,15 +673,22 @@ class StereoDepthRenderer(LeafSystem):
         may fire at the same time, on the same State)."""
         return state.get_mutable_abstract_state(index).get_value()
 
+    def _publish_finished(self, state, stats: StereoStats) -> tuple[tuple, StereoStats]:
+        """Real-time mode: publishes the matches finished so far, oldest first (the worker
+        runs them in order); returns the ones still in the worker and the stats."""
+        pending: tuple = self._current(state, self._pending_index)
+        while pending and pending[0].future.done():
+            stats = self._publish(state, stats, pending[0].future.result())
+            pending = pending[1:]
+        state.get_mutable_abstract_state(self._pending_index).set_value(pending)
+        return pending, stats
+
     def _update(self, context, state):
-        pending: _Pending | None = self._current(state, self._pending_index)
+        pending: tuple = self._current(state, self._pending_index)     # pipelined only
         stats: StereoStats = self._current(state, self._stats_index)
         if self._gate_port.HasValue(context):        # real-time mode: drop, never wait
-            if pending is not None and pending.future.done():
-                stats = self._publish(state, stats, pending.future.result())
-                state.get_mutable_abstract_state(self._pending_index).set_value(None)
-                pending = None
-            if pending is not None:
+            pending, stats = self._publish_finished(state, stats)
+            if len(pending) > self._cfg.queue:
                 self._count(state, stats, dropped_busy=1)
                 return EventStatus.Succeeded()
             min_rate = self._cfg.min_rate_hz
@@ -701,20 +710,22 @@ class StereoDepthRenderer(LeafSystem):
             return EventStatus.Succeeded()
         future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
                                        self._cfg, render_s, self._noise)
-        if pending is not None:
-            self._publish(state, stats, pending.future.result())
-        state.get_mutable_abstract_state(self._pending_index).set_value(_Pending(future, index))
+        if not self._gate_port.HasValue(context):    # deterministic: frame k-1 now, waiting
+            for earlier in pending:
+                stats = self._publish(state, stats, earlier.future.result())
+            pending = ()
+        state.get_mutable_abstract_state(self._pending_index).set_value(
+            (*pending, _Pending(future, index)))
         return EventStatus.Succeeded()
 
     def _poll(self, context, state):
         """Real-time mode: a finished match is published at once (pipelined only)."""
         if not self._gate_port.HasValue(context):
             return EventStatus.DidNothing()
-        pending: _Pending | None = self._current(state, self._pending_index)
-        if pending is None or not pending.future.done():
+        pending: tuple = self._current(state, self._pending_index)
+        if not (pending and pending[0].future.done()):
             return EventStatus.DidNothing()
-        self._publish(state, self._current(state, self._stats_index), pending.future.result())
-        state.get_mutable_abstract_state(self._pending_index).set_value(None)
+        self._publish_finished(state, self._current(state, self._stats_index))
         return EventStatus.Succeeded()
 
     # ------------------------------------------------------------------ outputs
