@@ -93,11 +93,12 @@ class StereoConfig:
                                         # with fresh noise (0.01 px at 1 m; -1 = always render)
     poll_period: float = 0.01           # s, real-time mode: how often a finished match is
                                         # looked for (published at once, not a period later)
+    queue: int = 0                      # real-time mode: captures that may wait while one is
+                                        # matched (0: drop while the matcher is busy; 1: one
+                                        # waits, so the matcher never idles)
     min_rate_hz: float = 2.0            # real-time mode: a late capture is still made when
                                         # the last one is 1/min_rate_hz old (the operator's
                                         # view never freezes; 0 = drop every late capture)
-
-
 
 @dataclass(frozen=True)
 class SelectorConfig:
