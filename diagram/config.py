@@ -100,6 +100,7 @@ class StereoConfig:
                                         # the last one is 1/min_rate_hz old (the operator's
                                         # view never freezes; 0 = drop every late capture)
 
+
 @dataclass(frozen=True)
 class SelectorConfig:
     window_radius: int = 10             # px, half-size of the window around the click
