@@ -168,6 +168,11 @@ class DiffIkSetup:
     k_vx: float = 1.0                # Vd = K_VX·(X_desired − X_now)/Δt
     linear_limit: float = math.inf   # m/s, Vd_TG_limit on the translational rows
     qp_weight: float = 1.0           # LeastSquaresCost cartesian_qp_weight
+    # With collision_safety (m), a CollisionConstraint ingredient too (issue 13: 0.005 m,
+    # influence 0.1 m); collision_exempt names bodies the hand may touch (the target's).
+    collision_safety: float | None = None
+    collision_influence: float = 0.1
+    collision_exempt: tuple = ()
 
 
 def make_diffik(reach: ReachConfig, setup: DiffIkSetup):
@@ -200,6 +205,17 @@ def make_diffik(reach: ReachConfig, setup: DiffIkSetup):
         cartesian_axis_masks={k: POSITION_ONLY.copy() for k in keys})))
     recipe.AddIngredient(Sys.JointVelocityLimitConstraint(
         Sys.JointVelocityLimitConstraint.Config(), limits))
+    if setup.collision_safety is not None:
+        config = Sys.CollisionConstraint.Config()
+        config.safety_distance = setup.collision_safety
+        config.influence_distance = setup.collision_influence
+        recipe.AddIngredient(Sys.CollisionConstraint(config))
+        # The hand may touch its target, as ours may (the approach ends in contact).
+        for name in setup.collision_exempt:
+            other = plant.GetBodyByName(name)
+            for part in ("r_hand_link", "r_finger_a_link", "r_finger_b_link", "r_wrist"):
+                checker.SetCollisionFilteredBetween(plant.GetBodyByName(part, robot), other,
+                                                    True)
     lin = setup.linear_limit
     diffik = Sys(recipe=recipe, task_frame=plant.GetFrameByName(BASE, robot).scoped_name()
                  .get_full(), collision_checker=checker, active_dof=mask,

@@ -39,8 +39,11 @@ def add_scene_with_command(builder, config: Config):
 def reach_config(plant: dict | None = None, **reach) -> Config:
     """The robot in the cabin, the store and the integrator; no stereo, selector, Meshcat or
     page. ``plant`` and ``reach`` override those sections; the reach is position-only
-    (approach "none", the 2013 notes' r_hand point) unless ``approach`` says otherwise."""
-    reach = {"approach": "none", **reach}
+    (approach "none", the 2013 notes' r_hand point) unless ``approach`` says otherwise, and
+    the plain Jacobian-transpose reach (no plan-before-execute check, no collision terms)
+    unless ``feasibility_check`` or ``repulsion`` say otherwise: the rig measures the Jᵀ core
+    (the tests of its anti-windup press on obstacles on purpose)."""
+    reach = {"approach": "none", "feasibility_check": False, "repulsion": False, **reach}
     return Config(with_stereo=False, with_selector=False).with_overrides(
         meshcat={"enabled": False}, plant=plant or {}, reach=reach)
 

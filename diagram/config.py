@@ -157,14 +157,26 @@ class ReachConfig:
     contact_force: float = 2.0          # N on the hand: contact
     press_depth: float = 0.002          # m, the holding sub-goal lies this far into the surface
     hold_settle: float = 0.3            # s in contact before "holding"
-    # Collision avoidance in the same Jᵀ step (Khatib's potential field): arm bodies closer
-    # than influence_distance to the cabin or the robot's other bodies are pushed away, up to
-    # repulsion_gain (m) at safety_distance and 4x that inside it. Off by default until it is
-    # measured to help (it softens bumps, it does not yet find a way around the rim).
-    repulsion: bool = False
+    # Collision avoidance in the same Jᵀ step (docs/architecture.md): for arm bodies closer
+    # than influence_distance to the cabin or the robot's other bodies, a velocity damper
+    # (no closest point closes in faster than damper_rate of its distance beyond
+    # safety_distance + damper_margin per step) and Khatib's push (repulsion_gain m at
+    # safety_distance, 4x inside it). The push is off (gain 0) by default: measured in
+    # benchmarks/bench_collision.py, even 0.005 m balances the task near the rim and the
+    # palm stalls short of its pre-grasp; the damper alone reaches them, clear of the rim.
+    repulsion: bool = True
+    # Plan before execute (diagram/systems/feasibility.py): each new goal is checked by
+    # InverseKinematics for a collision-free pre-grasp (safety_distance from every body, the
+    # approach cone) and rejected before moving if there is none; with plan_posture the arm
+    # first moves in joint space to that posture, then Jacobian transpose takes over.
+    feasibility_check: bool = True
+    plan_posture: bool = False
     influence_distance: float = 0.06    # m
     safety_distance: float = 0.01       # m
-    repulsion_gain: float = 0.03        # m of push per step at safety_distance
+    repulsion_gain: float = 0.0         # m of push per step at safety_distance
+    damper_rate: float = 0.5            # per step, a near body may close at most this share of
+                                        # its distance beyond safety_distance (the damper)
+    damper_margin: float = 0.003        # m: the damper aims this far beyond safety_distance
 
 
 @dataclass(frozen=True)
@@ -306,6 +318,19 @@ class Config:
             if unknown:
                 raise ValueError(f"{path}: unknown field {name}.{unknown[0]}; allowed: "
                                  f"{', '.join(sorted(fields))}")
-            sections[name] = {k: tuple(v) if isinstance(getattr(current, k), tuple) else v
+            sections[name] = {k: _as_field_type(getattr(current, k), v, f"{path}: {name}.{k}")
                               for k, v in values.items()}
         return base.with_overrides(**sections)
+
+
+def _as_field_type(default, value, where: str):
+    """A value read from YAML in the type of the field's default: a tuple for a tuple, a float
+    for a float (YAML 1.1 reads a JSON number like 2e-05, without a dot, as a string)."""
+    if isinstance(default, tuple) and isinstance(value, list):
+        return tuple(value)
+    if isinstance(default, float) and isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"{where} must be a number, got {value!r}") from None
+    return value

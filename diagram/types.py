@@ -244,6 +244,9 @@ class ReachStatus:
     min_clearance: float | None = None      # m, least arm-obstacle distance seen by the
                                             # repulsion at the last step (None: none near)
     repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
+    goal_min_clearance: float | None = None  # m, the least of those over the current goal
+    feasibility: dict | None = None         # the plan-before-execute check of the last goal
+                                            # message (Feasibility.to_dict()), None: no check
     rejected: bool = False                  # the last goal message was rejected (goal kept)
     reason: str = ""
     arrived: bool = False

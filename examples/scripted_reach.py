@@ -78,6 +78,8 @@ class PickRecord:
     closed_on_object: bool | None = None
     time_to_grasp: float | None = None
     hand_state: str | None = None
+    feasibility: dict | None = None     # the plan-before-execute check's verdict
+    min_clearance: float | None = None  # m, least arm-obstacle distance the repulsion saw
 
     def report(self) -> dict:
         r = self.result or {}
@@ -107,6 +109,11 @@ class PickRecord:
             "penetration_max": self.penetration_max,
             "peak_force": self.peak_force,
             "final_palm_error": self.final_palm_error,
+            "feasible": ({"verdict": self.feasibility["feasible"],
+                          "seconds": round(self.feasibility["seconds"], 4),
+                          "reason": self.feasibility["reason"]}
+                         if self.feasibility else None),
+            "min_clearance": self.min_clearance,
             **({"grasp": self.grasp, "fit": self.fit, "fit_error": self.fit_error,
                 "grasp_pose": self.grasp_pose, "closed_on_object": self.closed_on_object,
                 "time_to_grasp": self.time_to_grasp, "hand_state": self.hand_state}
@@ -274,9 +281,19 @@ def run(args, stop: StopSignals | None = None) -> dict:
                 rec.done_at = t
                 next_target_time = t
         point = (rec.result or {}).get("point") or {}
-        if point and status.goal_seq == point.get("seq"):   # the integrator has this pick
+        if point and status.goal_seq == point.get("seq") and status.rejected:
+            # Rejected by the integrator (before moving: no collision-free pre-grasp; or a
+            # stamp too old): the arm kept its goal.
+            rec.feasibility = status.feasibility
+            rec.blocked_reason = status.reason
+            rec.phase = "rejected"
+            rec.done_at = t
+            next_target_time = t
+        elif point and status.goal_seq == point.get("seq"):   # the integrator has this pick
             rec.goal_pelvis = list(status.goal_pelvis)
             rec.final_hand_error = status.hand_error_norm
+            rec.feasibility = status.feasibility
+            rec.min_clearance = status.goal_min_clearance
             if rec.arrived_at is None and status.mode == "arrived":
                 rec.arrived_at = t
             rec.blocked_reason = status.reason if status.blocked else ""

@@ -76,6 +76,8 @@ def test_the_palm_meets_each_control_along_its_normal_touches_and_holds(target, 
 
 
 def test_an_approach_blocked_by_the_rim_ends_blocked_with_a_reason_and_no_deep_penetration():
+    # Without the plan-before-execute check (which rejects this target before moving, see
+    # tests/test_collision.py) and without the collision terms: the bounded press.
     rig = Rig(approach="normal")
     # The dashboard behind the wheel: the rim is in the way of the palm.
     rig.goal(np.array([0.58, -0.05, 0.80]), frame="world", normal=(-1.0, 0.0, 0.0))
@@ -139,12 +141,13 @@ def test_palm_alignment_is_the_smallest_rotation_and_leaves_roll_free():
 
 
 def test_with_repulsion_only_the_arm_moves_and_no_step_exceeds_max_step():
-    """The repulsion (off by default) adds Jᵀ pushes of the arm's closest points: still the
-    six arm joints only, max_step per step, and a block names the obstacle near the arm."""
+    """The collision terms (on by default; here with Khatib's push on too) change the Jᵀ
+    step: still the six arm joints only, max_step per step, and a block names the obstacle
+    near the arm."""
     from diagram.config import NECK_JOINTS, WAIST_JOINTS
     from diagram.ground_truth import visible_surface_normal
 
-    rig = Rig(approach="normal", repulsion=True)
+    rig = Rig(approach="normal", repulsion=True, repulsion_gain=0.03)
     cam = rig.built.plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(
         rig.pc).translation()
     still = rig.angles(WAIST_JOINTS + NECK_JOINTS)

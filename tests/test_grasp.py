@@ -131,7 +131,7 @@ def test_a_grasp_click_reaches_closes_on_both_sides_and_opens_back_to_the_pregra
     pixel = _rim_pixel(X_WC, cfg) if mode == "wheel" else _handle_pixel(X_WC, cfg)
     built, context, sim = _grasp_run(mode, pixel)
     t, grasped_at = 0.0, None
-    while t < CLICK_AT + 6.0 and grasped_at is None:
+    while t < CLICK_AT + 8.0 and grasped_at is None:
         t += 0.1
         sim.AdvanceTo(t)
         reach_status, hand_status = _statuses(built, context)

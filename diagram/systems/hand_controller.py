@@ -186,9 +186,9 @@ class HandController(LeafSystem):
                 touch_since = None
                 target = min(target + cfg.closing_speed * cfg.period, cfg.closed_angle)
                 if touching[0] or touching[1]:
-                    # One side on something: press no harder than the squeeze while the arm
+                    # One side on something: press with a third of the squeeze while the arm
                     # centres the hand (the integrator gives way towards that finger).
-                    target = min(target, angle + cfg.squeeze)
+                    target = min(target, angle + cfg.squeeze / 3)
                 stalled = (target - angle > 0.2 and s.since is not None
                            and t - s.since > (cfg.closed_angle - cfg.open_angle)
                            / cfg.closing_speed + 1.0)

@@ -38,8 +38,11 @@ HAND_BODY = "r_hand_link"
 ARM_BODIES = ("r_uarm", "r_larm", "r_wrist", "r_hand_link", "r_finger_a_link",
               "r_finger_b_link")
 RELEASE_TIMEOUT = 3.0       # s for the hand to open before a grasp's release ends blocked
-CENTRING_STEP = 0.0005      # m per step the palm gives way towards the one touching finger
-CENTRING_LIMIT = 0.008      # m, at most this far from where it touched
+CENTRING_STEP = 0.001       # m per step the palm gives way towards the one touching finger
+CENTRING_LIMIT = 0.012      # m, at most this far from where it touched
+PLAN_TOLERANCE = 0.05       # rad: the joint-space move to the planned pre-grasp posture ends
+                            # once every arm joint is this close to it
+HAND_PARTS = ("r_wrist", "r_hand_link", "r_finger_a_link", "r_finger_b_link")
 
 
 def jacobian_transpose_step(J: np.ndarray, error: np.ndarray, gain: float | None,
@@ -135,6 +138,10 @@ class _Goal:
                                              # "retreated" (held at the pre-grasp pose)
     command_seq: int = 0                     # seq of the last operator command handled
     clearance: float | None = None           # m, least arm-to-obstacle distance (within ρ)
+    goal_clearance: float | None = None      # ... over the current goal so far
+    target_body: int | None = None           # BodyIndex of the body the goal lies on
+    q_plan: np.ndarray | None = None         # the feasibility check's pre-grasp posture
+    feasibility: dict | None = None          # the check's verdict on the last goal message
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     hold_target: np.ndarray | None = None    # palm target while in contact
     touch_point: np.ndarray | None = None    # the hold target before a grasp's centring
@@ -207,7 +214,8 @@ class JacobianTransposeIntegrator(LeafSystem):
     """
 
     def __init__(self, *, plant, config: ReachConfig, hand_frame: str = "r_hand",
-                 palm_frame: str = PALM_FRAME, base_frame: str = PELVIS) -> None:
+                 palm_frame: str = PALM_FRAME, base_frame: str = PELVIS,
+                 feasibility=None) -> None:
         super().__init__()
         if config.mode not in MODES:
             raise ValueError(f"mode={config.mode!r} must be one of {MODES}")
@@ -238,6 +246,12 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._hand_bodies = frozenset({hand.index()})
         self._robot_bodies = frozenset(plant.GetBodyIndices(hand.model_instance()))
         self._arm_bodies = frozenset(plant.GetBodyByName(b).index() for b in ARM_BODIES)
+        self._hand_parts = frozenset(plant.GetBodyByName(b).index() for b in HAND_PARTS)
+        # Plan before execute: a PregraspFeasibility (diagram/systems/feasibility.py) checks
+        # each new goal; its diagram Context is scratch data in a cache entry of ours.
+        self._feasibility = feasibility
+        self._feasibility_scratch = (feasibility.declare_context(self)
+                                     if feasibility is not None else None)
         joints = []
         for name in config.joints:
             try:
@@ -422,8 +436,43 @@ class JacobianTransposeIntegrator(LeafSystem):
             x_now = self.palm_and_jacobian(context, q_full)[0].rotation().matrix()[:, 0]
             if float(palm_x @ x_now) < 0:
                 palm_x = -palm_x
-        return self._fresh(context, goal_state, np.asarray(p, float), n / np.linalg.norm(n),
-                           msg.header.stamp, msg.seq, grasp=msg.grasp, palm_x=palm_x)
+        n = n / np.linalg.norm(n)
+        p = np.asarray(p, float)
+        q_plan, verdict = None, None
+        if self._feasibility is not None:
+            q_full, _ = self._measured(context)
+            approach = self._cfg.approach != "none"
+            result = self._feasibility.check(
+                scratch_context(self._feasibility_scratch, context), q_full,
+                p + self._cfg.standoff * n if approach else p, n if approach else None, palm_x)
+            verdict = result.to_dict()
+            if not result.feasible:
+                # Plan before execute: rejected before any joint moves, the old goal kept.
+                return _replace(goal_state, goal_seq=msg.seq, feasibility=verdict,
+                                rejected_reason=f"goal seq {msg.seq} rejected before moving: "
+                                                f"{result.reason}",
+                                num_rejected=goal_state.num_rejected + 1)
+            q_plan = result.q_arm
+        fresh = self._fresh(context, goal_state, p, n, msg.header.stamp, msg.seq,
+                            grasp=msg.grasp, palm_x=palm_x)
+        return _replace(fresh, q_plan=q_plan if self._cfg.plan_posture else None,
+                        feasibility=verdict, target_body=self._body_at(context, p))
+
+    def _body_at(self, context, p_pelvis: np.ndarray) -> int | None:
+        """The body whose collision geometry is nearest the goal point: the target, whose
+        contact with the hand is no obstacle for the repulsion."""
+        if not self._query_port.HasValue(context):
+            return None
+        q_full, _ = self._measured(context)
+        pc = scratch_context(self._scratch, context)
+        self._plant.SetPositions(pc, q_full)
+        p_W = self._base.CalcPoseInWorld(pc) @ p_pelvis
+        query = self._query_port.Eval(context)
+        hits = [h for h in query.ComputeSignedDistanceToPoint(p_W, 0.05)
+                if self._geometry_body.get(h.id_G) not in self._robot_bodies]
+        if not hits:
+            return None
+        return self._geometry_body[min(hits, key=lambda h: h.distance).id_G]
 
     def _fresh(self, context, goal_state: _Goal, p, n, stamp, seq, grasp: str = "",
                palm_x=None) -> _Goal:
@@ -442,6 +491,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                         approach_axis=None, depart_target=None, depart_axis=None,
                         hold_target=None, touch_point=None, pregrasp_time=None, contact_time=None,
                         contact_angle=None, last_error=None, pinned_steps=0, window_error=None,
+                        goal_clearance=None, q_plan=None, target_body=None,
                         window_start=None, arrived=False, num_goals=goal_state.num_goals + 1)
 
     def _accept_goal(self, context, old: _Goal) -> _Goal:
@@ -631,17 +681,28 @@ class JacobianTransposeIntegrator(LeafSystem):
                 rot, _ = palm_pose_error(X.rotation().matrix(), axis, palm_x)
             w_now = w if g.phase in ("pregrasp", "depart") else w * cfg.approach_rotation_share
             dq = self._pose_step(context, q_full, J6, rot, error, target, axis, w_now, palm_x)
+            if g.phase == "pregrasp" and g.q_plan is not None:
+                # Plan, then execute: first straight in joint space to the feasibility
+                # check's collision-free pre-grasp posture, then Jᵀ from there.
+                if float(np.max(np.abs(q_meas - g.q_plan))) < PLAN_TOLERANCE:
+                    g = _replace(g, q_plan=None)
+                else:
+                    dq = np.clip(g.q_plan - q_to, -cfg.max_step, cfg.max_step)
             if cfg.repulsion and g.phase in ("pregrasp", "depart", "approach"):
                 # Khatib's potential field in the same Jᵀ step: each arm body within the
                 # influence distance of the cabin or the robot's other bodies is pushed away
-                # at its closest point (the hand is exempt while it approaches its target).
-                dq_rep, clearance, repelled = self._repulsion(
-                    context, q_full, exempt_hand=g.phase == "approach")
-                dq = dq + dq_rep
+                # at its closest point (the hand never from the goal's own body, and not at
+                # all while it approaches its target).
+                dq, clearance, repelled = self._repulsion(
+                    context, q_full, dq, exempt_hand=g.phase == "approach",
+                    target=g.target_body)
                 biggest = float(np.max(np.abs(dq)))
                 if biggest > cfg.max_step:
                     dq *= cfg.max_step / biggest
-                g = _replace(g, clearance=clearance, repelled=repelled)
+                least = clearance if g.goal_clearance is None or clearance is None else min(
+                    clearance, g.goal_clearance)
+                g = _replace(g, clearance=clearance, repelled=repelled,
+                             goal_clearance=least if least is not None else g.goal_clearance)
             phase = g.phase
             arrived = phase in ("contact", "holding", "retreated")
             if arrived:
@@ -736,6 +797,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         side = 1.0 if hand.touching[0] else -1.0
         y = X.rotation().matrix()[:, 1]
         moved = g.hold_target + side * CENTRING_STEP * y
+        if g.touch_point is None:
+            # The first step also eases the press (back onto the surface), so the palm can
+            # slide sideways.
+            moved = moved + self._cfg.press_depth * g.normal
         origin = g.touch_point if g.touch_point is not None else g.hold_target
         offset = moved - origin
         if float(np.linalg.norm(offset)) > CENTRING_LIMIT:
@@ -743,21 +808,23 @@ class JacobianTransposeIntegrator(LeafSystem):
         return _replace(g, hold_target=moved,
                         touch_point=origin if g.touch_point is not None else g.hold_target)
 
-    def _repulsion(self, context, q_full, exempt_hand: bool):
-        """(dq, minimum clearance m, "arm body/obstacle" of each push): Jᵀ of each arm body's
-        closest point times its push, k(d) = repulsion_gain·((ρ − d)/(ρ − d_safe))² along the
-        normal away from the other body, for d below the influence distance ρ."""
+    def _near_pairs(self, context, q_full, exempt_hand: bool, target: int | None = None):
+        """The arm bodies within the influence distance ρ of the cabin or the robot's other
+        bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
+        body's closest point (n the unit normal away from the other body, pelvis frame; J its
+        translational Jacobian on the masked joints): J_n·dq is how fast that point moves
+        away. The hand never counts against the goal's own body, nor at all while it
+        approaches its target."""
         cfg = self._cfg
         if not self._query_port.HasValue(context):
-            return np.zeros(self._n), None, ()
+            return [], None
         query = self._query_port.Eval(context)
         inspector = query.inspector()
-        rho, safe = cfg.influence_distance, cfg.safety_distance
         pc = scratch_context(self._scratch, context)
         self._plant.SetPositions(pc, q_full)
-        dq = np.zeros(self._n)
-        clearance, repelled = None, set()
-        for pair in query.ComputeSignedDistancePairwiseClosestPoints(rho):
+        R_PW = self._base.CalcPoseInWorld(pc).rotation().inverse()
+        out, clearance = [], None
+        for pair in query.ComputeSignedDistancePairwiseClosestPoints(cfg.influence_distance):
             a, b = self._geometry_body[pair.id_A], self._geometry_body[pair.id_B]
             p_G, normal = pair.p_ACa, pair.nhat_BA_W          # normal points from B to A
             geometry = pair.id_A
@@ -765,21 +832,53 @@ class JacobianTransposeIntegrator(LeafSystem):
                 a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
-            if exempt_hand and a == self._hand_body:
+            if a in self._hand_parts and (exempt_hand or b == target):
                 continue
             d = float(pair.distance)
             clearance = d if clearance is None else min(clearance, d)
-            push = cfg.repulsion_gain * min(((rho - d) / (rho - safe)) ** 2, 4.0)
             body = self._plant.get_body(a)
-            X_BG = inspector.GetPoseInFrame(geometry)
-            p_BC = X_BG @ p_G
+            p_BC = inspector.GetPoseInFrame(geometry) @ p_G
             J = self._plant.CalcJacobianTranslationalVelocity(
                 pc, JacobianWrtVariable.kV, body.body_frame(), p_BC, self._base, self._base)
-            R_PW = self._base.CalcPoseInWorld(pc).rotation().inverse()
-            e = (R_PW @ normal) * push
-            dq += jacobian_transpose_step(J[:, self._v_idx], e, None, cfg.max_step)
-            repelled.add(f"{body.name()}/{self._plant.get_body(b).name()}")
-        return dq, clearance, tuple(sorted(repelled))
+            out.append(((R_PW @ normal) @ J[:, self._v_idx], d,
+                        f"{body.name()}/{self._plant.get_body(b).name()}"))
+        return out, clearance
+
+    def _repulsion(self, context, q_full, dq: np.ndarray, exempt_hand: bool,
+                   target: int | None = None):
+        """The Jᵀ step ``dq`` made collision-aware: (dq, least clearance m, "arm body/obstacle"
+        of each pair that acted).
+
+        1. Khatib's push: each near pair adds Jᵀ of its closest point times
+           k(d) = repulsion_gain·((ρ − d)/(ρ − d_safe))² (at most 4× repulsion_gain, inside
+           d_safe) along the normal away from the other body (Buss's α per pair).
+        2. A velocity damper (Faverjon and Tournassoud's constraint, here a projection): no
+           closest point may approach its obstacle by more than damper_rate·(d − d_safe) in
+           one step; a step that would is corrected along J_nᵀ by the least amount (three
+           sweeps over the pairs), aiming at d_safe + damper_margin so that the arm's lag
+           behind its command stays outside d_safe. The push gets a body out of the way; the
+           damper keeps it
+           from closing in, which a push alone does not (it balances the task instead, and the
+           hand stalls short of its pre-grasp)."""
+        cfg = self._cfg
+        pairs, clearance = self._near_pairs(context, q_full, exempt_hand, target)
+        if not pairs:
+            return dq, clearance, ()
+        rho, safe = cfg.influence_distance, cfg.safety_distance
+        acted = set()
+        for J_n, d, label in pairs:
+            push = cfg.repulsion_gain * min(((rho - d) / (rho - safe)) ** 2, 4.0)
+            dq = dq + jacobian_transpose_step(J_n[None, :], np.array([push]), None,
+                                              cfg.max_step)
+            acted.add(label)
+        for _ in range(3):
+            for J_n, d, _ in pairs:
+                allowed = cfg.damper_rate * max(d - safe - cfg.damper_margin, 0.0)
+                rate = float(J_n @ dq)
+                norm2 = float(J_n @ J_n)
+                if rate < -allowed and norm2 > 1e-12:
+                    dq = dq + (-allowed - rate) / norm2 * J_n
+        return dq, clearance, tuple(sorted(acted))
 
     def _pose_step(self, context, q_full, J6, rot, error, target, axis, w, palm_x=None
                    ) -> np.ndarray:
@@ -894,6 +993,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             approach_angle_deg=g.angle, contact_angle_deg=g.contact_angle,
             contact_force=g.force, pregrasp_time=g.pregrasp_time, contact_time=g.contact_time,
             min_clearance=g.clearance, repelled=g.repelled,
+            goal_min_clearance=g.goal_clearance, feasibility=g.feasibility,
             rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
             arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,
             num_rejected=g.num_rejected, command=vec(self.command(context))))

@@ -34,6 +34,8 @@ GHOST_ALPHA = 0.3                       # the pre-grasp ghost palm's opacity
 GHOST_TRIAD_ALPHA = 0.6
 OUTLINE_POINTS = 64                     # per circle of a fitted shape's outline
 YELLOW = (0.941, 0.894, 0.259)          # #F0E442 the fitted shape
+REPELLED_ALPHA = 0.6                    # an arm body the repulsion pushes: orange, this opaque
+REPELLED_SCALE = 1.08                   # ... drawn this much larger than the body
 
 # In r_palm (+z out of the palm face, +x along the hand towards the wrist): the hand box, behind
 # the palm face. HAND_SIZE is (thickness, width, length) in the hand link.
@@ -80,6 +82,10 @@ class MeshcatMarkers(LeafSystem):
         - reach_status (optional)
         - approach_target (optional)
 
+    With ``scene_graph`` given, ``repelled/<body>`` draws each arm body (ARM_BODIES) in
+    translucent orange, slightly larger than itself, while the repulsion acts on it
+    (``reach_status.repelled``).
+
     For a grasp target (``approach_target.fit``), ``fit/outline`` draws the fitted torus (its
     centre line and the tube's inner and outer edges) or sphere (three great circles) in
     yellow, and ``fit/grasp`` the grasp frame (palm +z along -normal, x along palm_x).
@@ -96,8 +102,19 @@ class MeshcatMarkers(LeafSystem):
     """
 
     def __init__(self, *, meshcat: Meshcat, plant, publish_period: float = 0.05,
-                 prefix: str = "/pickreach") -> None:
+                 prefix: str = "/pickreach", scene_graph=None) -> None:
         super().__init__()
+        from diagram.systems.jacobian_transpose import ARM_BODIES
+
+        # Each arm body's collision shapes and their poses in the body (constant).
+        self._arm_shapes = {}
+        if scene_graph is not None:
+            inspector = scene_graph.model_inspector()
+            for name in ARM_BODIES:
+                body = plant.GetBodyByName(name)
+                self._arm_shapes[name] = (body, [
+                    (inspector.GetShape(g), inspector.GetPoseInFrame(g))
+                    for g in plant.GetCollisionGeometriesForBody(body)])
         self._meshcat = meshcat
         self._plant = plant
         self._prefix = prefix
@@ -174,6 +191,10 @@ class MeshcatMarkers(LeafSystem):
         self._create_triad(path("approach/pregrasp"), GHOST_TRIAD_ALPHA)
         self._create_triad(path("palm_frame"), 1.0)
         self._create_triad(path("fit/grasp"), 1.0)
+        for name, (_, shapes) in self._arm_shapes.items():
+            for i, (shape, _) in enumerate(shapes):
+                m.SetObject(path(f"repelled/{name}/{i}"), shape, _rgba(ORANGE, REPELLED_ALPHA))
+            m.SetProperty(path(f"repelled/{name}"), "visible", False)
         for name in ("picked_point", "goal", "approach", "palm_frame", "fit"):
             m.SetProperty(path(name), "visible", False)
 
@@ -203,6 +224,8 @@ class MeshcatMarkers(LeafSystem):
             self._draw_fit(self._target_port.Eval(context), buffer)
         status = (self._status_port.Eval(context)
                   if self._status_port.HasValue(context) else None)
+        if self._arm_shapes:
+            self._draw_repelled(context, status)
         X_WP = None
         if buffer is not None and status is not None and status.goal_pelvis is not None:
             # The goal lives in pelvis; place it with the newest pelvis pose tf holds.
@@ -249,6 +272,22 @@ class MeshcatMarkers(LeafSystem):
         R_W_palm = X_W_palm.rotation()
         R = align_axis(R_W_palm.col(2), -n).multiply(R_W_palm)
         m.SetTransform(path("approach/pregrasp"), RigidTransform(R, p_pre))
+
+    def _draw_repelled(self, context, status: ReachStatus | None) -> None:
+        """Orange over each arm body the repulsion pushed at the last step."""
+        m, path = self._meshcat, self.path
+        pushed = {r.split("/")[0] for r in (status.repelled if status is not None else ())}
+        pc = self._plant_context(context)
+        scale = np.diag([REPELLED_SCALE] * 3 + [1.0])
+        for name, (body, shapes) in self._arm_shapes.items():
+            visible = name in pushed
+            m.SetProperty(path(f"repelled/{name}"), "visible", visible)
+            if not visible:
+                continue
+            X_WB = body.EvalPoseInWorld(pc)
+            for i, (_, X_BG) in enumerate(shapes):
+                m.SetTransform(path(f"repelled/{name}/{i}"),
+                               X_WB.multiply(X_BG).GetAsMatrix4() @ scale)
 
     def _draw_fit(self, target: ApproachTarget, buffer: TransformBuffer) -> None:
         """The grasp target's fitted shape and grasp frame, placed through tf at its stamp."""

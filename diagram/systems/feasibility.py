@@ -1,0 +1,165 @@
+"""Plan before execute (MoveIt's habit, issue 13): before the arm moves towards a new target,
+Drake's InverseKinematics decides whether a collision-free pre-grasp pose exists.
+
+``PregraspFeasibility`` holds its own copy of the plant and scene graph (the same models, so
+the same collision geometry and filters) and solves, from a few deterministic seeds, for arm
+joints that put the palm at the pre-grasp point, its axis within the approach cone of −normal
+(and, for a grasp, its x within the cone of palm_x), every collision pair at least
+``safety_distance`` apart, the other joints where they are. SNOPT is in Drake's wheel.
+The integrator keeps the checker's diagram Context in a cache entry (scratch data in the
+Context, as Drake's systems keep theirs).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.solvers import SnoptSolver, Solve
+from pydrake.systems.framework import DiagramBuilder, LeafSystem, ValueProducer
+
+SEEDS = 4                 # the measured pose, the start pose, then random arm poses
+MAJOR_ITERATIONS = 60     # SNOPT's major iteration limit per seed: bounds the time
+RANDOM_SEED = 13          # for the random seeds: the verdict is deterministic
+POSITION_TOLERANCE = 0.005  # m, half-width of the box around the pre-grasp point
+INFLUENCE_OFFSET = 0.05   # m beyond the bound where distances enter the constraint
+
+
+@dataclass(frozen=True)
+class Feasibility:
+    """The verdict on one target. ``q_arm``: a collision-free pre-grasp posture of the arm
+    joints (None if none was found); ``seconds``: the solve's wall time (reported, never used
+    in a decision); ``tries``: seeds tried."""
+
+    feasible: bool
+    reason: str
+    q_arm: np.ndarray | None
+    seconds: float
+    tries: int
+    min_distance: float | None = None
+
+    def to_dict(self) -> dict:
+        return {"feasible": self.feasible, "reason": self.reason, "seconds": self.seconds,
+                "tries": self.tries, "min_distance": self.min_distance,
+                "q_arm": [float(q) for q in self.q_arm] if self.q_arm is not None else None}
+
+
+class PregraspFeasibility:
+    """Collision-free pre-grasp IK on a private copy of the scene (see the module docstring)."""
+
+    def __init__(self, *, config, arm_joints, palm_frame: str = "r_palm",
+                 hand_frame: str = "r_hand", base_frame: str = "pelvis") -> None:
+        from diagram.scene import add_scene  # the same models, filters and welds
+
+        builder = DiagramBuilder()
+        scene = add_scene(builder, config)
+        self.diagram = builder.Build()
+        self.plant = scene.plant
+        self._cfg = config.reach
+        self._palm = self.plant.GetFrameByName(palm_frame)
+        self._hand = self.plant.GetFrameByName(hand_frame)
+        self._base = self.plant.GetFrameByName(base_frame)
+        joints = [self.plant.GetJointByName(n) for n in arm_joints]
+        self._q_idx = np.array([j.position_start() for j in joints], int)
+        self._lo = np.array([j.position_lower_limits()[0] for j in joints])
+        self._hi = np.array([j.position_upper_limits()[0] for j in joints])
+        self._q_start = np.array([config.pose.joints[n] for n in arm_joints])
+        self._snopt = SnoptSolver()
+
+    def declare_context(self, system: LeafSystem):
+        """A cache entry of ``system`` holding this checker's diagram Context (scratch)."""
+        return system.DeclareCacheEntry(
+            description="feasibility scratch context",
+            value_producer=ValueProducer(
+                allocate=lambda: AbstractValue.Make(self.diagram.CreateDefaultContext()),
+                calc=lambda context, value: None),
+            prerequisites_of_calc={system.nothing_ticket()})
+
+    def check(self, diagram_context, q_full: np.ndarray, p_pregrasp: np.ndarray,
+              normal: np.ndarray | None, palm_x: np.ndarray | None = None) -> Feasibility:
+        """Is there a collision-free pre-grasp at ``p_pregrasp`` (pelvis), the palm axis within
+        approach_cone_deg of −normal (and x within it of palm_x)? ``normal`` None: the position
+        of r_hand only (approach "none")."""
+        cfg = self._cfg
+        t0 = time.perf_counter()
+        plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
+        self.plant.SetPositions(plant_context, q_full)
+        ik = InverseKinematics(self.plant, plant_context)
+        q = ik.q()
+        prog = ik.get_mutable_prog()
+        others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
+        if len(others):
+            prog.AddBoundingBoxConstraint(q_full[others], q_full[others], q[others])
+        frame = self._hand if normal is None else self._palm
+        p = np.asarray(p_pregrasp, float)
+        ik.AddPositionConstraint(frame, np.zeros(3), self._base, p - POSITION_TOLERANCE,
+                                 p + POSITION_TOLERANCE)
+        cone = math.radians(cfg.approach_cone_deg)
+        if normal is not None:
+            ik.AddAngleBetweenVectorsConstraint(self._base, -np.asarray(normal, float),
+                                                self._palm, np.array([0.0, 0.0, 1.0]), 0.0, cone)
+        if palm_x is not None:
+            ik.AddAngleBetweenVectorsConstraint(self._base, np.asarray(palm_x, float),
+                                                self._palm, np.array([1.0, 0.0, 0.0]), 0.0, cone)
+        q_now = q_full[self._q_idx]
+        prog.AddQuadraticErrorCost(np.eye(len(self._q_idx)), q_now, q[self._q_idx])
+        snopt = self._snopt.solver_id()
+        prog.SetSolverOption(snopt, "Major iterations limit", MAJOR_ITERATIONS)
+        # Kinematics alone first (cheap): without a pose at all, no collision check is needed.
+        reach = self._solve(prog, q, q_full, [q_now, self._q_start])
+        if reach is None:
+            return Feasibility(False, (
+                f"no pre-grasp pose in reach: the {self._where(normal, palm_x)} is out of the "
+                f"arm's joint limits"), None, time.perf_counter() - t0, 2)
+        ik.AddMinimumDistanceLowerBoundConstraint(cfg.safety_distance, INFLUENCE_OFFSET)
+        rng = np.random.default_rng(RANDOM_SEED)
+        seeds = [q_now, self._q_start] + [rng.uniform(self._lo, self._hi)
+                                          for _ in range(SEEDS - 2)]
+        q_sol = self._solve(prog, q, q_full, [reach[self._q_idx], *seeds])
+        tries = 2 + len(seeds) + 1 if q_sol is None else 3
+        if q_sol is not None:
+            self.plant.SetPositions(plant_context, q_sol)
+            return Feasibility(True, "", q_sol[self._q_idx].copy(), time.perf_counter() - t0,
+                               tries, self._min_distance(diagram_context)[0])
+        # Why: the closest pair where the arm can reach the pose without the clearance.
+        self.plant.SetPositions(plant_context, reach)
+        distance, pair = self._min_distance(diagram_context)
+        return Feasibility(False, (
+            f"no collision-free pre-grasp with the {self._where(normal, palm_x)}: reaching it "
+            f"puts {pair} {distance * 1000:.0f} mm apart, and no other posture keeps every body "
+            f"safety_distance={cfg.safety_distance * 1000:g} mm from the others"), None,
+            time.perf_counter() - t0, tries, distance)
+
+    def _where(self, normal, palm_x) -> str:
+        if normal is None:
+            return "r_hand at the point"
+        return (f"palm within the {self._cfg.approach_cone_deg:g}° cone"
+                + (" (axis and roll)" if palm_x is not None else ""))
+
+    def _solve(self, prog, q, q_full, seeds) -> np.ndarray | None:
+        for seed in seeds:
+            guess = q_full.copy()
+            guess[self._q_idx] = np.clip(seed, self._lo, self._hi)
+            result = self._snopt.Solve(prog, guess) if self._snopt.available() else \
+                Solve(prog, guess)
+            if result.is_success():
+                return result.GetSolution(q)
+        return None
+
+    def _min_distance(self, diagram_context) -> tuple[float | None, str]:
+        """The smallest signed distance between unfiltered collision pairs (within 0.2 m)
+        and "body A and body B" of that pair."""
+        query = self.plant.get_geometry_query_input_port().Eval(
+            self.plant.GetMyContextFromRoot(diagram_context))
+        pairs = query.ComputeSignedDistancePairwiseClosestPoints(0.2)
+        if not pairs:
+            return None, ""
+        best = min(pairs, key=lambda p: p.distance)
+        inspector = query.inspector()
+        names = [self.plant.GetBodyFromFrameId(inspector.GetFrameId(g)).name()
+                 for g in (best.id_A, best.id_B)]
+        return float(best.distance), f"{names[0]} and {names[1]}"
