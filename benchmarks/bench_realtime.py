@@ -11,7 +11,7 @@ pacing, the page publisher, a PickServer; clicks come over HTTP as the page send
 under $DISPLAY, or an Xvfb this benchmark starts.
 
 CPU split (CPU ms per simulated second, from /proc per thread): main = the simulation thread
-less its render time and the page publishing; render = the render calls' wall time on the
+less its render calls and the page publishing; render = the render calls' CPU on the
 simulation thread plus the renderer's own threads (Mesa's llvmpipe); match = the stereo worker
 and OpenCV's thread pool; page = the PickServer's HTTP threads plus the loop's publishing;
 browser = every Chromium process; rest = Meshcat's server and every other thread.
@@ -129,11 +129,12 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     overrides = dict(overrides or {})
     cfg = Config().with_overrides(**{**overrides, "stereo": {
         "width": width, "height": height, "renderer": renderer, **overrides.get("stereo", {})}})
-    meshcat = start_meshcat(cfg.meshcat)
+    meshcat = start_meshcat(cfg.meshcat) if cfg.meshcat.enabled else None
     groups.update({t: "rest" for t in _task_cpu() if t not in groups})
     clock = WallClock(cfg.realtime)
     built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=True, wall_clock=clock)
-    server = PickServer(click_queue=built.click_queue, port=0, meshcat_url=meshcat.web_url(),
+    server = PickServer(click_queue=built.click_queue, port=0,
+                        meshcat_url=meshcat.web_url() if meshcat is not None else None,
                         cloud_path=cfg.meshcat.cloud_path, selector_config=cfg.selector,
                         block_size=cfg.stereo.block_size, standoff=cfg.reach.standoff).start()
     groups.update({t: "page" for t in _task_cpu() if t not in groups})
@@ -169,7 +170,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             frame = stereo.frame(sc)
             if frame.index != render["seen"]:
                 render["seen"] = frame.index
-                render["wall"] += frame.timing.get("render", 0.0)
+                render["wall"] += frame.timing.get("render_cpu", 0.0)
 
     # Warm-up (and, with the page, until it shows a frame), then the measured window.
     advance(1.0)
@@ -236,7 +237,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     server.stop()
     stereo.close()
 
-    # Render wall time on the simulation thread: the published frames' own timings.
+    # Render CPU on the simulation thread: the published frames' own timings.
     render_main = render["wall"]
     split = {g: 0.0 for g in ("main", "render", "match", "page", "rest")}
     for tid, c in cpu1.items():
@@ -368,11 +369,11 @@ def live_table(seconds: float, renderers, pages) -> None:
             "because the previous frame was still being matched / the simulation was behind "
             "the wall clock; slips = times the lost time was given up (> 0.5 s behind);",
             "CPU ms per simulated second: main = simulation thread less render and page work "
-            "(physics, control, events), render = render calls + renderer threads, match = "
+            "(physics, control, events), render = render calls' CPU + renderer threads, match = "
             "stereo worker + OpenCV pool,",
             "page = HTTP threads + the loop's publishing, browser = all Chromium processes, "
             "rest = Meshcat and the other threads. 2 cores = 2000 ms per wall second.",
-            "moving: a click over HTTP every 3.5 s, cycling shifter_handle, steering_wheel, "
+            "moving: a click over HTTP every 3.5 s, cycling shifter_handle, steering_wheel_hub, "
             "dashboard. Targets: RTF >= 0.95 with stereo >= 5 Hz (vtk) / >= 8 Hz (gl), page "
             "open, arm moving.",
         ])

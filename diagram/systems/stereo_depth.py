@@ -366,11 +366,13 @@ def _freeze(*arrays: np.ndarray) -> None:
 
 def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.ndarray,
                   X_WC: RigidTransform, intrinsics: CameraIntrinsics, cfg: StereoConfig,
-                  render_s: float = 0.0, noise: NoiseBank | None = None) -> StereoFrame:
+                  render_s: float = 0.0, noise: NoiseBank | None = None, *,
+                  render_cpu_s: float = 0.0) -> StereoFrame:
     """Noise, match, triangulate: the part of a stereo frame that needs no renderer.
 
     ``noise`` is the camera noise (the system passes the bank it drew from ``cfg``); None adds
-    none.
+    none. ``render_s`` and ``render_cpu_s`` (the simulation thread's CPU in the render calls)
+    only go into ``timing``.
     """
     if noise is not None:
         left_rgb = noise.apply(left_rgb, index, 0)
@@ -386,7 +388,8 @@ def compute_frame(index: int, stamp: float, left_rgb: np.ndarray, right_rgb: np.
     t2 = time.perf_counter()
     _freeze(disparity, left_rgb, rgba, left_rgba)
     return StereoFrame(index=index, cloud=cloud, cloud_rgba=rgba, left_rgba=left_rgba, X_WC=X_WC,
-                       timing={"render": render_s, "match": t1 - t0, "triangulate": t2 - t1})
+                       timing={"render": render_s, "render_cpu": render_cpu_s, "match": t1 - t0,
+                               "triangulate": t2 - t1})
 
 
 def _empty_frame(intrinsics: CameraIntrinsics, cfg: StereoConfig) -> StereoFrame:
@@ -627,8 +630,10 @@ class StereoDepthRenderer(LeafSystem):
         return (np.array(left.data[:, :, :3]), np.array(right.data[:, :, :3]),
                 X_WH @ self._X_HL, render_s)
 
-    def _capture(self, context, state) -> tuple[np.ndarray, np.ndarray, RigidTransform, float]:
-        """The pair to match now: rendered, or the last render's when nothing moved since."""
+    def _capture(self, context, state
+                 ) -> tuple[np.ndarray, np.ndarray, RigidTransform, float, float]:
+        """The pair to match now: rendered, or the last render's when nothing moved since;
+        with the render's wall and CPU seconds (0 when reused)."""
         query_object = self._query_port.Eval(context)
         poses = np.array([query_object.GetPoseInWorld(f).GetAsMatrix34().ravel()
                           for f in self._moving_frames]).reshape(len(self._moving_frames), 12)
@@ -636,12 +641,14 @@ class StereoDepthRenderer(LeafSystem):
         tol = self._cfg.still_tolerance
         if last is not None and tol >= 0 and (
                 not len(poses) or float(np.max(np.abs(poses - last.poses))) <= tol):
-            return last.left, last.right, last.X_WC, 0.0
+            return last.left, last.right, last.X_WC, 0.0, 0.0
+        cpu0 = time.thread_time()
         left, right, X_WC, render_s = self.render_pair(query_object)
+        render_cpu = time.thread_time() - cpu0
         _freeze(left, right)
         state.get_mutable_abstract_state(self._rendered_index).set_value(
             _Rendered(poses, left, right, X_WC))
-        return left, right, X_WC, render_s
+        return left, right, X_WC, render_s, render_cpu
 
     def _count(self, state, stats: StereoStats, **changes) -> StereoStats:
         stats = dataclasses.replace(stats, **{k: getattr(stats, k) + v
@@ -658,9 +665,9 @@ class StereoDepthRenderer(LeafSystem):
 
     def _initialize(self, context, state):
         """The first frame, matched at once even when pipelined."""
-        left, right, X_WC, render_s = self._capture(context, state)
+        left, right, X_WC, render_s, render_cpu = self._capture(context, state)
         frame = compute_frame(0, context.get_time(), left, right, X_WC, self._k, self._cfg,
-                              render_s, self._noise)
+                              render_s, self._noise, render_cpu_s=render_cpu)
         stats = StereoStats(captured=1, rendered=int(render_s > 0),
                             last_capture=context.get_time())
         self._publish(state, stats, frame)
@@ -698,18 +705,19 @@ class StereoDepthRenderer(LeafSystem):
                 self._count(state, stats, dropped_late=1)
                 return EventStatus.Succeeded()
         index = stats.captured
-        left, right, X_WC, render_s = self._capture(context, state)
+        left, right, X_WC, render_s, render_cpu = self._capture(context, state)
         stamp = context.get_time()
         stats = dataclasses.replace(self._count(state, stats, captured=1,
                                                 rendered=int(render_s > 0)), last_capture=stamp)
         state.get_mutable_abstract_state(self._stats_index).set_value(stats)
         if not self._pipelined:
             frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s,
-                                  self._noise)
+                                  self._noise, render_cpu_s=render_cpu)
             self._publish(state, stats, frame)
             return EventStatus.Succeeded()
         future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
-                                       self._cfg, render_s, self._noise)
+                                       self._cfg, render_s, self._noise,
+                                       render_cpu_s=render_cpu)
         if not self._gate_port.HasValue(context):    # deterministic: frame k-1 now, waiting
             for earlier in pending:
                 stats = self._publish(state, stats, earlier.future.result())
