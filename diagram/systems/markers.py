@@ -34,6 +34,7 @@ GHOST_ALPHA = 0.3                       # the pre-grasp ghost palm's opacity
 GHOST_TRIAD_ALPHA = 0.6
 OUTLINE_POINTS = 64                     # per circle of a fitted shape's outline
 YELLOW = (0.941, 0.894, 0.259)          # #F0E442 the fitted shape
+OUTLINE_OFFSET = 0.004                  # m the outline stands off the fitted surface
 REPELLED_ALPHA = 0.6                    # an arm body the repulsion pushes: orange, this opaque
 REPELLED_SCALE = 1.08                   # ... drawn this much larger than the body
 
@@ -308,12 +309,15 @@ class MeshcatMarkers(LeafSystem):
             e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
             e1 /= np.linalg.norm(e1)
             e2 = np.cross(a, e1)
-            for radius in (fit["radius"] - fit["tube_radius"], fit["radius"],
-                           fit["radius"] + fit["tube_radius"]):
-                circles.append(c + radius * (np.outer(np.cos(angles), e1)
-                                             + np.outer(np.sin(angles), e2)))
+            # The tube's inner and outer edges and its crest towards the driver, each a few
+            # millimetres proud of the surface so that the rim does not hide them.
+            out = fit["tube_radius"] + OUTLINE_OFFSET
+            for radius, lift in ((fit["radius"] - out, 0.0), (fit["radius"], out),
+                                 (fit["radius"] + out, 0.0)):
+                circles.append(c + lift * a + radius * (np.outer(np.cos(angles), e1)
+                                                        + np.outer(np.sin(angles), e2)))
         else:
-            r = fit["radius"]
+            r = fit["radius"] + OUTLINE_OFFSET
             for i, j in ((0, 1), (1, 2), (0, 2)):
                 ring = np.zeros((len(angles), 3))
                 ring[:, i], ring[:, j] = r * np.cos(angles), r * np.sin(angles)
