@@ -253,7 +253,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
         else:
             group = "rest"
         split[group] += used
-    # Threads that ended in the window (HTTP connections) were the page's.
+    # Threads that ended in the window (HTTP connections; with gl, the driver's own) count as page.
     split["page"] += (total1 - total0) - sum(split.values())
     split["main"] -= render_main + publish_cpu[0]
     split["render"] += render_main
@@ -372,7 +372,9 @@ def live_table(seconds: float, renderers, pages) -> None:
             "(physics, control, events), render = render calls' CPU + renderer threads, match = "
             "stereo worker + OpenCV pool,",
             "page = HTTP threads + the loop's publishing, browser = all Chromium processes, "
-            "rest = Meshcat and the other threads. 2 cores = 2000 ms per wall second.",
+            "rest = Meshcat and the other threads; threads that ended in the window count as "
+            "page (with gl that is mostly the GL driver's own short-lived threads).",
+            "2 cores = 2000 ms per wall second.",
             "moving: a click over HTTP every 3.5 s, cycling shifter_handle, steering_wheel_hub, "
             "dashboard. Targets: RTF >= 0.95 with stereo >= 5 Hz (vtk) / >= 8 Hz (gl), page "
             "open, arm moving.",
