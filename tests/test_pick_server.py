@@ -1900,8 +1900,12 @@ class RunningExample:
     def __init__(self) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
+            # At 0.3x real time (the rate this machine ran the page at before the real-time
+            # mode): a test that holds the page's image still for some wall seconds still
+            # finds its cloud among the selector.history (5 s) of clouds kept.
             [sys.executable, "-m", "examples.hmi_reach", "--port", "0", "--resolution",
-             "640x360", "--duration", "300"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+             "640x360", "--duration", "300", "--realtime-rate", "0.3"], cwd=ROOT, env=env,
+            stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         for line in self.proc.stdout:
