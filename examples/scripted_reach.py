@@ -280,7 +280,9 @@ def run(args, stop: StopSignals | None = None) -> dict:
             if not rec.result.get("accepted"):
                 rec.done_at = t
                 next_target_time = t
-        point = (rec.result or {}).get("point") or {}
+        # The pick's point, once the selector accepted it (a rejected grasp keeps its seed).
+        point = ((rec.result or {}).get("point") or {}) if (rec.result or {}).get("accepted") \
+            else {}
         if point and status.goal_seq == point.get("seq") and status.rejected:
             # Rejected by the integrator (before moving: no collision-free pre-grasp; or a
             # stamp too old): the arm kept its goal.

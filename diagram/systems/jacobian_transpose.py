@@ -814,7 +814,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
         translational Jacobian on the masked joints): J_n·dq is how fast that point moves
         away. The hand never counts against the goal's own body, nor at all while it
-        approaches its target."""
+        approaches its target; then the rest of the arm does not count against the goal's body
+        either (a grasp wraps the rim with the forearm a centimetre from it)."""
         cfg = self._cfg
         if not self._query_port.HasValue(context):
             return [], None
@@ -832,7 +833,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                 a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
-            if a in self._hand_parts and (exempt_hand or b == target):
+            if (a in self._hand_parts and (exempt_hand or b == target)) or (
+                    exempt_hand and b == target):
                 continue
             d = float(pair.distance)
             clearance = d if clearance is None else min(clearance, d)
