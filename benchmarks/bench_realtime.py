@@ -151,7 +151,10 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     main_tid = threading.main_thread().native_id
     browser = None
     if page:
-        browser = subprocess.Popen([sys.executable, "-c", _BROWSER, server.url, CHROMIUM,
+        url = server.url
+        if os.environ.get("BENCH_VIEW_FPS"):   # the page's 3-D view frame cap (pick.js)
+            url += f"&view_fps={os.environ['BENCH_VIEW_FPS']}"
+        browser = subprocess.Popen([sys.executable, "-c", _BROWSER, url, CHROMIUM,
                                     *CHROMIUM_ARGS], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, text=True)
     samples: list[tuple[float, float]] = []                     # (wall, sim) per chunk

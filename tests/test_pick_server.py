@@ -1273,9 +1273,13 @@ def page(browser):
     context.close()
 
 
-def open_page(page, url: str, preview: bool = True) -> None:
+def open_page(page, url: str, preview: bool = True, view_fps: int | None = 0) -> None:
     """Open the pick page; preview=False unticks "preview before executing" (a click is sent
-    at once, as scripts and the API do)."""
+    at once, as scripts and the API do). ``view_fps`` caps the 3-D view's frame rate (the
+    page's default is 2; the tests draw every frame, so that the viewer's camera follows a
+    scroll or a camera pose at once)."""
+    if view_fps is not None:
+        url += ("&" if "?" in url else "?") + f"view_fps={view_fps}"
     page.goto(url)
     if not preview:
         page.locator("#preview-toggle").uncheck()

@@ -1182,8 +1182,32 @@
     });
   }
 
+  // Meshcat's viewer draws on every animation frame. In a browser without a GPU each draw of
+  // the cloud costs milliseconds of CPU on the cores the simulation runs on, so the page's 3-D
+  // view draws at most VIEW_FPS (2) frames a second (?view_fps=N sets it; 0: every frame). The
+  // page itself never asks for animation frames, so only the viewer is slowed.
+  const VIEW_FPS = (() => {
+    const value = Number(new URLSearchParams(window.location.search).get("view_fps"));
+    return Number.isFinite(value) && value >= 0 && new URLSearchParams(window.location.search)
+      .has("view_fps") ? value : 2;
+  })();
+
+  function throttleAnimationFrames(fps) {
+    if (!(fps > 0)) return;
+    const frame = window.requestAnimationFrame.bind(window);
+    let last = 0;
+    window.requestAnimationFrame = (callback) => {
+      const wait = Math.max(0, last + 1000 / fps - performance.now());
+      return setTimeout(() => frame((time) => {
+        last = performance.now();
+        callback(time);
+      }), wait);
+    };
+  }
+
   function startViewer() {
     const pane = $("meshcat-pane");
+    throttleAnimationFrames(VIEW_FPS);
     if (typeof MeshCat === "undefined" || !MeshCat.Viewer || !MeshCat.THREE) {
       note3d("The Meshcat script loaded but defines no MeshCat.Viewer.");
       return;
