@@ -90,10 +90,11 @@ def _quiet_drake_texture_warning() -> None:
 
 
 def start_meshcat(config: MeshcatConfig) -> Meshcat:
-    """A Meshcat server listening on 127.0.0.1 only (the address the pick page is printed
-    with), on ``config.port`` (None: the first free port from 7000; 0: any free port)."""
+    """A Meshcat server listening on ``config.host`` (default 127.0.0.1 only, the address the
+    pick page is printed with), on ``config.port`` (None: the first free port from 7000; 0:
+    any free port)."""
     params = MeshcatParams()
-    params.host = "127.0.0.1"
+    params.host = config.host
     if config.port is not None:
         params.port = config.port
     return Meshcat(params)

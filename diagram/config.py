@@ -222,6 +222,8 @@ class GraspConfig:
 class MeshcatConfig:
     enabled: bool = True                # start Meshcat (tests turn it off)
     port: int | None = None             # None: Drake picks (7000 or the next free)
+    host: str = "127.0.0.1"             # where Meshcat listens (hmi_reach's --host moves it
+                                        # with the pick page, with the same warning)
     publish_period: float = 0.05        # s, robot visualisation
     cloud_period: float = 0.1           # s, stereo cloud visualisation
     cloud_stride: int = 2               # draw every n-th pixel of the cloud, at least ...

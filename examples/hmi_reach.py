@@ -180,9 +180,9 @@ def make_parser(base: Config | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=defaults.server.port,
                         help="pick page port (default %(default)s; 0 = any free)")
     parser.add_argument("--host", default=defaults.server.host,
-                        help="address the pick page listens on (default %(default)s: this "
-                             "machine only; another address lets anyone on that network with "
-                             "the token move the arm)")
+                        help="address the pick page and Meshcat listen on (default "
+                             "%(default)s: this machine only; another address lets anyone on "
+                             "that network with the token move the arm, and see Meshcat)")
     parser.add_argument("--token", default=None,
                         help="the pick page's API token, for scripts (default: a new random "
                              "one each run, printed in the page's URL)")
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args, stop: StopSignals) -> int:
     cfg = config_from_flags(args, args.base_config, server={"port": args.port},
-                            meshcat={"port": args.meshcat_port})
+                            meshcat={"port": args.meshcat_port, "host": args.host})
     print(f"building the diagram ({cfg.stereo.width}x{cfg.stereo.height} stereo at "
           f"{cfg.stereo.rate_hz:g} Hz)", flush=True)
     realtime = not args.deterministic and args.realtime_rate > 0
@@ -255,8 +255,9 @@ def _run(args, stop: StopSignals) -> int:
     print(f"Pick page: {server.url}", flush=True)
     if not server.loopback_only:
         print(f"WARNING: the pick page listens on {args.host}:{server.port}, not only on this "
-              f"machine: anyone on that network with the token can move the arm",
-              file=sys.stderr, flush=True)
+              f"machine: anyone on that network with the token can move the arm; Meshcat "
+              f"listens there too ({meshcat.web_url()}), without a token: anyone there can see "
+              f"the scene and the cloud", file=sys.stderr, flush=True)
     visualizer = built.systems.get("meshcat_visualizer")
     wall0 = time.perf_counter()
     context = None

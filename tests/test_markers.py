@@ -252,3 +252,28 @@ def test_position_only_reach_shows_the_palm_frame_but_no_approach(meshcat):
     sim.AdvanceTo(0.5)
     assert shown(meshcat, path("goal")) and shown(meshcat, path("palm_frame"))
     assert not shown(meshcat, path("approach"))
+
+
+def test_meshcat_listens_on_this_machine_only_unless_a_host_is_given():
+    import socket
+
+    from diagram.config import MeshcatConfig
+
+    local = start_meshcat(MeshcatConfig(port=0))
+    anywhere = start_meshcat(MeshcatConfig(port=0, host="0.0.0.0"))
+    assert local.web_url().startswith("http://127.0.0.1:")
+    assert anywhere.web_url().startswith("http://0.0.0.0:")
+    # This machine's own non-loopback address reaches only the one that was told to listen.
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect(("10.255.255.255", 1))         # no packet is sent: picks the route
+        own = probe.getsockname()[0]
+    finally:
+        probe.close()
+    if own.startswith("127."):
+        pytest.skip(f"this machine has no non-loopback address ({own})")
+    for meshcat, reachable in ((local, False), (anywhere, True)):
+        with socket.socket() as s:
+            s.settimeout(2.0)
+            ok = s.connect_ex((own, meshcat.port())) == 0
+        assert ok == reachable, (own, meshcat.web_url())
