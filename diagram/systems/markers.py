@@ -134,6 +134,10 @@ class MeshcatMarkers(LeafSystem):
             "approach_target", AbstractValue.Make(ApproachTarget(
                 Header(-1.0, ""), np.zeros(3), np.array([0.0, 0.0, 1.0]))))
         self._trail = self.DeclareAbstractState(AbstractValue.Make(np.zeros((0, 3))))
+        # (seq, simulated time) of the newest approach target seen: its fit is sent to Meshcat
+        # in the few publishes after it changes, not at every one.
+        self._fit_seen = self.DeclareAbstractState(AbstractValue.Make((0, -1.0)))
+        self._period = publish_period
         # At t = 0 only the initialization creates the objects; sampling and drawing start one
         # period later.
         self.DeclareInitializationPublishEvent(self._create)
@@ -167,10 +171,17 @@ class MeshcatMarkers(LeafSystem):
         return pc
 
     def _sample(self, context, state):
+        changed = False
+        if self._target_port.HasValue(context):
+            seq = self._target_port.Eval(context).seq
+            if seq != context.get_abstract_state(self._fit_seen).get_value()[0]:
+                state.get_mutable_abstract_state(self._fit_seen).set_value(
+                    (seq, context.get_time()))
+                changed = True
         trail = context.get_abstract_state(self._trail).get_value()
         p = self._hand.CalcPoseInWorld(self._plant_context(context)).translation()
         if len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3:
-            return EventStatus.DidNothing()
+            return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._trail).set_value(
             np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]]))
         return EventStatus.Succeeded()
@@ -221,7 +232,9 @@ class MeshcatMarkers(LeafSystem):
             picked = self._picked_port.Eval(context)
             if picked.seq > 0:
                 self._place(path("picked_point"), buffer, picked)
-        if buffer is not None and self._target_port.HasValue(context):
+        seen = context.get_abstract_state(self._fit_seen).get_value()[1]
+        fresh = seen < 0 or context.get_time() - seen <= 2 * self._period + 1e-9
+        if buffer is not None and self._target_port.HasValue(context) and fresh:
             self._draw_fit(self._target_port.Eval(context), buffer)
         status = (self._status_port.Eval(context)
                   if self._status_port.HasValue(context) else None)
