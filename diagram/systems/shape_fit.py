@@ -181,9 +181,7 @@ def fit_torus(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, R: flo
     n_pts = len(points)
     base = dict(shape="torus", radius=R, tube_radius=r, points=n_pts, seeds=len(seeds))
     if n_pts < min_inliers:
-        return ShapeFit(accepted=False, reason=(
-            f"only {n_pts} stereo points within reach of the seed (need min_inliers="
-            f"{min_inliers})"), **base)
+        return _too_few_points(n_pts, min_inliers, base)
     rng = np.random.default_rng(rng_seed)
     tube = points - r * normals
     near = np.flatnonzero(np.linalg.norm(points - seeds[0], axis=1) < 3 * r + 0.01)
@@ -260,6 +258,12 @@ def fit_torus(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, R: flo
     return ShapeFit(accepted=not reason, reason=reason, **out)
 
 
+def _too_few_points(n_pts: int, min_inliers: int, base: dict) -> ShapeFit:
+    return ShapeFit(accepted=False, reason=(
+        f"only {n_pts} stereo points within reach of the seed (need min_inliers="
+        f"{min_inliers})"), **base)
+
+
 def _clutter(d: np.ndarray, count: int, inlier_distance: float) -> float:
     near = int(np.sum((np.abs(d) > 1.5 * inlier_distance) & (np.abs(d) < SHELL_DISTANCE)))
     return near / max(count, 1)
@@ -303,9 +307,7 @@ def fit_sphere(points: np.ndarray, normals: np.ndarray, seed: np.ndarray, r: flo
     n_pts = len(points)
     base = dict(shape="sphere", radius=r, points=n_pts, seeds=len(seeds))
     if n_pts < min_inliers:
-        return ShapeFit(accepted=False, reason=(
-            f"only {n_pts} stereo points within reach of the seed (need min_inliers="
-            f"{min_inliers})"), **base)
+        return _too_few_points(n_pts, min_inliers, base)
     rng = np.random.default_rng(rng_seed)
     candidates = points - r * normals
     near = np.flatnonzero(np.linalg.norm(points - seeds[0], axis=1) < r)
