@@ -559,6 +559,69 @@ def real_pair_table(repeats: int) -> None:
         ])
 
 
+# ------------------------------------------------------------------------------ table 4
+def coarse_to_fine_table(repeats: int) -> None:
+    """The coarse-to-fine option beside the full-resolution default, all in this run: match time
+    on one rendered 1024x544 pair (the two interleaved per repeat), the first frame's Table 1
+    columns, and the Middlebury motorcycle's scores against its ground truth."""
+    progress("table 4: coarse-to-fine against the full-resolution default")
+    noise = StereoConfig().noise_std
+    variants = {False: "full resolution (default)", True: "coarse-to-fine"}
+    results = {}
+    for c2f in variants:
+        built, context, frame = capture(bench_config(coarse_to_fine=c2f))
+        xyz_true, labels = true_points(built, context, frame.X_WC)
+        results[c2f] = {"built": built, "context": context,
+                        "coverage": coverage_rows(built, frame, xyz_true, labels, noise),
+                        "errors": error_rows(built, frame, xyz_true, labels, noise)}
+    built, context = results[False]["built"], results[False]["context"]
+    stereo = built.systems["stereo"]
+    left, right, X, _ = stereo.render_pair(query_object(built, context))
+    k = stereo.intrinsics
+    bank = NoiseBank(k.height, k.width, 3, noise, StereoConfig().seed)
+    cfgs = {c2f: dataclasses.replace(built.config.stereo, coarse_to_fine=c2f) for c2f in variants}
+    times: dict[bool, list[float]] = {c2f: [] for c2f in variants}
+    for r in range(repeats + 1):                         # the first round warms up
+        for c2f in (variants if r % 2 else tuple(reversed(tuple(variants)))):
+            f = compute_frame(r, 0.0, left, right, X, k, cfgs[c2f], 0.0, bank)
+            if r:
+                times[c2f].append(f.timing["match"] + f.timing["triangulate"])
+    real_left, real_right, truth = real_pair()
+    stock = disparity_scores(stock_sgbm(real_left, real_right, REAL_NUM_DISPARITIES), truth)
+    rows = []
+    for c2f, name in variants.items():
+        res = results[c2f]
+        tex, uni = res["coverage"][0], res["coverage"][1]
+        every = res["errors"][-1]                        # the 0.4-1.5 m (all) row
+        bins_ok = all(row[-1] == "yes" for row in res["errors"])
+        cov_ok = tex[-1].split("/")[2] == "yes" and uni[-1].split("/")[2] == "yes"
+        real = disparity_scores(match_stereo(
+            real_left, real_right, REAL_NUM_DISPARITIES, min_disparity=0,
+            block_size=REAL_BLOCK, coarse_to_fine=c2f), truth)
+        real_ok = (real["density"] >= REAL_TARGET_DENSITY and real["bad-1"] <= stock["bad-1"]
+                   and real["bad-2"] <= stock["bad-2"] and real["median"] <= stock["median"])
+        rows.append([name, f"{median_s(times[c2f]) * 1e3:.1f}", tex[7], uni[7], every[5],
+                     every[7], "yes" if bins_ok and cov_ok else "NO",
+                     f"{real['density']:.3f}", *(f"{real[f'bad-{x:g}']:.2%}" for x in REAL_BAD),
+                     f"{real['median']:.3f}", "yes" if real_ok else "NO"])
+    rows.append(["stock SGBM 3-way (real pair only)", "-", "-", "-", "-", "-", "-",
+                 f"{stock['density']:.3f}", *(f"{stock[f'bad-{x:g}']:.2%}" for x in REAL_BAD),
+                 f"{stock['median']:.3f}", "-"])
+    print_table(
+        f"Table 4. Coarse-to-fine (StereoConfig.coarse_to_fine) against the full-resolution "
+        f"default, 1024x544, noise {noise:g}, both in this run",
+        ["matcher", "match+tri ms", "valid tex seen", "valid uniform seen", "med |Δz| mm",
+         "p95 |Δz| mm", "cabin ok", "real density", *(f"real bad-{x:g}" for x in REAL_BAD),
+         "real med px", "real ok"], rows, left=1, notes=[
+            f"match+tri = match_stereo + triangulation on one rendered pair (median of {repeats}, "
+            "the two interleaved); valid/|Δz| = table 1a's 'seen' and table 1b's '0.4-1.5 (all)' "
+            "row of each one's first frame;",
+            "cabin ok = every table 1b bin's median target and both table 1a 'seen' targets; "
+            "real = the Middlebury motorcycle (table 3's set-up), real ok = table 3's targets "
+            "against stock SGBM.",
+        ])
+
+
 # ------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
@@ -586,6 +649,7 @@ def main(argv: list[str] | None = None) -> int:
                  + (" (--quick)" if args.quick else ""))
     real_pair_table(repeats)
     accuracy_tables((StereoConfig().noise_std, 0.0))
+    coarse_to_fine_table(max(repeats, 5))
     cost_table(sizes, repeats, retries)
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
     return 0

@@ -83,6 +83,8 @@ class StereoConfig:
     lr_max_diff: float = 1.0            # px, left-right consistency check
     texture_threshold: float = 2.0      # min local intensity std-dev for a pixel to be matched
     refine_iterations: int = 1          # Gauss-Newton sub-pixel steps after SGBM (0 = none)
+    coarse_to_fine: bool = False        # SGBM on the half-resolution pair, refined at full
+                                        # resolution (match_stereo; bench_stereo table 4)
     noise_std: float = 1.5              # grey levels of Gaussian image noise (0 = clean)
     disparity_sigma: float = 0.25       # px, the matcher's sub-pixel error, used for σz
     seed: int = 0                       # noise seed (per frame: seed + frame index)

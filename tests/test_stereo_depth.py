@@ -217,3 +217,86 @@ def test_match_stereo_with_the_pair_alone_matches_as_the_system_does():
     alone = match_stereo(left, right)
     assert np.isfinite(alone).mean() > 0.5
     np.testing.assert_array_equal(alone, frame.cloud.disparity)
+
+
+# ------------------------------------------------------------------------------- cheaper frames
+def test_percentile_equals_numpys_to_the_bit():
+    from diagram.systems.stereo_depth import percentile
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 5, 20001, 300000):
+        for values in (rng.standard_normal(n).astype(np.float32),
+                       rng.integers(0, 5, n).astype(np.float32), rng.random(n)):
+            for q in (0.0, 20.0, 50.0, 99.9, 100.0):
+                assert percentile(values, q) == float(np.percentile(values, q)), (n, q)
+
+
+@pytest.mark.parametrize("d", [20.0, 33.5, 47.25])
+def test_coarse_to_fine_recovers_a_shifted_planes_disparity_within_a_quarter_pixel(d):
+    h, w = 240, 400
+    big = _texture(h, w + 80)
+    xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
+    left = cv2.remap(big, xs, ys, cv2.INTER_CUBIC)
+    right = cv2.remap(big, xs + np.float32(d), ys, cv2.INTER_CUBIC)
+    disp = match_stereo(left, right, 64, block_size=5, coarse_to_fine=True)
+    inner = disp[10:-10, 80:-10]
+    ok = np.abs(inner - d) <= 0.25
+    print(f"d={d}: {ok.mean():.1%} within 0.25 px, {np.isfinite(inner).mean():.1%} valid")
+    assert ok.mean() >= 0.95
+
+
+def test_coarse_to_fine_cloud_matches_drakes_depth_render_at_640x360():
+    """The option's cloud against Drake's depth render of the capture pose, on the textured
+    bodies, beside the full-resolution default in the same scene: as dense within 5 points,
+    its median |Δz| within 0.5 % of depth and 1.5x the default's; its tail is wider (measured:
+    median 0.37 % against 0.29 %, p90 2.1 % against 0.99 %), bounded at 2.5 %."""
+    seen = {}
+    for c2f in (False, True):
+        cfg = bare_config(stereo={"width": 640, "height": 360, "coarse_to_fine": c2f})
+        cfg = cfg.__class__(**{**cfg.__dict__, "with_stereo": True})
+        built = build_diagram(cfg)
+        context = built.create_context()
+        Simulator(built.diagram, context).Initialize()
+        stereo = built.systems["stereo"]
+        frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+        z_true, labels = _truth(built, context, frame.X_WC)
+        mask = np.zeros(labels.shape, bool)
+        for body in ("dashboard", "steering_wheel"):
+            mask |= labels == int(built.plant.GetBodyByName(body).index())
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        mask &= np.isfinite(z_true) & (z_true > 0)
+        mask[:, :cfg.stereo.min_disparity + cfg.stereo.num_disparities] = False
+        z = frame.cloud.xyz[..., 2]
+        valid = mask & np.isfinite(z)
+        rel = np.abs(z[valid] - z_true[valid]) / z_true[valid]
+        seen[c2f] = (valid.sum() / mask.sum(), float(np.median(rel)),
+                     float(np.percentile(rel, 90)))
+        print(f"coarse_to_fine={c2f}: valid {seen[c2f][0]:.1%}, median |dz|/z "
+              f"{seen[c2f][1]:.3%}, p90 {seen[c2f][2]:.3%}")
+    (v0, med0, _), (v1, med1, p90) = seen[False], seen[True]
+    assert v1 >= v0 - 0.05
+    assert med1 <= 0.005 and med1 <= 1.5 * med0
+    assert p90 <= 0.025
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    ({"coarse_to_fine": "yes"}, "coarse_to_fine='yes'"),
+    ({"refine_iterations": -1}, "refine_iterations=-1 must be an integer >= 0"),
+    ({"coarse_to_fine": True, "num_disparities": 48, "min_disparity": 0},
+     "half-resolution width 30 must exceed its search range, 32 disparities"),
+])
+def test_bad_coarse_to_fine_options_raise_value_error_naming_the_value_and_limit(kwargs,
+                                                                                fragment):
+    img = np.zeros((40, 60, 3), np.uint8)
+    with pytest.raises(ValueError) as e:
+        match_stereo(img, img, **{"num_disparities": 16, **kwargs})
+    assert fragment in str(e.value)
+
+
+def test_a_bad_stereo_config_fails_when_the_diagram_is_built():
+    cfg = bare_config(stereo={"width": 120, "height": 80, "coarse_to_fine": True})
+    cfg = cfg.__class__(**{**cfg.__dict__, "with_stereo": True})
+    with pytest.raises(ValueError,
+                       match="half-resolution width 60 must exceed its search range, 64"):
+        build_diagram(cfg)

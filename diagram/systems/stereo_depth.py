@@ -60,6 +60,7 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
                  texture_threshold: float = _DEFAULTS.texture_threshold,
                  min_disparity: int = _DEFAULTS.min_disparity,
                  refine_iterations: int = _DEFAULTS.refine_iterations,
+                 coarse_to_fine: bool = _DEFAULTS.coarse_to_fine,
                  noise_sigma: float | None = None) -> np.ndarray:
     """Disparity (pixels, float32, sub-pixel) of a rectified RGB pair, NaN where untrustworthy.
 
@@ -88,12 +89,60 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
       the window's cost, and the window's gradients are strong enough that noise σ moves the
       step by at most REFINE_MAX_STD px; elsewhere SGBM's own value stays. On the Middlebury
       motorcycle this does no harm against stock SGBM (benchmarks/bench_stereo.py, table 3).
+
+    ``coarse_to_fine`` (off by default): SGBM matches the half-resolution pair over half the
+    range (its checks as above, speckles a quarter the area), the disparity is doubled and
+    upsampled (bilinear; the nearest coarse value at depth edges) and refined at full
+    resolution by COARSE_REFINE_ITERATIONS Gauss-Newton steps with a COARSE_BASIN px basin;
+    holes stay where the coarse match failed. About half the matcher's time at 1024x544, with
+    the cabin's accuracy targets kept but coarser on real images (benchmarks/bench_stereo.py,
+    table 4: Middlebury bad-1 worse than stock SGBM's), hence not the default.
     """
     left_rgb = _check_image("left_rgb", left_rgb)
     right_rgb = _check_image("right_rgb", right_rgb)
     if left_rgb.shape != right_rgb.shape:
         raise ValueError(f"left and right images differ in size: {left_rgb.shape} vs "
                          f"{right_rgb.shape}")
+    check_matcher_options(left_rgb.shape[1], num_disparities=num_disparities,
+                          block_size=block_size, mode=mode, min_disparity=min_disparity,
+                          refine_iterations=refine_iterations, coarse_to_fine=coarse_to_fine,
+                          noise_sigma=noise_sigma)
+
+    left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY)
+    right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2GRAY)
+    sgbm = {"block_size": block_size, "mode": mode, "uniqueness_ratio": uniqueness_ratio,
+            "lr_max_diff": lr_max_diff}
+    if coarse_to_fine:
+        disparity = _coarse_disparity(left, right, min_disparity, int(num_disparities),
+                                      speckle_window, speckle_range, **sgbm)
+        iterations, window, basin, max_std = (COARSE_REFINE_ITERATIONS, COARSE_WINDOW,
+                                              COARSE_BASIN, COARSE_MAX_STD)
+        iterations = iterations if refine_iterations > 0 else 0      # 0 = no refinement
+    else:
+        disparity = _sgbm(left, right, min_disparity, int(num_disparities), speckle_window,
+                          speckle_range, **sgbm)
+        iterations, window, basin, max_std = (refine_iterations, REFINE_WINDOW, REFINE_BASIN,
+                                              REFINE_MAX_STD)
+    invalid = np.isnan(disparity)
+    sigma = None
+    if texture_threshold > 0 or iterations > 0:
+        sigma = estimate_noise_sigma(left) if noise_sigma is None else float(noise_sigma)
+        sigma = max(sigma, QUANTIZATION_SIGMA)
+    if texture_threshold > 0:
+        std = local_std(left, TEXTURE_WINDOW)
+        invalid |= std * std < texture_threshold * sigma * sigma
+    disparity[invalid] = np.nan
+    if iterations > 0:
+        disparity = refine_subpixel(left, right, disparity, window, iterations,
+                                    noise_sigma=sigma, max_step=basin, max_std=max_std)
+    return disparity
+
+
+def check_matcher_options(width: int, *, num_disparities: int, block_size: int, mode: str,
+                          min_disparity: int, refine_iterations: int, coarse_to_fine: bool,
+                          noise_sigma: float | None = None, **_) -> None:
+    """ValueError, naming the value and its limit, for match_stereo options that cannot work on
+    images ``width`` px wide (StereoDepthRenderer checks its config with it when built)."""
     if (not isinstance(num_disparities, (int, np.integer)) or isinstance(num_disparities, bool)
             or num_disparities <= 0 or num_disparities % 16):
         raise ValueError(f"num_disparities={num_disparities!r} must be a positive multiple of 16")
@@ -101,16 +150,37 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
         raise ValueError(f"block_size={block_size!r} must be a positive odd number")
     if mode not in _MODES:
         raise ValueError(f"mode={mode!r} must be one of {sorted(_MODES)}")
+    if not isinstance(coarse_to_fine, (bool, np.bool_)):
+        raise ValueError(f"coarse_to_fine={coarse_to_fine!r} must be True or False")
+    if (not isinstance(refine_iterations, (int, np.integer)) or isinstance(refine_iterations, bool)
+            or refine_iterations < 0):
+        raise ValueError(f"refine_iterations={refine_iterations!r} must be an integer >= 0")
     if noise_sigma is not None and not noise_sigma >= 0:
         raise ValueError(f"noise_sigma={noise_sigma!r} must be >= 0 (grey levels) or None")
-    height, width = left_rgb.shape[:2]
     if width <= num_disparities:
         raise ValueError(f"image width {width} must exceed num_disparities={num_disparities}")
+    if coarse_to_fine:
+        lo, num = _coarse_range(min_disparity, int(num_disparities))
+        if width // 2 <= num:
+            raise ValueError(
+                f"coarse_to_fine: the half-resolution width {width // 2} must exceed its search "
+                f"range, {num} disparities (from min_disparity={min_disparity}, "
+                f"num_disparities={num_disparities} at full resolution)")
 
-    left = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY)
-    right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2GRAY)
+
+def _coarse_range(min_disparity: int, num_disparities: int) -> tuple[int, int]:
+    """The half-resolution search (min, num, a multiple of 16) that covers the full one."""
+    lo = min_disparity // 2
+    hi = -(-(min_disparity + num_disparities) // 2)
+    return lo, -(-(hi - lo) // 16) * 16
+
+
+def _sgbm(left: np.ndarray, right: np.ndarray, min_disparity: int, num_disparities: int,
+          speckle_window: int, speckle_range: int, *, block_size: int, mode: str,
+          uniqueness_ratio: int, lr_max_diff: float) -> np.ndarray:
+    """OpenCV's StereoSGBM on a grey pair: float32 disparity, NaN where it has none."""
     matcher = cv2.StereoSGBM_create(
-        minDisparity=min_disparity, numDisparities=int(num_disparities), blockSize=block_size,
+        minDisparity=min_disparity, numDisparities=num_disparities, blockSize=block_size,
         P1=8 * block_size * block_size, P2=32 * block_size * block_size,
         disp12MaxDiff=int(max(lr_max_diff, 0)), preFilterCap=31,
         uniquenessRatio=uniqueness_ratio, speckleWindowSize=speckle_window,
@@ -120,18 +190,52 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
     invalid = raw < (min_disparity * 16)
     # SGBM marks the left border it cannot search as min_disparity - 1; also drop zero disparity.
     invalid |= disparity <= max(min_disparity, 0)
-    sigma = None
-    if texture_threshold > 0 or refine_iterations > 0:
-        sigma = estimate_noise_sigma(left) if noise_sigma is None else float(noise_sigma)
-        sigma = max(sigma, QUANTIZATION_SIGMA)
-    if texture_threshold > 0:
-        std = local_std(left, TEXTURE_WINDOW)
-        invalid |= std * std < texture_threshold * sigma * sigma
     disparity[invalid] = np.nan
-    if refine_iterations > 0:
-        disparity = refine_subpixel(left, right, disparity, REFINE_WINDOW, refine_iterations,
-                                    noise_sigma=sigma)
     return disparity
+
+
+# Coarse-to-fine (``coarse_to_fine``): SGBM on the pair at half resolution (2x2 means, half the
+# search range: a sixth of the full SGBM's time), its disparity doubled and upsampled, then
+# COARSE_REFINE_ITERATIONS Gauss-Newton steps at full resolution in a COARSE_WINDOW² window
+# whose basin (COARSE_BASIN px) spans the coarse match's error (median 0.26 px, p95 0.8 px on
+# the cabin, against SGBM's 0.13 / 0.42 at full resolution), gated at COARSE_MAX_STD (the
+# coarse value it replaces is twice as rough as SGBM's, so a noisier step still helps); the
+# coarse value stays where the refinement is not kept, NaN where the coarse match failed.
+COARSE_REFINE_ITERATIONS = 2
+COARSE_WINDOW = 9
+COARSE_BASIN = 1.5
+COARSE_MAX_STD = 0.1
+COARSE_EDGE_PX = 2.0        # full px: a coarse 3x3 neighbourhood wider than this is a depth edge
+
+
+def _coarse_disparity(left: np.ndarray, right: np.ndarray, min_disparity: int,
+                      num_disparities: int, speckle_window: int, speckle_range: int,
+                      **sgbm) -> np.ndarray:
+    """Full-resolution disparity from SGBM on the half-resolution pair (2x2 means), NaN where
+    the coarse match failed (and one pixel around it) or falls outside the full search range."""
+    h, w = left.shape
+    h2, w2 = h // 2, w // 2
+    small = [cv2.resize(im[:2 * h2, :2 * w2], (w2, h2), interpolation=cv2.INTER_AREA)
+             for im in (left, right)]
+    lo, num = _coarse_range(min_disparity, num_disparities)
+    coarse = _sgbm(*small, lo, num, max(speckle_window // 4, 0), speckle_range, **sgbm)
+    coarse *= 2.0
+    # Bilinear, where NaN spreads to every full pixel that reads a failed coarse one; at depth
+    # edges the nearest coarse value instead (a blend of the two sides lies on neither).
+    size = (2 * w2, 2 * h2)
+    up = cv2.resize(coarse, size, interpolation=cv2.INTER_LINEAR)
+    matched = np.isfinite(coarse)
+    kernel = np.ones((3, 3), np.uint8)
+    spread = (cv2.dilate(np.where(matched, coarse, np.float32(0)), kernel)
+              - cv2.erode(np.where(matched, coarse, np.float32(np.inf)), kernel))
+    edge = cv2.resize((spread > COARSE_EDGE_PX).view(np.uint8), size,
+                      interpolation=cv2.INTER_NEAREST).view(bool)
+    up[edge] = cv2.resize(coarse, size, interpolation=cv2.INTER_NEAREST)[edge]
+    out = np.full((h, w), np.nan, np.float32)
+    out[:2 * h2, :2 * w2] = up
+    with np.errstate(invalid="ignore"):
+        out[(out <= max(min_disparity, 0)) | (out >= min_disparity + num_disparities)] = np.nan
+    return out
 
 
 # Texture stage: the window of the variance test (px; wider than SGBM's block, so that a dark,
@@ -426,7 +530,8 @@ def matcher_options(cfg: StereoConfig) -> dict:
             "mode": cfg.mode, "uniqueness_ratio": cfg.uniqueness_ratio,
             "speckle_window": cfg.speckle_window, "speckle_range": cfg.speckle_range,
             "lr_max_diff": cfg.lr_max_diff, "texture_threshold": cfg.texture_threshold,
-            "min_disparity": cfg.min_disparity, "refine_iterations": cfg.refine_iterations}
+            "min_disparity": cfg.min_disparity, "refine_iterations": cfg.refine_iterations,
+            "coarse_to_fine": cfg.coarse_to_fine}
 
 
 def _freeze(*arrays: np.ndarray) -> None:
@@ -582,6 +687,7 @@ class StereoDepthRenderer(LeafSystem):
             raise ValueError(f"cloud_stride={cloud_stride!r} must be >= 1")
         if not config.poll_period > 0:
             raise ValueError(f"poll_period={config.poll_period!r} must be positive")
+        check_matcher_options(intrinsics.width, **matcher_options(config))
         self._cfg = config
         self._k = intrinsics
         self._camera = color_camera
