@@ -439,15 +439,15 @@ def disparity_to_xyz(disparity: np.ndarray, fx: float, fy: float, cx: float, cy:
     if not (fx > 0 and fy > 0 and baseline > 0):
         raise ValueError(f"fx={fx!r}, fy={fy!r} and baseline={baseline!r} must be positive")
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(d > 0, np.float32(fx * baseline) / d, np.nan).astype(np.float32)
+        z = np.where(d > 0, np.float32(fx * baseline) / d, np.float32(np.nan))
     height, width = d.shape
-    u = np.arange(width, dtype=np.float32)[None, :]
-    v = np.arange(height, dtype=np.float32)[:, None]
-    xyz = np.empty((height, width, 3), np.float32)
-    xyz[..., 0] = (u - np.float32(cx)) * z / np.float32(fx)
-    xyz[..., 1] = (v - np.float32(cy)) * z / np.float32(fy)
-    xyz[..., 2] = z
-    return xyz
+    x = np.arange(width, dtype=np.float32)[None, :] - np.float32(cx)
+    y = np.arange(height, dtype=np.float32)[:, None] - np.float32(cy)
+    x = x * z
+    x /= np.float32(fx)
+    y = y * z
+    y /= np.float32(fy)
+    return cv2.merge([x, y, z])           # interleaved in one pass
 
 
 def cloud_from_disparity(header: Header, disparity: np.ndarray, rgb: np.ndarray,
@@ -466,10 +466,23 @@ def cloud_image(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     notes' convention)."""
     out = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2RGBA)
     invalid = (~np.isfinite(xyz[..., 2])).view(np.uint8)
-    red = np.empty_like(out)
-    red[:] = (*INVALID_RGB, 255)
-    cv2.copyTo(red, invalid, out)
+    cv2.copyTo(_red_image(out.shape), invalid, out)
     return out
+
+
+_RED: dict = {}
+
+
+def _red_image(shape: tuple) -> np.ndarray:
+    """A read-only RGBA image of INVALID_RGB (one per shape; filling 2 MB per frame cost more
+    than the copy)."""
+    red = _RED.get(shape)
+    if red is None:
+        red = np.empty(shape, np.uint8)
+        red[:] = (*INVALID_RGB, 255)
+        _freeze(red)
+        _RED[shape] = red
+    return red
 
 
 def depth_sigma(z, focal: float, baseline: float, disparity_sigma: float):
@@ -494,6 +507,10 @@ class NoiseBank:
             noise = np.empty((height + self.MARGIN, width + self.MARGIN, channels), np.int16)
             cv2.randn(noise, (0.0,) * channels, (float(std),) * channels)
             self._bank = noise
+            # Its positive and negative parts as uint8: two saturating uint8 operations give
+            # exactly the saturated int16 sum, faster than the mixed-type addition.
+            self._plus = np.clip(noise, 0, 255).astype(np.uint8)
+            self._minus = np.clip(-noise, 0, 255).astype(np.uint8)
         self._seed = seed
 
     def apply(self, image: np.ndarray, index: int, camera: int) -> np.ndarray:
@@ -505,7 +522,8 @@ class NoiseBank:
         rng = np.random.default_rng([self._seed, index, camera])
         dy, dx = (int(v) for v in rng.integers(0, self.MARGIN + 1, 2))
         h, w = self.shape[:2]
-        return cv2.add(image, self._bank[dy:dy + h, dx:dx + w], dtype=cv2.CV_8U)
+        out = cv2.add(image, self._plus[dy:dy + h, dx:dx + w])
+        return cv2.subtract(out, self._minus[dy:dy + h, dx:dx + w], dst=out)
 
 
 @dataclass(frozen=True, eq=False)
