@@ -15,6 +15,7 @@ the same camera.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import os
@@ -414,12 +415,17 @@ def measure_size(width: int, height: int, repeats: int, retries: int
     return best[0], best[1], attempt
 
 
-def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> None:
-    rows = []
+def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int
+               ) -> dict[str, float]:
+    """Prints table 2; returns the default pipeline's frame less its render (ms) per size."""
+    rows, rest = [], {}
     for width, height in sizes:
         samples, share, attempts = measure_size(width, height, repeats, retries)
         others = "?" if share is None else f"{share:.0%}"
         depth_ms = median_s(samples["depth"]["render"]) * 1e3
+        d = samples[MODES[0]]
+        rest[f"{width}x{height}"] = 1e3 * median_s(
+            [t - r for t, r in zip(d["total"], d["render"], strict=True)])
         for name in (*MODES, "depth", "color"):
             s = samples[name]
             total_ms = median_s(s["total"]) * 1e3
@@ -457,6 +463,90 @@ def cost_table(sizes: Sequence[tuple[int, int]], repeats: int, retries: int) -> 
             f"(above {CONTENDED:.0%}: timings inflated;",
             f"then the size is measured again, at most {retries} extra attempt(s), and the "
             "least disturbed attempt is shown; tries = attempts made).",
+        ])
+    return rest
+
+
+# ------------------------------------------------------------------------------ table 2b
+def render_times(renderer: str, sizes: Sequence[tuple[int, int]], repeats: int
+                 ) -> dict[str, dict[str, float]]:
+    """Median wall seconds of the stereo pair render, one colour and one depth render of the
+    left camera on ``renderer`` (this process: run one process per renderer), per size."""
+    return {f"{w}x{h}": _render_times_at(renderer, w, h, repeats) for w, h in sizes}
+
+
+def _render_times_at(renderer: str, width: int, height: int, repeats: int) -> dict[str, float]:
+    cfg = bench_config(width=width, height=height, renderer=renderer)
+    built, context, frame = capture(cfg)
+    stereo = built.systems["stereo"]
+    query = query_object(built, context)
+    color_cam, depth_cam = render_cameras(cfg.stereo)
+    world = built.scene_graph.world_frame_id()
+    runs = {"pair": lambda: stereo.render_pair(query),
+            "color": lambda: np.array(query.RenderColorImage(color_cam, world, frame.X_WC).data),
+            "depth": lambda: np.array(query.RenderDepthImage(depth_cam, world, frame.X_WC).data)}
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for r in range(repeats + 2):                        # two warm-up rounds
+        for name, run in runs.items():
+            t0 = time.perf_counter()
+            run()
+            if r >= 2:
+                times[name].append(time.perf_counter() - t0)
+    return {name: median_s(v) for name, v in times.items()}
+
+
+def renderer_table(sizes: Sequence[tuple[int, int]], repeats: int,
+                   match_ms: dict[str, float]) -> None:
+    """Table 2b: VTK against GL (under $DISPLAY or an Xvfb started here), each renderer in its
+    own process (GL and VTK do not share one well: diagram/cameras.py)."""
+    import json
+    import subprocess
+
+    from benchmarks.bench_realtime import _Xvfb
+
+    xvfb = _Xvfb()
+    results = {}
+    try:
+        for renderer in ("vtk", "gl"):
+            env = dict(os.environ)
+            env.pop("DISPLAY", None)
+            if renderer == "gl":
+                if xvfb.display is None:
+                    progress("table 2b: no $DISPLAY and Xvfb did not start: gl skipped")
+                    continue
+                env["DISPLAY"] = xvfb.display
+            progress(f"table 2b: {renderer} renders, {repeats} repeats")
+            spec = json.dumps({"renderer": renderer, "sizes": [list(x) for x in sizes],
+                               "repeats": repeats})
+            run = subprocess.run([sys.executable, "-m", "benchmarks.bench_stereo",
+                                  "--render-times", spec], env=env, capture_output=True,
+                                 text=True, timeout=600)
+            if run.returncode != 0:
+                progress(f"table 2b: {renderer} failed: {run.stderr[-500:]}")
+                continue
+            results[renderer] = json.loads(run.stdout.strip().splitlines()[-1])
+    finally:
+        xvfb.close()
+    rows = []
+    for width, height in sizes:
+        size = f"{width}x{height}"
+        vtk_depth = results.get("vtk", {}).get(size, {}).get("depth", math.nan)
+        for renderer, by_size in results.items():
+            t = by_size[size]
+            frame = t["pair"] * 1e3 + match_ms.get(size, math.nan)
+            rows.append([size, renderer, f"{t['pair'] * 1e3:.1f}", f"{t['color'] * 1e3:.1f}",
+                         f"{t['depth'] * 1e3:.1f}", f"{match_ms.get(size, math.nan):.1f}",
+                         f"{frame:.1f}", f"{frame / (vtk_depth * 1e3):.1f}"])
+    print_table(
+        f"Table 2b. Renderers: the stereo pair, one colour and one depth render (ms, median of "
+        f"{repeats} after 2 warm-up rounds), each renderer in its own process",
+        ["size", "renderer", "pair", "colour", "depth", "rest of frame", "frame", "x vtk depth"],
+        rows, left=2, notes=[
+            "rest of frame = noise + match + triangulate of the default (sgbm3way) row of table "
+            "2; frame = pair + rest; x vtk depth = frame / one VTK depth render.",
+            "gl runs under $DISPLAY or an Xvfb started for it (RenderEngineGl on Mesa's "
+            "llvmpipe here); both renderers' clouds have the same accuracy "
+            "(docs/architecture.md, Renderers).",
         ])
 
 
@@ -630,11 +720,21 @@ def main(argv: list[str] | None = None) -> int:
                         help="3 repeats, no 2048x1088 (about a quarter of the full run)")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timing repeats per size (default 15, --quick 3)")
+    parser.add_argument("--render-times", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--retries", type=int, default=None,
                         help="re-measure a size this many times at most while other processes "
                         f"take more than {CONTENDED * 100:.0f}%% of the cores (default 2, "
                         "--quick 0)")
     args = parser.parse_args(argv)
+    if args.render_times is not None:                # table 2b's child: one renderer
+        import json
+
+        spec = json.loads(args.render_times)
+        with contextlib.redirect_stdout(sys.stderr):
+            result = render_times(spec["renderer"], [tuple(x) for x in spec["sizes"]],
+                                  spec["repeats"])
+        print(json.dumps(result))
+        return 0
     repeats = args.repeats if args.repeats is not None else (3 if args.quick else 15)
     if repeats < 1:
         parser.error(f"--repeats={repeats} must be >= 1")
@@ -650,7 +750,8 @@ def main(argv: list[str] | None = None) -> int:
     real_pair_table(repeats)
     accuracy_tables((StereoConfig().noise_std, 0.0))
     coarse_to_fine_table(max(repeats, 5))
-    cost_table(sizes, repeats, retries)
+    rest = cost_table(sizes, repeats, retries)
+    renderer_table(sizes, max(repeats, 5), rest)
     print(f"wall time {time.perf_counter() - start:.0f} s; {watch.note()}")
     return 0
 
