@@ -821,8 +821,8 @@ class StereoDepthRenderer(LeafSystem):
         right = query_object.RenderColorImage(self._camera, self._head_frame_id, self._X_HR)
         render_s = time.perf_counter() - t0
         X_WH = query_object.GetPoseInWorld(self._head_frame_id)
-        return (np.array(left.data[:, :, :3]), np.array(right.data[:, :, :3]),
-                X_WH @ self._X_HL, render_s)
+        # RGBA -> RGB copies: cvtColor takes 0.1 ms where numpy's strided copy takes 2 ms.
+        return (_rgb(left.data), _rgb(right.data), X_WH @ self._X_HL, render_s)
 
     def _capture(self, context, state
                  ) -> tuple[np.ndarray, np.ndarray, RigidTransform, float, float]:
@@ -945,6 +945,10 @@ class StereoDepthRenderer(LeafSystem):
         cloud.mutable_xyzs()[:] = xyz[keep].T
         cloud.mutable_rgbs()[:] = rgb[keep].T
         out.set_value(cloud)
+
+
+def _rgb(rgba: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgba), cv2.COLOR_RGBA2RGB)
 
 
 def _query_object_model():
