@@ -327,7 +327,7 @@ def _case_in_subprocess(case: dict, display: str | None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def live_table(seconds: float, renderers, pages) -> None:
+def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> None:
     xvfb = _Xvfb() if "gl" in renderers else None
     rows, latency_rows = [], []
     try:
@@ -339,6 +339,8 @@ def live_table(seconds: float, renderers, pages) -> None:
                 for moving in (False, True):
                     case = {"renderer": renderer, "moving": moving, "page": page,
                             "seconds": seconds}
+                    if stereo:
+                        case["overrides"] = {"stereo": stereo}
                     progress(f"live: {case}")
                     r = _case_in_subprocess(case, xvfb.display if xvfb else None)
                     c = r["cpu"]
@@ -363,7 +365,7 @@ def live_table(seconds: float, renderers, pages) -> None:
             xvfb.close()
     print_table(
         f"Table 1. Real-time mode (hmi_reach's loop, 1024x544, {seconds:g} simulated s per row "
-        "after a 1 s warm-up)",
+        "after a 1 s warm-up" + (f"; stereo {stereo}" if stereo else "") + ")",
         ["renderer", "arm", "page", "RTF", "stereo Hz", "rendered", "busy", "late", "slips",
          "main", "render", "match", "page", "browser", "rest"], rows, left=3, notes=[
             "stereo Hz = frames published per simulated second; rendered = captures rendered "
@@ -462,6 +464,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated renderers for table 1 (default %(default)s)")
     parser.add_argument("--no-page", action="store_true", help="never open the page")
     parser.add_argument("--live-only", action="store_true", help="only tables 1 and 2")
+    parser.add_argument("--stereo", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a StereoConfig override for the live cases, the value as JSON "
+                             "(e.g. --stereo coarse_to_fine=true); repeatable")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.case is not None:                        # one live case, in this process
@@ -473,12 +478,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.seconds <= 0:
         parser.error("--seconds must be positive")
+    from diagram.config import StereoConfig
+
+    stereo = {}
+    for item in args.stereo:
+        name, sep, value = item.partition("=")
+        if not sep or name not in StereoConfig.__dataclass_fields__:
+            parser.error(f"--stereo {item!r}: want FIELD=VALUE with a StereoConfig field")
+        try:
+            stereo[name] = json.loads(value)
+        except json.JSONDecodeError:
+            stereo[name] = value                      # a bare string, e.g. mode=sgbm
     renderers = ("vtk",) if args.quick else tuple(args.renderers.split(","))
     have_browser = os.path.exists(CHROMIUM)
     pages = (False,) if args.no_page or not have_browser else \
         ((True,) if args.quick else (True, False))
     print_header("pickreach whole-diagram speed" + (" (--quick)" if args.quick else ""))
-    live_table(args.seconds, renderers, pages)
+    live_table(args.seconds, renderers, pages, stereo)
     if not args.live_only:
         deterministic_table(args.seconds, ((1024, 544),) if args.quick else RESOLUTIONS)
     return 0
