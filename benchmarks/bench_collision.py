@@ -1,8 +1,12 @@
 """Collision-aware reach (issue 13): targets whose straight way from the start pose passes the
-rim, the column or the dashboard's edge, for ours with the collision-aware step (the velocity
-damper, the default), ours with it and the planned pre-grasp posture, ours without it, and
-Drake's DifferentialInverseKinematicsSystem with a CollisionConstraint (safety 0.005 m,
-influence 0.1 m) in the same scene.
+rim, the column or the dashboard's edge, for ours (the defaults: the plan-before-execute check
+of the pre-grasp and the touch, the velocity damper, the planned way out of a local minimum),
+ours at Drake's 5 mm safety distance, ours without the path planner, ours without the collision
+terms, and Drake's DifferentialInverseKinematicsSystem with a CollisionConstraint (safety
+0.005 m, influence 0.1 m) in the same scene. Beside each target: whether InverseKinematics
+finds a touch (the palm on the point within the 15° cone) that keeps every arm body 5 mm and
+13 mm from everything else (the hand's pair with the target's body left out): where it finds
+none, no controller can succeed there and keep that clearance.
 
 Run from the repository root as ``python -m benchmarks.bench_collision``; ``--quick`` runs the
 first 6 targets.
@@ -34,13 +38,14 @@ from benchmarks.bench_reach import quiet_c_stdout  # noqa: E402
 from benchmarks.diffik_approach import DiffIkSetup, build_diffik_approach  # noqa: E402
 from benchmarks.reach_rig import Rig, reach_config  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
-from diagram.systems.jacobian_transpose import ARM_BODIES  # noqa: E402
+from diagram.config import Config, ReachConfig  # noqa: E402
+from diagram.systems.feasibility import PregraspFeasibility  # noqa: E402
+from diagram.systems.jacobian_transpose import ARM_BODIES, HAND_PARTS  # noqa: E402
 from models import geometry as g  # noqa: E402
 
-DURATION = 8.0
+DURATION = 12.0
 GOAL_AT = 0.1
 SAMPLE = 0.02
-HAND_PARTS = ("r_wrist", "r_hand_link", "r_finger_a_link", "r_finger_b_link")
 
 
 def _rim(angle: float):
@@ -78,12 +83,17 @@ TARGETS = {
     "console top (shifter)": (np.array([0.30, -0.34, 0.45]), np.array([0.0, 0.0, 1.0])),
 }
 
-VARIANTS = {       # the defaults: the plan-before-execute check and the damper on
-    "ours, damper (default)": {"feasibility_check": True, "repulsion": True},
-    "ours, damper + planned posture": {"feasibility_check": True, "repulsion": True,
-                                       "plan_posture": True},
+VARIANTS = {       # the defaults: the check, the damper and the path planner on
+    "ours (default)": {"feasibility_check": True, "repulsion": True},
+    "ours, safety 5 mm (Drake's)": {"feasibility_check": True, "repulsion": True,
+                                    "safety_distance": 0.005, "path_clearance": 0.010},
+    "ours, no path planner": {"feasibility_check": True, "repulsion": True,
+                              "path_planning": False},
     "ours, no collision terms": {"feasibility_check": True, "repulsion": False},
 }
+DRAKE = "Drake DiffIK + CollisionConstraint"
+DRAKE_SAFETY = 0.005
+TOUCH_BOUNDS = (0.005, 0.013)      # m: Drake's safety; ours (safety 10 mm + damper margin 3 mm)
 
 
 def _body_near(plant, plant_context, p_W) -> str | None:
@@ -148,7 +158,34 @@ def run_ours(p_W, n_W, **reach) -> dict:
     return {"ok": s.phase == "holding", "phase": "rejected" if rejected else s.phase,
             "contact": s.contact_time, "clearance": watch.clearance, "pair": watch.pair,
             "peak": watch.peak, "reason": s.reason,
-            "check_ms": 1000 * s.feasibility["seconds"] if s.feasibility else None}
+            "check_ms": 1000 * s.feasibility["seconds"] if s.feasibility else None,
+            "path": s.path,
+            "safety": reach.get("safety_distance", ReachConfig().safety_distance)}
+
+
+def touchable(names) -> dict:
+    """{target: {bound: True/False}}: does InverseKinematics find a pre-grasp and a touch at
+    the target keeping every pair ``bound`` apart (PregraspFeasibility at that bound)?"""
+    out = {name: {} for name in names}
+    for bound in TOUCH_BOUNDS:
+        rig = Rig(approach="normal", feasibility_check=False, repulsion=False)
+        config = Config().with_overrides(reach={"safety_distance": bound, "repulsion": False,
+                                                "path_planning": False})
+        check = PregraspFeasibility(config=config, arm_joints=config.reach.joints,
+                                    hand_parts=HAND_PARTS)
+        context = check.diagram.CreateDefaultContext()
+        plant, pc = rig.built.plant, rig.pc
+        q = plant.GetPositions(pc)
+        X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+        for name in names:
+            p_W, n_W = TARGETS[name]
+            p, n = X_PW @ p_W, X_PW.rotation() @ n_W
+            body = _body_near(plant, pc, p_W)
+            index = int(plant.GetBodyByName(body).index()) if body else None
+            verdict = check.check(context, q, p + config.reach.standoff * n, n,
+                                  contact_point=p, target_body=index)
+            out[name][bound] = verdict.feasible
+    return out
 
 
 def run_drake(p_W, n_W) -> dict:
@@ -157,7 +194,7 @@ def run_drake(p_W, n_W) -> dict:
         probe = build_diffik_approach(config, DiffIkSetup())
         target = _body_near(probe.plant, probe.plant_context, p_W)
         rig = build_diffik_approach(config, DiffIkSetup(
-            collision_safety=0.005, collision_influence=0.1,
+            collision_safety=DRAKE_SAFETY, collision_influence=0.1,
             collision_exempt=(target,) if target else ()))
         plant, pc = rig.plant, rig.plant_context
         X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
@@ -178,7 +215,7 @@ def run_drake(p_W, n_W) -> dict:
         reason += f" ({s.zero_steps} QP steps returned zero velocity)"
     return {"ok": s.phase == "holding", "phase": s.phase, "contact": s.contact_time,
             "clearance": watch.clearance, "pair": watch.pair, "peak": watch.peak,
-            "reason": reason, "check_ms": None}
+            "reason": reason, "check_ms": None, "path": None, "safety": DRAKE_SAFETY}
 
 
 def fmt(x, scale=1.0, digits=1) -> str:
@@ -225,38 +262,54 @@ def main(argv: list[str] | None = None) -> int:
     names = list(TARGETS)[:6] if args.quick else list(TARGETS)
     print_header("bench_collision: the collision-aware reach against Drake's DiffIK with a "
                  "CollisionConstraint (targets past the rim, column and dashboard edge)")
-    results = {v: [] for v in (*VARIANTS, "Drake DiffIK + CollisionConstraint")}
+    results = {v: [] for v in (*VARIANTS, DRAKE)}
     for i, name in enumerate(names):
         p, n = TARGETS[name]
         for variant, reach in VARIANTS.items():
             progress(f"target {i + 1}/{len(names)} {name}: {variant}")
             results[variant].append(run_ours(p, n, **reach))
         progress(f"target {i + 1}/{len(names)} {name}: Drake DiffIK")
-        results["Drake DiffIK + CollisionConstraint"].append(run_drake(p, n))
+        results[DRAKE].append(run_drake(p, n))
+    progress("InverseKinematics: which targets can be touched keeping 5 mm and 13 mm")
+    touch = touchable(names)
     rows = []
     for i, name in enumerate(names):
-        for variant, runs in results.items():
+        ik = " / ".join("yes" if touch[name][b] else "no" for b in TOUCH_BOUNDS)
+        for j, (variant, runs) in enumerate(results.items()):
             r = runs[i]
-            rows.append([name if variant.startswith("ours, damper (") else "", variant,
+            path = r["path"]
+            planned = "—" if not path else (
+                f"{path['waypoints']} wp, {path['seconds'] * 1000:.0f} ms" if path["found"]
+                else "none found")
+            rows.append([name if j == 0 else "", ik if j == 0 else "", variant,
                          r["phase"], fmt(r["contact"], digits=2), fmt(r["clearance"], 1000),
                          r["pair"] or "—", fmt(r["peak"], digits=0), fmt(r["check_ms"], digits=0),
-                         (r["reason"] or "")[:90]])
-    print_table("Table 1: per target (holding = success; clearance: least arm-obstacle "
-                "distance over the run, mm; safety_distance 10 mm for ours, 5 mm for Drake's)",
-                ["target", "controller", "end", "contact s", "min clearance mm", "closest pair",
-                 "peak N", "check ms", "why not"], rows, left=2)
+                         planned, (r["reason"] or "")[:90]])
+    print_table("Table 1: per target (holding = success; touchable = IK finds a pre-grasp and "
+                "a touch keeping 5 mm / 13 mm; clearance: least arm-obstacle distance over the "
+                "run, mm; safety_distance 10 mm for ours unless named, 5 mm for Drake's; "
+                "path: the planned way out of a local minimum)",
+                ["target", "touchable 5/13 mm", "controller", "end", "contact s",
+                 "min clearance mm", "closest pair", "peak N", "check ms", "path", "why not"],
+                rows, left=3)
     summary = []
     for variant, runs in results.items():
         ok = [r for r in runs if r["ok"]]
+        kept = [r for r in ok if r["clearance"] >= r["safety"]]
         summary.append([
-            variant, f"{len(ok)}/{len(runs)}",
+            variant, f"{runs[0]['safety'] * 1000:g}", f"{len(ok)}/{len(runs)}",
+            f"{len(kept)}/{len(runs)}",
             fmt(float(np.median([r["contact"] for r in ok])) if ok else None, digits=2),
             fmt(min((r["clearance"] for r in ok), default=None), 1000),
             str(sum(1 for r in runs if r["phase"] == "rejected")),
+            str(sum(1 for r in runs if r["path"])),
             fmt(max((r["peak"] for r in runs), default=None), digits=0)])
-    print_table("Table 2: summary", ["controller", "success", "median contact s",
-                                     "least clearance on a success mm", "rejected before moving",
-                                     "largest arm force N"], summary)
+    able = [sum(1 for name in names if touch[name][b]) for b in TOUCH_BOUNDS]
+    print_table(f"Table 2: summary (IK finds a touch keeping 5 mm at {able[0]} of "
+                f"{len(names)} targets, 13 mm at {able[1]})",
+                ["controller", "safety mm", "success", "success keeping its safety distance",
+                 "median contact s", "least clearance on a success mm", "rejected before moving",
+                 "paths planned", "largest arm force N"], summary)
     print_table("Table 3: cost of one of our steps at a pose near the rim (median of 20)",
                 ["step", "ms", "of the 0.1 s period", "one simulated 0.1 s (ms)",
                  "of that"], step_costs())

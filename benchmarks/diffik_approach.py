@@ -66,9 +66,8 @@ from pydrake.systems.primitives import ConstantVectorSource, MatrixGain
 
 from benchmarks.reach_rig import add_scene_with_command
 from diagram.config import Config, ReachConfig
-from diagram.scene import set_start_pose
+from diagram.scene import add_models, set_start_pose
 from diagram.systems.jacobian_transpose import ARM_BODIES, CONTACT_WINDOW, HAND_BODY, PALM_FRAME
-from models import MODELS_DIR
 
 ROBOT = "pickreach_robot"
 BASE = "pelvis"
@@ -139,10 +138,7 @@ def control_model():
     robot instance)."""
     builder = RobotDiagramBuilder(time_step=0.0)
     plant = builder.plant()
-    parser = Parser(plant)
-    (vehicle,) = parser.AddModels(str(MODELS_DIR / "vehicle.sdf"))
-    (robot,) = parser.AddModels(str(MODELS_DIR / "robot.sdf"))
-    plant.WeldFrames(plant.GetFrameByName("seat", vehicle), plant.GetFrameByName("pelvis", robot))
+    _, robot = add_models(Parser(plant), plant)
     palm = plant.GetFrameByName(PALM_FRAME, robot)
     plant.AddFrame(FixedOffsetFrame(BACK_FRAME, palm, RigidTransform([0.0, 0.0, -BACK_DISTANCE])))
     plant.Finalize()

@@ -38,9 +38,14 @@ from diagram.systems.feasibility import PregraspFeasibility
 from diagram.systems.frame_gate import FrameGate, WallClock
 from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.hand_controller import HandController
-from diagram.systems.jacobian_transpose import ARM_BODIES, JacobianTransposeIntegrator
+from diagram.systems.jacobian_transpose import (
+    ARM_BODIES,
+    HAND_PARTS,
+    JacobianTransposeIntegrator,
+)
 from diagram.systems.joint_command import JointCommand
 from diagram.systems.markers import MeshcatMarkers
+from diagram.systems.path_planner import ArmPathPlanner
 from diagram.systems.stereo_depth import StereoDepthRenderer
 from diagram.systems.transform_store import StampedTransformStore
 
@@ -178,10 +183,15 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         systems["selector"] = selector
 
     if config.with_reach:
-        feasibility = (PregraspFeasibility(config=config, arm_joints=config.reach.joints)
+        feasibility = (PregraspFeasibility(config=config, arm_joints=config.reach.joints,
+                                           hand_parts=HAND_PARTS)
                        if config.reach.feasibility_check else None)
+        planner = (ArmPathPlanner(arm_joints=config.reach.joints, arm_bodies=ARM_BODIES,
+                                  hand_parts=HAND_PARTS, clearance=config.reach.path_clearance,
+                                  max_checks=config.reach.path_max_checks)
+                   if config.reach.path_planning and feasibility is not None else None)
         reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
-            plant=plant, config=config.reach, feasibility=feasibility))
+            plant=plant, config=config.reach, feasibility=feasibility, planner=planner))
         builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
         builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
         builder.Connect(plant.get_contact_results_output_port(),

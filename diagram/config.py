@@ -179,6 +179,14 @@ class ReachConfig:
     damper_rate: float = 0.5            # per step, a near body may close at most this share of
                                         # its distance beyond safety_distance (the damper)
     damper_margin: float = 0.003        # m: the damper aims this far beyond safety_distance
+    # A way out of local minima (diagram/systems/path_planner.py): when the Jᵀ step stalls on
+    # the way to the pre-grasp (no progress for stall_time, or pinned), RRT-Connect plans a
+    # joint-space path to the feasibility check's posture, every arm body path_clearance from
+    # everything; the arm follows it (the damper still on), then goes on with Jᵀ. Once per goal.
+    path_planning: bool = True
+    path_clearance: float = 0.015       # m (above safety_distance + damper_margin, so the
+                                        # damper lets the arm follow the path)
+    path_max_checks: int = 6000         # collision checks per plan (about 0.1 ms each here)
 
 
 @dataclass(frozen=True)

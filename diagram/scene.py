@@ -70,6 +70,16 @@ class Scene:
     actuated_joints: tuple   # joint names in the robot's actuator order
 
 
+def add_models(parser: Parser, plant: MultibodyPlant):
+    """The vehicle and the robot, the pelvis welded to the seat: (vehicle, robot) instances.
+    Every copy of the scene (the simulated plant, the feasibility check's, the path planner's,
+    Drake DiffIK's in the benchmarks) is made with this."""
+    (vehicle,) = parser.AddModels(str(MODELS_DIR / "vehicle.sdf"))
+    (robot,) = parser.AddModels(str(MODELS_DIR / "robot.sdf"))
+    plant.WeldFrames(plant.GetFrameByName("seat", vehicle), plant.GetFrameByName("pelvis", robot))
+    return vehicle, robot
+
+
 def add_scene(builder, config: Config) -> Scene:
     """Adds the discrete (SAP) plant, the scene graph with a VTK renderer, both models, welds,
     actuators with PD gains and the hand's collision filter; returns the finalized plant."""
@@ -80,10 +90,7 @@ def add_scene(builder, config: Config) -> Scene:
     )
     plant, scene_graph = AddMultibodyPlant(plant_config, builder)
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
-    parser = Parser(plant)
-    (vehicle,) = parser.AddModels(str(MODELS_DIR / "vehicle.sdf"))
-    (robot,) = parser.AddModels(str(MODELS_DIR / "robot.sdf"))
-    plant.WeldFrames(plant.GetFrameByName("seat", vehicle), plant.GetFrameByName("pelvis", robot))
+    vehicle, robot = add_models(Parser(plant), plant)
 
     names = []
     for joint_index in plant.GetJointIndices(robot):

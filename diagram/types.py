@@ -246,6 +246,8 @@ class ReachStatus:
     repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
     goal_min_clearance: float | None = None  # m, the least of those over the current goal
     feasibility: dict | None = None         # the plan-before-execute check of the last goal
+    path: dict | None = None                # the planned way around a local minimum, if one
+                                            # was needed: why, waypoints, checks, seconds
                                             # message (Feasibility.to_dict()), None: no check
     rejected: bool = False                  # the last goal message was rejected (goal kept)
     reason: str = ""

@@ -72,3 +72,94 @@ def test_an_infeasible_target_is_refused_before_any_joint_moves_and_the_page_say
     shown = page_status(rig.built, rig.context)          # what /api/status serves
     assert "no collision-free pre-grasp" in shown["arm"]["reason"]
     assert shown["arm"]["rejected"] is True
+
+
+def test_a_target_the_palm_can_reach_but_not_touch_clear_of_the_rim_is_refused_before_moving():
+    """Behind the rim, low: a pre-grasp 8 cm out is clear, but touching the dashboard there
+    within the approach cone brings the forearm closer than safety + damper margin to the rim;
+    the check says so before anything moves (before, the arm went there and stalled)."""
+    rig = Rig(approach="normal", feasibility_check=True, repulsion=True)
+    rig.sim.AdvanceTo(0.1)
+    command = rig.reach.command(rig.rc)
+    p, n = TARGETS["dashboard behind the rim, low (rim, column)"]
+    rig.goal(p, frame="world", normal=n)
+    rig.sim.AdvanceTo(1.0)
+    status = rig.status()
+    print(status.reason)
+    assert status.rejected and status.mode == "idle"
+    assert "no collision-free touch: a pre-grasp exists" in status.reason
+    assert "13 mm" in status.reason            # safety_distance 10 mm + damper_margin 3 mm
+    np.testing.assert_array_equal(rig.reach.command(rig.rc), command)
+
+
+def test_a_local_minimum_of_the_damper_is_left_along_a_planned_path_and_the_goal_is_held():
+    """Behind the rim, high, at Drake's 5 mm safety distance: the Jᵀ step with the damper stalls
+    with the upper arm held off the torso and the palm 25 mm short of its pre-grasp; the
+    integrator plans a joint-space path (RRT-Connect on Drake's SceneGraphCollisionChecker) to
+    the checked pre-grasp posture, follows it, approaches and holds, every arm body at least
+    safety_distance from everything on the way. Without the planner it ends blocked."""
+    name = "dashboard behind the rim, high (rim)"
+    reach = {"feasibility_check": True, "repulsion": True, "safety_distance": 0.005,
+             "path_clearance": 0.010}
+    planned, watch = _run(name, seconds=11.0, **reach)
+    unplanned, _ = _run(name, seconds=11.0, path_planning=False, **reach)
+    on, off = planned.status(), unplanned.status()
+    print(f"with the planner: {on.phase}, path {on.path}, least clearance "
+          f"{watch.clearance * 1000:.1f} mm {watch.pair}; without: {off.phase} ({off.reason})")
+    assert off.phase == "blocked" and "local minimum" in off.reason
+    assert on.path is not None and on.path["found"] and on.path["waypoints"] >= 1
+    assert "no progress" in on.path["why"]
+    assert on.phase == "holding", on.reason
+    assert watch.clearance >= 0.005
+
+
+def test_the_path_planner_keeps_its_clearance_along_the_whole_path_and_is_deterministic():
+    """From the start pose to the checked pre-grasp posture of a target below the rim's right,
+    where the straight joint-space line passes through the shifter: the plan's every point
+    (sampled 5 mrad apart, finer than the planner's own checks) keeps path_clearance less
+    1 mm, and the same call gives the same path."""
+    from diagram.config import Config
+    from diagram.scene import set_start_pose
+    from diagram.systems.feasibility import PregraspFeasibility
+    from diagram.systems.jacobian_transpose import ARM_BODIES, HAND_PARTS
+    from diagram.systems.path_planner import ArmPathPlanner
+
+    config = Config()
+    planner = ArmPathPlanner(arm_joints=RIGHT_ARM_JOINTS, arm_bodies=ARM_BODIES,
+                             hand_parts=HAND_PARTS, clearance=0.015)
+    check = PregraspFeasibility(config=config, arm_joints=RIGHT_ARM_JOINTS)
+    context = check.diagram.CreateDefaultContext()
+    pc = check.plant.GetMyMutableContextFromRoot(context)
+    set_start_pose(check.plant, pc, config)
+    q0 = check.plant.GetPositions(pc)
+    X_PW = check.plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+    p_W, n_W = TARGETS["dashboard right of the rim, high (rim)"]
+    p, n = X_PW @ p_W, X_PW.rotation() @ n_W
+    verdict = check.check(context, q0, p + config.reach.standoff * n, n)
+    assert verdict.feasible, verdict.reason
+    straight = planner.clearance_along(q0, [verdict.q_arm], step=0.005)
+    path = planner.plan(q0, verdict.q_arm)
+    again = planner.plan(q0, verdict.q_arm)
+    along = planner.clearance_along(q0, path.waypoints, step=0.005)
+    print(f"straight line {straight * 1000:.1f} mm; path {len(path.waypoints)} waypoints, "
+          f"{path.checks} checks, {path.seconds * 1000:.0f} ms, {along * 1000:.1f} mm")
+    assert straight < 0.015                  # the straight way is not clear: a plan is needed
+    assert path.found and len(path.waypoints) >= 2
+    np.testing.assert_allclose(path.waypoints[-1], verdict.q_arm, atol=1e-9)
+    assert along >= 0.015 - 0.001
+    assert len(again.waypoints) == len(path.waypoints)
+    for a, b in zip(again.waypoints, path.waypoints, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("bad", [{"clearance": 0.0}, {"clearance": float("nan")},
+                                 {"edge_step": -0.01}, {"max_checks": 3}])
+def test_the_path_planner_names_a_bad_setting(bad):
+    from diagram.systems.jacobian_transpose import ARM_BODIES, HAND_PARTS
+    from diagram.systems.path_planner import ArmPathPlanner
+
+    settings = {"arm_joints": RIGHT_ARM_JOINTS, "arm_bodies": ARM_BODIES,
+                "hand_parts": HAND_PARTS, "clearance": 0.015, **bad}
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=name):
+        ArmPathPlanner(**settings)

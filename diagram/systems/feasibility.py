@@ -1,13 +1,20 @@
 """Plan before execute (MoveIt's habit, issue 13): before the arm moves towards a new target,
-Drake's InverseKinematics decides whether a collision-free pre-grasp pose exists.
+Drake's InverseKinematics decides whether the reach can get there without coming too close to
+anything.
 
 ``PregraspFeasibility`` holds its own copy of the plant and scene graph (the same models, so
 the same collision geometry and filters) and solves, from a few deterministic seeds, for arm
 joints that put the palm at the pre-grasp point, its axis within the approach cone of −normal
-(and, for a grasp, its x within the cone of palm_x), every collision pair at least
-``safety_distance`` apart, the other joints where they are. SNOPT is in Drake's wheel.
-The integrator keeps the checker's diagram Context in a cache entry (scratch data in the
-Context, as Drake's systems keep theirs).
+(and, for a grasp, its x within the cone of palm_x), every collision pair at least ``bound``
+apart (safety_distance, plus damper_margin when the damper is on: where the damper holds the
+arm), the other joints where they are. For an approach it then asks the same of the touch: the
+palm on the point itself, the hand's pairs with the target's own body filtered out for that
+solve (a transient collision filter in the private scene graph's Context). A target whose
+pre-grasp is clear but whose touch is not (the forearm against the rim behind it) is refused
+here instead of stalling at the end of the approach. With the path planner on, the posture
+handed on (``q_arm``, where a planned path leads) is re-solved near the touch's and
+path_clearance from everything. SNOPT is in Drake's wheel. The integrator keeps the checker's
+diagram Context in a cache entry (scratch data in the Context, as Drake's systems keep theirs).
 """
 
 from __future__ import annotations
@@ -18,7 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.tree import BodyIndex
 from pydrake.solvers import SnoptSolver, Solve
 from pydrake.systems.framework import DiagramBuilder, LeafSystem, ValueProducer
 
@@ -51,7 +60,7 @@ class Feasibility:
 class PregraspFeasibility:
     """Collision-free pre-grasp IK on a private copy of the scene (see the module docstring)."""
 
-    def __init__(self, *, config, arm_joints, palm_frame: str = "r_palm",
+    def __init__(self, *, config, arm_joints, hand_parts=(), palm_frame: str = "r_palm",
                  hand_frame: str = "r_hand", base_frame: str = "pelvis") -> None:
         from diagram.scene import add_scene  # the same models, filters and welds
 
@@ -59,6 +68,8 @@ class PregraspFeasibility:
         scene = add_scene(builder, config)
         self.diagram = builder.Build()
         self.plant = scene.plant
+        self._scene_graph = scene.scene_graph
+        self._hand_parts = [self.plant.GetBodyByName(n) for n in hand_parts]
         self._cfg = config.reach
         self._palm = self.plant.GetFrameByName(palm_frame)
         self._hand = self.plant.GetFrameByName(hand_frame)
@@ -69,6 +80,10 @@ class PregraspFeasibility:
         self._hi = np.array([j.position_upper_limits()[0] for j in joints])
         self._q_start = np.array([config.pose.joints[n] for n in arm_joints])
         self._snopt = SnoptSolver()
+        # The clearance asked of every posture: where the damper holds the arm
+        # (safety_distance + damper_margin), so that "feasible" means the reach can get there.
+        self.bound = self._cfg.safety_distance + (self._cfg.damper_margin
+                                                  if self._cfg.repulsion else 0.0)
 
     def declare_context(self, system: LeafSystem):
         """A cache entry of ``system`` holding this checker's diagram Context (scratch)."""
@@ -80,10 +95,18 @@ class PregraspFeasibility:
             prerequisites_of_calc={system.nothing_ticket()})
 
     def check(self, diagram_context, q_full: np.ndarray, p_pregrasp: np.ndarray,
-              normal: np.ndarray | None, palm_x: np.ndarray | None = None) -> Feasibility:
+              normal: np.ndarray | None, palm_x: np.ndarray | None = None, *,
+              contact_point: np.ndarray | None = None,
+              target_body: int | None = None) -> Feasibility:
         """Is there a collision-free pre-grasp at ``p_pregrasp`` (pelvis), the palm axis within
         approach_cone_deg of −normal (and x within it of palm_x)? ``normal`` None: the position
-        of r_hand only (approach "none")."""
+        of r_hand only (approach "none").
+
+        With ``contact_point`` (pelvis), the touch itself must be possible too: the palm at that
+        point, in the same cone, every pair ``safety_distance`` apart except the hand's with
+        ``target_body`` (the body the point lies on, filtered for this solve only). A target
+        the arm cannot touch without coming closer than that to something else is rejected
+        here rather than found blocked at the end of the approach."""
         cfg = self._cfg
         t0 = time.perf_counter()
         plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
@@ -115,12 +138,30 @@ class PregraspFeasibility:
             return Feasibility(False, (
                 f"no pre-grasp pose in reach: the {self._where(normal, palm_x)} is out of the "
                 f"arm's joint limits"), None, time.perf_counter() - t0, 2)
-        ik.AddMinimumDistanceLowerBoundConstraint(cfg.safety_distance, INFLUENCE_OFFSET)
+        ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
         rng = np.random.default_rng(RANDOM_SEED)
         seeds = [q_now, self._q_start] + [rng.uniform(self._lo, self._hi)
                                           for _ in range(SEEDS - 2)]
         q_sol = self._solve(prog, q, q_full, [reach[self._q_idx], *seeds])
         tries = 2 + len(seeds) + 1 if q_sol is None else 3
+        q_touch = None
+        if q_sol is not None and contact_point is not None:
+            touch, q_touch = self._touch(diagram_context, q_full, q_sol, contact_point, normal,
+                                         palm_x, target_body)
+            if touch:
+                return Feasibility(False, touch, None, time.perf_counter() - t0, tries + 1)
+        if q_sol is not None and cfg.path_planning:
+            # The posture a planned path leads to (jacobian_transpose.py): near the touch's
+            # (so that the straight way in from it stays clear), and a little further from
+            # everything (the arm sags and lags its command on the way).
+            if q_touch is not None:
+                prog.AddQuadraticErrorCost(10.0 * np.eye(len(self._q_idx)),
+                                           q_touch[self._q_idx], q[self._q_idx])
+            if cfg.path_clearance > self.bound:
+                ik.AddMinimumDistanceLowerBoundConstraint(cfg.path_clearance, INFLUENCE_OFFSET)
+            seeds = [q_touch[self._q_idx]] if q_touch is not None else []
+            roomy = self._solve(prog, q, q_full, [*seeds, q_sol[self._q_idx]])
+            q_sol = roomy if roomy is not None else q_sol
         if q_sol is not None:
             self.plant.SetPositions(plant_context, q_sol)
             return Feasibility(True, "", q_sol[self._q_idx].copy(), time.perf_counter() - t0,
@@ -130,9 +171,68 @@ class PregraspFeasibility:
         distance, pair = self._min_distance(diagram_context)
         return Feasibility(False, (
             f"no collision-free pre-grasp with the {self._where(normal, palm_x)}: reaching it "
-            f"puts {pair} {distance * 1000:.0f} mm apart, and no other posture keeps every body "
-            f"safety_distance={cfg.safety_distance * 1000:g} mm from the others"), None,
+            f"puts {pair} {_gap(distance)}, and no other posture keeps every body "
+            f"{self.bound * 1000:g} mm from the others"), None,
             time.perf_counter() - t0, tries, distance)
+
+    def _touch(self, diagram_context, q_full, q_pregrasp, point, normal, palm_x,
+               target_body) -> tuple[str, np.ndarray | None]:
+        """("", the touching posture) if the palm can touch ``point`` (the cone, every body
+        safety_distance from the others, the hand's pair with the target exempt), else (why
+        not, None)."""
+        cfg = self._cfg
+        plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
+        manager = self._scene_graph.collision_filter_manager(
+            self._scene_graph.GetMyMutableContextFromRoot(diagram_context))
+        exempt = None
+        if target_body is not None:
+            hand = GeometrySet([g for b in self._hand_parts
+                                for g in self.plant.GetCollisionGeometriesForBody(b)])
+            target = GeometrySet(self.plant.GetCollisionGeometriesForBody(
+                self.plant.get_body(BodyIndex(int(target_body)))))
+            exempt = manager.ApplyTransient(
+                CollisionFilterDeclaration().ExcludeBetween(hand, target))
+        try:
+            self.plant.SetPositions(plant_context, q_full)
+            ik = InverseKinematics(self.plant, plant_context)
+            q = ik.q()
+            prog = ik.get_mutable_prog()
+            others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
+            if len(others):
+                prog.AddBoundingBoxConstraint(q_full[others], q_full[others], q[others])
+            p = np.asarray(point, float)
+            ik.AddPositionConstraint(self._palm, np.zeros(3), self._base,
+                                     p - POSITION_TOLERANCE, p + POSITION_TOLERANCE)
+            cone = math.radians(cfg.approach_cone_deg)
+            ik.AddAngleBetweenVectorsConstraint(self._base, -np.asarray(normal, float),
+                                                self._palm, np.array([0.0, 0.0, 1.0]), 0.0, cone)
+            if palm_x is not None:
+                ik.AddAngleBetweenVectorsConstraint(self._base, np.asarray(palm_x, float),
+                                                    self._palm, np.array([1.0, 0.0, 0.0]),
+                                                    0.0, cone)
+            prog.AddQuadraticErrorCost(np.eye(len(self._q_idx)), q_pregrasp[self._q_idx],
+                                       q[self._q_idx])
+            prog.SetSolverOption(self._snopt.solver_id(), "Major iterations limit",
+                                 MAJOR_ITERATIONS)
+            reach = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
+                                                  q_full[self._q_idx], self._q_start])
+            if reach is None:
+                return (f"the palm cannot touch the point within the {cfg.approach_cone_deg:g}° "
+                        f"cone (joint limits)"), None
+            ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
+            touching = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
+                                                     reach[self._q_idx]])
+            if touching is not None:
+                return "", touching
+            self.plant.SetPositions(plant_context, reach)
+            distance, pair = self._min_distance(diagram_context)
+            return (f"no collision-free touch: a pre-grasp exists, but touching the point with "
+                    f"the {self._where(normal, palm_x)} puts {pair} {_gap(distance)}, "
+                    f"and no other posture keeps every body "
+                    f"{self.bound * 1000:g} mm from the others"), None
+        finally:
+            if exempt is not None:
+                manager.RemoveDeclaration(exempt)
 
     def _where(self, normal, palm_x) -> str:
         if normal is None:
@@ -163,3 +263,12 @@ class PregraspFeasibility:
         names = [self.plant.GetBodyFromFrameId(inspector.GetFrameId(g)).name()
                  for g in (best.id_A, best.id_B)]
         return float(best.distance), f"{names[0]} and {names[1]}"
+
+
+def _gap(distance: float | None) -> str:
+    """A signed distance in words: "4 mm apart", "36 mm into each other"."""
+    if distance is None:
+        return "closer than the bound"
+    if distance < 0:
+        return f"{-distance * 1000:.0f} mm into each other"
+    return f"{distance * 1000:.0f} mm apart"

@@ -19,7 +19,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.geometry import QueryObject
 from pydrake.math import RotationMatrix
 from pydrake.multibody.plant import ContactResults
-from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable
+from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable, JointActuatorIndex
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
@@ -42,6 +42,8 @@ CENTRING_STEP = 0.001       # m per step the palm gives way towards the one touc
 CENTRING_LIMIT = 0.012      # m, at most this far from where it touched
 PLAN_TOLERANCE = 0.05       # rad: the joint-space move to the planned pre-grasp posture ends
                             # once every arm joint is this close to it
+PATH_SLOWEST = 0.4          # of max_step: a planned path's speed at safety_distance ...
+PATH_FULL_SPEED = 0.03      # m beyond safety_distance: ... rising to full speed here
 HAND_PARTS = ("r_wrist", "r_hand_link", "r_finger_a_link", "r_finger_b_link")
 
 
@@ -65,6 +67,15 @@ def jacobian_transpose_step(J: np.ndarray, error: np.ndarray, gain: float | None
     if biggest > max_step:
         dq *= max_step / biggest
     return dq
+
+
+def straight_step(q_from: np.ndarray, q_to: np.ndarray, max_step: float) -> np.ndarray:
+    """The step from q_from towards q_to along the straight line in joint space, scaled as a
+    whole so that no joint moves more than max_step (clipping each joint on its own would bend
+    the way off the line, off a planned path's checked edge)."""
+    dq = np.asarray(q_to, float) - np.asarray(q_from, float)
+    biggest = float(np.max(np.abs(dq))) if dq.size else 0.0
+    return dq * (max_step / biggest) if biggest > max_step else dq
 
 
 def palm_alignment(z_palm: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
@@ -141,6 +152,12 @@ class _Goal:
     goal_clearance: float | None = None      # ... over the current goal so far
     target_body: int | None = None           # BodyIndex of the body the goal lies on
     q_plan: np.ndarray | None = None         # the feasibility check's pre-grasp posture
+    q_pregrasp: np.ndarray | None = None     # ... kept for the path planner (plan_posture or
+                                             # not)
+    path: tuple | None = None                # planned arm waypoints being followed, or None
+    path_index: int = 0                      # the waypoint followed now
+    path_ref: np.ndarray | None = None       # where on the path the arm should be now
+    path_info: dict | None = None            # the plan: why, waypoints, checks, seconds
     feasibility: dict | None = None          # the check's verdict on the last goal message
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     hold_target: np.ndarray | None = None    # palm target while in contact
@@ -215,7 +232,7 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def __init__(self, *, plant, config: ReachConfig, hand_frame: str = "r_hand",
                  palm_frame: str = PALM_FRAME, base_frame: str = PELVIS,
-                 feasibility=None) -> None:
+                 feasibility=None, planner=None) -> None:
         super().__init__()
         if config.mode not in MODES:
             raise ValueError(f"mode={config.mode!r} must be one of {MODES}")
@@ -250,6 +267,9 @@ class JacobianTransposeIntegrator(LeafSystem):
         # Plan before execute: a PregraspFeasibility (diagram/systems/feasibility.py) checks
         # each new goal; its diagram Context is scratch data in a cache entry of ours.
         self._feasibility = feasibility
+        # The way out of a local minimum: an ArmPathPlanner (path_planner.py), used at most once
+        # per goal, to the feasibility check's posture.
+        self._planner = planner
         self._feasibility_scratch = (feasibility.declare_context(self)
                                      if feasibility is not None else None)
         joints = []
@@ -264,6 +284,17 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._hi = np.array([j.position_upper_limits()[0] for j in joints])
         self._n = len(joints)
         self._nq = plant.num_positions()
+        # The arm joints' PD stiffness (the actuators' gains; 0 where a joint has none): a
+        # planned path's command adds the droop Kp⁻¹·τ_g the arm has without gravity
+        # feed-forward, so that the measured arm, not only its command, keeps to the path.
+        kp = np.zeros(self._n)
+        for i in range(plant.num_actuators()):
+            actuator = plant.get_joint_actuator(JointActuatorIndex(i))
+            if actuator.joint().index() in [j.index() for j in joints] and \
+                    actuator.has_controller():
+                kp[[j.index() for j in joints].index(actuator.joint().index())] = \
+                    actuator.get_controller_gains().p
+        self._kp = kp
         self._scratch = declare_scratch_plant_context(self, plant)
 
         self._goal_port = self.DeclareAbstractInputPort(
@@ -442,9 +473,11 @@ class JacobianTransposeIntegrator(LeafSystem):
         if self._feasibility is not None:
             q_full, _ = self._measured(context)
             approach = self._cfg.approach != "none"
+            target_body = self._body_at(context, p)
             result = self._feasibility.check(
                 scratch_context(self._feasibility_scratch, context), q_full,
-                p + self._cfg.standoff * n if approach else p, n if approach else None, palm_x)
+                p + self._cfg.standoff * n if approach else p, n if approach else None, palm_x,
+                contact_point=p if approach else None, target_body=target_body)
             verdict = result.to_dict()
             if not result.feasible:
                 # Plan before execute: rejected before any joint moves, the old goal kept.
@@ -456,7 +489,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         fresh = self._fresh(context, goal_state, p, n, msg.header.stamp, msg.seq,
                             grasp=msg.grasp, palm_x=palm_x)
         return _replace(fresh, q_plan=q_plan if self._cfg.plan_posture else None,
-                        feasibility=verdict, target_body=self._body_at(context, p))
+                        q_pregrasp=q_plan, feasibility=verdict,
+                        target_body=self._body_at(context, p))
 
     def _body_at(self, context, p_pelvis: np.ndarray) -> int | None:
         """The body whose collision geometry is nearest the goal point: the target, whose
@@ -491,7 +525,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                         approach_axis=None, depart_target=None, depart_axis=None,
                         hold_target=None, touch_point=None, pregrasp_time=None, contact_time=None,
                         contact_angle=None, last_error=None, pinned_steps=0, window_error=None,
-                        goal_clearance=None, q_plan=None, target_body=None,
+                        goal_clearance=None, q_plan=None, target_body=None, q_pregrasp=None,
+                        path=None, path_index=0, path_info=None, path_ref=None,
                         window_start=None, arrived=False, num_goals=goal_state.num_goals + 1)
 
     def _accept_goal(self, context, old: _Goal) -> _Goal:
@@ -687,15 +722,38 @@ class JacobianTransposeIntegrator(LeafSystem):
                 if float(np.max(np.abs(q_meas - g.q_plan))) < PLAN_TOLERANCE:
                     g = _replace(g, q_plan=None)
                 else:
-                    dq = np.clip(g.q_plan - q_to, -cfg.max_step, cfg.max_step)
+                    dq = straight_step(q_to, g.q_plan, cfg.max_step)
+            following = g.phase == "pregrasp" and g.path is not None
+            if following:
+                # Around a local minimum: waypoint by waypoint in joint space, the command
+                # max_step per step; the last one is done when the measured arm is there.
+                # Slower near obstacles (the arm lags its command): PATH_SLOWEST of max_step
+                # at safety_distance, full speed PATH_FULL_SPEED beyond it.
+                waypoint = g.path[g.path_index]
+                near = g.clearance if g.clearance is not None else cfg.influence_distance
+                share = (near - cfg.safety_distance) / PATH_FULL_SPEED
+                step = cfg.max_step * float(np.clip(share, PATH_SLOWEST, 1.0))
+                ref = g.path_ref + straight_step(g.path_ref, waypoint, step)
+                dq = ref + self._droop(context, q_full, ref) - q_to
+                last = g.path_index == len(g.path) - 1
+                at = float(np.max(np.abs(waypoint - ref))) <= 1e-9
+                g = _replace(g, path_ref=ref)
+                if at and not last:
+                    g = _replace(g, path_index=g.path_index + 1)
+                elif at and float(np.max(np.abs(q_meas - waypoint))) < PLAN_TOLERANCE:
+                    g = _replace(g, path=None, path_ref=None, window_start=None,
+                                 last_error=None)
+                    following = False
             if cfg.repulsion and g.phase in ("pregrasp", "depart", "approach"):
                 # Khatib's potential field in the same Jᵀ step: each arm body within the
                 # influence distance of the cabin or the robot's other bodies is pushed away
                 # at its closest point (the hand never from the goal's own body, and not at
                 # all while it approaches its target).
+                # (Along a planned path the terms only measure: the path keeps its clearance,
+                # and a corrected step would leave it.)
                 dq, clearance, repelled = self._repulsion(
                     context, q_full, dq, exempt_hand=g.phase == "approach",
-                    target=g.target_body)
+                    target=g.target_body, act=not following)
                 biggest = float(np.max(np.abs(dq)))
                 if biggest > cfg.max_step:
                     dq *= cfg.max_step / biggest
@@ -728,9 +786,13 @@ class JacobianTransposeIntegrator(LeafSystem):
                     g, p_hand=p, error=error, angle=angle, force=force, arrived=True,
                     q_free=g.q_free))
             # Progress in the approach is the palm's way along the normal, not the error to
-            # a sub-goal that moves.
+            # a sub-goal that moves; along a planned path, the joint-space way left (rad).
             if phase == "approach":
                 err = float((p - g.p_goal) @ g.normal)
+            elif following:
+                points = [q_meas] + list(g.path[g.path_index:])
+                err = float(sum(np.linalg.norm(b - a)
+                                for a, b in zip(points, points[1:], strict=False)))
         base = q_to if cfg.mode == "commanded" else q_meas
         q_new = base + dq
         pinned_steps, blocked = g.pinned_steps, updates.get("blocked_reason", "")
@@ -773,6 +835,28 @@ class JacobianTransposeIntegrator(LeafSystem):
             if blocked and g.repelled:
                 blocked += "; a local minimum of the repulsion near " + ", ".join(
                     sorted({r.split("/")[1] for r in g.repelled}))
+            if blocked and self._can_plan(g, phase):
+                # Not the end yet: a planned joint-space way around, once per goal.
+                # (The hand is not exempt against the target's body here: the way to the
+                # pre-grasp must not pass through it.)
+                path = self._planner.plan(q_full, g.q_pregrasp, seed=g.goal_seq)
+                info = {"why": blocked, "found": path.found, "waypoints": len(path.waypoints),
+                        "checks": path.checks, "seconds": path.seconds,
+                        "length": path.length(q_meas), "reason": path.reason}
+                g = _replace(g, path_info=info)
+                if path.found:
+                    # From the measured pose, where the plan starts (the command may lead
+                    # it, pressing on the obstacle); stuck on the way in, back out to the
+                    # planned pre-grasp posture and in again from there.
+                    g = _replace(g, path=path.waypoints, path_index=0, path_ref=q_meas.copy(),
+                                 phase="pregrasp", phase_time=t, standoff=cfg.standoff,
+                                 approach_axis=None)
+                    phase = "pregrasp"
+                    blocked, pinned_steps, window_start = "", 0, None
+                    dq = np.zeros(n)
+                    q_new = q_to.copy()
+                else:
+                    blocked += "; no way around either: " + path.reason
         if blocked:
             q_new = q_to.copy()         # hold: press with the bounded lead, do not integrate
         q_new = np.clip(q_new, self._lo, self._hi)
@@ -784,6 +868,23 @@ class JacobianTransposeIntegrator(LeafSystem):
             arrived=arrived, blocked_reason=blocked,
             phase="blocked" if blocked else phase,
             q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
+
+    def _droop(self, context, q_full: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
+        """−Kp⁻¹·τ_g on the arm joints at ``q_arm`` (the rest of ``q_full`` as it is): how far
+        the PD-held arm hangs below its command there, at rest."""
+        pc = scratch_context(self._scratch, context)
+        q = q_full.copy()
+        q[self._q_idx] = q_arm
+        self._plant.SetPositions(pc, q)
+        tau_g = self._plant.CalcGravityGeneralizedForces(pc)[self._v_idx]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self._kp > 0, -tau_g / self._kp, 0.0)
+
+    def _can_plan(self, g: _Goal, phase: str) -> bool:
+        """A stall on the way to the pre-grasp that a planned path may get round: a planner,
+        the check's posture, and no plan made for this goal yet."""
+        return (self._planner is not None and phase in ("pregrasp", "approach")
+                and g.path is None and g.path_info is None and g.q_pregrasp is not None)
 
     def _centre_on_object(self, context, g: _Goal, X) -> _Goal | None:
         """A grasp closing with exactly one finger on the object: the hold target moved
@@ -813,9 +914,9 @@ class JacobianTransposeIntegrator(LeafSystem):
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
         translational Jacobian on the masked joints): J_n·dq is how fast that point moves
-        away. The hand never counts against the goal's own body, nor at all while it
-        approaches its target; then the rest of the arm does not count against the goal's body
-        either (a grasp wraps the rim with the forearm a centimetre from it)."""
+        away. The hand never counts against the goal's own body; while it approaches its
+        target, the rest of the arm does not either (a grasp wraps the rim with the forearm a
+        centimetre from it). Every other body counts all the way in."""
         cfg = self._cfg
         if not self._query_port.HasValue(context):
             return [], None
@@ -833,8 +934,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                 a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
-            if (a in self._hand_parts and (exempt_hand or b == target)) or (
-                    exempt_hand and b == target):
+            if b == target and (exempt_hand or a in self._hand_parts):
                 continue
             d = float(pair.distance)
             clearance = d if clearance is None else min(clearance, d)
@@ -847,7 +947,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         return out, clearance
 
     def _repulsion(self, context, q_full, dq: np.ndarray, exempt_hand: bool,
-                   target: int | None = None):
+                   target: int | None = None, act: bool = True):
         """The Jᵀ step ``dq`` made collision-aware: (dq, least clearance m, "arm body/obstacle"
         of each pair that acted).
 
@@ -864,7 +964,7 @@ class JacobianTransposeIntegrator(LeafSystem):
            hand stalls short of its pre-grasp)."""
         cfg = self._cfg
         pairs, clearance = self._near_pairs(context, q_full, exempt_hand, target)
-        if not pairs:
+        if not pairs or not act:
             return dq, clearance, ()
         rho, safe = cfg.influence_distance, cfg.safety_distance
         acted = set()
@@ -875,7 +975,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             acted.add(label)
         for _ in range(3):
             for J_n, d, _ in pairs:
-                allowed = cfg.damper_rate * max(d - safe - cfg.damper_margin, 0.0)
+                allowed = cfg.damper_rate * (d - safe - cfg.damper_margin)
                 rate = float(J_n @ dq)
                 norm2 = float(J_n @ J_n)
                 if rate < -allowed and norm2 > 1e-12:
@@ -996,6 +1096,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             contact_force=g.force, pregrasp_time=g.pregrasp_time, contact_time=g.contact_time,
             min_clearance=g.clearance, repelled=g.repelled,
             goal_min_clearance=g.goal_clearance, feasibility=g.feasibility,
+            path=g.path_info,
             rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
             arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,
             num_rejected=g.num_rejected, command=vec(self.command(context))))

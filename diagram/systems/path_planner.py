@@ -1,0 +1,256 @@
+"""A collision-free joint-space path for the arm: the way out of the Jᵀ reach's local minima.
+
+The Jacobian-transpose step with its velocity damper (jacobian_transpose.py) is a local
+method: behind the rim or below it, the task pulls the forearm or the upper arm against an
+obstacle, the damper holds it at the safety distance, and the palm stops short. When that
+happens, the integrator asks ``ArmPathPlanner`` for a path in the six arm joints from where the
+arm is to the collision-free pre-grasp posture the plan-before-execute check found
+(feasibility.py), follows it, and then goes on with Jᵀ.
+
+The planner is RRT-Connect (Kuffner and LaValle, 2000) with random shortcutting, on Drake's
+``SceneGraphCollisionChecker`` over a private ``RobotDiagramBuilder`` copy of the scene (the
+same models and welds, so the same geometry and Drake's adjacent-body filters). A
+configuration is valid when every arm body is at least ``clearance`` from the cabin and the
+robot's other bodies (``CalcRobotClearance``), except pairs that are already closer at the
+path's start or goal: those may not get closer than they are there less 1 mm (the arm at rest
+has its upper arm a few millimetres off the torso). The hand never counts against the
+target's own body. Edges are checked every ``edge_step`` rad. Everything is deterministic: the
+random numbers come from a generator seeded per call, and the limits are counted in
+collision checks, not seconds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common import Parallelism
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.tree import BodyIndex
+from pydrake.planning import (
+    CollisionCheckerParams,
+    RobotDiagramBuilder,
+    SceneGraphCollisionChecker,
+)
+
+from diagram.scene import add_models
+
+RANDOM_SEED = 29          # the planner's generator; the same call gives the same path
+START_SLACK = 0.001       # m: a pair already nearer than clearance may come this much nearer
+
+
+@dataclass(frozen=True)
+class PlannedPath:
+    """A planner's answer. ``waypoints``: arm joint vectors from the start (excluded) to the
+    goal (included), or () when none was found; ``reason``: why not; ``checks``: configurations
+    checked; ``seconds``: wall time (reported, never used in a decision)."""
+
+    waypoints: tuple
+    reason: str
+    checks: int
+    seconds: float
+    nodes: int
+
+    @property
+    def found(self) -> bool:
+        return bool(self.waypoints)
+
+    def length(self, q_start: np.ndarray) -> float:
+        """The path's length in joint space (rad, Euclidean over the arm joints)."""
+        points = [np.asarray(q_start)] + list(self.waypoints)
+        return float(sum(np.linalg.norm(b - a) for a, b in zip(points, points[1:], strict=False)))
+
+
+class ArmPathPlanner:
+    """RRT-Connect over the arm joints on a SceneGraphCollisionChecker (module docstring)."""
+
+    def __init__(self, *, arm_joints, arm_bodies, hand_parts, clearance: float,
+                 edge_step: float = 0.02, extend_step: float = 0.25,
+                 max_checks: int = 6000, shortcut_passes: int = 60) -> None:
+        for name, value in (("clearance", clearance), ("edge_step", edge_step),
+                            ("extend_step", extend_step)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value!r} must be a positive number")
+        if max_checks < 10:
+            raise ValueError(f"max_checks={max_checks!r} must be at least 10")
+        builder = RobotDiagramBuilder(time_step=0.0)
+        plant = builder.plant()
+        _, robot = add_models(Parser(plant), plant)
+        plant.Finalize()
+        self._diagram = builder.Build()
+        self.plant = self._diagram.plant()
+        self.checker = SceneGraphCollisionChecker(CollisionCheckerParams(
+            model=self._diagram, robot_model_instances=[robot], edge_step_size=edge_step,
+            env_collision_padding=0.0, self_collision_padding=0.0,
+            implicit_context_parallelism=Parallelism(1)))      # checks run on the caller's thread
+        joints = [self.plant.GetJointByName(n, robot) for n in arm_joints]
+        self._q_idx = np.array([j.position_start() for j in joints], int)
+        self._lo = np.array([j.position_lower_limits()[0] for j in joints])
+        self._hi = np.array([j.position_upper_limits()[0] for j in joints])
+        self._arm = {int(self.plant.GetBodyByName(n, robot).index()) for n in arm_bodies}
+        self._hand = {int(self.plant.GetBodyByName(n, robot).index()) for n in hand_parts}
+        self.clearance = float(clearance)
+        self.edge_step = float(edge_step)
+        self.extend_step = float(extend_step)
+        self.max_checks = int(max_checks)
+        self.shortcut_passes = int(shortcut_passes)
+
+    # ------------------------------------------------------------------ distances
+    def _pairs(self, q_full: np.ndarray, exempt: int | None) -> dict:
+        """{(arm body, other body): signed distance} for the arm bodies' pairs within
+        2·clearance (the hand's pairs with ``exempt``, the target's body, left out)."""
+        found = self.checker.CalcRobotClearance(q_full, 2.0 * self.clearance)
+        out = {}
+        for d, a, b in zip(found.distances(), found.robot_indices(),
+                             found.other_indices(), strict=True):
+            a, b = int(a), int(b)
+            if a not in self._arm and b in self._arm:
+                a, b = b, a
+            if a not in self._arm or b in self._arm:
+                continue
+            if exempt is not None and b == exempt and a in self._hand:
+                continue
+            key = (a, b)
+            out[key] = min(float(d), out.get(key, math.inf))
+        return out
+
+    def least_clearance(self, q_full: np.ndarray, exempt: int | None = None
+                        ) -> tuple[float, str]:
+        """The least arm-body distance at ``q_full`` (within 2·clearance; inf if none) and
+        "arm body/other body" of that pair."""
+        pairs = self._pairs(q_full, exempt)
+        if not pairs:
+            return math.inf, ""
+        (a, b), d = min(pairs.items(), key=lambda item: item[1])
+        names = [self.plant.get_body(BodyIndex(i)).name() for i in (a, b)]
+        return d, "/".join(names)
+
+    def clearance_along(self, q_full: np.ndarray, waypoints, step: float | None = None,
+                        exempt: int | None = None) -> float:
+        """The least arm-body distance (within 2·clearance; inf beyond) along the straight
+        joint-space segments from ``q_full``'s arm joints through ``waypoints``, sampled every
+        ``step`` rad (edge_step by default)."""
+        step = self.edge_step if step is None else step
+        q_full = np.asarray(q_full, float)
+        points = [q_full[self._q_idx]] + [np.asarray(w, float) for w in waypoints]
+        least = math.inf
+        for a, b in zip(points, points[1:], strict=False):
+            n = max(int(math.ceil(float(np.max(np.abs(b - a))) / step)), 1)
+            for i in range(n + 1):
+                d, _ = self.least_clearance(self._full(q_full, a + (b - a) * (i / n)), exempt)
+                least = min(least, d)
+        return least
+
+    # ------------------------------------------------------------------ planning
+    def plan(self, q_full: np.ndarray, q_goal_arm: np.ndarray, *, exempt: int | None = None,
+             seed: int = 0) -> PlannedPath:
+        """A path of the arm joints from ``q_full``'s to ``q_goal_arm`` (the other joints
+        stay as in ``q_full``), or the reason there is none within max_checks checks.
+        ``exempt``: the body index (in this planner's plant, the same numbering as the
+        simulated plant's) the hand may be near."""
+        t0 = time.perf_counter()
+        q_full = np.asarray(q_full, float).copy()
+        start = q_full[self._q_idx].copy()
+        goal = np.clip(np.asarray(q_goal_arm, float), self._lo, self._hi)
+        limits = {}
+        for q in (start, goal):
+            for key, d in self._pairs(self._full(q_full, q), exempt).items():
+                if d < self.clearance:
+                    limits[key] = min(limits.get(key, self.clearance), d - START_SLACK)
+        checks = [0]
+
+        def valid(q_arm: np.ndarray) -> bool:
+            checks[0] += 1
+            for key, d in self._pairs(self._full(q_full, q_arm), exempt).items():
+                if d < limits.get(key, self.clearance):
+                    return False
+            return True
+
+        def edge_free(a: np.ndarray, b: np.ndarray) -> bool:
+            steps = int(math.ceil(float(np.max(np.abs(b - a))) / self.edge_step))
+            for i in range(1, steps + 1):
+                if checks[0] >= self.max_checks:
+                    return False
+                if not valid(a + (b - a) * (i / steps)):
+                    return False
+            return True
+
+        def done(path, reason=""):
+            return PlannedPath(tuple(np.array(p) for p in path), reason, checks[0],
+                               time.perf_counter() - t0, nodes)
+
+        nodes = 0
+        if edge_free(start, goal):
+            return done([goal])
+        rng = np.random.default_rng(RANDOM_SEED + seed)
+        trees = ([start], [-1]), ([goal], [-1])     # (nodes, parent indices) from each end
+
+        def extend(tree, target) -> int | None:
+            """One step of at most extend_step from the tree's nearest node towards target:
+            the new node's index, or None if the step collides."""
+            points, parents = tree
+            stack = np.asarray(points)
+            near = int(np.argmin(np.linalg.norm(stack - target, axis=1)))
+            step = target - points[near]
+            length = float(np.linalg.norm(step))
+            new = target if length <= self.extend_step else \
+                points[near] + step * (self.extend_step / length)
+            if not edge_free(points[near], new):
+                return None
+            points.append(new)
+            parents.append(near)
+            return len(points) - 1
+
+        grow, other = trees
+        while checks[0] < self.max_checks:
+            sample = rng.uniform(self._lo, self._hi)
+            added = extend(grow, sample)
+            if added is not None:
+                nodes += 1
+                # Connect: the other tree steps towards the new node until it gets there.
+                target = grow[0][added]
+                while checks[0] < self.max_checks:
+                    reached = extend(other, target)
+                    if reached is None:
+                        break
+                    nodes += 1
+                    if np.allclose(other[0][reached], target):
+                        path = self._join(grow, added, other, reached, trees[0] is grow)
+                        return done(self._shortcut(path, edge_free, rng, checks))
+            grow, other = other, grow
+        return done([], (f"no collision-free path to the pre-grasp posture within "
+                         f"max_checks={self.max_checks} collision checks ({nodes} nodes)"))
+
+    def _full(self, q_full: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
+        q = q_full.copy()
+        q[self._q_idx] = q_arm
+        return q
+
+    @staticmethod
+    def _join(grow, i_grow, other, i_other, grow_is_start: bool) -> list:
+        def back(tree, i):
+            points, parents = tree
+            out = []
+            while i >= 0:
+                out.append(points[i])
+                i = parents[i]
+            return out
+        a, b = back(grow, i_grow), back(other, i_other)
+        start_half, goal_half = (a, b) if grow_is_start else (b, a)
+        return start_half[::-1] + goal_half[1:]
+
+    def _shortcut(self, path: list, edge_free, rng, checks) -> list:
+        """Random shortcutting: a pair of points on the path joined straight where that edge
+        is free; then the start dropped (the arm is there)."""
+        path = list(path)
+        for _ in range(self.shortcut_passes):
+            if len(path) <= 2 or checks[0] >= self.max_checks:
+                break
+            i, j = sorted(rng.choice(len(path), size=2, replace=False))
+            if j - i < 2:
+                continue
+            if edge_free(path[i], path[j]):
+                path = path[:i + 1] + path[j:]
+        return path[1:]
