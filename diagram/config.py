@@ -182,7 +182,8 @@ class ReachConfig:
     # A way out of local minima (diagram/systems/path_planner.py): when the Jᵀ step stalls on
     # the way to the pre-grasp (no progress for stall_time, or pinned), RRT-Connect plans a
     # joint-space path to the feasibility check's posture, every arm body path_clearance from
-    # everything; the arm follows it (the damper still on), then goes on with Jᵀ. Once per goal.
+    # everything; the arm follows it (the damper only measuring), then goes on with Jᵀ. Once per
+    # goal.
     path_planning: bool = True
     path_clearance: float = 0.015       # m (above safety_distance + damper_margin, so the
                                         # damper lets the arm follow the path)

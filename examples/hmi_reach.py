@@ -63,6 +63,14 @@ def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict
             "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
             "palm_error", "normal_pelvis", "pregrasp_pelvis", "grasp", "palm_x_pelvis")}
         out["arm"]["arrive_tolerance"] = built.config.reach.arrive_tolerance
+        # Collision awareness: the least arm-obstacle distance now and over the goal, what the
+        # damper acts on, and the way planned around a local minimum (if one was needed).
+        out["arm"]["min_clearance"] = rs.min_clearance
+        out["arm"]["goal_min_clearance"] = rs.goal_min_clearance
+        out["arm"]["safety_distance"] = built.config.reach.safety_distance
+        out["arm"]["repelled"] = list(rs.repelled)
+        out["arm"]["path"] = ({k: rs.path[k] for k in ("found", "waypoints", "seconds", "reason")}
+                              if rs.path else None)
         out["goal"] = rs.goal_pelvis
         out["goal_frame"] = BASE_FRAME
         out["goal_stamp"] = rs.goal_stamp

@@ -811,7 +811,8 @@
   // Keys of status.arm that showArm puts in words; the others are listed as they come.
   const ARM_SHOWN = new Set(["mode", "phase", "reason", "approach", "approach_angle_deg",
     "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time", "palm_error",
-    "normal_pelvis", "pregrasp_pelvis", "arrive_tolerance", "goal_time"]);
+    "normal_pelvis", "pregrasp_pelvis", "arrive_tolerance", "goal_time", "min_clearance",
+    "goal_min_clearance", "safety_distance", "repelled", "path"]);
 
   // The approach's measures, each only when known: [key, label, text].
   function approachFacts(arm) {
@@ -838,6 +839,23 @@
     }
     if (Number.isFinite(arm.palm_error)) {
       facts.push(["palm_error", "palm to point", `${mm(arm.palm_error)} mm`]);
+    }
+    // Collision awareness: the least arm-obstacle distance over this goal (against the safety
+    // distance), which arm bodies the damper holds off, and a planned way round.
+    if (Number.isFinite(arm.goal_min_clearance)) {
+      const limit = Number.isFinite(arm.safety_distance)
+        ? ` (safety ${mm(arm.safety_distance)} mm)` : "";
+      facts.push(["goal_min_clearance", "least clearance", `${mm(arm.goal_min_clearance)} mm${limit}`]);
+    }
+    if (Array.isArray(arm.repelled) && arm.repelled.length) {
+      const bodies = [...new Set(arm.repelled.map((pair) => String(pair).split("/")[0]))];
+      facts.push(["repelled", "held off", bodies.join(", ")]);
+    }
+    if (arm.path && typeof arm.path === "object") {
+      const text = arm.path.found
+        ? `planned round a local minimum: ${arm.path.waypoints} waypoint(s) in ${(1000 * arm.path.seconds).toFixed(0)} ms`
+        : `no way round: ${String(arm.path.reason || "")}`;
+      facts.push(["path", "path", text]);
     }
     return facts;
   }
