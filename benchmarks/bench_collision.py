@@ -16,7 +16,8 @@ robot) at t = 0.1 s and lasts until "holding" (success), "blocked", a rejection 
 (ours: no collision-free pre-grasp), or 8 s. Every 0.02 s the benchmark measures, the same way
 for all, the least signed distance from an arm body (r_uarm, r_larm, r_wrist, the hand and
 its fingers) to any body that is not the arm (cabin, wheel, shifter, the robot's torso and
-thighs), the hand's distance to the goal's own body left out; and the largest arm contact
+thighs), the hand's distances to the touched surface (the goal's own body and those within
+3 cm of the goal point, for every controller alike) left out; and the largest arm contact
 force. Table 2: the cost of one of our steps with and without the collision terms at a pose
 near the rim, against the 0.1 s period and one simulated 0.1 s.
 """
@@ -40,7 +41,11 @@ from benchmarks.reach_rig import Rig, reach_config  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config, ReachConfig  # noqa: E402
 from diagram.systems.feasibility import PregraspFeasibility  # noqa: E402
-from diagram.systems.jacobian_transpose import ARM_BODIES, HAND_PARTS  # noqa: E402
+from diagram.systems.jacobian_transpose import (  # noqa: E402
+    ARM_BODIES,
+    HAND_PARTS,
+    TOUCH_RADIUS,
+)
 from models import geometry as g  # noqa: E402
 
 DURATION = 12.0
@@ -96,16 +101,21 @@ DRAKE_SAFETY = 0.005
 TOUCH_BOUNDS = (0.005, 0.013)      # m: Drake's safety; ours (safety 10 mm + damper margin 3 mm)
 
 
-def _body_near(plant, plant_context, p_W) -> str | None:
+def _touched(plant, plant_context, p_W) -> tuple[str, ...]:
+    """The touched surface's bodies, by name: the one nearest the goal point first, then the
+    others within TOUCH_RADIUS of it (the integrator's rule); () if none within 5 cm."""
     query = plant.get_geometry_query_input_port().Eval(plant_context)
     inspector = query.inspector()
     robot_bodies = {plant.GetBodyByName(n).index() for n in ARM_BODIES}
     hits = []
-    for h in query.ComputeSignedDistanceToPoint(p_W, 0.05):
+    for h in query.ComputeSignedDistanceToPoint(p_W, max(TOUCH_RADIUS, 0.05)):
         body = plant.GetBodyFromFrameId(inspector.GetFrameId(h.id_G))
         if body.index() not in robot_bodies:
             hits.append((h.distance, body.name()))
-    return min(hits)[1] if hits else None
+    if not hits or min(hits)[0] > 0.05:
+        return ()
+    nearest = min(hits)[1]
+    return (nearest, *sorted({n for d, n in hits if d <= TOUCH_RADIUS} - {nearest}))
 
 
 class Watch:
@@ -129,7 +139,7 @@ class Watch:
             if (a.index() in self.arm) == (b.index() in self.arm):
                 continue
             arm, other = (a, b) if a.index() in self.arm else (b, a)
-            if arm.index() in self.hand and other.name() == self.target:
+            if arm.index() in self.hand and other.name() in self.target:
                 continue
             if p.distance < self.clearance:
                 self.clearance, self.pair = float(p.distance), f"{arm.name()}-{other.name()}"
@@ -143,7 +153,7 @@ class Watch:
 def run_ours(p_W, n_W, **reach) -> dict:
     rig = Rig(approach="normal", **reach)
     rig.sim.AdvanceTo(GOAL_AT)
-    watch = Watch(rig.built.plant, rig.pc, _body_near(rig.built.plant, rig.pc, p_W))
+    watch = Watch(rig.built.plant, rig.pc, _touched(rig.built.plant, rig.pc, p_W))
     rig.goal(p_W, frame="world", normal=n_W)
     t = GOAL_AT
     while t < DURATION:
@@ -180,10 +190,9 @@ def touchable(names) -> dict:
         for name in names:
             p_W, n_W = TARGETS[name]
             p, n = X_PW @ p_W, X_PW.rotation() @ n_W
-            body = _body_near(plant, pc, p_W)
-            index = int(plant.GetBodyByName(body).index()) if body else None
+            bodies = [int(plant.GetBodyByName(b).index()) for b in _touched(plant, pc, p_W)]
             verdict = check.check(context, q, p + config.reach.standoff * n, n,
-                                  contact_point=p, target_body=index)
+                                  contact_point=p, target_bodies=bodies)
             out[name][bound] = verdict.feasible
     return out
 
@@ -192,10 +201,10 @@ def run_drake(p_W, n_W) -> dict:
     config = reach_config(approach="normal")
     with quiet_c_stdout():
         probe = build_diffik_approach(config, DiffIkSetup())
-        target = _body_near(probe.plant, probe.plant_context, p_W)
+        target = _touched(probe.plant, probe.plant_context, p_W)
         rig = build_diffik_approach(config, DiffIkSetup(
             collision_safety=DRAKE_SAFETY, collision_influence=0.1,
-            collision_exempt=(target,) if target else ()))
+            collision_exempt=target))
         plant, pc = rig.plant, rig.plant_context
         X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
         rig.simulator.AdvanceTo(GOAL_AT)

@@ -80,6 +80,7 @@ class PickRecord:
     hand_state: str | None = None
     feasibility: dict | None = None     # the plan-before-execute check's verdict
     min_clearance: float | None = None  # m, least arm-obstacle distance the repulsion saw
+    path: dict | None = None            # the way planned round a local minimum, if one was
 
     def report(self) -> dict:
         r = self.result or {}
@@ -114,6 +115,9 @@ class PickRecord:
                           "reason": self.feasibility["reason"]}
                          if self.feasibility else None),
             "min_clearance": self.min_clearance,
+            "path": ({"why": self.path["why"], "found": self.path["found"],
+                      "waypoints": self.path["waypoints"],
+                      "seconds": round(self.path["seconds"], 4)} if self.path else None),
             **({"grasp": self.grasp, "fit": self.fit, "fit_error": self.fit_error,
                 "grasp_pose": self.grasp_pose, "closed_on_object": self.closed_on_object,
                 "time_to_grasp": self.time_to_grasp, "hand_state": self.hand_state}
@@ -296,6 +300,7 @@ def run(args, stop: StopSignals | None = None) -> dict:
             rec.final_hand_error = status.hand_error_norm
             rec.feasibility = status.feasibility
             rec.min_clearance = status.goal_min_clearance
+            rec.path = status.path
             if rec.arrived_at is None and status.mode == "arrived":
                 rec.arrived_at = t
             rec.blocked_reason = status.reason if status.blocked else ""

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.bench_collision import TARGETS, Watch, _body_near
+from benchmarks.bench_collision import TARGETS, Watch, _touched
 from benchmarks.reach_rig import Rig
 from diagram.config import RIGHT_ARM_JOINTS
 
@@ -19,7 +19,7 @@ def _run(name: str, seconds: float = 7.0, **reach):
     p, n = TARGETS[name]
     rig = Rig(approach="normal", **reach)
     rig.sim.AdvanceTo(0.1)
-    watch = Watch(rig.built.plant, rig.pc, _body_near(rig.built.plant, rig.pc, p))
+    watch = Watch(rig.built.plant, rig.pc, _touched(rig.built.plant, rig.pc, p))
     rig.goal(p, frame="world", normal=n)
     t = 0.1
     while t < seconds:

@@ -97,14 +97,15 @@ class PregraspFeasibility:
     def check(self, diagram_context, q_full: np.ndarray, p_pregrasp: np.ndarray,
               normal: np.ndarray | None, palm_x: np.ndarray | None = None, *,
               contact_point: np.ndarray | None = None,
-              target_body: int | None = None) -> Feasibility:
+              target_bodies=()) -> Feasibility:
         """Is there a collision-free pre-grasp at ``p_pregrasp`` (pelvis), the palm axis within
         approach_cone_deg of −normal (and x within it of palm_x)? ``normal`` None: the position
         of r_hand only (approach "none").
 
         With ``contact_point`` (pelvis), the touch itself must be possible too: the palm at that
-        point, in the same cone, every pair ``safety_distance`` apart except the hand's with
-        ``target_body`` (the body the point lies on, filtered for this solve only). A target
+        point, in the same cone, every pair the check's bound apart except the hand's with
+        ``target_bodies`` (the body the point lies on and those right beside it, filtered for
+        this solve only). A target
         the arm cannot touch without coming closer than that to something else is rejected
         here rather than found blocked at the end of the approach."""
         cfg = self._cfg
@@ -147,7 +148,7 @@ class PregraspFeasibility:
         q_touch = None
         if q_sol is not None and contact_point is not None:
             touch, q_touch = self._touch(diagram_context, q_full, q_sol, contact_point, normal,
-                                         palm_x, target_body)
+                                         palm_x, target_bodies)
             if touch:
                 return Feasibility(False, touch, None, time.perf_counter() - t0, tries + 1)
         if q_sol is not None and cfg.path_planning:
@@ -176,7 +177,7 @@ class PregraspFeasibility:
             time.perf_counter() - t0, tries, distance)
 
     def _touch(self, diagram_context, q_full, q_pregrasp, point, normal, palm_x,
-               target_body) -> tuple[str, np.ndarray | None]:
+               target_bodies) -> tuple[str, np.ndarray | None]:
         """("", the touching posture) if the palm can touch ``point`` (the cone, every body
         safety_distance from the others, the hand's pair with the target exempt), else (why
         not, None)."""
@@ -185,11 +186,12 @@ class PregraspFeasibility:
         manager = self._scene_graph.collision_filter_manager(
             self._scene_graph.GetMyMutableContextFromRoot(diagram_context))
         exempt = None
-        if target_body is not None:
+        if target_bodies:
             hand = GeometrySet([g for b in self._hand_parts
                                 for g in self.plant.GetCollisionGeometriesForBody(b)])
-            target = GeometrySet(self.plant.GetCollisionGeometriesForBody(
-                self.plant.get_body(BodyIndex(int(target_body)))))
+            target = GeometrySet([g for b in target_bodies
+                                  for g in self.plant.GetCollisionGeometriesForBody(
+                                      self.plant.get_body(BodyIndex(int(b))))])
             exempt = manager.ApplyTransient(
                 CollisionFilterDeclaration().ExcludeBetween(hand, target))
         try:

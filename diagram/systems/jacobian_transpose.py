@@ -26,10 +26,12 @@ from diagram.config import ReachConfig
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
+from models.geometry import FINGER_THICKNESS, HAND_SIZE
 
 PELVIS = "pelvis"
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
 RETREAT_TOLERANCE = 0.03    # rad: backed out once every joint is this close to the free pose
+RETREAT_REST = 0.05         # rad/s: ... or commanded there and every joint slower than this
 MODES = ("commanded", "actual")
 APPROACHES = ("normal", "ray", "none")
 CONTACT_WINDOW = 0.02       # m: a touch farther than this before the picked surface is an obstacle
@@ -42,6 +44,10 @@ CENTRING_STEP = 0.001       # m per step the palm gives way towards the one touc
 CENTRING_LIMIT = 0.012      # m, at most this far from where it touched
 PLAN_TOLERANCE = 0.05       # rad: the joint-space move to the planned pre-grasp posture ends
                             # once every arm joint is this close to it
+# Bodies this near the goal point are the touched surface: the palm face's half-diagonal
+# (half the hand's width plus a folded finger, half its thickness) and 1 cm: touching the
+# dashboard near its top edge brings the hand's side 5 mm from the dash top.
+TOUCH_RADIUS = float(np.hypot(HAND_SIZE[1] / 2 + FINGER_THICKNESS, HAND_SIZE[0] / 2)) + 0.01
 PATH_SLOWEST = 0.4          # of max_step: a planned path's speed at safety_distance ...
 PATH_FULL_SPEED = 0.03      # m beyond safety_distance: ... rising to full speed here
 HAND_PARTS = ("r_wrist", "r_hand_link", "r_finger_a_link", "r_finger_b_link")
@@ -151,6 +157,9 @@ class _Goal:
     clearance: float | None = None           # m, least arm-to-obstacle distance (within ρ)
     goal_clearance: float | None = None      # ... over the current goal so far
     target_body: int | None = None           # BodyIndex of the body the goal lies on
+    touch_bodies: tuple = ()                 # ... and every body within TOUCH_RADIUS of it
+    left_bodies: tuple = ()                  # the last goal's touched bodies, which the hand
+                                             # is leaving ("release", "depart")
     q_plan: np.ndarray | None = None         # the feasibility check's pre-grasp posture
     q_pregrasp: np.ndarray | None = None     # ... kept for the path planner (plan_posture or
                                              # not)
@@ -174,6 +183,8 @@ class _Goal:
     arrived: bool = False
     q_free: np.ndarray | None = None         # the command of the last arrival (or the start)
     retreat_steps: int = 0                   # > 0: backing out towards q_free, steps left
+    retreat_home: bool = False               # ... towards q_home instead (after a depart)
+    q_home: np.ndarray | None = None         # the arm's start pose (the first command)
     p_hand: np.ndarray = field(default_factory=lambda: np.zeros(3))   # controlled point
     error: np.ndarray = field(default_factory=lambda: np.zeros(3))    # to its target now
     num_goals: int = 0
@@ -431,7 +442,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         state.get_mutable_discrete_state(self._xd).set_value(
             np.concatenate([q_arm, q_arm, [t]]))
         state.get_mutable_abstract_state(self._goal_state).set_value(
-            _Goal(p_hand=self._controlled_point(context, q_full), q_free=q_arm.copy()))
+            _Goal(p_hand=self._controlled_point(context, q_full), q_free=q_arm.copy(),
+                  q_home=q_arm.copy()))
         return EventStatus.Succeeded()
 
     def _new_goal(self, context, goal_state: _Goal) -> _Goal:
@@ -470,14 +482,14 @@ class JacobianTransposeIntegrator(LeafSystem):
         n = n / np.linalg.norm(n)
         p = np.asarray(p, float)
         q_plan, verdict = None, None
+        target_body, touch = self._bodies_at(context, p)
         if self._feasibility is not None:
             q_full, _ = self._measured(context)
             approach = self._cfg.approach != "none"
-            target_body = self._body_at(context, p)
             result = self._feasibility.check(
                 scratch_context(self._feasibility_scratch, context), q_full,
                 p + self._cfg.standoff * n if approach else p, n if approach else None, palm_x,
-                contact_point=p if approach else None, target_body=target_body)
+                contact_point=p if approach else None, target_bodies=touch)
             verdict = result.to_dict()
             if not result.feasible:
                 # Plan before execute: rejected before any joint moves, the old goal kept.
@@ -490,23 +502,27 @@ class JacobianTransposeIntegrator(LeafSystem):
                             grasp=msg.grasp, palm_x=palm_x)
         return _replace(fresh, q_plan=q_plan if self._cfg.plan_posture else None,
                         q_pregrasp=q_plan, feasibility=verdict,
-                        target_body=self._body_at(context, p))
+                        target_body=target_body, touch_bodies=touch)
 
-    def _body_at(self, context, p_pelvis: np.ndarray) -> int | None:
-        """The body whose collision geometry is nearest the goal point: the target, whose
-        contact with the hand is no obstacle for the repulsion."""
+    def _bodies_at(self, context, p_pelvis: np.ndarray) -> tuple[int | None, tuple]:
+        """(the body whose collision geometry is nearest the goal point, every body within
+        TOUCH_RADIUS of it): the target, and the surfaces the touching hand may come near (the
+        dashboard's face and the cabin's dash top at its edge), none of them an obstacle for
+        the hand."""
         if not self._query_port.HasValue(context):
-            return None
+            return None, ()
         q_full, _ = self._measured(context)
         pc = scratch_context(self._scratch, context)
         self._plant.SetPositions(pc, q_full)
         p_W = self._base.CalcPoseInWorld(pc) @ p_pelvis
         query = self._query_port.Eval(context)
-        hits = [h for h in query.ComputeSignedDistanceToPoint(p_W, 0.05)
+        hits = [h for h in query.ComputeSignedDistanceToPoint(p_W, max(TOUCH_RADIUS, 0.05))
                 if self._geometry_body.get(h.id_G) not in self._robot_bodies]
-        if not hits:
-            return None
-        return self._geometry_body[min(hits, key=lambda h: h.distance).id_G]
+        if not hits or min(h.distance for h in hits) > 0.05:
+            return None, ()
+        nearest = self._geometry_body[min(hits, key=lambda h: h.distance).id_G]
+        near = {self._geometry_body[h.id_G] for h in hits if h.distance <= TOUCH_RADIUS}
+        return nearest, tuple(sorted(near | {nearest}))
 
     def _fresh(self, context, goal_state: _Goal, p, n, stamp, seq, grasp: str = "",
                palm_x=None) -> _Goal:
@@ -526,6 +542,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                         hold_target=None, touch_point=None, pregrasp_time=None, contact_time=None,
                         contact_angle=None, last_error=None, pinned_steps=0, window_error=None,
                         goal_clearance=None, q_plan=None, target_body=None, q_pregrasp=None,
+                        touch_bodies=(),
                         path=None, path_index=0, path_info=None, path_ref=None,
                         window_start=None, arrived=False, num_goals=goal_state.num_goals + 1)
 
@@ -540,13 +557,14 @@ class JacobianTransposeIntegrator(LeafSystem):
         q_full, _ = self._measured(context)
         p = self._controlled_point(context, q_full)
         retreat = RETREAT_STEPS if (old.blocked_reason and old.q_free is not None) else 0
+        new = _replace(new, retreat_home=False)
         if old.phase in ("contact", "holding", "release") and old.normal is not None and \
                 not retreat:
             # Leave a touched surface the way the palm came: back out along its normal by the
             # standoff, keeping the orientation, then by the start pose to the new pre-grasp.
             # From a grasp, the hand opens first ("release").
             new = _replace(new, phase="release" if old.grasp else "depart",
-                           phase_time=context.get_time(),
+                           phase_time=context.get_time(), left_bodies=old.touch_bodies,
                            depart_target=p + self._cfg.standoff * old.normal,
                            depart_axis=-old.normal)
         return _replace(new, p_hand=p, error=self._target(new) - p, retreat_steps=retreat)
@@ -676,12 +694,18 @@ class JacobianTransposeIntegrator(LeafSystem):
             state.get_mutable_abstract_state(self._goal_state).set_value(g)
             return EventStatus.Succeeded()
         if g.retreat_steps > 0:
-            # Backing out: straight towards the last free pose, max_step per step, within the
-            # lead; done there, or after RETREAT_STEPS steps.
-            q_new = q_to + np.clip(g.q_free - q_to, -cfg.max_step, cfg.max_step)
+            # Backing out: straight towards the last free pose (after a depart: the start
+            # pose), max_step per step, within the lead; done there, or after RETREAT_STEPS.
+            back = g.q_home if (g.retreat_home and g.q_home is not None) else g.q_free
+            q_new = q_to + straight_step(q_to, back, cfg.max_step)
             if cfg.anti_windup:
                 q_new = np.clip(q_new, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
-            done = float(np.max(np.abs(q_meas - g.q_free))) < RETREAT_TOLERANCE
+            # Done there, or once the command is there and the arm has come to rest (it
+            # hangs below its command by its droop: the start pose is a measured one).
+            v_arm = np.asarray(self._state_port.Eval(context)[self._nq:])[self._v_idx]
+            done = float(np.max(np.abs(q_meas - back))) < RETREAT_TOLERANCE or (
+                float(np.max(np.abs(q_to - back))) < 1e-9
+                and float(np.max(np.abs(v_arm))) < RETREAT_REST)
             p = self._controlled_point(context, q_full)
             return commit(np.clip(q_new, self._lo, self._hi), _replace(
                 g, p_hand=p, error=self._target(g) - p, force=force, last_error=None,
@@ -753,7 +777,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                 # and a corrected step would leave it.)
                 dq, clearance, repelled = self._repulsion(
                     context, q_full, dq, exempt_hand=g.phase == "approach",
-                    target=g.target_body, act=not following)
+                    target=g.target_body, act=not following,
+                    touch=g.touch_bodies + (g.left_bodies if g.phase == "depart" else ()))
                 biggest = float(np.max(np.abs(dq)))
                 if biggest > cfg.max_step:
                     dq *= cfg.max_step / biggest
@@ -909,12 +934,14 @@ class JacobianTransposeIntegrator(LeafSystem):
         return _replace(g, hold_target=moved,
                         touch_point=origin if g.touch_point is not None else g.hold_target)
 
-    def _near_pairs(self, context, q_full, exempt_hand: bool, target: int | None = None):
+    def _near_pairs(self, context, q_full, exempt_hand: bool, target: int | None = None,
+                    touch: tuple = ()):
         """The arm bodies within the influence distance ρ of the cabin or the robot's other
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
         translational Jacobian on the masked joints): J_n·dq is how fast that point moves
-        away. The hand never counts against the goal's own body; while it approaches its
+        away. The hand never counts against the goal's own body, nor against the bodies
+        within TOUCH_RADIUS of the goal point (``touch``); while it approaches its
         target, the rest of the arm does not either (a grasp wraps the rim with the forearm a
         centimetre from it). Every other body counts all the way in."""
         cfg = self._cfg
@@ -934,7 +961,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                 a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
-            if b == target and (exempt_hand or a in self._hand_parts):
+            if (b == target and exempt_hand) or (a in self._hand_parts and (
+                    b == target or b in touch)):
                 continue
             d = float(pair.distance)
             clearance = d if clearance is None else min(clearance, d)
@@ -947,7 +975,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         return out, clearance
 
     def _repulsion(self, context, q_full, dq: np.ndarray, exempt_hand: bool,
-                   target: int | None = None, act: bool = True):
+                   target: int | None = None, touch: tuple = (), act: bool = True):
         """The Jᵀ step ``dq`` made collision-aware: (dq, least clearance m, "arm body/obstacle"
         of each pair that acted).
 
@@ -963,7 +991,7 @@ class JacobianTransposeIntegrator(LeafSystem):
            from closing in, which a push alone does not (it balances the task instead, and the
            hand stalls short of its pre-grasp)."""
         cfg = self._cfg
-        pairs, clearance = self._near_pairs(context, q_full, exempt_hand, target)
+        pairs, clearance = self._near_pairs(context, q_full, exempt_hand, target, touch)
         if not pairs or not act:
             return dq, clearance, ()
         rho, safe = cfg.influence_distance, cfg.safety_distance
@@ -1022,7 +1050,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                 # Off the surface: back to the start pose in joint space (from there every
                 # control has a free way in), then the pre-grasp.
                 return _replace(g, phase="pregrasp", phase_time=t, window_start=None,
-                                retreat_steps=RETREAT_STEPS if g.q_free is not None else 0), {}
+                                retreat_home=True,
+                                retreat_steps=RETREAT_STEPS if g.q_home is not None else 0), {}
             return g, {}
         if g.phase == "pregrasp":
             off = float(np.linalg.norm(g.p_goal + g.standoff * g.normal - p))
