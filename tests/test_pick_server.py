@@ -1416,6 +1416,15 @@ def test_browser_shows_the_arms_reason_and_a_blocked_arm_in_red(server, page):
                                                                        "stamp too old"}})
     expect(page.locator("#arm-reason")).to_have_text("goal seq 2 rejected: stamp too old")
     assert page.locator("#arm-reason").get_attribute("data-mode") == "idle"
+    # A goal refused before moving (the plan-before-execute check), the old one kept: red.
+    refused = ("goal seq 3 rejected before moving: no collision-free touch: a pre-grasp exists, "
+               "but touching the point puts steering_wheel and r_larm 41 mm into each other")
+    server.publish_status({**STATUS, "arm": {"mode": "idle", "rejected": True,
+                                             "reason": refused}})
+    expect(page.locator("#arm-reason")).to_have_text(refused)
+    color = page.eval_on_selector("#arm-reason", "e => getComputedStyle(e).color")
+    r, g, b = (int(c) for c in re.findall(r"\d+", color)[:3])
+    assert r > 200 and g < 160 and b < 160, color
     assert page.errors == []
 
 

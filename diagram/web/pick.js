@@ -1003,6 +1003,8 @@
     const text = typeof arm.reason === "string" ? arm.reason.trim() : "";
     reason.hidden = text === "" || blocked;
     reason.dataset.mode = mode;
+    // A goal refused (before moving, or as stale), the old one kept: in red, as a block is.
+    reason.dataset.rejected = arm.rejected === true ? "true" : "false";
     reason.textContent = text;
 
     const facts = approachFacts(arm);
