@@ -204,7 +204,8 @@ def run_drake(p_W, n_W) -> dict:
         target = _touched(probe.plant, probe.plant_context, p_W)
         rig = build_diffik_approach(config, DiffIkSetup(
             collision_safety=DRAKE_SAFETY, collision_influence=0.1,
-            collision_exempt=target))
+            collision_exempt=target[:1]))   # its own body only: DiffIK has no phases,
+        # and the rest of the touched surface exempt all the way lets its hand through the rim
         plant, pc = rig.plant, rig.plant_context
         X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
         rig.simulator.AdvanceTo(GOAL_AT)

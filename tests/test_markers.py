@@ -277,3 +277,48 @@ def test_meshcat_listens_on_this_machine_only_unless_a_host_is_given():
             s.settimeout(2.0)
             ok = s.connect_ex((own, meshcat.port())) == 0
         assert ok == reachable, (own, meshcat.web_url())
+
+
+def test_a_path_planned_round_a_local_minimum_is_drawn_where_the_palm_goes(meshcat):
+    """Behind the rim at a 5 mm safety distance the damper stalls the reach and a path is
+    planned (tests/test_collision.py); Meshcat draws the palm's way along it, in reddish
+    purple, from where the palm was to the planned pre-grasp posture's palm."""
+    from benchmarks.bench_collision import TARGETS
+
+    config = Config(with_stereo=False, with_selector=False).with_overrides(
+        reach={"approach": "normal", "safety_distance": 0.005, "path_clearance": 0.010})
+    built = build_diagram(config, meshcat=meshcat)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sim.Initialize()
+    markers, reach = built.systems["markers"], built.systems["reach"]
+    pc = built.plant.GetMyContextFromRoot(context)
+    X_PW = built.plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+    p_W, n_W = TARGETS["dashboard behind the rim, high (rim)"]
+    give_goal(built, context, X_PW @ p_W, X_PW.rotation() @ n_W)
+    sim.AdvanceTo(0.3)
+    assert not shown(meshcat, markers.path("planned_path"))         # no plan yet
+    t, status = context.get_time(), None
+    while t < 9.0:
+        t += 0.1
+        sim.AdvanceTo(t)
+        status = reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
+        if status.path:
+            break
+    assert status.path and status.path["found"], status.reason
+    markers.ForcedPublish(markers.GetMyContextFromRoot(context))
+    path = markers.path("planned_path")
+    assert shown(meshcat, path)
+    line = unpack(meshcat._GetPackedObject(path))
+    assert line["object"]["object"]["type"] == "Line"
+    assert material(meshcat, path)["color"] == hex_color(REDDISH_PURPLE)
+    palm = np.asarray(status.path["palm_pelvis"])
+    assert len(palm) >= 10
+    # The line starts at the palm where the plan began and goes round: the palm travels more
+    # than twice the straight distance between its ends (the stall was 25 mm short; the path
+    # mostly turns the elbow out of the way, so the palm's own detour is short).
+    np.testing.assert_allclose(palm[0], status.hand_pelvis, atol=0.03)
+    travel = float(np.sum(np.linalg.norm(np.diff(palm, axis=0), axis=1)))
+    straight = float(np.linalg.norm(palm[-1] - palm[0]))
+    print(f"palm travel {travel * 1000:.0f} mm, ends {straight * 1000:.0f} mm apart")
+    assert travel > 0.04 and travel > 2 * straight

@@ -48,6 +48,7 @@ PLAN_TOLERANCE = 0.05       # rad: the joint-space move to the planned pre-grasp
 # (half the hand's width plus a folded finger, half its thickness) and 1 cm: touching the
 # dashboard near its top edge brings the hand's side 5 mm from the dash top.
 TOUCH_RADIUS = float(np.hypot(HAND_SIZE[1] / 2 + FINGER_THICKNESS, HAND_SIZE[0] / 2)) + 0.01
+PATH_DRAW_STEP = 0.05       # rad between the drawn palm points of a planned path
 PATH_SLOWEST = 0.4          # of max_step: a planned path's speed at safety_distance ...
 PATH_FULL_SPEED = 0.03      # m beyond safety_distance: ... rising to full speed here
 HAND_PARTS = ("r_wrist", "r_hand_link", "r_finger_a_link", "r_finger_b_link")
@@ -778,7 +779,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                 dq, clearance, repelled = self._repulsion(
                     context, q_full, dq, exempt_hand=g.phase == "approach",
                     target=g.target_body, act=not following,
-                    touch=g.touch_bodies + (g.left_bodies if g.phase == "depart" else ()))
+                    touch=g.touch_bodies if g.phase == "approach" else (
+                        g.left_bodies if g.phase == "depart" else ()))
                 biggest = float(np.max(np.abs(dq)))
                 if biggest > cfg.max_step:
                     dq *= cfg.max_step / biggest
@@ -867,7 +869,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                 path = self._planner.plan(q_full, g.q_pregrasp, seed=g.goal_seq)
                 info = {"why": blocked, "found": path.found, "waypoints": len(path.waypoints),
                         "checks": path.checks, "seconds": path.seconds,
-                        "length": path.length(q_meas), "reason": path.reason}
+                        "length": path.length(q_meas), "reason": path.reason,
+                        "palm_pelvis": self._palm_points(context, q_full, path.waypoints)}
                 g = _replace(g, path_info=info)
                 if path.found:
                     # From the measured pose, where the plan starts (the command may lead
@@ -893,6 +896,23 @@ class JacobianTransposeIntegrator(LeafSystem):
             arrived=arrived, blocked_reason=blocked,
             phase="blocked" if blocked else phase,
             q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
+
+    def _palm_points(self, context, q_full: np.ndarray, waypoints) -> tuple:
+        """Where the palm passes (pelvis, m) along straight joint-space segments from
+        ``q_full``'s arm joints through ``waypoints``, every PATH_DRAW_STEP rad: what Meshcat
+        draws of a planned path."""
+        pc = scratch_context(self._scratch, context)
+        points = [q_full[self._q_idx]] + [np.asarray(w) for w in waypoints]
+        out = []
+        q = q_full.copy()
+        for a, b in zip(points, points[1:], strict=False):
+            n = max(int(np.ceil(float(np.max(np.abs(b - a))) / PATH_DRAW_STEP)), 1)
+            for i in range(n + (b is points[-1])):
+                q[self._q_idx] = a + (b - a) * (i / n)
+                self._plant.SetPositions(pc, q)
+                p = self._palm.CalcPose(pc, self._base).translation()
+                out.append(tuple(float(c) for c in p))
+        return tuple(out)
 
     def _droop(self, context, q_full: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
         """−Kp⁻¹·τ_g on the arm joints at ``q_arm`` (the rest of ``q_full`` as it is): how far
@@ -940,8 +960,9 @@ class JacobianTransposeIntegrator(LeafSystem):
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
         translational Jacobian on the masked joints): J_n·dq is how fast that point moves
-        away. The hand never counts against the goal's own body, nor against the bodies
-        within TOUCH_RADIUS of the goal point (``touch``); while it approaches its
+        away. The hand never counts against the goal's own body, nor, while it approaches
+        it, against the bodies within TOUCH_RADIUS of the goal point (``touch``: passed in the
+        approach, and the last goal's while it departs); while it approaches its
         target, the rest of the arm does not either (a grasp wraps the rim with the forearm a
         centimetre from it). Every other body counts all the way in."""
         cfg = self._cfg
@@ -962,7 +983,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
             if (b == target and exempt_hand) or (a in self._hand_parts and (
-                    b == target or b in touch)):
+                    b == target or (b in touch and exempt_hand))):
                 continue
             d = float(pair.distance)
             clearance = d if clearance is None else min(clearance, d)

@@ -91,6 +91,9 @@ class MeshcatMarkers(LeafSystem):
     centre line and the tube's inner and outer edges) or sphere (three great circles) in
     yellow, and ``fit/grasp`` the grasp frame (palm +z along -normal, x along palm_x).
 
+    ``planned_path`` is the palm's way along a path planned round a local minimum
+    (``reach_status.path["palm_pelvis"]``), in reddish purple, while that goal lasts.
+
     Meshcat paths (under ``prefix``): ``picked_point``, ``goal``, ``hand_trail``,
     ``approach/normal`` (origin at the picked point, +z along the normal; children ``shaft``
     and ``head``), ``approach/pregrasp`` (the pre-grasp pose; children ``palm``, ``x``, ``y``,
@@ -247,6 +250,14 @@ class MeshcatMarkers(LeafSystem):
                 X_WP = buffer.lookup("world", "pelvis")
             except LookupError:
                 pass
+        palm_path = status.path.get("palm_pelvis") if (status is not None and status.path) else None
+        if X_WP is not None and palm_path and len(palm_path) >= 2:
+            # The way planned round a local minimum: where the palm goes along it.
+            m.SetLine(path("planned_path"), X_WP.multiply(np.asarray(palm_path, float).T), 3.0,
+                      _rgba(REDDISH_PURPLE))
+            m.SetProperty(path("planned_path"), "visible", True)
+        else:
+            m.SetProperty(path("planned_path"), "visible", False)
         if X_WP is None:  # no goal (or no pose for it): no goal, approach or palm frame
             for name in ("goal", "approach", "palm_frame"):
                 m.SetProperty(path(name), "visible", False)
