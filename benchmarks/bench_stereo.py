@@ -9,7 +9,9 @@ only initialized (``Simulator.Initialize``: the frame captured at t = 0), so the
 in the pose the cloud was captured in when the truth is rendered.
 Table 2 times one stereo frame (render both cameras, image noise, SGBM, triangulation) at
 three image sizes and two SGBM modes, beside one Drake depth render and one colour render of
-the same camera.
+the same camera; table 2b times the renders on VTK and on GL (each in its own process, GL
+under $DISPLAY or an Xvfb started for it). Table 3 scores the matcher on the Middlebury
+motorcycle against stock SGBM; table 4 sets the coarse-to-fine option beside the default.
 """
 
 from __future__ import annotations
