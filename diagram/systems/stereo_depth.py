@@ -395,7 +395,7 @@ def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np
     sr = block_sum(r)
     better = candidate & (zero_mean(product_sum(r, r), sr, sr) < start_cost)
     out = disparity.astype(np.float32, copy=True)
-    out[box][better] = d[better]
+    np.copyto(out[box], d, where=better)
     return out
 
 
