@@ -33,7 +33,8 @@ def camera_intrinsics(stereo: StereoConfig) -> CameraIntrinsics:
 
 RENDERERS = ("vtk", "gl")
 """The stereo cameras' render engines: "vtk" (RenderEngineVtk, the scene's own, headless) or
-"gl" (RenderEngineGl, about twice as fast here; it needs an X display, e.g. Xvfb)."""
+"gl" (RenderEngineGl: it needs an X display, e.g. Xvfb; on this machine's software GL it is
+faster for depth images only, benchmarks/bench_stereo.py table 2b)."""
 
 
 def default_renderer() -> str:
