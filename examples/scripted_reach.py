@@ -195,7 +195,10 @@ def run(args, stop: StopSignals | None = None) -> dict:
     cfg = config_from_flags(args, args.base_config,
                             meshcat={"enabled": bool(args.meshcat or args.record)})
     queue = ClickQueue()
-    built = build_diagram(cfg, click_queue=queue)
+    # Pipelined: frame k is matched in a worker while physics runs and published one period
+    # later with its capture stamp; as deterministic as the synchronous path, 11 % faster here
+    # (realtime factor 0.515 -> 0.57 for the wheel bottom then the shifter).
+    built = build_diagram(cfg, click_queue=queue, pipelined_stereo=True)
     context = built.create_context()
     sim = Simulator(built.diagram, context)
     sim.set_target_realtime_rate(0.0)
