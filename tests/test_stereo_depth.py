@@ -32,8 +32,10 @@ def _texture(h: int, w: int, seed: int = 1) -> np.ndarray:
     return np.repeat(grey[:, :, None], 3, axis=2)
 
 
+@pytest.mark.parametrize("options", [{"mode": "sgbm3way"}, {"coarse_to_fine": True}],
+                         ids=["full", "coarse_to_fine"])
 @pytest.mark.parametrize("d", [20.0, 33.5, 47.25])
-def test_synthetic_shifted_plane_recovers_its_disparity_within_a_quarter_pixel(d):
+def test_synthetic_shifted_plane_recovers_its_disparity_within_a_quarter_pixel(d, options):
     h, w = 240, 400
     big = _texture(h, w + 80)
     # Left pixel u sees texture(u); the right camera sees that point at u - d, so right pixel
@@ -42,10 +44,11 @@ def test_synthetic_shifted_plane_recovers_its_disparity_within_a_quarter_pixel(d
     ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
     left = cv2.remap(big, xs, ys, cv2.INTER_CUBIC)
     right = cv2.remap(big, xs + np.float32(d), ys, cv2.INTER_CUBIC)
-    disp = match_stereo(left, right, 64, block_size=5, mode="sgbm3way")
+    disp = match_stereo(left, right, 64, block_size=5, **options)
     inner = disp[10:-10, 80:-10]
     ok = np.abs(inner - d) <= 0.25
-    print(f"d={d}: {ok.mean():.1%} within 0.25 px, {np.isfinite(inner).mean():.1%} valid")
+    print(f"d={d} {options}: {ok.mean():.1%} within 0.25 px, {np.isfinite(inner).mean():.1%} "
+          f"valid")
     assert ok.mean() >= 0.95
 
 
@@ -229,21 +232,6 @@ def test_percentile_equals_numpys_to_the_bit():
                        rng.integers(0, 5, n).astype(np.float32), rng.random(n)):
             for q in (0.0, 20.0, 50.0, 99.9, 100.0):
                 assert percentile(values, q) == float(np.percentile(values, q)), (n, q)
-
-
-@pytest.mark.parametrize("d", [20.0, 33.5, 47.25])
-def test_coarse_to_fine_recovers_a_shifted_planes_disparity_within_a_quarter_pixel(d):
-    h, w = 240, 400
-    big = _texture(h, w + 80)
-    xs = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
-    ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1)
-    left = cv2.remap(big, xs, ys, cv2.INTER_CUBIC)
-    right = cv2.remap(big, xs + np.float32(d), ys, cv2.INTER_CUBIC)
-    disp = match_stereo(left, right, 64, block_size=5, coarse_to_fine=True)
-    inner = disp[10:-10, 80:-10]
-    ok = np.abs(inner - d) <= 0.25
-    print(f"d={d}: {ok.mean():.1%} within 0.25 px, {np.isfinite(inner).mean():.1%} valid")
-    assert ok.mean() >= 0.95
 
 
 def test_coarse_to_fine_cloud_matches_drakes_depth_render_at_640x360():

@@ -111,28 +111,9 @@ class PregraspFeasibility:
         cfg = self._cfg
         t0 = time.perf_counter()
         plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
-        self.plant.SetPositions(plant_context, q_full)
-        ik = InverseKinematics(self.plant, plant_context)
-        q = ik.q()
-        prog = ik.get_mutable_prog()
-        others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
-        if len(others):
-            prog.AddBoundingBoxConstraint(q_full[others], q_full[others], q[others])
-        frame = self._hand if normal is None else self._palm
-        p = np.asarray(p_pregrasp, float)
-        ik.AddPositionConstraint(frame, np.zeros(3), self._base, p - POSITION_TOLERANCE,
-                                 p + POSITION_TOLERANCE)
-        cone = math.radians(cfg.approach_cone_deg)
-        if normal is not None:
-            ik.AddAngleBetweenVectorsConstraint(self._base, -np.asarray(normal, float),
-                                                self._palm, np.array([0.0, 0.0, 1.0]), 0.0, cone)
-        if palm_x is not None:
-            ik.AddAngleBetweenVectorsConstraint(self._base, np.asarray(palm_x, float),
-                                                self._palm, np.array([1.0, 0.0, 0.0]), 0.0, cone)
         q_now = q_full[self._q_idx]
-        prog.AddQuadraticErrorCost(np.eye(len(self._q_idx)), q_now, q[self._q_idx])
-        snopt = self._snopt.solver_id()
-        prog.SetSolverOption(snopt, "Major iterations limit", MAJOR_ITERATIONS)
+        ik, q, prog = self._pose_problem(plant_context, q_full, p_pregrasp, normal, palm_x,
+                                         q_now)
         # Kinematics alone first (cheap): without a pose at all, no collision check is needed.
         reach = self._solve(prog, q, q_full, [q_now, self._q_start])
         if reach is None:
@@ -195,27 +176,8 @@ class PregraspFeasibility:
             exempt = manager.ApplyTransient(
                 CollisionFilterDeclaration().ExcludeBetween(hand, target))
         try:
-            self.plant.SetPositions(plant_context, q_full)
-            ik = InverseKinematics(self.plant, plant_context)
-            q = ik.q()
-            prog = ik.get_mutable_prog()
-            others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
-            if len(others):
-                prog.AddBoundingBoxConstraint(q_full[others], q_full[others], q[others])
-            p = np.asarray(point, float)
-            ik.AddPositionConstraint(self._palm, np.zeros(3), self._base,
-                                     p - POSITION_TOLERANCE, p + POSITION_TOLERANCE)
-            cone = math.radians(cfg.approach_cone_deg)
-            ik.AddAngleBetweenVectorsConstraint(self._base, -np.asarray(normal, float),
-                                                self._palm, np.array([0.0, 0.0, 1.0]), 0.0, cone)
-            if palm_x is not None:
-                ik.AddAngleBetweenVectorsConstraint(self._base, np.asarray(palm_x, float),
-                                                    self._palm, np.array([1.0, 0.0, 0.0]),
-                                                    0.0, cone)
-            prog.AddQuadraticErrorCost(np.eye(len(self._q_idx)), q_pregrasp[self._q_idx],
-                                       q[self._q_idx])
-            prog.SetSolverOption(self._snopt.solver_id(), "Major iterations limit",
-                                 MAJOR_ITERATIONS)
+            ik, q, prog = self._pose_problem(plant_context, q_full, point, normal, palm_x,
+                                             q_pregrasp[self._q_idx])
             reach = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
                                                   q_full[self._q_idx], self._q_start])
             if reach is None:
@@ -235,6 +197,35 @@ class PregraspFeasibility:
         finally:
             if exempt is not None:
                 manager.RemoveDeclaration(exempt)
+
+    def _pose_problem(self, plant_context, q_full, point, normal, palm_x, q_near):
+        """(ik, q, prog): the palm (r_hand when ``normal`` is None) within POSITION_TOLERANCE of
+        ``point``, its axis within the cone of −normal (and x of palm_x), the other joints
+        where they are in ``q_full``, the arm joints drawn towards ``q_near``; SNOPT's major
+        iterations bounded."""
+        self.plant.SetPositions(plant_context, q_full)
+        ik = InverseKinematics(self.plant, plant_context)
+        q = ik.q()
+        prog = ik.get_mutable_prog()
+        others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
+        if len(others):
+            prog.AddBoundingBoxConstraint(q_full[others], q_full[others], q[others])
+        frame = self._hand if normal is None else self._palm
+        p = np.asarray(point, float)
+        ik.AddPositionConstraint(frame, np.zeros(3), self._base, p - POSITION_TOLERANCE,
+                                 p + POSITION_TOLERANCE)
+        cone = math.radians(self._cfg.approach_cone_deg)
+        if normal is not None:
+            ik.AddAngleBetweenVectorsConstraint(self._base, -np.asarray(normal, float),
+                                                self._palm, np.array([0.0, 0.0, 1.0]), 0.0, cone)
+        if palm_x is not None:
+            ik.AddAngleBetweenVectorsConstraint(self._base, np.asarray(palm_x, float),
+                                                self._palm, np.array([1.0, 0.0, 0.0]), 0.0, cone)
+        prog.AddQuadraticErrorCost(np.eye(len(self._q_idx)), np.asarray(q_near, float),
+                                   q[self._q_idx])
+        prog.SetSolverOption(self._snopt.solver_id(), "Major iterations limit",
+                             MAJOR_ITERATIONS)
+        return ik, q, prog
 
     def _where(self, normal, palm_x) -> str:
         if normal is None:
