@@ -49,6 +49,7 @@ class ClickQueue:
         if maxlen < 1:
             raise ValueError(f"maxlen={maxlen!r} must be >= 1")
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
         self._items: list[ClickTicket] = []
         self._received = 0
         self._maxlen = maxlen
@@ -64,6 +65,7 @@ class ClickQueue:
             ticket = ClickTicket(click, self._received)
             dropped = self._items.pop(0) if len(self._items) >= self._maxlen else None
             self._items.append(ticket)
+            self._arrived.notify_all()
         if dropped is not None:
             dropped.resolve({"accepted": False, "seq": None,
                              "reason": f"dropped: more than maxlen={self._maxlen} clicks "
@@ -91,6 +93,13 @@ class ClickQueue:
         """The number of the oldest queued click, None when the queue is empty."""
         with self._lock:
             return self._items[0].index if self._items else None
+
+    def wait_received(self, count: int, timeout: float) -> bool:
+        """Blocks until more than ``count`` clicks have been received in all, or for
+        ``timeout`` s; whether they have (a consumer with nothing to do waits here for the
+        next click instead of polling)."""
+        with self._arrived:
+            return self._arrived.wait_for(lambda: self._received > count, timeout)
 
     @property
     def received(self) -> int:

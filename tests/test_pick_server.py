@@ -184,11 +184,16 @@ class StereoSim:
             self.simulator.AdvanceTo(self.time + PERIOD)
 
     def run_until(self, done, deadline_s: float = 30.0) -> bool:
-        """Step until ``done()`` or a deadline (the HTTP threads run between the steps)."""
+        """Step until ``done()`` or a deadline (the HTTP threads run between the steps). With no
+        click queued the loop waits for one (at most a period of wall time) before it steps:
+        stepping flat out while a loaded browser is slow to send its click published hundreds
+        of frames and the consumer had forgotten the clicked one (CI, load 4)."""
         deadline = time.monotonic() + deadline_s
         while time.monotonic() < deadline:
             if done():
                 return True
+            if not self.queue.pending(self.consumer.taken):
+                self.queue.wait_received(self.queue.received, PERIOD)
             self.step()
         return done()
 
@@ -2141,3 +2146,20 @@ def test_the_loops_rates_are_frames_and_simulated_seconds_per_wall_second():
     assert rates["realtime_factor"] == pytest.approx(0.8)
     assert rates["stereo_hz"] == pytest.approx(2.0, abs=0.25)
     assert RATE_WINDOW <= rates["window_s"] <= RATE_WINDOW + 0.25
+
+
+def test_click_queue_wait_received_returns_once_a_click_is_in_and_not_before():
+    """The consumer's wait: True at once for a click already received, True when another
+    thread puts one while it waits, False when none comes within the timeout (0 s here)."""
+    queue = ClickQueue()
+    assert queue.wait_received(0, 0.0) is False
+    click = Click(u=1.0, v=2.0, image_stamp=0.1, source="test")
+    queue.put(click)
+    assert queue.wait_received(0, 0.0) is True
+    assert queue.wait_received(1, 0.0) is False
+    woke = []
+    waiter = threading.Thread(target=lambda: woke.append(queue.wait_received(1, 30.0)))
+    waiter.start()
+    queue.put(click)           # wakes the waiter (or it finds the click when it starts)
+    waiter.join(30.0)
+    assert woke == [True] and queue.received == 2
