@@ -30,6 +30,9 @@ class ArmContactStats:
     run_max_force: float = 0.0
     run_depth_pair: tuple = ()
 
+    def __deepcopy__(self, memo):
+        return self                # immutable (numbers and tuples of names): copies may share it
+
     def to_dict(self) -> dict:
         return {"goal_seq": self.goal_seq, "goal_max_depth": self.goal_max_depth,
                 "goal_max_force": self.goal_max_force, "goal_depth_pair": list(

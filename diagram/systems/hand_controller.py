@@ -45,6 +45,9 @@ class _Hand:
     touch_since: float | None = None
     lost_since: float | None = None
 
+    def __deepcopy__(self, memo):
+        return self                # immutable all the way down: a Context copy may share it
+
 
 class HandController(LeafSystem):
     """Position commands for the hand's actuated finger joint.
