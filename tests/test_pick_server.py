@@ -1264,18 +1264,24 @@ def browser():
         chromium.close()
 
 
-@pytest.fixture
-def page(browser):
-    context = browser.new_context(viewport={"width": 1400, "height": 1300})
-    tab = context.new_page()
-    tab.set_default_timeout(20_000)
+def new_tab(browser, width: int, height: int, timeout_ms: int):
+    """A page in a fresh browser context whose ``errors`` list collects its script errors and
+    console errors."""
+    tab = browser.new_context(viewport={"width": width, "height": height}).new_page()
+    tab.set_default_timeout(timeout_ms)
     errors: list[str] = []
     tab.on("pageerror", lambda error: errors.append(f"page error: {error}"))
     tab.on("console", lambda m: errors.append(f"console {m.type}: {m.text}")
            if m.type == "error" else None)
     tab.errors = errors
+    return tab
+
+
+@pytest.fixture
+def page(browser):
+    tab = new_tab(browser, 1400, 1300, 20_000)
     yield tab
-    context.close()
+    tab.context.close()
 
 
 def open_page(page, url: str, preview: bool = True, view_fps: int | None = 0) -> None:
@@ -1995,13 +2001,8 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
     app = RunningExample()
     app.wait_for_frame()
     t_start = time.monotonic()
-    context = browser.new_context(viewport={"width": 1280, "height": 720})
-    page = context.new_page()
-    page.set_default_timeout(60_000)
-    errors: list[str] = []
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    page.on("console", lambda m: errors.append(f"console {m.type}: {m.text}")
-            if m.type == "error" else None)
+    page = new_tab(browser, 1280, 720, 60_000)
+    errors = page.errors
     clicks: list[dict] = []
     page.on("request", lambda r: clicks.append(r.post_data_json)
             if r.url.endswith("/api/click") else None)
@@ -2129,7 +2130,7 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
             assert box["y"] + box["height"] <= 720, selector
         assert errors == []
     finally:
-        context.close()
+        page.context.close()
         output = app.stop()
     assert "Traceback" not in output, output[-3000:]
 
