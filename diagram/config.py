@@ -98,6 +98,10 @@ class StereoConfig:
     queue: int = 0                      # real-time mode: captures that may wait while one is
                                         # matched (0: drop while the matcher is busy; 1: one
                                         # waits, so the matcher never idles)
+    capture_when_free: bool = True      # real-time mode: a period tick dropped because the
+                                        # matcher was busy is made up at the first poll tick
+                                        # the matcher is free (a triggered camera: the stamp
+                                        # is that tick), not at the next period tick
     min_rate_hz: float = 2.0            # real-time mode: a late capture is still made when
                                         # the last one is 1/min_rate_hz old (the operator's
                                         # view never freezes; 0 = drop every late capture)

@@ -70,10 +70,11 @@ def _start(built, clock: WallClock | None = None):
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.parametrize("when_free", [True, False], ids=["capture-when-free", "period-grid"])
 def test_real_time_mode_under_a_slow_matcher_drops_frames_keeps_capture_stamps_and_a_click_resolves(
-        monkeypatch):
+        monkeypatch, when_free):
     _slow_matcher(monkeypatch)
-    cfg = full_config(stereo=SMALL)
+    cfg = full_config(stereo={**SMALL, "capture_when_free": when_free})
     clock = WallClock(cfg.realtime)
     built = build_diagram(cfg, pipelined_stereo=True, wall_clock=clock)
     stereo, selector = built.systems["stereo"], built.systems["selector"]
@@ -86,16 +87,25 @@ def test_real_time_mode_under_a_slow_matcher_drops_frames_keeps_capture_stamps_a
         ticks = round(3.0 / period) - 1      # the one at 3.0 s fires at the next advance
         print(f"real time, matcher >= {SLOW_MATCH} s: {stats}, clock {clock.stats}, "
               f"{len(seen)} frames seen")
-        # The simulation did not wait for the matcher: every capture tick was either a
-        # capture or a counted drop, and most were drops.
-        assert stats.captured - 1 + stats.dropped == ticks
+        # The simulation did not wait for the matcher: most capture ticks were counted drops
+        # (on the period grid, every tick was a capture or a drop).
         assert stats.dropped_busy >= ticks // 2
+        if not when_free:
+            assert stats.captured - 1 + stats.dropped == ticks
         assert 2 <= stats.published <= stats.captured
-        # Stamps stay capture stamps: on the capture grid, before the frame was seen.
-        for seen_at, frame in seen[1:]:
-            stamp = frame.cloud.header.stamp
-            assert abs(stamp / period - round(stamp / period)) < 1e-6
+        # Stamps stay capture stamps, seen after they were taken: on the period grid, or
+        # (capture when free) on the poll grid, each a period or more after the last.
+        grid = period if not when_free else cfg.stereo.poll_period
+        stamps = [frame.cloud.header.stamp for _, frame in seen]
+        for (seen_at, _), stamp in zip(seen[1:], stamps[1:], strict=True):
+            assert abs(stamp / grid - round(stamp / grid)) < 1e-6
             assert stamp < seen_at
+        assert min(np.diff(stamps)) >= period - 1e-9
+        if when_free:
+            # Made up as soon as the matcher was free: captures come a match apart (the
+            # matcher takes SLOW_MATCH of wall time, the simulation keeps pace with it), not
+            # rounded up to the next period tick; some stamp is off the period grid.
+            assert any(abs(s / period - round(s / period)) > 1e-6 for s in stamps[1:])
         # A click on the latest image resolves in that very cloud.
         _, frame = seen[-1]
         X_WC = frame.X_WC

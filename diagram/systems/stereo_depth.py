@@ -690,7 +690,10 @@ class StereoDepthRenderer(LeafSystem):
     the capture: the one other datum from outside the Context; with ``queue`` = 1, when one
     capture already waits behind it) or when the gate says late (unless the last capture is
     1/``min_rate_hz`` old); a finished match is published at the next ``poll_period`` tick
-    instead of a period later.
+    instead of a period later. With ``capture_when_free`` a tick dropped because the matcher
+    was busy is made up at the first poll tick the matcher is free (as a camera triggered by
+    its pipeline: stamped with that tick, never nearer than 1/rate_hz to the last capture),
+    so the matcher does not idle until the next period tick.
     Unconnected, nothing is dropped and the results depend only on the Context.
     """
 
@@ -889,15 +892,28 @@ class StereoDepthRenderer(LeafSystem):
         stats: StereoStats = self._current(state, self._stats_index)
         if self._gate_port.HasValue(context):        # real-time mode: drop, never wait
             pending, stats = self._publish_finished(state, stats)
+            if self._pipelined and self._cfg.capture_when_free and (
+                    context.get_time() - stats.last_capture < 1.0 / self._cfg.rate_hz - 1e-9):
+                return EventStatus.DidNothing()      # made up off the grid: the poll captures
             if len(pending) > self._cfg.queue:
                 self._count(state, stats, dropped_busy=1)
                 return EventStatus.Succeeded()
-            min_rate = self._cfg.min_rate_hz
-            overdue = min_rate > 0 and (
-                context.get_time() - stats.last_capture >= 1.0 / min_rate - 1e-9)
-            if self._gate_port.Eval(context)[0] > 0.5 and not overdue:
+            if self._late(context, stats):
                 self._count(state, stats, dropped_late=1)
                 return EventStatus.Succeeded()
+        self._capture_frame(context, state, stats, pending)
+        return EventStatus.Succeeded()
+
+    def _late(self, context, stats: StereoStats) -> bool:
+        """Real-time mode: the gate says the simulation is behind the wall clock, and the last
+        capture is not yet 1/min_rate_hz old."""
+        min_rate = self._cfg.min_rate_hz
+        overdue = min_rate > 0 and (
+            context.get_time() - stats.last_capture >= 1.0 / min_rate - 1e-9)
+        return self._gate_port.Eval(context)[0] > 0.5 and not overdue
+
+    def _capture_frame(self, context, state, stats: StereoStats, pending: tuple) -> None:
+        """Captures now: matched at once, or submitted to the worker (pipelined)."""
         index = stats.captured
         left, right, X_WC, render_s, render_cpu = self._capture(context, state)
         stamp = context.get_time()
@@ -908,7 +924,7 @@ class StereoDepthRenderer(LeafSystem):
             frame = compute_frame(index, stamp, left, right, X_WC, self._k, self._cfg, render_s,
                                   self._noise, render_cpu_s=render_cpu)
             self._publish(state, stats, frame)
-            return EventStatus.Succeeded()
+            return
         future = self._executor.submit(compute_frame, index, stamp, left, right, X_WC, self._k,
                                        self._cfg, render_s, self._noise,
                                        render_cpu_s=render_cpu)
@@ -918,17 +934,24 @@ class StereoDepthRenderer(LeafSystem):
             pending = ()
         state.get_mutable_abstract_state(self._pending_index).set_value(
             (*pending, _Pending(future, index)))
-        return EventStatus.Succeeded()
 
     def _poll(self, context, state):
-        """Real-time mode: a finished match is published at once (pipelined only)."""
+        """Real-time mode: a finished match is published at once (pipelined only); with
+        capture_when_free, a capture owed since a dropped period tick is made as soon as the
+        matcher is free."""
         if not self._gate_port.HasValue(context):
             return EventStatus.DidNothing()
         pending: tuple = self._current(state, self._pending_index)
-        if not (pending and pending[0].future.done()):
-            return EventStatus.DidNothing()
-        self._publish_finished(state, self._current(state, self._stats_index))
-        return EventStatus.Succeeded()
+        stats: StereoStats = self._current(state, self._stats_index)
+        done = bool(pending and pending[0].future.done())
+        if done:
+            pending, stats = self._publish_finished(state, stats)
+        owed = (self._cfg.capture_when_free and not pending
+                and context.get_time() - stats.last_capture >= 1.0 / self._cfg.rate_hz - 1e-9
+                and not self._late(context, stats))
+        if owed:
+            self._capture_frame(context, state, stats, pending)
+        return EventStatus.Succeeded() if done or owed else EventStatus.DidNothing()
 
     # ------------------------------------------------------------------ outputs
     @staticmethod
