@@ -1,6 +1,7 @@
 """Whole-diagram speed: the interactive loop in real-time mode (per renderer, idle or with the arm
 moving between three targets, with the pick page open in Chromium or not), with its achieved
-stereo rate, dropped frames, click-to-goal latency and the CPU split per thread; then the
+stereo rate, dropped frames, click-to-goal latency and the CPU split per thread, and each row's
+CPU budget (what one frame costs, what the rest leaves it, the rate that allows); then the
 deterministic loop at three resolutions.
 
     python -m benchmarks.bench_realtime [--quick] [--seconds S] [--renderers vtk,gl]
@@ -24,6 +25,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -218,14 +220,20 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     thread = threading.Thread(target=client, daemon=True) if moving else None
     if thread is not None:
         thread.start()
-    goal_times: list[float] = []                    # simulated times the goal changed
+    # Each goal message the integrator handled: taken (its simulated goal_time) or refused
+    # before moving (the feasibility check; the old goal kept, so its time is the chunk's end,
+    # up to 0.05 simulated s late).
+    handled: list[tuple[float, str]] = []           # (simulated time, "" or refusal reason)
     last_seq = reach.status_output_port().Eval(rc).goal_seq
     start = context.get_time()
     while context.get_time() < start + seconds - 1e-9:
         advance(context.get_time() + 0.05)
         status = reach.status_output_port().Eval(rc)
-        if status.goal_seq != last_seq and status.goal_time is not None:
-            goal_times.append(status.goal_time)
+        if status.goal_seq != last_seq:
+            if status.rejected:
+                handled.append((context.get_time(), status.reason))
+            elif status.goal_time is not None:
+                handled.append((status.goal_time, ""))
             last_seq = status.goal_seq
     wall = time.perf_counter() - wall0
     sim_s = context.get_time() - sim0
@@ -266,17 +274,32 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     # Click to goal: POST to the integrator taking the goal (its simulated goal_time, mapped
     # to wall time through the loop's chunk samples): the first goal after each accepted POST.
     walls, sims = np.array([s[0] for s in samples]), np.array([s[1] for s in samples])
-    goal_walls = [float(np.interp(t, sims, walls)) for t in goal_times]
-    latency = []
-    for c in clicks:
-        later = [w for w in goal_walls if w >= c["posted"] - 0.06]   # within one chunk's error
-        if c["accepted"] and later:
-            latency.append(later[0] - c["posted"])
+    events = [(float(np.interp(t, sims, walls)), why) for t, why in handled]
+    latency, refused, unseen = [], [], 0
+    nexts = [c["posted"] for c in clicks[1:]] + [math.inf]
+    for c, after in zip(clicks, nexts[:len(clicks)], strict=True):
+        if not c["accepted"]:
+            continue
+        # This click's goal: the first handled after its POST (within one chunk's error) and
+        # before the next click's.
+        mine = [(w, why) for w, why in events if c["posted"] - 0.06 <= w < after - 0.06]
+        if not mine:
+            unseen += 1                 # e.g. posted at the window's end
+        elif mine[0][1]:
+            refused.append(mine[0][1])
+        else:
+            latency.append(mine[0][0] - c["posted"])
+    # The CPU one stereo frame costs: its render (the rendered frames' own render CPU, over
+    # the frames rendered) and its matching (the match group's CPU over the frames matched).
+    frames = stats1.published - stats0.published
+    rendered = stats1.rendered - stats0.rendered
     return {"renderer": renderer, "moving": moving, "page": page, "sim_s": sim_s,
             "wall_s": wall, "rtf": sim_s / wall,
-            "frames": stats1.published - stats0.published,
+            "frames": frames,
             "captured": stats1.captured - stats0.captured,
-            "rendered": stats1.rendered - stats0.rendered,
+            "rendered": rendered,
+            "render_ms_per_frame": 1000 * split["render"] / rendered if rendered else None,
+            "match_ms_per_frame": 1000 * split["match"] / frames if frames else None,
             "busy": stats1.dropped_busy - stats0.dropped_busy,
             "late": stats1.dropped_late - stats0.dropped_late, "slips": clock.stats["slips"],
             "cpu": {g: v / sim_s for g, v in split.items()},
@@ -284,6 +307,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
                                                 if not c["accepted"]],
             "answered_ms": [1000 * (c["answered"] - c["posted"]) for c in clicks],
             "to_goal_ms": [1000 * x for x in latency],
+            "refused": refused, "unseen": unseen,
             "cv_threads": cv2.getNumThreads()}
 
 
@@ -329,7 +353,7 @@ def _case_in_subprocess(case: dict, display: str | None) -> dict:
 
 def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> None:
     xvfb = _Xvfb() if "gl" in renderers else None
-    rows, latency_rows = [], []
+    rows, latency_rows, budget_rows, refusals = [], [], [], []
     try:
         for renderer in renderers:
             if renderer == "gl" and (xvfb is None or xvfb.display is None):
@@ -351,6 +375,7 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
                                  f"{r['late']}", f"{r['slips']}",
                                  *(f"{c[g] * 1000:.0f}" for g in (
                                      "main", "render", "match", "page", "browser", "rest"))])
+                    budget_rows.append(_budget_row(r))
                     if moving:
                         lat, ans = r["to_goal_ms"], r["answered_ms"]
                         latency_rows.append([
@@ -359,7 +384,9 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
                             f"{np.median(lat):.0f}" if lat else "-",
                             f"{np.max(lat):.0f}" if lat else "-",
                             f"{len(r['rejected'])}" + (f" {r['rejected']}"
-                                                       if r["rejected"] else "")])
+                                                       if r["rejected"] else ""),
+                            f"{len(r['refused'])}", f"{r['unseen']}"])
+                        refusals.extend(r["refused"])
     finally:
         if xvfb is not None:
             xvfb.close()
@@ -384,16 +411,53 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
             "dashboard. Targets: RTF >= 0.95 with stereo >= 5 Hz (vtk) / >= 8 Hz (gl), page "
             "open, arm moving.",
         ])
+    print_table(
+        "Table 1b. The CPU budget of each row (ms of CPU; 2 cores give 2000 ms per wall second, "
+        "2000 / RTF per simulated second)",
+        ["renderer", "arm", "page", "render/frame", "match/frame", "others/s", "left/s",
+         "ceiling Hz", "stereo Hz", "target Hz", "target needs/s"], budget_rows, left=3, notes=[
+            "render/frame = render CPU per rendered pair; match/frame = matching CPU per "
+            "published frame; others = main + page + browser + rest per simulated s;",
+            "left = 2000 / RTF - others: what stereo could have had; ceiling = left / the "
+            "mean frame cost (render weighted by the share of captures rendered, + match);",
+            "target needs = others + target Hz x (render + match) per frame, arm moving (every "
+            "capture rendered): above 2000 / RTF the target cannot be met at these costs.",
+        ])
     if latency_rows:
         print_table(
             "Table 2. Click to goal in real-time mode (wall ms)",
             ["renderer", "page", "clicks", "POST answered", "to goal median", "to goal worst",
-             "rejected"], latency_rows, left=2, notes=[
+             "rejected", "refused", "unseen"], latency_rows, left=2, notes=[
                 "POST answered = POST /api/click to its answer (the selector resolved it); to "
                 "goal = POST to the integrator taking the goal (its simulated goal_time, mapped "
                 "to wall",
-                "time through the loop's chunks). Target: <= 100 ms.",
+                "time through the loop's chunks), over the goals taken. Target: <= 100 ms. "
+                "rejected = by the selector; refused = before moving, by the",
+                "integrator's feasibility check (the old goal kept); unseen = no goal handled "
+                "before the next click or the window's end.",
+                *(f"refused: {why}" for why in dict.fromkeys(refusals)),
             ])
+
+
+TARGET_HZ = {"vtk": 5.0, "gl": 8.0}
+
+
+def _budget_row(r: dict) -> list[str]:
+    """Table 1b's row for one live case."""
+    c = {g: v * 1000 for g, v in r["cpu"].items()}
+    others = c["main"] + c["page"] + c["browser"] + c["rest"]
+    capacity = 2000.0 / r["rtf"]
+    render, match = r["render_ms_per_frame"], r["match_ms_per_frame"]
+    share = r["rendered"] / r["captured"] if r["captured"] else 0.0
+    mean = (render or 0.0) * share + (match or 0.0)
+    target = TARGET_HZ.get(r["renderer"], 5.0)
+    full = (render or 0.0) + (match or 0.0)
+    return [r["renderer"], "moving" if r["moving"] else "idle", "open" if r["page"] else "-",
+            f"{render:.0f}" if render else "-", f"{match:.0f}" if match else "-",
+            f"{others:.0f}", f"{capacity - others:.0f}",
+            f"{(capacity - others) / mean:.1f}" if mean > 0 else "-",
+            f"{r['frames'] / r['sim_s']:.1f}", f"{target:g}",
+            f"{others + target * full:.0f}" if render and match else "-"]
 
 
 def _deterministic_run(cfg, seconds: float, *, pipelined: bool) -> dict:
