@@ -245,6 +245,37 @@ def test_arrow_ghost_and_palm_frame_are_drawn_where_the_reach_status_says(meshca
     assert np.linalg.norm(palms[1] - palms[0]) > 0.01
 
 
+def test_periodic_draws_send_meshcat_only_what_changed(meshcat):
+    built, context, sim = build(meshcat)
+    markers = built.systems["markers"]
+    mc = markers.GetMyContextFromRoot(context)
+    path = markers.path
+    sim.AdvanceTo(0.06)                     # the first periodic draw: everything
+    first = markers.last_sent(mc)
+    assert first >= 10
+    # No goal, the arm held still (it settles onto its PD hold in the first 0.4 s, the trail
+    # growing): nothing changes, nothing is sent.
+    for t in (1.0, 1.5):
+        sim.AdvanceTo(t)
+        assert markers.last_sent(mc) == 0
+    assert not shown(meshcat, path("goal"))
+    # A goal: the periodic draws alone (no ForcedPublish) show it where it is, and move the
+    # palm frame with the hand.
+    give_goal(built, context)
+    sim.AdvanceTo(1.8)
+    assert markers.last_sent(mc) > 0
+    X_WP = built.plant.GetFrameByName("pelvis").CalcPoseInWorld(
+        built.plant.GetMyContextFromRoot(context))
+    assert shown(meshcat, path("goal"))
+    np.testing.assert_allclose(world_matrix(meshcat, path("goal"))[:3, 3],
+                               X_WP.multiply(GOAL), atol=1e-6)
+    X_W_palm = built.plant.GetFrameByName("r_palm").CalcPoseInWorld(
+        built.plant.GetMyContextFromRoot(context))
+    # The palm frame as of the last draw (at most a publish period old), within 1 cm.
+    np.testing.assert_allclose(world_matrix(meshcat, path("palm_frame"))[:3, 3],
+                               X_W_palm.translation(), atol=0.01)
+
+
 def test_position_only_reach_shows_the_palm_frame_but_no_approach(meshcat):
     built, context, sim = build(meshcat, approach="none")
     path = built.systems["markers"].path

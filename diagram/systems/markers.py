@@ -67,6 +67,49 @@ def _rgba(color: tuple, alpha: float = 1.0) -> Rgba:
     return Rgba(*color, alpha)
 
 
+SENT_DECIMALS = 6     # a transform or line within 1e-6 (m, rotation entries) of what Meshcat
+                      # was last sent is not sent again
+
+
+class _Commands:
+    """Meshcat commands collected for one draw, each under a key (kind, path) with a value to
+    compare: ``send`` issues those whose value differs from ``sent`` (all when ``sent`` is
+    None) and returns the values now in Meshcat."""
+
+    def __init__(self) -> None:
+        self._items: dict[tuple, tuple] = {}
+
+    def line(self, path: str, points: np.ndarray, width: float, rgba: Rgba) -> None:
+        points = np.asarray(points, float)
+        value = (np.round(points, SENT_DECIMALS).tobytes(), points.shape, width,
+                 (rgba.r(), rgba.g(), rgba.b(), rgba.a()))
+        self._items[("line", path)] = (value, lambda m: m.SetLine(path, points, width, rgba))
+
+    def transform(self, path: str, X) -> None:
+        M = X.GetAsMatrix4() if isinstance(X, RigidTransform) else np.asarray(X, float)
+        self._items[("transform", path)] = (
+            np.round(M, SENT_DECIMALS).tobytes(), lambda m: m.SetTransform(path, M))
+
+    def visible(self, path: str, visible: bool) -> None:
+        visible = bool(visible)
+        self._items[("visible", path)] = (
+            visible, lambda m: m.SetProperty(path, "visible", visible))
+
+    def send(self, meshcat: Meshcat, sent: dict | None) -> tuple[dict, int]:
+        """(the values Meshcat now holds, the number of commands sent)."""
+        now = dict(sent or {})
+        count = 0
+        for key, (value, issue) in self._items.items():
+            if sent is None or sent.get(key, _UNSENT) != value:
+                issue(meshcat)
+                now[key] = value
+                count += 1
+        return now, count
+
+
+_UNSENT = object()
+
+
 class MeshcatMarkers(LeafSystem):
     """Draws the picked point (orange), the reach goal (green), the hand's trail (sky blue) and,
     while there is a goal, the approach: an arrow from the picked point along the approach
@@ -101,8 +144,10 @@ class MeshcatMarkers(LeafSystem):
     vermillion, bluish green and blue (Okabe-Ito) for x, y and z.
 
     The trail is the last TRAIL_POINTS hand positions, sampled every publish period into the
-    Context's abstract state; drawing happens in a periodic publish event, and on
-    ForcedPublish.
+    Context's abstract state. Drawing happens in the same periodic unrestricted update, which
+    sends only the commands whose value changed since it last sent them (what Meshcat holds is
+    kept in the Context beside the trail: without that an idle arm cost the browser some 250
+    unchanged messages a second); ForcedPublish sends every command (and records nothing).
     """
 
     def __init__(self, *, meshcat: Meshcat, plant, publish_period: float = 0.05,
@@ -140,12 +185,14 @@ class MeshcatMarkers(LeafSystem):
         # (seq, simulated time) of the newest approach target seen: its fit is sent to Meshcat
         # in the few publishes after it changes, not at every one.
         self._fit_seen = self.DeclareAbstractState(AbstractValue.Make((0, -1.0)))
+        # What the markers last sent Meshcat, {(kind, path): value} (_Commands.send), and how
+        # many commands the last update sent.
+        self._sent = self.DeclareAbstractState(AbstractValue.Make(({}, 0)))
         self._period = publish_period
         # At t = 0 only the initialization creates the objects; sampling and drawing start one
         # period later.
         self.DeclareInitializationPublishEvent(self._create)
         self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, publish_period, self._sample)
-        self.DeclarePeriodicPublishEvent(publish_period, publish_period, self._draw)
         self.DeclareForcedPublishEvent(self._draw)  # ForcedPublish draws now, as Drake's
         # MeshcatVisualizer does
 
@@ -173,21 +220,35 @@ class MeshcatMarkers(LeafSystem):
         self._plant.SetPositionsAndVelocities(pc, self._state_port.Eval(context))
         return pc
 
+    def last_sent(self, context) -> int:
+        """How many Meshcat commands the last periodic draw sent (the unchanged ones are not)."""
+        return context.get_abstract_state(self._sent).get_value()[1]
+
     def _sample(self, context, state):
-        changed = False
+        """Samples the trail, notes a new fit, and sends Meshcat what changed."""
+        seen = context.get_abstract_state(self._fit_seen).get_value()
         if self._target_port.HasValue(context):
             seq = self._target_port.Eval(context).seq
-            if seq != context.get_abstract_state(self._fit_seen).get_value()[0]:
-                state.get_mutable_abstract_state(self._fit_seen).set_value(
-                    (seq, context.get_time()))
-                changed = True
+            if seq != seen[0]:
+                seen = (seq, context.get_time())
+                state.get_mutable_abstract_state(self._fit_seen).set_value(seen)
         trail = context.get_abstract_state(self._trail).get_value()
         p = self._hand.CalcPoseInWorld(self._plant_context(context)).translation()
-        if len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3:
-            return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
-        state.get_mutable_abstract_state(self._trail).set_value(
-            np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]]))
+        if not (len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3):
+            trail = np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]])
+            state.get_mutable_abstract_state(self._trail).set_value(trail)
+        out = _Commands()
+        self._commands(context, out, trail, seen[1])
+        sent = out.send(self._meshcat, context.get_abstract_state(self._sent).get_value()[0])
+        state.get_mutable_abstract_state(self._sent).set_value(sent)
         return EventStatus.Succeeded()
+
+    def _draw(self, context) -> None:
+        """ForcedPublish: every command sent, whatever Meshcat holds."""
+        out = _Commands()
+        self._commands(context, out, context.get_abstract_state(self._trail).get_value(),
+                       context.get_abstract_state(self._fit_seen).get_value()[1])
+        out.send(self._meshcat, None)
 
     def _create(self, context) -> None:
         m, path = self._meshcat, self.path
@@ -224,25 +285,25 @@ class MeshcatMarkers(LeafSystem):
             m.SetTransform(f"{path}/{axis}",
                            RigidTransform(R, R.multiply([0.0, 0.0, TRIAD_LENGTH / 2])))
 
-    def _draw(self, context) -> None:
-        m, path = self._meshcat, self.path
-        trail = context.get_abstract_state(self._trail).get_value()
+    def _commands(self, context, out: _Commands, trail: np.ndarray, seen: float) -> None:
+        """Every marker's Meshcat command for the Context's inputs, the trail and the fit's
+        time given (the update passes the values it is about to store)."""
+        path = self.path
         if len(trail) >= 2:
-            m.SetLine(path("hand_trail"), trail.T, 2.0, _rgba(SKY_BLUE))
+            out.line(path("hand_trail"), trail.T, 2.0, _rgba(SKY_BLUE))
         buffer = (self._transforms_port.Eval(context)
                   if self._transforms_port.HasValue(context) else None)
         if buffer is not None and self._picked_port.HasValue(context):
             picked = self._picked_port.Eval(context)
             if picked.seq > 0:
-                self._place(path("picked_point"), buffer, picked)
-        seen = context.get_abstract_state(self._fit_seen).get_value()[1]
+                self._place(out, path("picked_point"), buffer, picked)
         fresh = seen < 0 or context.get_time() - seen <= 2 * self._period + 1e-9
         if buffer is not None and self._target_port.HasValue(context) and fresh:
-            self._draw_fit(self._target_port.Eval(context), buffer)
+            self._draw_fit(out, self._target_port.Eval(context), buffer)
         status = (self._status_port.Eval(context)
                   if self._status_port.HasValue(context) else None)
         if self._arm_shapes:
-            self._draw_repelled(context, status)
+            self._draw_repelled(out, context, status)
         X_WP = None
         if buffer is not None and status is not None and status.goal_pelvis is not None:
             # The goal lives in pelvis; place it with the newest pelvis pose tf holds.
@@ -253,73 +314,73 @@ class MeshcatMarkers(LeafSystem):
         palm_path = status.path.get("palm_pelvis") if (status is not None and status.path) else None
         if X_WP is not None and palm_path and len(palm_path) >= 2:
             # The way planned round a local minimum: where the palm goes along it.
-            m.SetLine(path("planned_path"), X_WP.multiply(np.asarray(palm_path, float).T), 3.0,
-                      _rgba(REDDISH_PURPLE))
-            m.SetProperty(path("planned_path"), "visible", True)
+            out.line(path("planned_path"), X_WP.multiply(np.asarray(palm_path, float).T), 3.0,
+                     _rgba(REDDISH_PURPLE))
+            out.visible(path("planned_path"), True)
         else:
-            m.SetProperty(path("planned_path"), "visible", False)
+            out.visible(path("planned_path"), False)
         if X_WP is None:  # no goal (or no pose for it): no goal, approach or palm frame
             for name in ("goal", "approach", "palm_frame"):
-                m.SetProperty(path(name), "visible", False)
+                out.visible(path(name), False)
             return
-        m.SetTransform(path("goal"), RigidTransform(X_WP.multiply(np.array(status.goal_pelvis))))
-        m.SetProperty(path("goal"), "visible", True)
+        out.transform(path("goal"), RigidTransform(X_WP.multiply(np.array(status.goal_pelvis))))
+        out.visible(path("goal"), True)
         X_W_palm = self._palm.CalcPoseInWorld(self._plant_context(context))
-        m.SetTransform(path("palm_frame"), X_W_palm)
-        m.SetProperty(path("palm_frame"), "visible", True)
-        self._draw_approach(status, X_WP, X_W_palm)
+        out.transform(path("palm_frame"), X_W_palm)
+        out.visible(path("palm_frame"), True)
+        self._draw_approach(out, status, X_WP, X_W_palm)
 
-    def _draw_approach(self, status: ReachStatus, X_WP: RigidTransform,
+    def _draw_approach(self, out: _Commands, status: ReachStatus, X_WP: RigidTransform,
                        X_W_palm: RigidTransform) -> None:
-        m, path = self._meshcat, self.path
+        path = self.path
         if status.normal_pelvis is None or status.pregrasp_pelvis is None:  # approach "none"
-            m.SetProperty(path("approach"), "visible", False)
+            out.visible(path("approach"), False)
             return
         p_goal = X_WP.multiply(np.array(status.goal_pelvis))
         p_pre = X_WP.multiply(np.array(status.pregrasp_pelvis))
         n = X_WP.rotation().multiply(np.array(status.normal_pelvis))
         n /= np.linalg.norm(n)
         length = float(np.linalg.norm(p_pre - p_goal))
-        m.SetProperty(path("approach"), "visible", True)
+        out.visible(path("approach"), True)
         # The arrow: origin at the pick, +z along the normal, tip at the standoff.
-        m.SetTransform(path("approach/normal"),
-                       RigidTransform(RotationMatrix.MakeFromOneVector(n, 2), p_goal))
+        out.transform(path("approach/normal"),
+                      RigidTransform(RotationMatrix.MakeFromOneVector(n, 2), p_goal))
         head = min(ARROW_HEAD[0], length / 2)
         shaft = np.diag([1.0, 1.0, max(length - head, 1e-6), 1.0])
         shaft[2, 3] = (length - head) / 2
-        m.SetTransform(path("approach/normal/shaft"), shaft)
+        out.transform(path("approach/normal/shaft"), shaft)
         tip = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, length]).GetAsMatrix4()
         tip[:3, :3] *= head / ARROW_HEAD[0]   # a standoff shorter than two heads: a smaller one
-        m.SetTransform(path("approach/normal/head"), tip)
-        m.SetProperty(path("approach/normal"), "visible", length > 1e-6)
+        out.transform(path("approach/normal/head"), tip)
+        out.visible(path("approach/normal"), length > 1e-6)
         # The ghost: the palm's pose turned the shortest way onto -normal, at the pre-grasp
         # point; as the integrator drives it (roll about the normal left free).
         R_W_palm = X_W_palm.rotation()
         R = align_axis(R_W_palm.col(2), -n).multiply(R_W_palm)
-        m.SetTransform(path("approach/pregrasp"), RigidTransform(R, p_pre))
+        out.transform(path("approach/pregrasp"), RigidTransform(R, p_pre))
 
-    def _draw_repelled(self, context, status: ReachStatus | None) -> None:
+    def _draw_repelled(self, out: _Commands, context, status: ReachStatus | None) -> None:
         """Orange over each arm body the repulsion pushed at the last step."""
-        m, path = self._meshcat, self.path
+        path = self.path
         pushed = {r.split("/")[0] for r in (status.repelled if status is not None else ())}
         pc = self._plant_context(context)
         scale = np.diag([REPELLED_SCALE] * 3 + [1.0])
         for name, (body, shapes) in self._arm_shapes.items():
             visible = name in pushed
-            m.SetProperty(path(f"repelled/{name}"), "visible", visible)
+            out.visible(path(f"repelled/{name}"), visible)
             if not visible:
                 continue
             X_WB = body.EvalPoseInWorld(pc)
             for i, (_, X_BG) in enumerate(shapes):
-                m.SetTransform(path(f"repelled/{name}/{i}"),
-                               X_WB.multiply(X_BG).GetAsMatrix4() @ scale)
+                out.transform(path(f"repelled/{name}/{i}"),
+                              X_WB.multiply(X_BG).GetAsMatrix4() @ scale)
 
-    def _draw_fit(self, target: ApproachTarget, buffer: TransformBuffer) -> None:
+    def _draw_fit(self, out: _Commands, target: ApproachTarget, buffer: TransformBuffer) -> None:
         """The grasp target's fitted shape and grasp frame, placed through tf at its stamp."""
-        m, path = self._meshcat, self.path
+        path = self.path
         fit = target.fit
         if not fit or not fit.get("accepted") or target.seq <= 0:
-            m.SetProperty(path("fit"), "visible", False)
+            out.visible(path("fit"), False)
             return
         try:
             X_WC = buffer.lookup("world", target.header.frame_id, target.header.stamp)
@@ -347,20 +408,21 @@ class MeshcatMarkers(LeafSystem):
                 ring[:, i], ring[:, j] = r * np.cos(angles), r * np.sin(angles)
                 circles.append(c + ring)
         for k, ring in enumerate(circles):
-            m.SetLine(path(f"fit/outline/{k}"), X_WC.multiply(ring.T), 3.0, _rgba(YELLOW))
+            out.line(path(f"fit/outline/{k}"), X_WC.multiply(ring.T), 3.0, _rgba(YELLOW))
         z = -target.normal
         x = target.palm_x if target.palm_x is not None else np.cross(
             z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
         x = x / np.linalg.norm(x)
         R = RotationMatrix(np.column_stack([x, np.cross(z, x), z]))
-        m.SetTransform(path("fit/grasp"), X_WC.multiply(RigidTransform(R, target.point)))
-        m.SetProperty(path("fit"), "visible", True)
+        out.transform(path("fit/grasp"), X_WC.multiply(RigidTransform(R, target.point)))
+        out.visible(path("fit"), True)
 
-    def _place(self, path: str, buffer: TransformBuffer, point: PointStamped) -> None:
+    def _place(self, out: _Commands, path: str, buffer: TransformBuffer,
+               point: PointStamped) -> None:
         """Puts a marker at ``point`` (any frame, its own stamp) in the world, if tf can."""
         try:
             p_W = buffer.transform_point(point, "world").point
         except LookupError:
             return
-        self._meshcat.SetTransform(path, RigidTransform(p_W))
-        self._meshcat.SetProperty(path, "visible", True)
+        out.transform(path, RigidTransform(p_W))
+        out.visible(path, True)
