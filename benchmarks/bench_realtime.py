@@ -68,8 +68,33 @@ def _process_cpu() -> float:
     return (int(fields[11]) + int(fields[12])) / TICK
 
 
-def _process_tree_cpu(root: int) -> float:
-    """CPU seconds of ``root`` and all its descendants (the browser's processes)."""
+BROWSER_PARTS = ("renderer", "gpu", "browser", "driver", "other")
+
+
+def _process_kind(pid: int) -> str:
+    """Which part of the browser a process is: Chromium's page renderer, its GPU process (with
+    --disable-gpu: SwiftShader's software WebGL and the compositor), the browser process, the
+    automation driver (Playwright's node and our Python client: not there for a user), or
+    another helper (network, storage)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return "other"
+    if "--type=renderer" in cmd:
+        return "renderer"
+    if "--type=gpu-process" in cmd:
+        return "gpu"
+    if "--type=" in cmd:
+        return "other"
+    if "chrom" in cmd.split(" ")[0]:
+        return "browser"
+    return "driver"
+
+
+def _process_tree_cpu(root: int) -> dict[str, float]:
+    """CPU seconds of ``root`` and all its descendants (the browser's processes), per
+    BROWSER_PARTS kind."""
     parents: dict[int, int] = {}
     cpu: dict[int, float] = {}
     for pid in os.listdir("/proc"):
@@ -83,10 +108,11 @@ def _process_tree_cpu(root: int) -> float:
         parents[int(pid)] = int(fields[1])
         cpu[int(pid)] = (int(fields[11]) + int(fields[12]) + int(fields[13])
                          + int(fields[14])) / TICK
-    total, stack = 0.0, [root]
+    total = dict.fromkeys(BROWSER_PARTS, 0.0)
+    stack = [root]
     while stack:
         pid = stack.pop()
-        total += cpu.get(pid, 0.0)
+        total[_process_kind(pid)] += cpu.get(pid, 0.0)
         stack.extend(p for p, parent in parents.items() if parent == pid)
     return total
 
@@ -213,7 +239,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             i += 1
             stop.wait(3.5)                          # the next target once this one is reached
 
-    cpu0, browser0 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else 0.0
+    none = dict.fromkeys(BROWSER_PARTS, 0.0)
+    cpu0, browser0 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else none
     total0 = _process_cpu()
     stats0, sim0, wall0 = stereo.stats(sc), context.get_time(), time.perf_counter()
     publish_cpu[0] = render["wall"] = 0.0
@@ -237,7 +264,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             last_seq = status.goal_seq
     wall = time.perf_counter() - wall0
     sim_s = context.get_time() - sim0
-    cpu1, browser1 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else 0.0
+    cpu1, browser1 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else none
     total1 = _process_cpu()
     stats1 = stereo.stats(sc)
     python = {t.native_id: t.name for t in threading.enumerate()}
@@ -265,11 +292,14 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             group = "rest"
         split[group] += used
     # Threads that ended in the window (HTTP connections; with gl, the driver's own) count as page.
-    split["page"] += (total1 - total0) - sum(split.values())
+    ended = (total1 - total0) - sum(split.values())
+    split["page"] += ended
     split["main"] -= render_main + publish_cpu[0]
     split["render"] += render_main
     split["page"] += publish_cpu[0]
-    split["browser"] = browser1 - browser0
+    # A process that ended in the window is missing from browser1: counted as 0 from then.
+    parts = {k: max(0.0, browser1[k] - browser0[k]) for k in BROWSER_PARTS}
+    split["browser"] = sum(parts.values())
 
     # Click to goal: POST to the integrator taking the goal (its simulated goal_time, mapped
     # to wall time through the loop's chunk samples): the first goal after each accepted POST.
@@ -298,7 +328,11 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             "frames": frames,
             "captured": stats1.captured - stats0.captured,
             "rendered": rendered,
-            "render_ms_per_frame": 1000 * split["render"] / rendered if rendered else None,
+            # With gl the driver renders in short-lived threads (counted as page above): here
+            # they count as render.
+            "render_ms_per_frame": 1000 * (split["render"] + (ended if renderer == "gl" else 0.0))
+            / rendered if rendered else None,
+            "ended_cpu": ended / sim_s,
             "match_ms_per_frame": 1000 * split["match"] / frames if frames else None,
             "busy": stats1.dropped_busy - stats0.dropped_busy,
             "late": stats1.dropped_late - stats0.dropped_late, "slips": clock.stats["slips"],
@@ -308,6 +342,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             "answered_ms": [1000 * (c["answered"] - c["posted"]) for c in clicks],
             "to_goal_ms": [1000 * x for x in latency],
             "refused": refused, "unseen": unseen,
+            "browser_parts": {k: v / sim_s for k, v in parts.items()},
             "cv_threads": cv2.getNumThreads()}
 
 
@@ -353,7 +388,7 @@ def _case_in_subprocess(case: dict, display: str | None) -> dict:
 
 def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> None:
     xvfb = _Xvfb() if "gl" in renderers else None
-    rows, latency_rows, budget_rows, refusals = [], [], [], []
+    rows, latency_rows, budget_rows, browser_rows, refusals = [], [], [], [], []
     try:
         for renderer in renderers:
             if renderer == "gl" and (xvfb is None or xvfb.display is None):
@@ -376,6 +411,11 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
                                  *(f"{c[g] * 1000:.0f}" for g in (
                                      "main", "render", "match", "page", "browser", "rest"))])
                     budget_rows.append(_budget_row(r))
+                    if page:
+                        b = r["browser_parts"]
+                        browser_rows.append([renderer, "moving" if moving else "idle",
+                                             *(f"{b[k] * 1000:.0f}" for k in BROWSER_PARTS),
+                                             f"{sum(b.values()) * 1000:.0f}"])
                     if moving:
                         lat, ans = r["to_goal_ms"], r["answered_ms"]
                         latency_rows.append([
@@ -416,13 +456,25 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
         "2000 / RTF per simulated second)",
         ["renderer", "arm", "page", "render/frame", "match/frame", "others/s", "left/s",
          "ceiling Hz", "stereo Hz", "target Hz", "target needs/s"], budget_rows, left=3, notes=[
-            "render/frame = render CPU per rendered pair; match/frame = matching CPU per "
-            "published frame; others = main + page + browser + rest per simulated s;",
+            "render/frame = render CPU per rendered pair (gl: with the driver's short-lived "
+            "threads, table 1's page otherwise); match/frame = matching CPU per published "
+            "frame; others = main + page + browser + rest per simulated s;",
             "left = 2000 / RTF - others: what stereo could have had; ceiling = left / the "
             "mean frame cost (render weighted by the share of captures rendered, + match);",
             "target needs = others + target Hz x (render + match) per frame, arm moving (every "
             "capture rendered): above 2000 / RTF the target cannot be met at these costs.",
         ])
+    if browser_rows:
+        print_table(
+            "Table 1c. The browser's CPU by process (ms per simulated s, page open)",
+            ["renderer", "arm", *BROWSER_PARTS, "total"], browser_rows, left=2, notes=[
+                "renderer = the page's renderer process (its JavaScript: Meshcat's messages, "
+                "the images, the status polls; layout and paint); gpu = the GPU process,",
+                "with --disable-gpu SwiftShader's software WebGL (the 3-D view's draws, at most "
+                "2 a second) and the compositor; browser = Chromium's browser process;",
+                "driver = Playwright's node and its Python client (automation: not there for a "
+                "user); other = Chromium's network and storage helpers.",
+            ])
     if latency_rows:
         print_table(
             "Table 2. Click to goal in real-time mode (wall ms)",
@@ -446,6 +498,8 @@ def _budget_row(r: dict) -> list[str]:
     """Table 1b's row for one live case."""
     c = {g: v * 1000 for g, v in r["cpu"].items()}
     others = c["main"] + c["page"] + c["browser"] + c["rest"]
+    if r["renderer"] == "gl":           # the driver's short-lived threads render (run_case)
+        others -= r["ended_cpu"] * 1000
     capacity = 2000.0 / r["rtf"]
     render, match = r["render_ms_per_frame"], r["match_ms_per_frame"]
     share = r["rendered"] / r["captured"] if r["captured"] else 0.0
