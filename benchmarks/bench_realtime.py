@@ -182,6 +182,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
         url = server.url
         if os.environ.get("BENCH_VIEW_FPS"):   # the page's 3-D view frame cap (pick.js)
             url += f"&view_fps={os.environ['BENCH_VIEW_FPS']}"
+        if os.environ.get("BENCH_VIEW_QUALITY"):   # the 3-D view's renderer (pick.js)
+            url += f"&view_quality={os.environ['BENCH_VIEW_QUALITY']}"
         browser = subprocess.Popen([sys.executable, "-c", _BROWSER, url, CHROMIUM,
                                     *CHROMIUM_ARGS], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, text=True)

@@ -1653,6 +1653,10 @@ def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, cons
         expect(page.locator("#meshcat-note")).to_contain_text("Connected to Meshcat")
         shown = page.evaluate("() => window.pickreach.state.displayedStamp")
         assert shown == pytest.approx(drawn_stamp + 2 * PERIOD)
+        # Headless Chromium with --disable-gpu has software WebGL (SwiftShader): the view draws
+        # without multisampling and shadow maps; the picks below are made in that view.
+        assert page.evaluate(VIEW_RENDERER_JS) == {"quality": "fast", "antialias": False,
+                                                   "shadows": False}
 
         page.locator("#meshcat-pane").scroll_into_view_if_needed()
         u0, v0 = 44, 30
@@ -1702,8 +1706,22 @@ def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, cons
         click = consumer.handled[1][0]
         assert click.u == pytest.approx(u0, abs=0.01) and click.v == pytest.approx(v0, abs=0.01)
         assert click.image_stamp == drawn_stamp
+
+        # ?view_quality=full keeps Meshcat's own renderer (multisampled, shadow maps).
+        open_page(page, server.url + "&view_quality=full", preview=False)
+        expect(page.locator("#meshcat-note")).to_contain_text("Connected to Meshcat")
+        assert page.evaluate(VIEW_RENDERER_JS) == {"quality": "full", "antialias": True,
+                                                   "shadows": True}
         assert server.internal_errors == 0
     assert page.errors == []
+
+
+VIEW_RENDERER_JS = """() => {
+    const r = window.pickreach.state.viewer.renderer;
+    return {quality: window.pickreach.state.viewQuality,
+            antialias: r.getContext().getContextAttributes().antialias,
+            shadows: r.shadowMap.enabled};
+}"""
 
 
 @pytest.mark.timeout(300)

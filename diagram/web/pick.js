@@ -1225,6 +1225,38 @@
     };
   }
 
+  // Where WebGL is a software rasterizer (no GPU: SwiftShader, llvmpipe) the view draws without
+  // Meshcat's 4x multisampling and shadow maps: bench_realtime table 1c measured the browser's
+  // GPU process at 300-360 ms of CPU a second with them, at 2 draws a second. ?view_quality=full
+  // keeps them anyway; ?view_quality=fast drops them on any GPU.
+  const VIEW_QUALITY = new URLSearchParams(window.location.search).get("view_quality") || "auto";
+
+  function softwareWebGL() {
+    try {
+      const gl = document.createElement("canvas").getContext("webgl2")
+        || document.createElement("canvas").getContext("webgl");
+      if (!gl) return false;
+      const info = gl.getExtension("WEBGL_debug_renderer_info");
+      const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+      const lose = gl.getExtension("WEBGL_lose_context");
+      if (lose) lose.loseContext();
+      return /swiftshader|llvmpipe|softpipe|software/i.test(name);
+    } catch (error) {
+      return false;
+    }
+  }
+
+  // The renderer for MeshCat.Viewer: undefined (Meshcat's own) or a cheaper one.
+  function viewRenderer(pane) {
+    const fast = VIEW_QUALITY === "fast" || (VIEW_QUALITY !== "full" && softwareWebGL());
+    state.viewQuality = fast ? "fast" : "full";
+    if (!fast) return undefined;
+    const renderer = new MeshCat.THREE.WebGLRenderer({ antialias: false, alpha: true });
+    renderer.shadowMap.enabled = false;
+    pane.appendChild(renderer.domElement);
+    return renderer;
+  }
+
   function startViewer() {
     const pane = $("meshcat-pane");
     throttleAnimationFrames(VIEW_FPS);
@@ -1233,7 +1265,7 @@
       return;
     }
     try {
-      state.viewer = new MeshCat.Viewer(pane);
+      state.viewer = new MeshCat.Viewer(pane, true, viewRenderer(pane));
     } catch (error) {
       note3d(`The 3-D viewer could not start (is WebGL available?): ${error.message}`);
       return;
