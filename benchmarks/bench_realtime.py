@@ -161,6 +161,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     groups.update({t: "rest" for t in _task_cpu() if t not in groups})
     clock = WallClock(cfg.realtime)
     built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=True, wall_clock=clock)
+    # The render engines' own threads (GL makes llvmpipe's when the diagram adds it).
+    groups.update({t: "render" for t in _task_cpu() if t not in groups})
     server = PickServer(click_queue=built.click_queue, port=0,
                         meshcat_url=meshcat.web_url() if meshcat is not None else None,
                         cloud_path=cfg.meshcat.cloud_path, selector_config=cfg.selector,

@@ -32,6 +32,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from pydrake.math import RigidTransform  # noqa: E402
 from pydrake.systems.analysis import Simulator  # noqa: E402
 
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
@@ -484,9 +485,14 @@ def _render_times_at(renderer: str, width: int, height: int, repeats: int) -> di
     query = query_object(built, context)
     color_cam, depth_cam = render_cameras(cfg.stereo)
     world = built.scene_graph.world_frame_id()
+    # A camera 100 m above the cabin looking up sees nothing: the render's fixed cost (clear,
+    # passes, read-back) without a fragment of the scene.
+    X_empty = RigidTransform([0.0, 0.0, 100.0])
     runs = {"pair": lambda: stereo.render_pair(query),
             "color": lambda: np.array(query.RenderColorImage(color_cam, world, frame.X_WC).data),
-            "depth": lambda: np.array(query.RenderDepthImage(depth_cam, world, frame.X_WC).data)}
+            "depth": lambda: np.array(query.RenderDepthImage(depth_cam, world, frame.X_WC).data),
+            "color_empty": lambda: np.array(
+                query.RenderColorImage(color_cam, world, X_empty).data)}
     times: dict[str, list[float]] = {name: [] for name in runs}
     for r in range(repeats + 2):                        # two warm-up rounds
         for name, run in runs.items():
@@ -537,15 +543,21 @@ def renderer_table(sizes: Sequence[tuple[int, int]], repeats: int,
             t = by_size[size]
             frame = t["pair"] * 1e3 + match_ms.get(size, math.nan)
             rows.append([size, renderer, f"{t['pair'] * 1e3:.1f}", f"{t['color'] * 1e3:.1f}",
-                         f"{t['depth'] * 1e3:.1f}", f"{match_ms.get(size, math.nan):.1f}",
+                         f"{t['color_empty'] * 1e3:.1f}", f"{t['depth'] * 1e3:.1f}",
+                         f"{match_ms.get(size, math.nan):.1f}",
                          f"{frame:.1f}", f"{frame / (vtk_depth * 1e3):.1f}"])
     print_table(
         f"Table 2b. Renderers: the stereo pair, one colour and one depth render (ms, median of "
         f"{repeats} after 2 warm-up rounds), each renderer in its own process",
-        ["size", "renderer", "pair", "colour", "depth", "rest of frame", "frame", "x vtk depth"],
+        ["size", "renderer", "pair", "colour", "colour, empty view", "depth", "rest of frame",
+         "frame", "x vtk depth"],
         rows, left=2, notes=[
             "rest of frame = noise + match + triangulate of the default (sgbm3way) row of table "
             "2; frame = pair + rest; x vtk depth = frame / one VTK depth render.",
+            "colour, empty view = the same camera 100 m above the cabin, looking up at nothing: "
+            "the fixed cost of a colour render (VTK: its FXAA and depth-peeling passes);",
+            "the rest of a colour render is Drake's colour shading per covered pixel in "
+            "software.",
             "gl runs under $DISPLAY or an Xvfb started for it (RenderEngineGl on Mesa's "
             "llvmpipe here); both renderers' clouds have the same accuracy "
             "(docs/architecture.md, Renderers).",
