@@ -71,6 +71,25 @@ def _process_cpu() -> float:
 BROWSER_PARTS = ("renderer", "gpu", "browser", "driver", "other")
 
 
+def _worker_processes_cpu() -> float:
+    """CPU seconds of this process's multiprocessing children (real-time mode's feasibility
+    worker)."""
+    me, total = os.getpid(), 0.0
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read()
+        except OSError:
+            continue
+        if int(fields[1]) == me and b"multiprocessing" in cmd:
+            total += (int(fields[11]) + int(fields[12])) / TICK
+    return total
+
+
 def _process_kind(pid: int) -> str:
     """Which part of the browser a process is: Chromium's page renderer, its GPU process (with
     --disable-gpu: SwiftShader's software WebGL and the compositor), the browser process, the
@@ -245,6 +264,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
 
     none = dict.fromkeys(BROWSER_PARTS, 0.0)
     cpu0, browser0 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else none
+    check0 = _worker_processes_cpu()
     total0 = _process_cpu()
     stats0, sim0, wall0 = stereo.stats(sc), context.get_time(), time.perf_counter()
     publish_cpu[0] = render["wall"] = 0.0
@@ -269,6 +289,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     wall = time.perf_counter() - wall0
     sim_s = context.get_time() - sim0
     cpu1, browser1 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else none
+    check1 = _worker_processes_cpu()
     total1 = _process_cpu()
     stats1 = stereo.stats(sc)
     python = {t.native_id: t.name for t in threading.enumerate()}
@@ -277,7 +298,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
         browser.stdin.close()
         browser.wait(timeout=30)
     server.stop()
-    stereo.close()
+    built.close()
 
     # Render CPU on the simulation thread: the published frames' own timings.
     render_main = render["wall"]
@@ -304,6 +325,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     # A process that ended in the window is missing from browser1: counted as 0 from then.
     parts = {k: max(0.0, browser1[k] - browser0[k]) for k in BROWSER_PARTS}
     split["browser"] = sum(parts.values())
+    split["check"] = check1 - check0
 
     # Click to goal: POST to the integrator taking the goal (its simulated goal_time, mapped
     # to wall time through the loop's chunk samples): the first goal after each accepted POST.
@@ -413,7 +435,8 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
                                  f"{r['rendered']}/{r['captured']}", f"{r['busy']}",
                                  f"{r['late']}", f"{r['slips']}",
                                  *(f"{c[g] * 1000:.0f}" for g in (
-                                     "main", "render", "match", "page", "browser", "rest"))])
+                                     "main", "render", "match", "check", "page", "browser",
+                                     "rest"))])
                     budget_rows.append(_budget_row(r))
                     if page:
                         b = r["browser_parts"]
@@ -438,7 +461,7 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
         f"Table 1. Real-time mode (hmi_reach's loop, 1024x544, {seconds:g} simulated s per row "
         "after a 1 s warm-up" + (f"; stereo {stereo}" if stereo else "") + ")",
         ["renderer", "arm", "page", "RTF", "stereo Hz", "rendered", "busy", "late", "slips",
-         "main", "render", "match", "page", "browser", "rest"], rows, left=3, notes=[
+         "main", "render", "match", "check", "page", "browser", "rest"], rows, left=3, notes=[
             "stereo Hz = frames published per simulated second; rendered = captures rendered "
             "of those made (the others reused the last pair: nothing had moved); busy / late = "
             "captures dropped",
@@ -446,7 +469,7 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
             "the wall clock; slips = times the lost time was given up (> 0.5 s behind);",
             "CPU ms per simulated second: main = simulation thread less render and page work "
             "(physics, control, events), render = render calls' CPU + renderer threads, match = "
-            "stereo worker + OpenCV pool,",
+            "stereo worker + OpenCV pool, check = the feasibility worker's process,",
             "page = HTTP threads + the loop's publishing, browser = all Chromium processes, "
             "rest = Meshcat and the other threads; threads that ended in the window count as "
             "page (with gl that is mostly the GL driver's own short-lived threads).",
@@ -462,7 +485,7 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
          "ceiling Hz", "stereo Hz", "target Hz", "target needs/s"], budget_rows, left=3, notes=[
             "render/frame = render CPU per rendered pair (gl: with the driver's short-lived "
             "threads, table 1's page otherwise); match/frame = matching CPU per published "
-            "frame; others = main + page + browser + rest per simulated s;",
+            "frame; others = main + check + page + browser + rest per simulated s;",
             "left = 2000 / RTF - others: what stereo could have had; ceiling = left / the "
             "mean frame cost (render weighted by the share of captures rendered, + match);",
             "target needs = others + target Hz x (render + match) per frame, arm moving (every "
@@ -501,7 +524,7 @@ TARGET_HZ = {"vtk": 5.0, "gl": 8.0}
 def _budget_row(r: dict) -> list[str]:
     """Table 1b's row for one live case."""
     c = {g: v * 1000 for g, v in r["cpu"].items()}
-    others = c["main"] + c["page"] + c["browser"] + c["rest"]
+    others = c["main"] + c["check"] + c["page"] + c["browser"] + c["rest"]
     if r["renderer"] == "gl":           # the driver's short-lived threads render (run_case)
         others -= r["ended_cpu"] * 1000
     capacity = 2000.0 / r["rtf"]

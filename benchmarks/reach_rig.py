@@ -51,8 +51,10 @@ def reach_config(plant: dict | None = None, **reach) -> Config:
 class Rig:
     """The plant, the store and the integrator, with the goal fixed on the input port."""
 
-    def __init__(self, plant: dict | None = None, **reach) -> None:
-        self.built = build_diagram(reach_config(plant, **reach))
+    def __init__(self, plant: dict | None = None, wall_clock=None, **reach) -> None:
+        """``wall_clock``: real-time mode's (build_diagram), e.g. for the feasibility worker;
+        the rig does not pace the simulation to it."""
+        self.built = build_diagram(reach_config(plant, **reach), wall_clock=wall_clock)
         self.context = self.built.create_context()
         self.sim = Simulator(self.built.diagram, self.context)
         self.reach = self.built.systems["reach"]

@@ -34,7 +34,7 @@ from diagram.scene import (
 from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.cloud_visualizer import CloudVisualizer, cloud_stride_for
 from diagram.systems.contact_monitor import ContactMonitor
-from diagram.systems.feasibility import PregraspFeasibility
+from diagram.systems.feasibility import FeasibilityWorker, PregraspFeasibility
 from diagram.systems.frame_gate import FrameGate, WallClock
 from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.hand_controller import HandController
@@ -77,6 +77,14 @@ class BuiltDiagram:
 
     def subcontext(self, name: str, root_context):
         return self.systems[name].GetMyContextFromRoot(root_context)
+
+    def close(self) -> None:
+        """Ends the worker threads and processes (the stereo matcher's, real-time mode's
+        feasibility checker): the diagram cannot step after."""
+        for name in ("stereo", "reach"):
+            system = self.systems.get(name)
+            if system is not None:
+                system.close()
 
 
 class _DropDiffuseMapNotice(logging.Filter):
@@ -190,8 +198,15 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
                                   hand_parts=HAND_PARTS, clearance=config.reach.path_clearance,
                                   max_checks=config.reach.path_max_checks)
                    if config.reach.path_planning and feasibility is not None else None)
+        # Real-time mode, check_in_worker: the checks run in a process of their own (the
+        # simulation goes on meanwhile).
+        worker = (FeasibilityWorker(config=config, arm_joints=config.reach.joints,
+                                    hand_parts=HAND_PARTS)
+                  if feasibility is not None and wall_clock is not None
+                  and config.reach.check_in_worker else None)
         reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
-            plant=plant, config=config.reach, feasibility=feasibility, planner=planner))
+            plant=plant, config=config.reach, feasibility=feasibility, planner=planner,
+            feasibility_worker=worker))
         builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
         builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
         builder.Connect(plant.get_contact_results_output_port(),

@@ -177,6 +177,11 @@ class ReachConfig:
     # first moves in joint space to that posture, then Jacobian transpose takes over.
     feasibility_check: bool = True
     plan_posture: bool = False
+    # Real-time mode only: run the check in a process of its own (FeasibilityWorker), so that
+    # the simulation never waits for InverseKinematics. Off by default: measured on this
+    # 2-core machine with the page open (bench_realtime), the check then takes 390-815 ms of
+    # wall time against 30-150 ms on the simulation thread, as it shares the saturated cores.
+    check_in_worker: bool = False
     influence_distance: float = 0.06    # m
     safety_distance: float = 0.01       # m
     repulsion_gain: float = 0.0         # m of push per step at safety_distance

@@ -245,6 +245,8 @@ class ReachStatus:
                                             # repulsion at the last step (None: none near)
     repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
     goal_min_clearance: float | None = None  # m, the least of those over the current goal
+    checking: int = 0                       # seq of a goal message whose check is still
+                                            # running (real-time mode's worker), 0: none
     feasibility: dict | None = None         # the plan-before-execute check of the last goal
     path: dict | None = None                # the planned way around a local minimum, if one
                                             # was needed: why, waypoints, checks, seconds

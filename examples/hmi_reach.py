@@ -61,7 +61,8 @@ def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict
             "mode", "phase", "approach", "reason", "control_mode", "anti_windup", "goal_seq",
             "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
             "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
-            "palm_error", "normal_pelvis", "pregrasp_pelvis", "grasp", "palm_x_pelvis")}
+            "palm_error", "normal_pelvis", "pregrasp_pelvis", "grasp", "palm_x_pelvis",
+            "checking")}
         out["arm"]["arrive_tolerance"] = built.config.reach.arrive_tolerance
         # Collision awareness: the least arm-obstacle distance now and over the goal, what the
         # damper acts on, and the way planned around a local minimum (if one was needed).
@@ -296,9 +297,8 @@ def _run(args, stop: StopSignals) -> int:
             publisher.publish(context, new_picks)
     finally:
         server.stop()
+        built.close()
         stereo = built.systems.get("stereo")
-        if stereo is not None:
-            stereo.close()
         wall = time.perf_counter() - wall0
         t = context.get_time() if context is not None else 0.0
         print(f"simulated {t:.2f} s in {wall:.2f} s wall (realtime factor "

@@ -11,6 +11,7 @@ import pytest
 from benchmarks.bench_collision import TARGETS, Watch, _touched
 from benchmarks.reach_rig import Rig
 from diagram.config import RIGHT_ARM_JOINTS
+from diagram.types import OperatorCommand
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -90,6 +91,106 @@ def test_a_target_the_palm_can_reach_but_not_touch_clear_of_the_rim_is_refused_b
     assert "no collision-free touch: a pre-grasp exists" in status.reason
     assert "13 mm" in status.reason            # safety_distance 10 mm + damper_margin 3 mm
     np.testing.assert_array_equal(rig.reach.command(rig.rc), command)
+
+
+def test_the_worker_process_gives_the_verdicts_the_simulation_thread_gives():
+    from diagram.config import Config
+    from diagram.scene import set_start_pose
+    from diagram.systems.feasibility import FeasibilityWorker, PregraspFeasibility
+    from diagram.systems.jacobian_transpose import HAND_PARTS
+
+    config = Config()
+    kwargs = {"config": config, "arm_joints": RIGHT_ARM_JOINTS, "hand_parts": HAND_PARTS}
+    worker = FeasibilityWorker(**kwargs)
+    try:
+        check = PregraspFeasibility(**kwargs)
+        context = check.diagram.CreateDefaultContext()
+        pc = check.plant.GetMyMutableContextFromRoot(context)
+        set_start_pose(check.plant, pc, config)
+        q0 = check.plant.GetPositions(pc)
+        X_PW = check.plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+        verdicts = []
+        for name in ("rim bottom (column, knee)", "dashboard behind the rim, low (rim, column)"):
+            p_W, n_W = TARGETS[name]
+            p, n = X_PW @ p_W, X_PW.rotation() @ n_W
+            args = (q0, p + config.reach.standoff * n, n, None)
+            touched = {"contact_point": p, "target_bodies": [
+                check.plant.GetBodyByName(b).index() for b in _touched(check.plant, pc, p_W)]}
+            here = check.check(context, *args, **touched)
+            there = worker.submit(*args, **touched).result(timeout=120)
+            print(name, here.feasible, here.reason[:60])
+            assert (there.feasible, there.reason, there.tries) == \
+                (here.feasible, here.reason, here.tries)
+            if here.q_arm is None:
+                assert there.q_arm is None
+            else:
+                np.testing.assert_array_equal(there.q_arm, here.q_arm)
+            verdicts.append(here.feasible)
+        assert verdicts == [True, False]         # a goal taken and a goal refused, both alike
+    finally:
+        worker.close()
+
+
+def test_in_real_time_mode_a_goal_is_checked_in_a_worker_while_the_simulation_goes_on():
+    """Real-time mode (a wall clock given) with check_in_worker: the check runs in the
+    FeasibilityWorker's process;
+    the goal check that sees the message only submits it, the simulation goes on (the status
+    says which goal is being checked) and a later goal check takes the verdict. Stop drops a
+    goal still being checked; a dead worker's check is made on the simulation thread."""
+    from diagram.config import RealtimeConfig
+    from diagram.systems.frame_gate import WallClock
+
+    rig = Rig(approach="normal", feasibility_check=True, check_in_worker=True,
+              wall_clock=WallClock(RealtimeConfig()))
+    try:
+        assert rig.reach._worker is not None
+        rig.sim.AdvanceTo(0.1)
+        command = rig.reach.command(rig.rc)
+        p, n = TARGETS["dashboard behind the wheel (rim, hub)"]
+        rig.goal(p, frame="world", normal=n)
+        rig.sim.AdvanceTo(0.12)                 # one goal check (at 0.11) since the message
+        status = rig.status()
+        assert status.checking == 1 and status.goal_seq == 0 and not status.rejected
+        while rig.status().checking and rig.context.get_time() < 5.0:
+            rig.sim.AdvanceTo(rig.context.get_time() + 0.02)
+        status = rig.status()
+        assert status.checking == 0 and status.goal_seq == 1 and status.rejected
+        assert "rejected before moving: no collision-free pre-grasp" in status.reason
+        np.testing.assert_array_equal(rig.reach.command(rig.rc), command)
+
+        # Stop while a goal is being checked: it is dropped, and never starts the arm.
+        p, n = TARGETS["rim bottom (column, knee)"]
+        rig.goal(p, frame="world", normal=n)
+        t = rig.context.get_time()
+        rig.sim.AdvanceTo(t + 0.021)
+        assert rig.status().checking == 2
+        rig.reach.operator_command_input_port().FixValue(rig.rc, OperatorCommand("stop", 1))
+        rig.sim.AdvanceTo(rig.context.get_time() + 0.5)
+        status = rig.status()
+        assert status.checking == 0 and status.goal_seq == 2 and status.mode != "reaching"
+        assert "goal seq 2 dropped: stop came while it was being checked" in status.reason
+
+        # The same target again: checked in the worker, taken.
+        rig.goal(p, frame="world", normal=n)
+        while rig.status().goal_seq != 3 and rig.context.get_time() < 10.0:
+            rig.sim.AdvanceTo(rig.context.get_time() + 0.02)
+        status = rig.status()
+        assert status.feasibility["feasible"] and not status.rejected
+        assert status.phase in ("pregrasp", "approach", "contact", "holding")
+
+        # The worker dies: the next goal is checked on the simulation thread, and says so.
+        for process in list(rig.reach._worker._pool._processes.values()):
+            process.kill()
+            process.join(timeout=30)
+        rig.goal(p, frame="world", normal=n)
+        while rig.status().goal_seq != 4 and rig.context.get_time() < 15.0:
+            rig.sim.AdvanceTo(rig.context.get_time() + 0.02)
+        status = rig.status()
+        assert status.goal_seq == 4 and status.feasibility["feasible"]
+        assert "checked on the simulation thread: the feasibility worker failed" in \
+            status.feasibility["reason"]
+    finally:
+        rig.built.close()
 
 
 def test_a_local_minimum_of_the_damper_is_left_along_a_planned_path_and_the_goal_is_held():

@@ -369,6 +369,13 @@ def test_stop_and_undo_through_the_running_example_s_api():
     try:
         stamp = app.wait_for_frame()
         assert post("api/click", {"u": u, "v": v, "stamp": stamp})["accepted"]
+        # Real-time mode checks the goal in a worker process: undo and stop act on it once it
+        # is the arm's goal (before that, they drop it: tests/test_collision.py).
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (arm().get("goal_seq") == 1
+                                                   and not arm().get("checking")):
+            pass
+        assert arm().get("mode") == "reaching", arm()
         nothing = post("api/undo", {})
         assert nothing["accepted"] and nothing["command"] == "undo"
         stopped = post("api/stop", {})

@@ -123,7 +123,7 @@ def test_real_time_mode_under_a_slow_matcher_drops_frames_keeps_capture_stamps_a
         expected = robust_pick(frame.cloud, click, cfg.selector, cfg.stereo.block_size)
         np.testing.assert_array_equal(pick.point.point, expected.point.point)
     finally:
-        stereo.close()
+        built.close()
 
 
 def _deterministic_run(cfg: Config):

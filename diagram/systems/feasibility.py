@@ -265,3 +265,56 @@ def _gap(distance: float | None) -> str:
     if distance < 0:
         return f"{-distance * 1000:.0f} mm into each other"
     return f"{distance * 1000:.0f} mm apart"
+
+
+# ------------------------------------------------------------------ the check in a process
+# pydrake's Solve holds the GIL, and every system of the diagram is Python: a check in a thread
+# would stop the simulation just as one on its own thread does. In real-time mode the checks
+# run in a process of their own, which builds the same PregraspFeasibility from the same
+# arguments, so that a verdict is the one the simulation thread would have reached.
+_WORKER: tuple | None = None      # (checker, its diagram Context), in the worker process only
+
+
+def _worker_init(kwargs: dict) -> None:
+    global _WORKER
+    checker = PregraspFeasibility(**kwargs)
+    _WORKER = (checker, checker.diagram.CreateDefaultContext())
+
+
+def _worker_ready() -> bool:
+    return _WORKER is not None
+
+
+def _worker_check(args: tuple, kwargs: dict) -> Feasibility:
+    checker, context = _WORKER
+    return checker.check(context, *args, **kwargs)
+
+
+class FeasibilityWorker:
+    """PregraspFeasibility.check in a separate process (spawned, one at a time, in order).
+
+    ``submit`` takes ``check``'s arguments after the Context and returns a Future of the
+    Feasibility; target bodies are passed as integers (BodyIndex does not pickle). The process
+    starts at once (importing pydrake and building the scene takes a few seconds), so that the
+    first goal does not wait for it. ``close`` ends it."""
+
+    def __init__(self, **kwargs) -> None:
+        import concurrent.futures
+        import multiprocessing
+
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init, initargs=(kwargs,))
+        self._pool.submit(_worker_ready)
+
+    def submit(self, q_full, p_pregrasp, normal, palm_x=None, *, contact_point=None,
+               target_bodies=()):
+        args = (np.asarray(q_full, float), np.asarray(p_pregrasp, float),
+                None if normal is None else np.asarray(normal, float),
+                None if palm_x is None else np.asarray(palm_x, float))
+        return self._pool.submit(_worker_check, args, {
+            "contact_point": None if contact_point is None else np.asarray(contact_point, float),
+            "target_bodies": tuple(int(b) for b in target_bodies)})
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)

@@ -132,6 +132,21 @@ def smooth_move(q_from: np.ndarray, q_to: np.ndarray, t0: float, duration: float
     return q_from + blend * delta, rate * delta
 
 
+class _PendingCheck:
+    """A goal message whose feasibility check runs in the FeasibilityWorker (real-time mode):
+    its seq, the Future of the verdict (the one datum from outside the Context, as the stereo
+    worker's), the goal prepared from the message, and the check's arguments (to repeat it on
+    the simulation thread if the worker fails)."""
+
+    def __init__(self, seq: int, future, prepared: dict, args: tuple, kwargs: dict,
+                 submitted: float) -> None:
+        self.seq, self.future, self.prepared = seq, future, prepared
+        self.args, self.kwargs, self.submitted = args, kwargs, submitted
+
+    def __deepcopy__(self, memo):
+        return self                          # never changed after it is made
+
+
 @dataclass(frozen=True)
 class _Goal:
     """The integrator's non-vector state: the current goal and what happened to it."""
@@ -169,6 +184,7 @@ class _Goal:
     path_ref: np.ndarray | None = None       # where on the path the arm should be now
     path_info: dict | None = None            # the plan: why, waypoints, checks, seconds
     feasibility: dict | None = None          # the check's verdict on the last goal message
+    checking: _PendingCheck | None = None    # a goal message being checked in the worker
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     hold_target: np.ndarray | None = None    # palm target while in contact
     touch_point: np.ndarray | None = None    # the hold target before a grasp's centring
@@ -244,7 +260,7 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def __init__(self, *, plant, config: ReachConfig, hand_frame: str = "r_hand",
                  palm_frame: str = PALM_FRAME, base_frame: str = PELVIS,
-                 feasibility=None, planner=None) -> None:
+                 feasibility=None, planner=None, feasibility_worker=None) -> None:
         super().__init__()
         if config.mode not in MODES:
             raise ValueError(f"mode={config.mode!r} must be one of {MODES}")
@@ -279,6 +295,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         # Plan before execute: a PregraspFeasibility (diagram/systems/feasibility.py) checks
         # each new goal; its diagram Context is scratch data in a cache entry of ours.
         self._feasibility = feasibility
+        # Real-time mode: the same check in a process of its own (FeasibilityWorker), so that
+        # a click never stops the simulation while InverseKinematics runs; the goal is taken
+        # (or refused) at the first goal check after the verdict, the old goal going on.
+        self._worker = feasibility_worker if feasibility is not None else None
         # The way out of a local minimum: an ArmPathPlanner (path_planner.py), used at most once
         # per goal, to the feasibility check's posture.
         self._planner = planner
@@ -449,10 +469,16 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def _new_goal(self, context, goal_state: _Goal) -> _Goal:
         """The goal state after looking at the goal port: unchanged (the same object) if there
-        is no new goal message."""
+        is no new goal message (or its check is still running in the worker)."""
         if not self._goal_port.HasValue(context):
             return goal_state
         msg = self._goal_port.Eval(context)
+        pending = goal_state.checking
+        if pending is not None and msg.seq == pending.seq:
+            if not pending.future.done():
+                return goal_state
+            return self._decided(context, _replace(goal_state, checking=None), pending.prepared,
+                                 self._worker_verdict(context, pending))
         if msg.seq <= 0 or msg.seq == goal_state.goal_seq:
             return goal_state
         buffer = self._transforms_port.Eval(context)
@@ -460,7 +486,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             X = buffer.lookup(self._base_name, msg.header.frame_id, msg.header.stamp)
         except TransformError as e:
             # The notes' try/catch: a point too old for the cache is skipped, not fatal.
-            return _replace(goal_state, goal_seq=msg.seq,
+            return _replace(goal_state, goal_seq=msg.seq, checking=None,
                             rejected_reason=f"goal seq {msg.seq} rejected: {e}",
                             num_rejected=goal_state.num_rejected + 1)
         normal = msg.normal
@@ -482,28 +508,71 @@ class JacobianTransposeIntegrator(LeafSystem):
                 palm_x = -palm_x
         n = n / np.linalg.norm(n)
         p = np.asarray(p, float)
-        q_plan, verdict = None, None
         target_body, touch = self._bodies_at(context, p)
-        if self._feasibility is not None:
-            q_full, _ = self._measured(context)
-            approach = self._cfg.approach != "none"
-            result = self._feasibility.check(
-                scratch_context(self._feasibility_scratch, context), q_full,
-                p + self._cfg.standoff * n if approach else p, n if approach else None, palm_x,
-                contact_point=p if approach else None, target_bodies=touch)
+        prepared = {"p": p, "n": n, "stamp": msg.header.stamp, "seq": msg.seq,
+                    "grasp": msg.grasp, "palm_x": palm_x, "target_body": target_body,
+                    "touch": touch}
+        if self._feasibility is None:
+            return self._decided(context, goal_state, prepared, None)
+        q_full, _ = self._measured(context)
+        approach = self._cfg.approach != "none"
+        args = (q_full, p + self._cfg.standoff * n if approach else p, n if approach else None,
+                palm_x)
+        kwargs = {"contact_point": p if approach else None, "target_bodies": touch}
+        if self._worker is not None:
+            if pending is not None:
+                pending.future.cancel()              # superseded (if it has not started)
+            try:
+                future = self._worker.submit(*args, **kwargs)
+            except Exception as e:  # noqa: BLE001 - a dead worker: check here instead
+                return self._decided(context, _replace(goal_state, checking=None), prepared,
+                                     self._check_here(context, args, kwargs, e))
+            return _replace(goal_state, checking=_PendingCheck(
+                msg.seq, future, prepared, args, kwargs, context.get_time()))
+        result = self._feasibility.check(
+            scratch_context(self._feasibility_scratch, context), *args, **kwargs)
+        return self._decided(context, _replace(goal_state, checking=None), prepared, result)
+
+    def _check_here(self, context, args: tuple, kwargs: dict, error: Exception):
+        """The check on the simulation thread, its reason saying why the worker did not."""
+        result = self._feasibility.check(
+            scratch_context(self._feasibility_scratch, context), *args, **kwargs)
+        return dataclasses.replace(result, reason=(
+            result.reason + f" (checked on the simulation thread: the feasibility worker "
+            f"failed: {type(error).__name__}: {error})").lstrip())
+
+    def _worker_verdict(self, context, pending: _PendingCheck):
+        """The worker's verdict; if the worker failed, the same check here (and why)."""
+        try:
+            return pending.future.result()
+        except Exception as e:     # noqa: BLE001 - a dead worker must not end the loop
+            return self._check_here(context, pending.args, pending.kwargs, e)
+
+    def _decided(self, context, goal_state: _Goal, prepared: dict, result) -> _Goal:
+        """The goal state once a goal message's check (``result``, None without one) is in:
+        refused before moving (the old goal kept), or the new goal."""
+        seq = prepared["seq"]
+        q_plan, verdict = None, None
+        if result is not None:
             verdict = result.to_dict()
             if not result.feasible:
                 # Plan before execute: rejected before any joint moves, the old goal kept.
-                return _replace(goal_state, goal_seq=msg.seq, feasibility=verdict,
-                                rejected_reason=f"goal seq {msg.seq} rejected before moving: "
+                return _replace(goal_state, goal_seq=seq, feasibility=verdict,
+                                rejected_reason=f"goal seq {seq} rejected before moving: "
                                                 f"{result.reason}",
                                 num_rejected=goal_state.num_rejected + 1)
             q_plan = result.q_arm
-        fresh = self._fresh(context, goal_state, p, n, msg.header.stamp, msg.seq,
-                            grasp=msg.grasp, palm_x=palm_x)
+        fresh = self._fresh(context, goal_state, prepared["p"], prepared["n"],
+                            prepared["stamp"], seq, grasp=prepared["grasp"],
+                            palm_x=prepared["palm_x"])
         return _replace(fresh, q_plan=q_plan if self._cfg.plan_posture else None,
                         q_pregrasp=q_plan, feasibility=verdict,
-                        target_body=target_body, touch_bodies=touch)
+                        target_body=prepared["target_body"], touch_bodies=prepared["touch"])
+
+    def close(self) -> None:
+        """Ends the feasibility worker's process (real-time mode), if there is one."""
+        if self._worker is not None:
+            self._worker.close()
 
     def _bodies_at(self, context, p_pelvis: np.ndarray) -> tuple[int | None, tuple]:
         """(the body whose collision geometry is nearest the goal point, every body within
@@ -597,6 +666,16 @@ class JacobianTransposeIntegrator(LeafSystem):
                             depart_axis=-g.normal)
         if cmd.kind in ("open", "close"):
             return g                    # the hand controller's
+        if g.checking is not None:
+            # Stop and undo drop a goal still being checked (it would start the arm after
+            # them); undo then has done its work: the goal before that one goes on.
+            g.checking.future.cancel()
+            g = _replace(g, checking=None, goal_seq=g.checking.seq,
+                         rejected_reason=f"goal seq {g.checking.seq} dropped: {cmd.kind} came "
+                                         f"while it was being checked",
+                         num_rejected=g.num_rejected + 1)
+            if cmd.kind == "undo":
+                return g
         if cmd.kind == "stop":
             x = context.get_discrete_state(self._xd).get_value()
             q_now, _ = smooth_move(x[:n], x[n:2 * n], x[2 * n], self._cfg.move_duration, t)
@@ -1146,6 +1225,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             contact_force=g.force, pregrasp_time=g.pregrasp_time, contact_time=g.contact_time,
             min_clearance=g.clearance, repelled=g.repelled,
             goal_min_clearance=g.goal_clearance, feasibility=g.feasibility,
+            checking=g.checking.seq if g.checking is not None else 0,
             path=g.path_info,
             rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
             arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,

@@ -851,6 +851,9 @@
       const bodies = [...new Set(arm.repelled.map((pair) => String(pair).split("/")[0]))];
       facts.push(["repelled", "held off", bodies.join(", ")]);
     }
+    if (Number(arm.checking) > 0) {
+      facts.push(["checking", "new goal", `seq ${arm.checking}: checking it can be reached clear of the cabin…`]);
+    }
     if (arm.path && typeof arm.path === "object") {
       const text = arm.path.found
         ? `planned round a local minimum: ${arm.path.waypoints} waypoint(s) in ${(1000 * arm.path.seconds).toFixed(0)} ms`
