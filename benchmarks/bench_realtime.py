@@ -71,22 +71,35 @@ def _process_cpu() -> float:
 BROWSER_PARTS = ("renderer", "gpu", "browser", "driver", "other")
 
 
-def _worker_processes_cpu() -> float:
-    """CPU seconds of this process's multiprocessing children (real-time mode's feasibility
-    worker)."""
-    me, total = os.getpid(), 0.0
+def _processes() -> dict[int, tuple[int, float]]:
+    """Every process: pid -> (parent pid, CPU seconds, its children's waited-for included)."""
+    out = {}
     for pid in os.listdir("/proc"):
         if not pid.isdigit():
             continue
         try:
             with open(f"/proc/{pid}/stat") as f:
                 fields = f.read().rsplit(")", 1)[1].split()
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                cmd = f.read()
         except OSError:
             continue
-        if int(fields[1]) == me and b"multiprocessing" in cmd:
-            total += (int(fields[11]) + int(fields[12])) / TICK
+        out[int(pid)] = (int(fields[1]), (int(fields[11]) + int(fields[12]) + int(fields[13])
+                                          + int(fields[14])) / TICK)
+    return out
+
+
+def _worker_processes_cpu() -> float:
+    """CPU seconds of this process's multiprocessing children (real-time mode's feasibility
+    worker)."""
+    me, total = os.getpid(), 0.0
+    for pid, (parent, cpu) in _processes().items():
+        if parent != me:
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if b"multiprocessing" in f.read():
+                    total += cpu
+        except OSError:
+            continue
     return total
 
 
@@ -114,19 +127,9 @@ def _process_kind(pid: int) -> str:
 def _process_tree_cpu(root: int) -> dict[str, float]:
     """CPU seconds of ``root`` and all its descendants (the browser's processes), per
     BROWSER_PARTS kind."""
-    parents: dict[int, int] = {}
-    cpu: dict[int, float] = {}
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        parents[int(pid)] = int(fields[1])
-        cpu[int(pid)] = (int(fields[11]) + int(fields[12]) + int(fields[13])
-                         + int(fields[14])) / TICK
+    processes = _processes()
+    parents = {pid: parent for pid, (parent, _) in processes.items()}
+    cpu = {pid: c for pid, (_, c) in processes.items()}
     total = dict.fromkeys(BROWSER_PARTS, 0.0)
     stack = [root]
     while stack:
