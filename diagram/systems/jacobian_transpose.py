@@ -138,10 +138,9 @@ class _PendingCheck:
     worker's), the goal prepared from the message, and the check's arguments (to repeat it on
     the simulation thread if the worker fails)."""
 
-    def __init__(self, seq: int, future, prepared: dict, args: tuple, kwargs: dict,
-                 submitted: float) -> None:
+    def __init__(self, seq: int, future, prepared: dict, args: tuple, kwargs: dict) -> None:
         self.seq, self.future, self.prepared = seq, future, prepared
-        self.args, self.kwargs, self.submitted = args, kwargs, submitted
+        self.args, self.kwargs = args, kwargs
 
     def __deepcopy__(self, memo):
         return self                          # never changed after it is made
@@ -528,7 +527,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                 return self._decided(context, _replace(goal_state, checking=None), prepared,
                                      self._check_here(context, args, kwargs, e))
             return _replace(goal_state, checking=_PendingCheck(
-                msg.seq, future, prepared, args, kwargs, context.get_time()))
+                msg.seq, future, prepared, args, kwargs))
         result = self._feasibility.check(
             scratch_context(self._feasibility_scratch, context), *args, **kwargs)
         return self._decided(context, _replace(goal_state, checking=None), prepared, result)
