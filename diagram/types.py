@@ -176,6 +176,9 @@ class Click:
     source: str = "page"
     extra: dict = field(default_factory=dict)
     mode: str = "point"
+    # A preview: resolved exactly as the click would be (the fit included) and checked by the
+    # reach's feasibility check, but no goal is made of it and it takes no pick number.
+    preview: bool = False
 
 
 CLICK_MODES = ("point", "wheel", "handle")

@@ -235,7 +235,10 @@ def test_every_pick_of_a_burst_is_kept_in_order_and_logged_once():
     assert [r.seq for r in status.since(0)] == list(range(1, len(clicks) + 1))
     assert [r.pixel for r in status.since(0)] == [(c.u, c.v) for c in clicks]
     picked = sel.picked_point_output_port().Eval(sc)
-    assert picked.seq == status.num_accepted     # the integrator sees the newest accepted
+    # The integrator sees the newest accepted pick, numbered as its result (one click, one
+    # number: "pick #N" and "goal seq N" are the same click).
+    assert picked.seq == max(r.seq for r in status.since(0) if r.accepted)
+    assert sel.approach_target_output_port().Eval(sc).seq == picked.seq
     import io
 
     out = io.StringIO()
@@ -425,7 +428,8 @@ def test_approach_target_port_carries_the_picked_point_with_its_normal_and_stand
     before = sel.approach_target_output_port().Eval(context)
     assert before.seq == 0 and before.standoff == 0.12 and before.normal_source == CAMERA_RAY
     sim = Simulator(sel, context)
-    for t, expected_seq in ((0.01, 1), (0.03, 1), (0.05, 2)):   # accepted, rejected, accepted
+    # Accepted, rejected, accepted: the goal keeps the number of the pick it was made of.
+    for t, expected_seq in ((0.01, 1), (0.03, 1), (0.05, 3)):
         sim.AdvanceTo(t)
         picked = sel.picked_point_output_port().Eval(context)
         target = sel.approach_target_output_port().Eval(context)

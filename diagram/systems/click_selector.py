@@ -442,6 +442,11 @@ class SelectorStatus:
     command: OperatorCommand = field(default_factory=lambda: OperatorCommand("stop", 0))
     command_answers: tuple = ()           # (queue number, answer dict) of recent commands
     seeds: tuple = ()                     # wheel-mode seeds pooled: (time, stamp, frame, xyz)
+    # The newest preview (Click.preview): what executing it would make the goal (seq = the
+    # preview's own number, 1, 2, ...; 0 = none yet), and its result as the page shows it.
+    preview: ApproachTarget = field(default_factory=lambda: _no_approach(0.08))
+    preview_result: PickResult | None = None
+    num_previews: int = 0
 
     def __deepcopy__(self, memo):
         return self
@@ -471,6 +476,7 @@ class ClickToPointSelector(LeafSystem):
         - picked_point
         - approach_target
         - operator_command
+        - preview_target
         - status
 
     Every ``config.period`` seconds an unrestricted update (1) files the input cloud by its
@@ -485,12 +491,15 @@ class ClickToPointSelector(LeafSystem):
     lets them leave the queue. Both are also forced events (``CalcForcedUnrestrictedUpdate``,
     ``ForcedPublish``), so a test can fire them directly.
 
-    ``picked_point`` is the latest accepted PointStamped (``seq`` counts accepted picks; 0 =
-    none yet). ``approach_target`` is the same pick as an ApproachTarget: the same header
+    ``picked_point`` is the latest accepted PointStamped (``seq`` is the pick's number, the
+    same as its result's and its goal's; 0 = none yet). ``approach_target`` is the same pick
+    as an ApproachTarget: the same header
     (the cloud's frame and stamp), point and seq, with the surface normal towards the camera
     (``normal_source`` "plane fit" with ``normal_sigma_deg``, or "camera ray") and
     ``standoff`` (the constructor's). ``status`` is a SelectorStatus: counts and the recent
-    results, each numbered. See docs/architecture.md.
+    results, each numbered. ``preview_target``: the newest preview click (``Click.preview``)
+    as the ApproachTarget executing it would give, numbered by previews (the reach never takes
+    it; the PreviewCheck system checks it). See docs/architecture.md.
     """
 
     def __init__(self, *, config: SelectorConfig, click_queue: ClickQueue | None = None,
@@ -512,7 +521,8 @@ class ClickToPointSelector(LeafSystem):
             raise ValueError(f"standoff={standoff!r} must be a finite distance >= 0 (m)")
         self._standoff = float(standoff)
         self._normal_radius = normal_radius
-        initial = SelectorStatus(approach=_no_approach(self._standoff))
+        initial = SelectorStatus(approach=_no_approach(self._standoff),
+                                 preview=_no_approach(self._standoff))
         self._cfg = config
         self._queue = click_queue
         self._schedule = tuple(sorted(((float(t), c) for t, c in scheduled_clicks),
@@ -544,6 +554,10 @@ class ClickToPointSelector(LeafSystem):
             "operator_command", lambda: AbstractValue.Make(initial.command),
             lambda ctx, out: out.set_value(self._get_status(ctx).command),
             {self.abstract_state_ticket(self._status)})
+        self._preview_port = self.DeclareAbstractOutputPort(
+            "preview_target", lambda: AbstractValue.Make(initial.preview),
+            lambda ctx, out: out.set_value(self._get_status(ctx).preview),
+            {self.abstract_state_ticket(self._status)})
         self._status_port = self.DeclareAbstractOutputPort(
             "status", lambda: AbstractValue.Make(initial),
             lambda ctx, out: out.set_value(self._get_status(ctx)),
@@ -563,6 +577,9 @@ class ClickToPointSelector(LeafSystem):
 
     def approach_target_output_port(self):
         return self._approach_port
+
+    def preview_target_output_port(self):
+        return self._preview_port
 
     def status_output_port(self):
         return self._status_port
@@ -699,6 +716,8 @@ class ClickToPointSelector(LeafSystem):
         acc, rej = status.num_accepted, status.num_rejected
         command, answers = status.command, list(status.command_answers)
         seeds = status.seeds
+        preview, preview_result = status.preview, status.preview_result
+        num_previews = status.num_previews
         buffer = (self._transforms_port.Eval(context)
                   if self._transforms_port.HasValue(context) else None)
         results, restored = [], {}
@@ -716,27 +735,28 @@ class ClickToPointSelector(LeafSystem):
                 if index is not None:
                     answers.append((index, answer))
                 continue
-            mode = getattr(click, "mode", "point")
-            if mode not in CLICK_MODES:
-                result = _reject(f"mode={mode!r} must be one of {', '.join(CLICK_MODES)}",
-                                 click)
-            else:
-                result = self.resolve(history, click, restored)
-            if result.accepted and mode != "point":
-                result, seeds = self.resolve_grasp(self._cloud_of(history, result, restored),
-                                                   click, result, seeds, buffer, now)
-            elif mode != "point":
-                result = dataclasses.replace(result, mode=mode)
+            result, kept_seeds = self._resolve_click(history, click, restored, seeds, buffer,
+                                                     now)
+            if getattr(click, "preview", False):
+                # The same resolution as executing it, but no goal, no pick number, no seed.
+                num_previews += 1
+                target = (self._target_of(result, num_previews) if result.accepted
+                          else dataclasses.replace(preview, seq=num_previews))
+                preview = target
+                preview_result = dataclasses.replace(
+                    result, seq=0, click_index=index,
+                    normal=target.normal if result.accepted else result.normal)
+                if index is not None:
+                    answers.append((index, {**preview_result.to_dict(), "preview": True,
+                                            "preview_seq": num_previews}))
+                continue
+            seeds = kept_seeds
             seq += 1
             if result.accepted:
                 acc += 1
-                picked = PointStamped(result.point.header, result.point.point, acc)
-                if result.grasp is not None:
-                    approach = dataclasses.replace(result.grasp, seq=acc)
-                else:
-                    approach = ApproachTarget(picked.header, picked.point, result.normal,
-                                              result.normal_source, result.normal_sigma_deg,
-                                              self._standoff, acc)
+                # One click, one number: the goal made of pick #seq is goal seq #seq.
+                approach = self._target_of(result, seq)
+                picked = PointStamped(approach.header, approach.point, seq)
                 # The normal as the port carries it (ApproachTarget normalizes it again).
                 result = dataclasses.replace(result, point=picked, normal=approach.normal)
             else:
@@ -746,8 +766,30 @@ class ClickToPointSelector(LeafSystem):
         state.get_mutable_abstract_state(self._status).set_value(SelectorStatus(
             seq=seq, num_accepted=acc, num_rejected=rej, picked=picked, recent=recent,
             clicks_taken=taken, next_scheduled=n, approach=approach, command=command,
-            command_answers=tuple(answers[-16:]), seeds=seeds))
+            command_answers=tuple(answers[-16:]), seeds=seeds, preview=preview,
+            preview_result=preview_result, num_previews=num_previews))
         return EventStatus.Succeeded()
+
+    def _resolve_click(self, history: _History, click: Click, restored: dict, seeds: tuple,
+                       buffer, now: float) -> tuple[PickResult, tuple]:
+        """One click's result (the robust pick, then for a grasp mode the fit) and the wheel
+        seeds to keep if it is executed."""
+        mode = getattr(click, "mode", "point")
+        if mode not in CLICK_MODES:
+            return _reject(f"mode={mode!r} must be one of {', '.join(CLICK_MODES)}",
+                           click), seeds
+        result = self.resolve(history, click, restored)
+        if result.accepted and mode != "point":
+            return self.resolve_grasp(self._cloud_of(history, result, restored), click, result,
+                                      seeds, buffer, now)
+        return dataclasses.replace(result, mode=mode), seeds
+
+    def _target_of(self, result: PickResult, seq: int) -> ApproachTarget:
+        """The ApproachTarget an accepted result makes, numbered ``seq``."""
+        if result.grasp is not None:
+            return dataclasses.replace(result.grasp, seq=seq)
+        return ApproachTarget(result.point.header, result.point.point, result.normal,
+                              result.normal_source, result.normal_sigma_deg, self._standoff, seq)
 
     def _answer_tickets(self, context):
         status = self._get_status(context)

@@ -396,9 +396,9 @@ class MeshcatMarkers(LeafSystem):
             e2 = np.cross(a, e1)
             # The tube's inner and outer edges and its crest towards the driver, each a few
             # millimetres proud of the surface so that the rim does not hide them.
-            out = fit["tube_radius"] + OUTLINE_OFFSET
-            for radius, lift in ((fit["radius"] - out, 0.0), (fit["radius"], out),
-                                 (fit["radius"] + out, 0.0)):
+            proud = fit["tube_radius"] + OUTLINE_OFFSET
+            for radius, lift in ((fit["radius"] - proud, 0.0), (fit["radius"], proud),
+                                 (fit["radius"] + proud, 0.0)):
                 circles.append(c + lift * a + radius * (np.outer(np.cos(angles), e1)
                                                         + np.outer(np.sin(angles), e2)))
         else:
