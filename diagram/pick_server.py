@@ -147,10 +147,10 @@ def parse_click_body(body: bytes) -> tuple[float, float, float]:
     """(u, v, stamp) from a POST /api/click body, or RequestError(400) naming the bad field
     (an optional "mode" is read by ``parse_click_mode``)."""
     data = _json_object(body)
-    unknown = sorted(set(data) - set(CLICK_FIELDS) - {"mode"})
+    unknown = sorted(set(data) - set(CLICK_FIELDS) - {"mode", "preview"})
     if unknown:
-        raise RequestError(400, f"unknown field {unknown[0]!r}; allowed fields are u, v, stamp "
-                                f"and mode")
+        raise RequestError(400, f"unknown field {unknown[0]!r}; allowed fields are u, v, stamp, "
+                                f"mode and preview")
     missing = [name for name in CLICK_FIELDS if name not in data]
     if missing:
         raise RequestError(400, f"missing field {missing[0]!r}: expected a finite number "
@@ -165,6 +165,15 @@ def parse_click_mode(body: bytes) -> str:
         raise RequestError(400, f"field 'mode' must be one of {', '.join(CLICK_MODES)}; got "
                                 f"{mode!r}"[:200])
     return mode
+
+
+def parse_click_preview(body: bytes) -> bool:
+    """The click's "preview" (default false): true resolves it as executing it would, and the
+    reach's check says whether it would be taken, but nothing moves."""
+    preview = _json_object(body).get("preview", False)
+    if not isinstance(preview, bool):
+        raise RequestError(400, f"field 'preview' must be true or false; got {preview!r}"[:200])
+    return preview
 
 
 def parse_hand_body(body: bytes) -> str:
@@ -378,6 +387,7 @@ class PickServer:
         self._cloud = _ImageSlot(".png", [cv2.IMWRITE_PNG_COMPRESSION, 1], "image/png")
         self._left = _ImageSlot(".jpg", [cv2.IMWRITE_JPEG_QUALITY, 85], "image/jpeg")
         self._status: dict = {}
+        self._stopped: str | None = None
         self._picks: collections.deque[dict] = collections.deque(maxlen=PICKS_KEPT)
         self._internal_errors = 0
         self._refusals: collections.Counter[str] = collections.Counter()
@@ -523,6 +533,12 @@ class PickServer:
         with self._lock:
             self._status = snapshot  # type: ignore[assignment]
 
+    def publish_stopped(self, message: str) -> None:
+        """The simulation has stopped (an exception in one of its events): /api/status says
+        so in ``stopped`` from now on, and the page shows it."""
+        with self._lock:
+            self._stopped = str(message)[:2000]
+
     def publish_picks(self, results: Iterable[Mapping]) -> None:
         """Record the picks resolved since the last call, oldest first; each is a dict with an
         int ``seq`` (the selector's count of resolved clicks). A pick whose seq is not above the
@@ -541,9 +557,10 @@ class PickServer:
 
     # ---- used by the HTTP threads ----------------------------------------------------------
 
-    def _submit_click(self, u: float, v: float, stamp: float, mode: str = "point"
-                      ) -> tuple[int, dict]:
-        ticket = self._queue.put(Click(u, v, image_stamp=stamp, source="page", mode=mode))
+    def _submit_click(self, u: float, v: float, stamp: float, mode: str = "point",
+                      preview: bool = False) -> tuple[int, dict]:
+        ticket = self._queue.put(Click(u, v, image_stamp=stamp, source="page", mode=mode,
+                                       preview=preview))
         result = ticket.wait(self.click_timeout)
         if result is None:
             return 202, {"accepted": None, "seq": None, "reason": (
@@ -627,6 +644,7 @@ class PickServer:
         with self._lock:
             status = dict(self._status)
             picks = list(self._picks)[-PICKS_SHOWN:]
+            stopped = self._stopped
         out: dict = {"sim_time": None, "goal": None, "hand_error": None, "camera": None,
                      "arm": None, "cloud_path": self._cloud_path}
         out.update(status)
@@ -637,6 +655,7 @@ class PickServer:
         out["left_stamp"] = self._left.stamp
         out["clicks_waiting"] = len(self._queue)
         out["server_instance"] = self._instance
+        out["stopped"] = stopped
         return out
 
     def _config(self) -> dict:
@@ -1300,4 +1319,5 @@ class _Handler(BaseHTTPRequestHandler):
         if "Content-Length" not in self.headers:
             raise RequestError(411, "a Content-Length header is required")
         u, v, stamp = parse_click_body(body)
-        self._send_json(*self.server.pick._submit_click(u, v, stamp, parse_click_mode(body)))
+        self._send_json(*self.server.pick._submit_click(u, v, stamp, parse_click_mode(body),
+                                                        parse_click_preview(body)))

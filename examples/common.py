@@ -85,6 +85,22 @@ def add_config_flags(parser: argparse.ArgumentParser, d: Config | None = None) -
                    help="add gravity feed-forward to the arm's PD (no droop)")
     g.add_argument("--time-step", type=_positive, default=d.plant.time_step, metavar="S",
                    help="plant time step (default %(default)s)")
+    add_lcm_flags(parser, d)
+
+
+def add_lcm_flags(parser: argparse.ArgumentParser, d: Config | None = None) -> None:
+    """--lcm, --lcm-url, --lcm-commands (diagram/systems/lcm_bridge.py), defaulting to ``d``."""
+    d = d or Config()
+    g = parser.add_argument_group("LCM (picks, goals and status for other processes)")
+    g.add_argument("--lcm", action="store_true", default=d.lcm.enabled,
+                   help="publish every pick, the goal, the status, the stereo cloud and the "
+                        "scene on LCM (meldis draws them)")
+    g.add_argument("--lcm-url", default=d.lcm.url, metavar="URL",
+                   help="the LCM URL (default %(default)s: stays on this machine; a ttl above "
+                        "0 reaches others)")
+    g.add_argument("--lcm-commands", action="store_true", default=d.lcm.commands,
+                   help="with --lcm, also take clicks, commands and goals from LCM: any "
+                        "process that can reach the URL can move the arm")
 
 
 def config_from_flags(args: argparse.Namespace, base: Config | None = None,
@@ -99,6 +115,14 @@ def config_from_flags(args: argparse.Namespace, base: Config | None = None,
         neck_scan={"enabled": args.neck_scan},
         plant={"gravity_feedforward": args.gravity_ff, "time_step": args.time_step},
     )
+    if hasattr(args, "lcm"):
+        cfg = cfg.with_overrides(lcm={"enabled": args.lcm or args.lcm_commands,
+                                      "url": args.lcm_url, "commands": args.lcm_commands})
+        from diagram.systems.lcm_bridge import lcm_notices
+
+        for line in lcm_notices(cfg.lcm):      # at start-up, before the diagram is built
+            print(line, file=sys.stderr if line.startswith("WARNING") else sys.stdout,
+                  flush=True)
     return cfg.with_overrides(**overrides) if overrides else cfg
 
 
@@ -107,14 +131,23 @@ def _xyz(v) -> str:
 
 
 def describe_pick(pick: dict) -> str:
-    """One log line for one pick result (PickResult.to_dict())."""
+    """One log line for one pick result (PickResult.to_dict()); a wheel or handle click says
+    what the fit gave."""
     u, v = pick["pixel"]
-    head = f"pick #{pick['seq']} at pixel ({u:.1f}, {v:.1f})"
+    mode = pick.get("mode", "point")
+    head = f"pick #{pick['seq']} at pixel ({u:.1f}, {v:.1f})" + (
+        f" ({mode} mode)" if mode != "point" else "")
+    fit = pick.get("fit") or {}
     if pick["accepted"]:
         p = pick["point"]
         sigma = pick["uncertainty"] or 0.0
-        return (f"{head} accepted: {_xyz(p['xyz'])} m in {p['frame']} at stamp "
+        line = (f"{head} accepted: {_xyz(p['xyz'])} m in {p['frame']} at stamp "
                 f"{p['stamp']:.4f} s, {pick['support']} points, ±{sigma * 1000:.1f} mm")
+        if fit.get("accepted"):
+            line += (f"; {fit.get('shape', mode)} fit accepted ({fit.get('inliers', '?')} "
+                     f"inliers, residual {1000 * (fit.get('residual') or 0.0):.1f} mm): the "
+                     f"grasp point")
+        return line
     return f"{head} rejected: {pick['reason']}"
 
 
@@ -129,6 +162,8 @@ class EventLog:
         self._rejected = 0
         self._goal = None
         self._mode = "idle"
+        self._refused_seq = 0
+        self._hand = ("open", 0)
         self.lines: list[str] = []
 
     def _say(self, t: float, text: str) -> None:
@@ -145,7 +180,7 @@ class EventLog:
             self._pick_seq = picks[-1]["seq"]
         return picks
 
-    def update(self, t: float, selector_status, reach_status) -> list[dict]:
+    def update(self, t: float, selector_status, reach_status, hand_status=None) -> list[dict]:
         """Logs what changed; returns the new pick results (for the page)."""
         picks = self.new_picks(selector_status)
         for pick in picks:
@@ -153,29 +188,57 @@ class EventLog:
         r = reach_status
         if r is None:
             return picks
-        if r.num_rejected != self._rejected:
+        refused_seq = getattr(r, "refused_seq", None)
+        if refused_seq is not None:
+            # The reach's own outcome of a pick's goal, with its own reason (the pick itself
+            # was accepted: two outcomes of one click).
+            if refused_seq != self._refused_seq and refused_seq > 0:
+                self._refused_seq = refused_seq
+                self._say(t, f"goal #{refused_seq} refused: {r.refused_reason}")
+        elif r.num_rejected != self._rejected:
             self._rejected = r.num_rejected
-            self._say(t, f"goal rejected: {r.reason}")
+            self._say(t, f"goal #{r.goal_seq} refused: {r.reason}")
         if r.goal_seq != self._goal_seq and r.goal_time is not None and (
                 r.goal_pelvis is not None and not r.rejected):
             self._goal_seq = r.goal_seq
             self._goal = r.goal_pelvis
             self._mode = "reaching"
-            self._say(t, f"new goal in pelvis: {_xyz(r.goal_pelvis)} m, hand error "
-                         f"{r.hand_error_norm * 1000:.1f} mm")
+            what = f"{r.grasp} grasp" if r.grasp else "goal"
+            self._say(t, f"goal #{r.goal_seq} taken ({what}) in pelvis: {_xyz(r.goal_pelvis)} m, "
+                         f"hand error {r.hand_error_norm * 1000:.1f} mm")
         elif r.goal_pelvis is not None and r.goal_pelvis != self._goal:
             self._goal = r.goal_pelvis
             self._mode = "reaching"
             self._say(t, f"undo: back to the goal before, {_xyz(r.goal_pelvis)} m in pelvis")
         state = r.phase if r.approach != "none" else r.mode
         if state != self._mode and r.goal_time is not None:
-            self._say(t, _phase_line(r, t - r.goal_time))
+            self._say(t, _phase_line(r, t - r.goal_time, hand_status))
             self._mode = state
+        if hand_status is not None:
+            self._hand_line(t, hand_status)
         return picks
 
+    def _hand_line(self, t: float, h) -> None:
+        """A line when the hand's state changes (closing, grasped, missed, opening, open)."""
+        key = (h.state, h.goal_seq)
+        if key == self._hand:
+            return
+        first = self._hand == ("open", 0)
+        self._hand = key
+        if first and h.state == "open":
+            return
+        fa, fb = h.finger_forces
+        if h.state == "grasped":
+            self._say(t, f"hand: grasped goal #{h.goal_seq}, both fingers on it "
+                         f"({fa:.1f} N, {fb:.1f} N)")
+        elif h.state == "missed":
+            self._say(t, f"hand: missed goal #{h.goal_seq}: {h.reason}")
+        else:
+            self._say(t, f"hand: {h.state}" + (f" ({h.reason})" if h.reason else ""))
 
-def _phase_line(r, since: float) -> str:
-    """One line for a phase change of the reach (ReachStatus)."""
+
+def _phase_line(r, since: float, hand=None) -> str:
+    """One line for a phase change of the reach (ReachStatus; HandStatus for a grasp)."""
     if r.phase == "stopped":
         return "stopped by the operator: the arm holds where it is (a new pick or undo goes on)"
     if r.phase == "blocked" or r.mode == "blocked":
@@ -194,12 +257,15 @@ def _phase_line(r, since: float) -> str:
     if r.phase == "approach":
         return (f"approach: pre-grasp reached in {r.pregrasp_time:.1f} s, palm {angle} off "
                 f"the normal; moving in along it")
+    fingers = ""
+    if r.grasp and hand is not None:
+        fingers = f", fingers {hand.finger_forces[0]:.1f} N and {hand.finger_forces[1]:.1f} N"
     if r.phase == "contact":
-        return (f"contact {r.contact_time:.1f} s after the goal: {r.contact_force:.1f} N, palm "
-                f"{r.contact_angle_deg:.1f}° off the normal, {r.palm_error * 1000:.1f} mm from "
-                f"the picked point")
+        return (f"contact {r.contact_time:.1f} s after the goal: palm {r.contact_force:.1f} N"
+                f"{fingers}, palm {r.contact_angle_deg:.1f}° off the normal, "
+                f"{r.palm_error * 1000:.1f} mm from the picked point")
     if r.phase == "holding":
-        return f"holding: {r.contact_force:.1f} N on the palm"
+        return f"holding: {r.contact_force:.1f} N on the palm{fingers}"
     return f"{r.phase}"
 
 

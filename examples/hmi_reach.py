@@ -10,140 +10,31 @@ stereo cloud in the 3-D view): the right hand reaches for that point.
 from __future__ import annotations
 
 import argparse
-import collections
-import dataclasses
 import sys
 import time
 
-import numpy as np
-from pydrake.systems.analysis import Simulator
-
-from diagram.build import BuiltDiagram, build_diagram
 from diagram.config import Config
-from diagram.pick_server import PickServer
 from diagram.systems.frame_gate import WallClock
-from diagram.systems.transform_store import TransformError
 from examples.common import (
-    EventLog,
     StopSignals,
     add_config_flags,
     base_config,
     config_from_flags,
 )
+from examples.page import (
+    BASE_FRAME,
+    CAMERA_FRAME,
+    RATE_WINDOW,
+    PagePublisher,
+    page_status,
+    statuses,
+)
+from examples.session import OperatorSession, look_from_the_head_camera
 
-CAMERA_FRAME = "left_camera_optical_frame"
-BASE_FRAME = "pelvis"
-RATE_WINDOW = 2.0   # wall seconds over which the page's achieved rates are measured
-
-
-def _transforms(built: BuiltDiagram, context):
-    store = built.systems.get("transforms")
-    return None if store is None else store.transforms_output_port().Eval(
-        store.GetMyContextFromRoot(context))
-
-
-def page_status(built: BuiltDiagram, context, rates: dict | None = None) -> dict:
-    """What the page's /api/status shows, read from the diagram's output ports."""
-    out: dict = {"sim_time": context.get_time(), "cloud_path": built.config.meshcat.cloud_path}
-    if rates is not None:
-        out["rates"] = rates
-    stereo = built.systems.get("stereo")
-    if stereo is not None:
-        out["stereo"] = stereo.stats(stereo.GetMyContextFromRoot(context)).to_dict()
-        out["stereo"]["realtime"] = "stereo.frame_gate" in built.systems
-        k = stereo.intrinsics
-        out["camera"] = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width,
-                         "height": k.height, "frame": CAMERA_FRAME}
-    reach = built.systems.get("reach")
-    if reach is not None:
-        rs = reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
-        out["arm"] = {k: getattr(rs, k) for k in (
-            "mode", "phase", "approach", "reason", "control_mode", "anti_windup", "goal_seq",
-            "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
-            "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
-            "palm_error", "normal_pelvis", "pregrasp_pelvis", "grasp", "palm_x_pelvis",
-            "checking")}
-        out["arm"]["arrive_tolerance"] = built.config.reach.arrive_tolerance
-        # Collision awareness: the least arm-obstacle distance now and over the goal, what the
-        # damper acts on, and the way planned around a local minimum (if one was needed).
-        out["arm"]["min_clearance"] = rs.min_clearance
-        out["arm"]["goal_min_clearance"] = rs.goal_min_clearance
-        out["arm"]["safety_distance"] = built.config.reach.safety_distance
-        out["arm"]["repelled"] = list(rs.repelled)
-        out["arm"]["path"] = ({k: rs.path[k] for k in ("found", "waypoints", "seconds", "reason")}
-                              if rs.path else None)
-        out["goal"] = rs.goal_pelvis
-        out["goal_frame"] = BASE_FRAME
-        out["goal_stamp"] = rs.goal_stamp
-        out["hand_error"] = rs.palm_error     # the controlled point to the picked point
-        # The goal in the camera frame as the frames stood at the goal's stamp (the pick's).
-        buffer = _transforms(built, context)
-        if rs.goal_pelvis is not None and rs.goal_stamp is not None and buffer is not None:
-            try:
-                X = buffer.lookup(CAMERA_FRAME, BASE_FRAME, rs.goal_stamp)
-                out["goal_camera"] = X.multiply(np.asarray(rs.goal_pelvis, float))
-                out["goal_camera_frame"] = CAMERA_FRAME
-            except TransformError:
-                pass
-    hand = built.systems.get("hand")
-    if hand is not None:
-        out["hand"] = hand.status_output_port().Eval(hand.GetMyContextFromRoot(context)).to_dict()
-    return out
-
-
-class PagePublisher:
-    """Hands the page the newest stereo frame (with its cloud and the camera's pose in world
-    and pelvis at its stamp, for the hover probe), every new pick result (in order) and the
-    status after each chunk of simulated time, with the achieved stereo rate and realtime
-    factor over the last RATE_WINDOW wall seconds."""
-
-    def __init__(self, built: BuiltDiagram, server: PickServer) -> None:
-        self._built = built
-        self._server = server
-        self._frame_index = None
-        self._samples: collections.deque = collections.deque()  # (wall, sim, frames)
-        self._frames = 0
-
-    def rates(self, sim_time: float, wall: float | None = None) -> dict:
-        """``stereo_hz`` frames per wall second, ``stereo_hz_sim`` frames per simulated second
-        (what the stereo system achieved, the issue's measure) and ``realtime_factor``."""
-        wall = time.perf_counter() if wall is None else wall
-        samples = self._samples
-        samples.append((wall, sim_time, self._frames))
-        while len(samples) > 2 and wall - samples[1][0] >= RATE_WINDOW:
-            samples.popleft()
-        w0, t0, f0 = samples[0]
-        span = wall - w0
-        if span <= 0:
-            return {"stereo_hz": None, "stereo_hz_sim": None, "realtime_factor": None,
-                    "window_s": 0.0}
-        sim_span = sim_time - t0
-        return {"stereo_hz": (self._frames - f0) / span,
-                "stereo_hz_sim": (self._frames - f0) / sim_span if sim_span > 0 else None,
-                "realtime_factor": sim_span / span, "window_s": span}
-
-    def publish(self, context, new_picks: list[dict]) -> None:
-        built, server = self._built, self._server
-        stereo = built.systems.get("stereo")
-        if stereo is not None:
-            frame = stereo.frame(stereo.GetMyContextFromRoot(context))
-            if frame.index >= 0 and frame.index != self._frame_index:
-                self._frame_index = frame.index
-                self._frames += 1
-                stamp = frame.cloud.header.stamp
-                X_pelvis_camera = None
-                buffer = _transforms(built, context)
-                if buffer is not None:
-                    try:
-                        X_pelvis_camera = buffer.lookup(BASE_FRAME, CAMERA_FRAME, stamp)
-                    except TransformError:
-                        pass
-                server.publish_frame(frame.cloud_rgba, stamp, frame.left_rgba[:, :, :3],
-                                     cloud=frame.cloud, X_WC=frame.X_WC,
-                                     X_pelvis_camera=X_pelvis_camera)
-        if new_picks:
-            server.publish_picks(new_picks)
-        server.publish_status(page_status(built, context, self.rates(context.get_time())))
+# The page's bridge and the running example live in examples/page.py and examples/session.py;
+# their names are importable from here too.
+__all__ = ["CAMERA_FRAME", "BASE_FRAME", "RATE_WINDOW", "PagePublisher", "page_status",
+           "statuses", "look_from_the_head_camera", "OperatorSession", "main", "make_parser"]
 
 
 def stereo_summary(stats, sim_time: float, clock: WallClock | None) -> str:
@@ -157,23 +48,6 @@ def stereo_summary(stats, sim_time: float, clock: WallClock | None) -> str:
     return (line + f"; real time: dropped {stats.dropped} ({stats.dropped_busy} matcher busy, "
             f"{stats.dropped_late} simulation late), {lost['slips']} slips "
             f"({lost['lost_s']:.2f} s given up)")
-
-
-def look_from_the_head_camera(built: BuiltDiagram, context) -> None:
-    """Meshcat's view from just in front of the left camera, along its optical axis, so that a
-    shift-click on what the cameras see lands where the operator looks."""
-    plant = built.plant
-    X_WC = plant.GetFrameByName(CAMERA_FRAME).CalcPoseInWorld(plant.GetMyContextFromRoot(context))
-    p, z_axis = X_WC.translation(), X_WC.rotation().matrix()[:, 2]
-    built.meshcat.SetCameraPose(camera_in_world=p + 0.05 * z_axis, target_in_world=p + z_axis)
-
-
-def statuses(built: BuiltDiagram, context):
-    """(SelectorStatus or None, ReachStatus or None) read from the systems' status ports."""
-    sel, reach = built.systems.get("selector"), built.systems.get("reach")
-    return (sel.status_output_port().Eval(sel.GetMyContextFromRoot(context)) if sel else None,
-            reach.status_output_port().Eval(reach.GetMyContextFromRoot(context))
-            if reach else None)
 
 
 def make_parser(base: Config | None = None) -> argparse.ArgumentParser:
@@ -237,81 +111,65 @@ def _run(args, stop: StopSignals) -> int:
                             meshcat={"port": args.meshcat_port, "host": args.host})
     print(f"building the diagram ({cfg.stereo.width}x{cfg.stereo.height} stereo at "
           f"{cfg.stereo.rate_hz:g} Hz)", flush=True)
-    realtime = not args.deterministic and args.realtime_rate > 0
-    clock = WallClock(dataclasses.replace(cfg.realtime, rate=args.realtime_rate)) \
-        if realtime else None
-    built = build_diagram(cfg, pipelined_stereo=not args.synchronous_stereo, wall_clock=clock)
-    meshcat = built.meshcat
     try:
-        server = PickServer(click_queue=built.click_queue, host=args.host, port=args.port,
-                            meshcat_url=meshcat.web_url(), click_timeout=cfg.server.click_timeout,
-                            max_handlers=cfg.server.max_handlers,
-                            request_deadline=cfg.server.request_deadline,
-                            cloud_path=cfg.meshcat.cloud_path, token=args.token,
-                            selector_config=cfg.selector, block_size=cfg.stereo.block_size,
-                            standoff=cfg.reach.standoff)
+        session = OperatorSession(cfg, deterministic=args.deterministic,
+                                  realtime_rate=args.realtime_rate,
+                                  synchronous_stereo=args.synchronous_stereo, host=args.host,
+                                  port=args.port, token=args.token)
     except ValueError as e:
         print(f"--token: {e}", file=sys.stderr)
         return 2
+    built, meshcat, server = session.built, session.meshcat, session.server
+    visualizer = built.systems.get("meshcat_visualizer")
+    if args.record and visualizer is not None:
+        visualizer.StartRecording()
     try:
-        server.start()
+        session.start()
     except OSError as e:
+        built.close()
         print(f"cannot serve the pick page on {args.host}:{args.port}: {e}; "
               f"try --port 0", file=sys.stderr)
         return 2
     stop.running()                     # from here a signal stops the loop between chunks
-    print(f"Meshcat:   {meshcat.web_url()}", flush=True)
-    print(f"Pick page: {server.url}", flush=True)
-    if not server.loopback_only:
-        print(f"WARNING: the pick page listens on {args.host}:{server.port}, not only on this "
-              f"machine: anyone on that network with the token can move the arm; Meshcat "
-              f"listens there too ({meshcat.web_url()}), without a token: anyone there can see "
-              f"the scene and the cloud", file=sys.stderr, flush=True)
-    visualizer = built.systems.get("meshcat_visualizer")
     wall0 = time.perf_counter()
-    context = None
     try:
-        context = built.create_context()
-        simulator = Simulator(built.diagram, context)
-        simulator.set_target_realtime_rate(args.realtime_rate)
-        if args.record and visualizer is not None:
-            visualizer.StartRecording()
-        simulator.Initialize()
-        if clock is not None:
-            clock.attach(simulator)
-        look_from_the_head_camera(built, context)
-        publisher = PagePublisher(built, server)
-        log = EventLog()
-        chunk = 0.05
+        print(f"Meshcat:   {meshcat.web_url()}", flush=True)
+        print(f"Pick page: {server.url}", flush=True)
+        if not server.loopback_only:
+            print(f"WARNING: the pick page listens on {args.host}:{server.port}, not only on "
+                  f"this machine: anyone on that network with the token can move the arm; "
+                  f"Meshcat listens there too ({meshcat.web_url()}), without a token: anyone "
+                  f"there can see the scene and the cloud", file=sys.stderr, flush=True)
         print("running" + (f" for {args.duration} s" if args.duration else "; Ctrl-C stops"),
               flush=True)
-        while not stop.requested and (args.duration is None
-                                      or context.get_time() < args.duration - 1e-9):
-            t_next = context.get_time() + chunk
-            if args.duration is not None:
-                t_next = min(t_next, args.duration)
-            simulator.AdvanceTo(t_next)
-            if clock is not None:
-                clock.pace(simulator)
-            new_picks = log.update(context.get_time(), *statuses(built, context))
-            publisher.publish(context, new_picks)
+        while not stop.requested and session.running and (
+                args.duration is None or session.time < args.duration - 1e-9):
+            session.advance(args.duration)
+        if session.error is not None and cfg.server.linger_after_error > 0:
+            # Keep serving a little, so that an open page can read why, then exit.
+            print(f"the pick page says so for {cfg.server.linger_after_error:g} s more; "
+                  f"exiting with status 1", file=sys.stderr, flush=True)
+            deadline = time.monotonic() + cfg.server.linger_after_error
+            while not stop.requested and time.monotonic() < deadline:
+                time.sleep(0.1)
     finally:
-        server.stop()
-        built.close()
+        session.close()
         stereo = built.systems.get("stereo")
         wall = time.perf_counter() - wall0
-        t = context.get_time() if context is not None else 0.0
+        t = session.time
         print(f"simulated {t:.2f} s in {wall:.2f} s wall (realtime factor "
               f"{t / wall if wall > 0 else 0:.2f})", flush=True)
-        if stereo is not None and context is not None:
-            print(stereo_summary(stereo.stats(stereo.GetMyContextFromRoot(context)), t, clock),
-                  flush=True)
+        if stereo is not None and session.context is not None:
+            print(stereo_summary(stereo.stats(stereo.GetMyContextFromRoot(session.context)), t,
+                                 session.clock), flush=True)
         if args.record and visualizer is not None:
             visualizer.StopRecording()
             visualizer.PublishRecording()
             with open(args.record, "w") as f:
                 f.write(meshcat.StaticHtml())
             print(f"recording written to {args.record}", flush=True)
+    if session.error is not None:
+        return 1
     return stop.exit_status
 
 

@@ -191,7 +191,7 @@ def test_interactive_example_serves_both_pages_takes_a_click_and_stops_on_sigint
     assert "SIGINT: stopping" in output and "simulated " in output
     assert "Traceback" not in output and "Exception ignored" not in output
     assert re.search(r"pick #1 at pixel \([0-9.]+, [0-9.]+\) accepted", output), output
-    assert "new goal in pelvis" in output
+    assert "taken (goal) in pelvis" in output
     # The page's click is logged once.
     assert len(re.findall(r"pick #\d+ at pixel", output)) == 1, output
 

@@ -45,6 +45,12 @@
     try { message = (await response.json()).error || ""; } catch (e) { /* not JSON */ }
     const el = $("connection");
     el.dataset.state = "refused";
+    if (TOKEN && state.instance !== null && message.startsWith("wrong token")) {
+      // This page talked to a server with this token before: that server was restarted.
+      el.dataset.state = "restarted";
+      el.textContent = "pickreach was restarted: open the new URL printed in the terminal";
+      return;
+    }
     el.textContent = TOKEN ? `refused by the server: ${message}`
       : "this page needs the run's token: open the URL the example printed "
         + "(http://…/?token=…)";
@@ -58,6 +64,8 @@
     loggedSeqs: new Set(),  // seq of every pick logged so far
     newestSeq: 0,           // newest pick shown in #pick-result
     instance: null,         // /api/status server_instance the picks belong to
+    stopped: null,          // "the simulation stopped: ..." once /api/status says so
+    refusedShown: new Set(),  // picks whose goal refusal has been shown in #pick-result
     clicksSent: 0,
     viewer: null,
     displayedPose: null,    // X_WC of the frame on screen (12 numbers, row-major 3x4) or null
@@ -152,6 +160,11 @@
   function setConnection(ok) {
     const el = $("connection");
     if (refusalShown) return;
+    if (state.stopped) {      // the simulation died: say that, not "unreachable"
+      el.dataset.state = "stopped";
+      el.textContent = state.stopped;
+      return;
+    }
     el.dataset.state = ok ? "ok" : "lost";
     el.textContent = ok ? "connected" : "server unreachable, retrying…";
   }
@@ -279,7 +292,7 @@
 
   // The one place a pick is posted: a click on the image, a shift-click in the 3-D view, or an
   // executed preview all end here.
-  async function sendClick(u, v, stamp, origin) {
+  async function sendClick(u, v, stamp, origin, mode) {
     const n = ++state.clicksSent;
     const [pu, pv] = pixelOf(u, v);
     showMessage("queued", `Sending ${origin} click #${n}: pixel (${pu}, ${pv}) of the `
@@ -289,7 +302,7 @@
       const response = await api("/api/click", {
         method: "POST",
         headers: { "Content-Type": "application/json" },
-        body: JSON.stringify({ u: u, v: v, stamp: stamp, mode: clickMode() }),
+        body: JSON.stringify({ u: u, v: v, stamp: stamp, mode: mode || clickMode() }),
       });
       result = await response.json();
     } catch (error) {
@@ -312,22 +325,97 @@
     }
   }
 
-  async function startPreview(u, v, stamp, origin) {
-    const preview = { u, v, stamp, origin, probe: null };
+  // A preview: the hover probe at once, then the same click posted with "preview": the
+  // selector resolves it exactly as executing it would (a wheel or handle fit included), and
+  // the reach's check says whether the goal would be taken; Execute waits for that verdict.
+  async function startPreview(u, v, stamp, origin, note) {
+    const mode = clickMode();
+    const preview = { u, v, stamp, origin, mode, probe: null, resolved: null, verdict: null,
+      note: note || "" };
     state.preview = preview;
     showPreview();
     const probe = await fetchProbe(u, v, stamp);
     if (state.preview !== preview) return;  // replaced or discarded meanwhile
     preview.probe = probe;
     showPreview();
+    let resolved;
+    try {
+      const response = await api("/api/click", {
+        method: "POST",
+        headers: { "Content-Type": "application/json" },
+        body: JSON.stringify({ u: u, v: v, stamp: stamp, mode: mode, preview: true }),
+      });
+      resolved = await response.json();
+    } catch (error) {
+      resolved = { accepted: false, reason: `the preview could not be sent (${error.message})` };
+    }
+    if (state.preview !== preview) return;
+    preview.resolved = resolved;
+    if (resolved.accepted === true && probe && !probe.error) {
+      // Draw what executing it gives: the fitted grasp, not the plane-fit point.
+      probe.point = xyzOf(resolved.point) || probe.point;
+      if (Array.isArray(resolved.normal)) probe.normal = resolved.normal;
+      probe.accepted = true;
+    } else if (probe) {
+      probe.accepted = false;
+      probe.reason = resolved.reason || resolved.error || "rejected";
+    }
+    if (state.status) checkPreview(state.status);
+    showPreview();
+  }
+
+  // On each status: the reach's verdict on the preview, and a preview whose cloud is about
+  // to age out of the history is resolved again, same pixel, on the newest frame (and says so).
+  function checkPreview(status) {
+    const preview = state.preview;
+    if (!preview) return;
+    const verdict = status.preview_verdict;
+    const resolved = preview.resolved;
+    if (resolved && resolved.preview && verdict && verdict.seq === resolved.preview_seq
+        && preview.verdict !== verdict) {
+      preview.verdict = verdict;
+      if (preview.probe && verdict.goal_pelvis) {
+        preview.probe.point_pelvis = verdict.goal_pelvis;
+        if (verdict.normal_pelvis) preview.probe.normal_pelvis = verdict.normal_pelvis;
+      }
+      showPreview();
+    }
+    const history = Number(status.history);
+    const newest = state.displayedStamp;
+    if (Number.isFinite(history) && Number.isFinite(newest) && newest !== preview.stamp
+        && newest - preview.stamp > history - 1.0) {
+      startPreview(preview.u, preview.v, newest, preview.origin,
+        `re-resolved on the newest frame (${seconds(newest)}): the frame of `
+        + `${seconds(preview.stamp)} was about to age out of the ${history} s history`);
+    }
+  }
+
+  // What the reach made of each pick's goal: a refusal in red, with the reach's own reason,
+  // beside the pick's own (accepted) outcome.
+  function showGoalOutcomes(status) {
+    for (const outcome of status.goal_outcomes || []) {
+      if (!outcome || outcome.outcome !== "refused") continue;
+      const mark = state.marks.find((m) => m.seq === outcome.seq);
+      if (mark && !mark.goalRefused) { mark.goalRefused = true; drawOverlay(); }
+      const item = $("pick-log").querySelector(`li[data-seq="${outcome.seq}"]`);
+      if (item && item.dataset.goal !== "refused") {
+        item.dataset.goal = "refused";
+        item.textContent += ` — goal refused: ${outcome.reason}`;
+      }
+      if (outcome.seq === state.newestSeq && !state.refusedShown.has(outcome.seq)) {
+        state.refusedShown.add(outcome.seq);
+        showMessage("refused", `Pick #${outcome.seq} accepted, but the reach refused its `
+          + `goal: ${outcome.reason}`);
+      }
+    }
   }
 
   function executePreview() {
     const preview = state.preview;
-    if (!preview) return;
+    if (!preview || $("execute-button").disabled) return;
     state.preview = null;
     showPreview();
-    sendClick(preview.u, preview.v, preview.stamp, preview.origin);
+    sendClick(preview.u, preview.v, preview.stamp, preview.origin, preview.mode);
   }
 
   function discardPreview() {
@@ -346,7 +434,10 @@
   function showPreview() {
     const preview = state.preview;
     const panel = $("preview-panel");
-    $("execute-button").disabled = $("discard-button").disabled = !preview;
+    $("discard-button").disabled = !preview;
+    // Execute only a preview the reach said it would take.
+    $("execute-button").disabled = !(preview && preview.verdict && preview.verdict.taken === true
+      && preview.resolved && preview.resolved.accepted === true);
     panel.dataset.state = preview ? "preview" : "none";
     if (!preview) {
       $("preview-text").textContent = $("preview-toggle").checked
@@ -366,6 +457,19 @@
           + `\napproach along ${vecText(probe.normal_pelvis)} (${probe.normal_source}), `
           + `pre-grasp ${mm(probe.standoff)} mm out; ${keys}`;
       } else text = `${head}: would be rejected: ${probe.reason}; ${keys}`;
+      const resolved = preview.resolved;
+      const verdict = preview.verdict;
+      if (probe && !probe.error && probe.accepted && resolved && resolved.fit
+          && resolved.fit.accepted) {
+        text += `\n${resolved.fit.shape} fit: the grasp point, ${resolved.fit.inliers} inliers`;
+      }
+      if (resolved && resolved.accepted === true) {
+        if (!verdict) text += "\nchecking whether the reach would take it…";
+        else if (verdict.taken) text += `\n${verdict.reason}`;
+        else text += `\nExecute is off: ${verdict.reason}`;
+      }
+      if (preview.note) text = `${preview.note}\n${text}`;
+      panel.dataset.verdict = !verdict ? "pending" : (verdict.taken ? "taken" : "refused");
       $("preview-text").textContent = text;
     }
     drawOverlay();
@@ -609,7 +713,8 @@
       ctx.strokeStyle = "#000";                               // an outline on any colour
       if (m.accepted) {
         ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.stroke();
-        ctx.lineWidth = 2 * dpr; ctx.strokeStyle = "#56b4e9";
+        // The pick's ring; red (vermillion) when the reach refused the goal it gave.
+        ctx.lineWidth = 2 * dpr; ctx.strokeStyle = m.goalRefused ? "#d55e00" : "#56b4e9";
         ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.stroke();
       } else {
         const cross = () => {
@@ -1052,7 +1157,11 @@
       if (response.ok) {
         const status = await response.json();
         state.status = status;
+        if (status.stopped) state.stopped = status.stopped;
+        setConnection(true);
         showArm(status);
+        showGoalOutcomes(status);
+        checkPreview(status);
         if (state.instance !== status.server_instance) {  // a restarted server counts from 1
           if (state.instance !== null) {
             state.loggedSeqs.clear();
