@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pickreach-installed
 
-.PHONY: demo test lint bench models clean
+.PHONY: demo test lint bench models lcm-gen clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,12 @@ bench: $(STAMP)
 
 models: $(STAMP)
 	$(PY) -m models.make_models
+
+# The Python of our LCM messages, from diagram/lcm/*.lcm (committed; tests/test_lcm.py checks
+# that it equals a fresh generation).
+lcm-gen: $(STAMP)
+	rm -rf diagram/lcm/pickreach_lcm
+	$(VENV)/bin/lcm-gen -p --ppath diagram/lcm diagram/lcm/*.lcm
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
