@@ -12,6 +12,7 @@ from pydrake.geometry import (
     MeshcatVisualizerParams,
     Role,
 )
+from pydrake.lcm import DrakeLcm
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
@@ -44,6 +45,7 @@ from diagram.systems.jacobian_transpose import (
     JacobianTransposeIntegrator,
 )
 from diagram.systems.joint_command import JointCommand
+from diagram.systems.lcm_bridge import add_lcm
 from diagram.systems.markers import MeshcatMarkers
 from diagram.systems.path_planner import ArmPathPlanner
 from diagram.systems.stereo_depth import StereoDepthRenderer
@@ -60,6 +62,7 @@ class BuiltDiagram:
     systems: dict = field(default_factory=dict)   # dotted name -> system
     meshcat: Meshcat | None = None
     click_queue: ClickQueue | None = None
+    lcm: DrakeLcm | None = None             # config.lcm.enabled: the LCM the diagram uses
 
     @property
     def plant(self):
@@ -115,7 +118,8 @@ def start_meshcat(config: MeshcatConfig) -> Meshcat:
 
 def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,
                   click_queue: ClickQueue | None = None, pipelined_stereo: bool = False,
-                  scheduled_clicks=(), wall_clock: WallClock | None = None) -> BuiltDiagram:
+                  scheduled_clicks=(), wall_clock: WallClock | None = None,
+                  lcm: DrakeLcm | None = None) -> BuiltDiagram:
     """Builds the plant, the stereo renderer, the transform store, the click selector and the
     Jacobian-transpose integrator (each as ``config`` enables), wired together.
 
@@ -125,6 +129,8 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     ``wall_clock``: real-time mode (diagram/systems/frame_gate.py): a FrameGate reads this
     clock and the stereo system drops captures while the simulation is behind it or still
     matching. None (the default) is deterministic: no frame is dropped.
+    ``lcm``: with config.lcm.enabled, the DrakeLcm to publish and subscribe on (None makes one
+    on config.lcm.url; diagram/systems/lcm_bridge.py).
     """
     config = config or Config()
     _quiet_drake_texture_warning()
@@ -243,11 +249,14 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         meshcat = start_meshcat(config.meshcat)
     if meshcat is not None:
         _add_meshcat(builder, config, scene, systems, meshcat)
+    if config.lcm.enabled:
+        lcm = add_lcm(builder, config, scene, systems, click_queue=click_queue, lcm=lcm)
 
     diagram = builder.Build()
     diagram.set_name("pickreach")
     return BuiltDiagram(diagram=diagram, scene=scene, config=config, systems=systems,
-                        meshcat=meshcat, click_queue=click_queue)
+                        meshcat=meshcat, click_queue=click_queue,
+                        lcm=lcm if config.lcm.enabled else None)
 
 
 def _cloud_stride(config: Config) -> int:

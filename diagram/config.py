@@ -259,6 +259,8 @@ class ServerConfig:
     click_timeout: float = 2.0          # s an HTTP click waits for the simulation's answer
     max_handlers: int = 32              # connections served at once (others wait, then 503)
     request_deadline: float = 5.0       # s from a request's first byte to its last (else 408)
+    linger_after_error: float = 5.0     # s the page is still served after the simulation died,
+                                        # so that an open page can say why (then exit 1)
 
 
 @dataclass(frozen=True)
@@ -271,6 +273,37 @@ class RealtimeConfig:
     slip_lag: float = 0.5               # s behind: that time is given up (the pace restarts
                                         # from now), so the world never fast-forwards to catch up
     gate_period: float = 0.01           # s, how often FrameGate reads the wall clock
+
+
+@dataclass(frozen=True)
+class LcmConfig:
+    """LCM (issue 23): picks, goals, status, the stereo cloud and the scene published for other
+    processes, and, opt-in, clicks, commands and goals taken from them (docs/architecture.md,
+    LCM). Off unless asked (examples: --lcm)."""
+
+    enabled: bool = False               # add the LCM systems to the diagram
+    # ttl=0: multicast that stays on this machine; a ttl above 0 reaches other machines.
+    url: str = "udpm://239.255.76.67:7667?ttl=0"
+    commands: bool = False              # listen to the click, command and goal-in channels:
+                                        # any process that can reach the URL moves the arm
+    pick_channel: str = "PICKREACH_PICK"          # out: every selector outcome, once, in order
+    goal_channel: str = "PICKREACH_GOAL"          # out: the approach target in pelvis
+    status_channel: str = "PICKREACH_STATUS"      # out: reach phase, refusals, LCM counters
+    click_channel: str = "PICKREACH_CLICK"        # in: a pixel, its image stamp, the mode
+    command_channel: str = "PICKREACH_COMMAND"    # in: stop, undo, open, close
+    goal_in_channel: str = "PICKREACH_GOAL_IN"    # in: a point and normal in a named frame
+    cloud_channel: str = "DRAKE_POINT_CLOUD_STEREO"  # out: the stereo cloud in world (meldis)
+    pick_period: float = 0.02           # s, how often new picks are published (the
+                                        # selector's period: each one period after it)
+    status_period: float = 0.1          # s, PICKREACH_GOAL and PICKREACH_STATUS
+    cloud_period: float = 0.2           # s, the stereo cloud (0: not published)
+    cloud_max_points: int = 20_000      # point budget: every n-th pixel in both directions,
+                                        # the smallest n that keeps the grid within it
+    viewer_period: float = 0.05         # s, DrakeVisualizer's DRAKE_VIEWER_DRAW (0: none)
+    poll_period: float = 0.02           # s, how often the input counters enter the Context
+    max_queued: int = 32                # LCM clicks waiting in the click queue at most; more
+                                        # are dropped and counted (a flood cannot push the
+                                        # page's clicks out of the queue)
 
 
 @dataclass(frozen=True)
@@ -288,6 +321,7 @@ class Config:
     meshcat: MeshcatConfig = field(default_factory=MeshcatConfig)
     server: ServerConfig = field(default_factory=ServerConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    lcm: LcmConfig = field(default_factory=LcmConfig)
     # Which parts build_diagram adds (tests build smaller diagrams).
     with_stereo: bool = True
     with_selector: bool = True

@@ -119,6 +119,38 @@ def _check_pixel(cloud: OrganizedCloud, u, v) -> tuple[int, int] | str:
     return iu, iv
 
 
+def goal_result(click: Click, buffer: TransformBuffer | None, now: float) -> PickResult:
+    """A goal given as a point and a normal in a named frame at a stamp (``click.extra["goal"]``:
+    frame, stamp or None for the latest transforms, point, normal), checked as a pick's point
+    is: finite, a non-zero normal, the frame known to the transforms at that stamp (what the
+    reach looks up; None: their latest common time, ``now`` for a static chain). Accepted, it
+    becomes the goal as a pick does; mode "goal"."""
+    goal = click.extra["goal"]
+
+    def reject(reason: str) -> PickResult:
+        return dataclasses.replace(_reject(f"goal rejected: {reason}", click), mode="goal")
+
+    p = np.asarray(goal.get("point", ()), dtype=float).reshape(-1)
+    n = np.asarray(goal.get("normal", ()), dtype=float).reshape(-1)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return reject(f"point={p.tolist()} must be 3 finite coordinates (m)")
+    if n.shape != (3,) or not np.all(np.isfinite(n)) or not float(np.linalg.norm(n)) > 1e-9:
+        return reject(f"normal={n.tolist()} must be a finite non-zero 3-vector")
+    frame, stamp = goal.get("frame"), goal.get("stamp")
+    if buffer is None:
+        return reject("no transforms to resolve it with")
+    try:
+        if stamp is None:
+            stamp = buffer.latest_common_time(PELVIS, str(frame))
+            stamp = now if stamp is None else stamp
+        buffer.lookup(PELVIS, str(frame), stamp)
+    except TransformError as e:
+        return reject(str(e))
+    return PickResult(True, "", (click.u, click.v), stamp, PointStamped(
+        Header(float(stamp), str(frame)), p), 0, None, click.source,
+        normal=n / float(np.linalg.norm(n)), normal_source="given", mode="goal")
+
+
 def single_pixel_pick(cloud: OrganizedCloud, click: Click) -> PickResult:
     """The 2013 notes' pick: the one cloud point under the pixel, or a rejection if it is NaN."""
     pixel = _check_pixel(cloud, click.u, click.v)
@@ -774,6 +806,8 @@ class ClickToPointSelector(LeafSystem):
                        buffer, now: float) -> tuple[PickResult, tuple]:
         """One click's result (the robust pick, then for a grasp mode the fit) and the wheel
         seeds to keep if it is executed."""
+        if "goal" in click.extra:           # a goal given as a point (PICKREACH_GOAL_IN)
+            return goal_result(click, buffer, now), seeds
         mode = getattr(click, "mode", "point")
         if mode not in CLICK_MODES:
             return _reject(f"mode={mode!r} must be one of {', '.join(CLICK_MODES)}",
