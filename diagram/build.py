@@ -42,12 +42,14 @@ from diagram.systems.hand_controller import HandController
 from diagram.systems.jacobian_transpose import (
     ARM_BODIES,
     HAND_PARTS,
+    TOUCH_RADIUS,
     JacobianTransposeIntegrator,
 )
 from diagram.systems.joint_command import JointCommand
 from diagram.systems.lcm_bridge import add_lcm
 from diagram.systems.markers import MeshcatMarkers
 from diagram.systems.path_planner import ArmPathPlanner
+from diagram.systems.preview_check import PreviewCheck
 from diagram.systems.stereo_depth import StereoDepthRenderer
 from diagram.systems.transform_store import StampedTransformStore
 
@@ -226,6 +228,19 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
             builder.Connect(systems["selector"].operator_command_output_port(),
                             reach.operator_command_input_port())
         systems["reach"] = reach
+        if "selector" in systems:
+            # The preview's verdict: the reach's intake and the same feasibility check.
+            preview = builder.AddNamedSystem("preview_check", PreviewCheck(
+                plant=plant, config=config.reach, feasibility=feasibility,
+                period=config.selector.period, touch_radius=TOUCH_RADIUS,
+                robot_bodies=plant.GetBodyIndices(scene.robot)))
+            builder.Connect(systems["selector"].preview_target_output_port(),
+                            preview.preview_target_input_port())
+            builder.Connect(store.transforms_output_port(), preview.transforms_input_port())
+            builder.Connect(plant.get_state_output_port(), preview.robot_state_input_port())
+            builder.Connect(scene.scene_graph.get_query_output_port(),
+                            preview.query_object_input_port())
+            systems["preview_check"] = preview
         # The hand closes once a grasp's palm touches, and opens on command or for a new goal.
         hand = builder.AddNamedSystem("hand", HandController(plant=plant, config=config.hand))
         builder.Connect(plant.get_state_output_port(), hand.robot_state_input_port())

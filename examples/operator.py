@@ -121,22 +121,25 @@ class Operator:
         return float(u), float(v), float(frame.cloud.header.stamp)
 
     def click(self, target: str | np.ndarray, mode: str = "point", *, preview: bool = False,
-              name: str | None = None) -> dict:
-        u, v, stamp = self.pixel_of(target)
+              name: str | None = None, at: tuple | None = None) -> dict:
+        """Click ``target`` in the newest frame (or at ``at`` = (u, v, stamp): the same pixel
+        of the same frame as an earlier preview, as the page's Execute sends it)."""
+        u, v, stamp = at if at is not None else self.pixel_of(target)
         code, answer = self.post("/api/click", {"u": u, "v": v, "stamp": stamp, "mode": mode,
                                                 "preview": preview})
         assert code == 200, (name or target, code, answer)
         return answer
 
     def click_and_follow(self, target: str | np.ndarray, mode: str = "point", *,
-                         timeout: float = 10.0, name: str | None = None) -> ClickOutcome:
+                         timeout: float = 10.0, name: str | None = None,
+                         at: tuple | None = None) -> ClickOutcome:
         """Click ``target`` and step until its outcome, measuring the goal's bounds."""
         session = self.session
         label = name or (target if isinstance(target, str) else "point")
         lines0 = len(session.log.lines)
         t0 = session.time
-        u, v, _ = self.pixel_of(target)
-        pick = self.click(target, mode, name=label)
+        u, v, _ = at if at is not None else self.pixel_of(target)
+        pick = self.click(target, mode, name=label, at=at)
         out = ClickOutcome(label, mode, (u, v), pick.get("seq"), pick)
         if not pick.get("accepted"):
             out.outcome, out.reason = "rejected", pick.get("reason", "")

@@ -108,7 +108,12 @@ class CloudPickConsumer:
         self.keep = keep
         self.handled: list[tuple[Click, dict]] = []
         self.seq = 0
+        self.previews = 0
         self.taken = 0  # ClickQueue number of the last click taken
+
+    def preview_verdict(self) -> dict:
+        return {"seq": self.previews, "taken": True if self.previews else None,
+                "reason": "the reach would take it"}
 
     def remember(self, cloud: OrganizedCloud) -> None:
         self.clouds[cloud.header.stamp] = cloud
@@ -119,6 +124,14 @@ class CloudPickConsumer:
         """Resolves the queued clicks; returns their results, oldest first."""
         results = {}
         for index, click in queue.pending(self.taken):
+            if click.preview:
+                # A preview takes no pick number; the rig's reach would take every goal.
+                self.previews += 1
+                results[index] = {**self.pick(click), "seq": 0, "preview": True,
+                                  "preview_seq": self.previews, "source": click.source,
+                                  "image_stamp": click.image_stamp}
+                self.taken = index
+                continue
             self.seq += 1
             results[index] = {**self.pick(click), "seq": self.seq, "source": click.source,
                               "image_stamp": click.image_stamp}
@@ -172,7 +185,8 @@ class StereoSim:
         picks = self.consumer.resolve_clicks(self.queue)
         if picks:
             self.server.publish_picks(picks)
-        self.server.publish_status({"sim_time": t, **STATUS})
+        self.server.publish_status({"sim_time": t, **STATUS,
+                                    "preview_verdict": self.consumer.preview_verdict()})
         return EventStatus.Succeeded()
 
     @property
@@ -1699,8 +1713,11 @@ def test_browser_shift_click_picks_in_the_drawn_cloud_with_its_stamp(queue, cons
         page.keyboard.up("Shift")
         expect(page.locator("#preview-panel")).to_have_attribute("data-state", "preview")
         expect(page.locator("#preview-text")).to_contain_text(f"pixel ({u0}, {v0})")
-        sim.step(3)
+        # The preview is resolved as the click would be, and checked; Execute waits for that.
+        assert sim.run_until(lambda: consumer.previews >= 1)
         assert len(consumer.handled) == 1 and len(queue) == 0
+        expect(page.locator("#execute-button")).to_be_enabled()
+        expect(page.locator("#preview-text")).to_contain_text("the reach would take it")
         page.keyboard.press("Enter")
         assert sim.run_until(lambda: len(consumer.handled) >= 2)
         click = consumer.handled[1][0]
@@ -2022,7 +2039,9 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
     page = new_tab(browser, 1280, 720, 60_000)
     errors = page.errors
     clicks: list[dict] = []
-    page.on("request", lambda r: clicks.append(r.post_data_json)
+    previews: list[dict] = []
+    page.on("request", lambda r: (previews if (r.post_data_json or {}).get("preview")
+                                  else clicks).append(r.post_data_json)
             if r.url.endswith("/api/click") else None)
     page.on("response", lambda r: errors.append(f"{r.status} {r.url}") if r.status >= 400
             else None)
@@ -2087,7 +2106,13 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
         # Preview, then Enter: the click is sent, picks the hovered point, the arm moves.
         page.mouse.click(x, y)
         expect(panel).to_have_attribute("data-state", "preview")
-        with page.expect_response("**/api/click") as answer:
+        # Execute waits for the selector's resolution of the preview and the reach's verdict.
+        expect(page.locator("#execute-button")).to_be_enabled(timeout=60_000)
+        expect(page.locator("#preview-text")).to_contain_text("the reach would take it")
+        assert previews and all(p["preview"] for p in previews)
+        with page.expect_response(lambda r: r.url.endswith("/api/click")
+                                  and not (r.request.post_data_json or {}).get("preview")
+                                  ) as answer:
             page.keyboard.press("Enter")
         result = answer.value.json()
         assert clicks == [{"u": pytest.approx(u0, abs=0.05), "v": pytest.approx(v0, abs=0.05),

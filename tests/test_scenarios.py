@@ -132,7 +132,8 @@ def test_a_preview_resolves_as_executing_it_would_and_says_whether_it_will_be_ta
     """Wheel mode: the preview is the fitted grasp, not the plane-fit point, and carries the
     reach's verdict; a refused target previews as refused, with the reason the reach gives."""
     op, session = operator, operator.session
-    preview = op.click("steering_wheel", "wheel", preview=True)
+    at = op.pixel_of("steering_wheel")
+    preview = op.click("steering_wheel", "wheel", preview=True, at=at)
     assert preview["preview"] and preview["accepted"], preview
     assert preview["fit"]["accepted"]
     session.run_until(session.time + 0.2)
@@ -141,7 +142,7 @@ def test_a_preview_resolves_as_executing_it_would_and_says_whether_it_will_be_ta
     # Nothing moved, and no pick number was taken.
     assert op.status()["arm"]["goal_seq"] == 0 and op.status()["last_pick"] is None
 
-    executed = op.click_and_follow("steering_wheel", "wheel")
+    executed = op.click_and_follow("steering_wheel", "wheel", at=at)    # Enter
     assert executed.outcome == "grasped", executed.to_dict()
     np.testing.assert_allclose(executed.pick["point"]["xyz"], preview["point"]["xyz"],
                                atol=1e-9)
@@ -168,7 +169,9 @@ def test_an_exception_in_an_event_stops_the_loop_with_its_traceback_and_the_page
         raise RuntimeError("injected fault in a marker draw")
 
     monkeypatch.setattr(MeshcatMarkers, "_draw_fit", broken)
-    op.click("steering_wheel", "wheel")
+    u, v, stamp = op.pixel_of("steering_wheel")
+    code, _ = op.post("/api/click", {"u": u, "v": v, "stamp": stamp, "mode": "wheel"})
+    assert code in (200, 202)     # answered, or not: the simulation may die before it does
     assert not session.run_until(session.time + 2.0)
     assert "injected fault" in session.error and "Traceback" in session.error
     stopped = op.status()["stopped"]
