@@ -2207,3 +2207,124 @@ def test_click_queue_wait_received_returns_once_a_click_is_in_and_not_before():
     queue.put(click)           # wakes the waiter (or it finds the click when it starts)
     waiter.join(30.0)
     assert woke == [True] and queue.received == 2
+
+
+@pytest.mark.timeout(120)
+def test_browser_says_the_simulation_stopped_then_that_pickreach_was_restarted(queue, consumer,
+                                                                                page):
+    """The simulation dies: the page says why, and keeps saying it (not "unreachable") once
+    the server is gone; a new run on the same port (a new token) is "restarted", not "wrong
+    token"."""
+    from playwright.sync_api import expect
+
+    server = PickServer(click_queue=queue, port=0, click_timeout=30.0).start()
+    wait_until_serving(server)
+    sim = StereoSim(server, queue, consumer)
+    sim.step(3)
+    open_page(page, server.url, preview=False)
+    page.wait_for_function("() => window.pickreach.state.status !== null")
+    connection = page.locator("#connection")
+    expect(connection).to_have_text("connected")
+    server.publish_stopped("the simulation stopped at t=0.30 s: RuntimeError: injected")
+    expect(connection).to_have_attribute("data-state", "stopped")
+    expect(connection).to_have_text(re.compile("the simulation stopped at t=0.30 s"))
+    port = server.port
+    server.stop()
+    page.wait_for_function("() => window.pickreach.state.statusFailures > 1")
+    expect(connection).to_have_attribute("data-state", "stopped")
+    expect(connection).to_contain_text("RuntimeError: injected")
+    restarted = PickServer(click_queue=ClickQueue(), port=port, click_timeout=1.0).start()
+    try:
+        expect(connection).to_have_attribute("data-state", "restarted")
+        expect(connection).to_have_text("pickreach was restarted: open the new URL printed in "
+                                        "the terminal")
+    finally:
+        restarted.stop()
+    assert not [e for e in page.errors if "403" not in e and "Failed to load" not in e
+                and "ERR_CONNECTION_REFUSED" not in e], page.errors
+
+
+def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refused_goal(
+        browser, tmp_path):
+    """The real example at 1280x720, wheel mode: the preview is the fitted grasp with the
+    reach's verdict, and Execute sends it; a target the reach would refuse previews with
+    Execute off and the reason; executed anyway (no preview), the pick is accepted and its
+    goal refused: a vermillion ring and the reach's reason."""
+    from playwright.sync_api import expect
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from benchmarks.bench_collision import TARGETS
+    from diagram.cameras import project_to_pixel
+    from diagram.ground_truth import visible_surface_point
+    from diagram.types import CameraIntrinsics
+
+    app = RunningExample()
+    app.wait_for_frame()
+    page = new_tab(browser, 1280, 720, 90_000)
+    try:
+        page.goto(app.url)
+        page.wait_for_function(
+            "() => { const s = window.pickreach.state; return s.displayedStamp !== null"
+            " && s.displayedPose && s.status && s.status.camera && s.status.arm; }")
+        camera = page.evaluate("() => window.pickreach.state.status.camera")
+        size = (camera["width"], camera["height"])
+        k = CameraIntrinsics(width=camera["width"], height=camera["height"], fx=camera["fx"],
+                             fy=camera["fy"], cx=camera["cx"], cy=camera["cy"])
+
+        def pixel_of(p_W) -> tuple[float, float]:
+            pose = np.array(page.evaluate("() => window.pickreach.state.displayedPose")
+                            ).reshape(3, 4)
+            X_WC = RigidTransform(RotationMatrix(pose[:, :3]), pose[:, 3])
+            if isinstance(p_W, str):
+                p_W = visible_surface_point(p_W, X_WC.translation())
+            u, v, _ = project_to_pixel(X_WC, p_W, k)
+            return mouse_at_pixel(page, u, v, size)
+
+        panel, text = page.locator("#preview-panel"), page.locator("#preview-text")
+        execute = page.locator("#execute-button")
+        page.keyboard.press("2")                                  # wheel mode
+        page.mouse.click(*pixel_of("steering_wheel"))
+        expect(panel).to_have_attribute("data-state", "preview")
+        expect(text).to_contain_text("torus fit: the grasp point")
+        expect(text).to_contain_text("the reach would take it")
+        expect(execute).to_be_enabled()
+        page.screenshot(path=str(tmp_path / "wheel_preview.png"))
+        resolved = page.evaluate("() => window.pickreach.state.preview.resolved")
+        with page.expect_response(lambda r: r.url.endswith("/api/click")
+                                  and not (r.request.post_data_json or {}).get("preview")
+                                  ) as answer:
+            page.keyboard.press("Enter")
+        result = answer.value.json()
+        assert result["accepted"] and result["fit"]["shape"] == "torus", result
+        np.testing.assert_allclose(result["point"]["xyz"], resolved["point"]["xyz"], atol=1e-9)
+        expect(page.locator("#pick-result")).to_contain_text("Wheel (torus) grasp")
+        page.wait_for_function("() => { const s = window.pickreach.state.status;"
+                               " return s.hand && s.hand.state === 'grasped'; }",
+                               timeout=180_000)
+
+        p, _ = TARGETS["dashboard behind the rim, low (rim, column)"]
+        page.keyboard.press("1")                                  # point mode
+        page.mouse.click(*pixel_of(p))
+        expect(text).to_contain_text("Execute is off: the reach would refuse it before moving")
+        expect(panel).to_have_attribute("data-verdict", "refused")
+        expect(execute).to_be_disabled()
+        page.screenshot(path=str(tmp_path / "refused_preview.png"))
+        page.keyboard.press("Enter")                              # does nothing
+        page.keyboard.press("Escape")
+        page.locator("#preview-toggle").uncheck()
+        with page.expect_response("**/api/click") as answer:
+            page.mouse.click(*pixel_of(p))
+        refused = answer.value.json()
+        assert refused["accepted"], refused
+        expect(page.locator("#pick-result")).to_contain_text(
+            f"Pick #{refused['seq']} accepted, but the reach refused its goal")
+        page.wait_for_function("(n) => window.pickreach.state.marks.some("
+                               "(m) => m.seq === n && m.goalRefused)", arg=refused["seq"])
+        page.screenshot(path=str(tmp_path / "refused_goal.png"))
+        errors = [e for e in page.errors if "net::" not in e]
+        assert not errors, errors
+    finally:
+        page.context.close()
+        output = app.stop()
+    assert f"goal #{refused['seq']} refused" in output, output[-3000:]
+    assert "Traceback" not in output, output[-3000:]

@@ -191,3 +191,28 @@ def test_a_seeded_random_sequence_of_clicks_keeps_every_bound(operator, seed):
         outcome = op.click_and_follow(target, mode)
         print(outcome.to_dict())
         assert_bounded(outcome)
+
+
+def test_hmi_reach_exits_1_with_the_traceback_when_an_event_raises(monkeypatch, tmp_path, capsys):
+    """The running example itself (its main): a fault in a periodic draw ends it with exit
+    status 1 and the traceback in the terminal, not a hang or a C++ terminate."""
+    from diagram.systems.markers import MeshcatMarkers
+    from examples import hmi_reach
+
+    original = MeshcatMarkers._commands
+
+    def broken(self, context, *args, **kwargs):
+        if context.get_time() > 0.5:
+            raise RuntimeError("injected fault at t > 0.5 s")
+        return original(self, context, *args, **kwargs)
+
+    monkeypatch.setattr(MeshcatMarkers, "_commands", broken)
+    config = tmp_path / "linger0.yaml"
+    config.write_text("server:\n  linger_after_error: 0.0\n")
+    status = hmi_reach.main(["--duration", "3", "--port", "0", "--meshcat-port", "0",
+                             "--resolution", "320x176", "--deterministic", "--config",
+                             str(config)])
+    out = capsys.readouterr()
+    assert status == 1
+    assert "Traceback" in out.err and "injected fault at t > 0.5 s" in out.err
+    assert "the simulation stopped at t=0.5" in out.err

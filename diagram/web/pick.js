@@ -65,6 +65,7 @@
     newestSeq: 0,           // newest pick shown in #pick-result
     instance: null,         // /api/status server_instance the picks belong to
     stopped: null,          // "the simulation stopped: ..." once /api/status says so
+    statusFailures: 0,      // /api/status polls that got no answer
     refusedShown: new Set(),  // picks whose goal refusal has been shown in #pick-result
     clicksSent: 0,
     viewer: null,
@@ -448,26 +449,28 @@
       const head = `target: pixel (${pu}, ${pv}) of ${seconds(preview.stamp)}`;
       const keys = "Enter executes, Esc discards";
       const probe = preview.probe;
-      let text;
-      if (!probe) text = `${head}, computing…`;
-      else if (probe.error) text = `${head}: ${probe.error}`;
-      else if (probe.available === false) text = `${head} (no preview: ${probe.reason}); ${keys}`;
-      else if (probe.accepted) {
-        text = `${head} → ${probe.pelvis_frame} ${xyzText(probe.point_pelvis)}`
-          + `\napproach along ${vecText(probe.normal_pelvis)} (${probe.normal_source}), `
-          + `pre-grasp ${mm(probe.standoff)} mm out; ${keys}`;
-      } else text = `${head}: would be rejected: ${probe.reason}; ${keys}`;
       const resolved = preview.resolved;
       const verdict = preview.verdict;
-      if (probe && !probe.error && probe.accepted && resolved && resolved.fit
-          && resolved.fit.accepted) {
-        text += `\n${resolved.fit.shape} fit: the grasp point, ${resolved.fit.inliers} inliers`;
-      }
-      if (resolved && resolved.accepted === true) {
-        if (!verdict) text += "\nchecking whether the reach would take it…";
-        else if (verdict.taken) text += `\n${verdict.reason}`;
-        else text += `\nExecute is off: ${verdict.reason}`;
-      }
+      // The verdict first (what Enter will do), then where, then how.
+      let first;
+      if (!probe || (probe.accepted && !resolved)) first = "computing…";
+      else if (probe.error) first = `no preview: ${probe.error}`;
+      else if (probe.available === false) first = `no preview: ${probe.reason}`;
+      else if (!probe.accepted) first = `would be rejected: ${probe.reason}; Esc discards`;
+      else if (!verdict) first = "checking whether the reach would take it…";
+      else if (verdict.taken) first = `${verdict.reason} · ${keys}`;
+      else first = `Execute is off: ${verdict.reason}`;
+      let text = first;
+      if (probe && !probe.error && probe.available !== false && probe.accepted) {
+        const source = resolved && resolved.normal_source ? resolved.normal_source
+          : probe.normal_source;
+        text += `\n${head} → ${probe.pelvis_frame} ${xyzText(probe.point_pelvis)}`
+          + `\napproach along ${vecText(probe.normal_pelvis)} (${source}), `
+          + `pre-grasp ${mm(probe.standoff)} mm out`;
+        if (resolved && resolved.fit && resolved.fit.accepted) {
+          text += `; ${resolved.fit.shape} fit: the grasp point, ${resolved.fit.inliers} inliers`;
+        }
+      } else if (probe) text += `\n${head}`;
       if (preview.note) text = `${preview.note}\n${text}`;
       panel.dataset.verdict = !verdict ? "pending" : (verdict.taken ? "taken" : "refused");
       $("preview-text").textContent = text;
@@ -1174,6 +1177,7 @@
         for (const pick of status.picks || []) recordPick(pick);
       }
     } catch (error) {
+      state.statusFailures += 1;
       setConnection(false);
     }
     setTimeout(pollStatus, STATUS_POLL_MS);
