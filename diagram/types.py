@@ -214,8 +214,17 @@ class ReachStatus:
     ``mode`` is "idle" (no goal yet: holding the start pose), "reaching", "arrived" (the error
     is within arrive_tolerance, or the palm touches) or "blocked" (no progress: ``reason``
     says why; the command holds, pressing with at most max_lead, until a new goal); ``phase``
-    says where an approach is. ``reason`` is the block's reason, else the last rejected
-    goal's, else "".
+    says where an approach is.
+
+    Which goal what belongs to: ``goal_seq`` is the newest goal message handled (taken or
+    refused), ``active_seq`` the goal the arm pursues or holds (``goal_pelvis`` and the
+    phase are its; 0: none, or an undo back to the start pose). ``rejected`` and ``reason``
+    describe the newest goal message's own outcome: ``rejected`` is True when it was refused
+    (``reason`` then its refusal, never a block's); else ``reason`` is the arm's block (of
+    ``blocked_seq``), else the last undo's outcome, else "". ``refused_seq`` and
+    ``refused_reason`` are those of the last goal message refused, set when one is refused
+    and by nothing else. ``blocked``, ``blocked_seq`` and ``blocked_reason``: the arm's goal
+    (seq ``blocked_seq``) ended blocked, and why.
     """
 
     mode: str = "idle"
@@ -256,6 +265,16 @@ class ReachStatus:
                                             # message (Feasibility.to_dict()), None: no check
     rejected: bool = False                  # the last goal message was rejected (goal kept)
     reason: str = ""
+    active_seq: int = 0                     # the goal the arm pursues or holds (0: none)
+    refused_seq: int = 0                    # the pick seq of the last goal message refused
+    refused_reason: str = ""                # ... its own reason (the check's verdict, the
+                                            # stale stamp, on the robot, dropped by stop/undo)
+    blocked_seq: int = 0                    # the goal that ended blocked (0: not blocked)
+    blocked_reason: str = ""                # ... why
+    undo: str = ""                          # the last undo's outcome, until a goal is taken
+    way: dict | None = None                 # the last joint-space way back (to the start pose
+                                            # or an undo's pose): to, found, straight,
+                                            # checked, waypoints, checks, seconds, reason
     arrived: bool = False
     blocked: bool = False
     num_goals: int = 0

@@ -3,6 +3,7 @@ that is not the robot, every plant step, per goal and over the whole run."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,27 +19,34 @@ from diagram.types import ReachStatus
 class ArmContactStats:
     """Arm-versus-cabin contact, from the plant's point contacts (m, N).
 
-    ``goal_*`` cover the current goal (since its ``goal_seq`` appeared on the reach status),
-    ``run_*`` the whole run; ``*_pair`` names the (arm body, other body) of the maximum.
+    ``goal_*`` cover the current goal (since its seq appeared as the reach status's
+    ``active_seq``, the goal the arm pursues),
+    ``run_*`` the whole run; ``*_depth_pair`` names the (arm body, other body) of the deepest
+    contact, ``*_force_pair`` that of the largest force, ``*_force_phase`` the reach's phase
+    (ReachStatus.phase: depart, pregrasp, approach, contact, holding, ...) at the step it was
+    measured and ``*_force_time`` that step's time (s). The force is one point contact's.
     """
 
     goal_seq: int = 0
     goal_max_depth: float = 0.0
     goal_max_force: float = 0.0
     goal_depth_pair: tuple = ()
+    goal_force_pair: tuple = ()
+    goal_force_phase: str = ""
+    goal_force_time: float | None = None
     run_max_depth: float = 0.0
     run_max_force: float = 0.0
     run_depth_pair: tuple = ()
+    run_force_pair: tuple = ()
+    run_force_phase: str = ""
+    run_force_time: float | None = None
 
     def __deepcopy__(self, memo):
         return self                # immutable (numbers and tuples of names): copies may share it
 
     def to_dict(self) -> dict:
-        return {"goal_seq": self.goal_seq, "goal_max_depth": self.goal_max_depth,
-                "goal_max_force": self.goal_max_force, "goal_depth_pair": list(
-                    self.goal_depth_pair), "run_max_depth": self.run_max_depth,
-                "run_max_force": self.run_max_force,
-                "run_depth_pair": list(self.run_depth_pair)}
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
 
 
 class ContactMonitor(LeafSystem):
@@ -54,8 +62,9 @@ class ContactMonitor(LeafSystem):
         - stats
 
     A per-step unrestricted update keeps the maxima in the Context (an ArmContactStats); the
-    per-goal maxima start again when the reach status shows a new goal_seq. Contacts of the
-    arm with the robot itself are not counted.
+    per-goal maxima start again when the reach status shows a new active_seq. Contacts of the
+    arm with the robot itself are not counted (the plant's point contacts; the robot's own
+    bodies' contacts are not a robot-cabin force).
     """
 
     def __init__(self, *, plant, arm_bodies, robot) -> None:
@@ -85,9 +94,11 @@ class ContactMonitor(LeafSystem):
 
     def _update(self, context, state):
         old = context.get_abstract_state(self._stats).get_value()
-        seq = (self._status_port.Eval(context).goal_seq if self._status_port.HasValue(context)
-               else old.goal_seq)
-        depth, force, pair = 0.0, 0.0, ()
+        status = self._status_port.Eval(context) if self._status_port.HasValue(context) else None
+        # The goal the arm pursues (a refused goal message moves nothing: its seq gets no
+        # window of its own; an undo's way counts under the goal it returns to).
+        seq = status.active_seq if status is not None else old.goal_seq
+        depth, force, pair, force_pair = 0.0, 0.0, (), ()
         results = self._contact_port.Eval(context)
         for i in range(results.num_point_pair_contacts()):
             info = results.point_pair_contact_info(i)
@@ -97,20 +108,29 @@ class ContactMonitor(LeafSystem):
             if a not in self._arm or b in self._robot:
                 continue
             d = float(info.point_pair().depth)
-            force = max(force, float(np.linalg.norm(info.contact_force())))
+            f = float(np.linalg.norm(info.contact_force()))
+            if f > force:
+                force, force_pair = f, (self._names[a], self._names[b])
             if d > depth:
                 depth, pair = d, (self._names[a], self._names[b])
         if seq == old.goal_seq and depth <= old.goal_max_depth and force <= old.goal_max_force:
             return EventStatus.DidNothing()
         fresh = seq != old.goal_seq
-        g_depth = 0.0 if fresh else old.goal_max_depth
-        g_force = 0.0 if fresh else old.goal_max_force
-        g_pair = () if fresh else old.goal_depth_pair
+        g = ArmContactStats(goal_seq=seq) if fresh else old
+        t, phase = context.get_time(), status.phase if status is not None else ""
+        goal_force = force > g.goal_max_force
+        run_force = force > old.run_max_force
         state.get_mutable_abstract_state(self._stats).set_value(ArmContactStats(
-            goal_seq=seq, goal_max_depth=max(g_depth, depth),
-            goal_max_force=max(g_force, force),
-            goal_depth_pair=pair if depth > g_depth else g_pair,
+            goal_seq=seq, goal_max_depth=max(g.goal_max_depth, depth),
+            goal_max_force=max(g.goal_max_force, force),
+            goal_depth_pair=pair if depth > g.goal_max_depth else g.goal_depth_pair,
+            goal_force_pair=force_pair if goal_force else g.goal_force_pair,
+            goal_force_phase=phase if goal_force else g.goal_force_phase,
+            goal_force_time=t if goal_force else g.goal_force_time,
             run_max_depth=max(old.run_max_depth, depth),
             run_max_force=max(old.run_max_force, force),
-            run_depth_pair=pair if depth > old.run_max_depth else old.run_depth_pair))
+            run_depth_pair=pair if depth > old.run_max_depth else old.run_depth_pair,
+            run_force_pair=force_pair if run_force else old.run_force_pair,
+            run_force_phase=phase if run_force else old.run_force_phase,
+            run_force_time=t if run_force else old.run_force_time))
         return EventStatus.Succeeded()

@@ -50,10 +50,15 @@ class Feasibility:
     seconds: float
     tries: int
     min_distance: float | None = None
+    # Which seed found the posture: "current" (the measured pose, or the kinematic solution
+    # from it), "start" (the start pose), "arrival" (a posture of an earlier arrival),
+    # "random"; "" when none did. Not "current": no collision-free pre-grasp near where the
+    # arm is; the reach then goes by the start pose (jacobian_transpose.py).
+    seed: str = ""
 
     def to_dict(self) -> dict:
         return {"feasible": self.feasible, "reason": self.reason, "seconds": self.seconds,
-                "tries": self.tries, "min_distance": self.min_distance,
+                "tries": self.tries, "min_distance": self.min_distance, "seed": self.seed,
                 "q_arm": [float(q) for q in self.q_arm] if self.q_arm is not None else None}
 
 
@@ -97,7 +102,7 @@ class PregraspFeasibility:
     def check(self, diagram_context, q_full: np.ndarray, p_pregrasp: np.ndarray,
               normal: np.ndarray | None, palm_x: np.ndarray | None = None, *,
               contact_point: np.ndarray | None = None,
-              target_bodies=()) -> Feasibility:
+              target_bodies=(), postures=()) -> Feasibility:
         """Is there a collision-free pre-grasp at ``p_pregrasp`` (pelvis), the palm axis within
         approach_cone_deg of −normal (and x within it of palm_x)? ``normal`` None: the position
         of r_hand only (approach "none").
@@ -107,7 +112,12 @@ class PregraspFeasibility:
         ``target_bodies`` (the body the point lies on and those right beside it, filtered for
         this solve only). A target
         the arm cannot touch without coming closer than that to something else is rejected
-        here rather than found blocked at the end of the approach."""
+        here rather than found blocked at the end of the approach.
+
+        Seeds, every one deterministic: the measured pose (the cost draws the arm towards it),
+        the start pose, two random poses; if none gives a collision-free pre-grasp, the
+        problem again drawn towards the start pose and towards each of ``postures`` (arm
+        joints of earlier arrivals), each from itself. ``Feasibility.seed`` says which."""
         cfg = self._cfg
         t0 = time.perf_counter()
         plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
@@ -115,7 +125,7 @@ class PregraspFeasibility:
         ik, q, prog = self._pose_problem(plant_context, q_full, p_pregrasp, normal, palm_x,
                                          q_now)
         # Kinematics alone first (cheap): without a pose at all, no collision check is needed.
-        reach = self._solve(prog, q, q_full, [q_now, self._q_start])
+        reach, from_start = self._solve(prog, q, q_full, [q_now, self._q_start])
         if reach is None:
             return Feasibility(False, (
                 f"no pre-grasp pose in reach: the {self._where(normal, palm_x)} is out of the "
@@ -124,8 +134,27 @@ class PregraspFeasibility:
         rng = np.random.default_rng(RANDOM_SEED)
         seeds = [q_now, self._q_start] + [rng.uniform(self._lo, self._hi)
                                           for _ in range(SEEDS - 2)]
-        q_sol = self._solve(prog, q, q_full, [reach[self._q_idx], *seeds])
+        q_sol, found = self._solve(prog, q, q_full, [reach[self._q_idx], *seeds])
+        labels = ["start" if from_start else "current", "current", "start"] + \
+            ["random"] * (SEEDS - 2)
+        seed = labels[found] if q_sol is not None else ""
         tries = 2 + len(seeds) + 1 if q_sol is None else 3
+        if q_sol is None:
+            # None near the measured pose: the same problem drawn towards the start pose and
+            # towards each earlier arrival's posture, each from itself ("no posture" must
+            # mean none that the reach could get to, not none near where the arm is now).
+            anchors = [("start", self._q_start)] if float(
+                np.max(np.abs(q_now - self._q_start))) > 1e-6 else []
+            anchors += [("arrival", np.asarray(a, float)) for a in postures]
+            for label, anchor in anchors:
+                ik, q, prog = self._pose_problem(plant_context, q_full, p_pregrasp, normal,
+                                                 palm_x, anchor)
+                ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
+                tries += 1
+                q_sol, _ = self._solve(prog, q, q_full, [anchor])
+                if q_sol is not None:
+                    seed = label
+                    break
         q_touch = None
         if q_sol is not None and contact_point is not None:
             touch, q_touch = self._touch(diagram_context, q_full, q_sol, contact_point, normal,
@@ -142,12 +171,12 @@ class PregraspFeasibility:
             if cfg.path_clearance > self.bound:
                 ik.AddMinimumDistanceLowerBoundConstraint(cfg.path_clearance, INFLUENCE_OFFSET)
             seeds = [q_touch[self._q_idx]] if q_touch is not None else []
-            roomy = self._solve(prog, q, q_full, [*seeds, q_sol[self._q_idx]])
+            roomy, _ = self._solve(prog, q, q_full, [*seeds, q_sol[self._q_idx]])
             q_sol = roomy if roomy is not None else q_sol
         if q_sol is not None:
             self.plant.SetPositions(plant_context, q_sol)
             return Feasibility(True, "", q_sol[self._q_idx].copy(), time.perf_counter() - t0,
-                               tries, self._min_distance(diagram_context)[0])
+                               tries, self._min_distance(diagram_context)[0], seed)
         # Why: the closest pair where the arm can reach the pose without the clearance.
         self.plant.SetPositions(plant_context, reach)
         distance, pair = self._min_distance(diagram_context)
@@ -178,14 +207,14 @@ class PregraspFeasibility:
         try:
             ik, q, prog = self._pose_problem(plant_context, q_full, point, normal, palm_x,
                                              q_pregrasp[self._q_idx])
-            reach = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
-                                                  q_full[self._q_idx], self._q_start])
+            reach, _ = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
+                                                     q_full[self._q_idx], self._q_start])
             if reach is None:
                 return (f"the palm cannot touch the point within the {cfg.approach_cone_deg:g}° "
                         f"cone (joint limits)"), None
             ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
-            touching = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
-                                                     reach[self._q_idx]])
+            touching, _ = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
+                                                        reach[self._q_idx]])
             if touching is not None:
                 return "", touching
             self.plant.SetPositions(plant_context, reach)
@@ -233,15 +262,16 @@ class PregraspFeasibility:
         return (f"palm within the {self._cfg.approach_cone_deg:g}° cone"
                 + (" (axis and roll)" if palm_x is not None else ""))
 
-    def _solve(self, prog, q, q_full, seeds) -> np.ndarray | None:
-        for seed in seeds:
+    def _solve(self, prog, q, q_full, seeds) -> tuple[np.ndarray | None, int]:
+        """(the first solution, the index of the seed that gave it), (None, -1) if none."""
+        for i, seed in enumerate(seeds):
             guess = q_full.copy()
             guess[self._q_idx] = np.clip(seed, self._lo, self._hi)
             result = self._snopt.Solve(prog, guess) if self._snopt.available() else \
                 Solve(prog, guess)
             if result.is_success():
-                return result.GetSolution(q)
-        return None
+                return result.GetSolution(q), i
+        return None, -1
 
     def _min_distance(self, diagram_context) -> tuple[float | None, str]:
         """The smallest signed distance between unfiltered collision pairs (within 0.2 m)
@@ -308,13 +338,14 @@ class FeasibilityWorker:
         self._pool.submit(_worker_ready)
 
     def submit(self, q_full, p_pregrasp, normal, palm_x=None, *, contact_point=None,
-               target_bodies=()):
+               target_bodies=(), postures=()):
         args = (np.asarray(q_full, float), np.asarray(p_pregrasp, float),
                 None if normal is None else np.asarray(normal, float),
                 None if palm_x is None else np.asarray(palm_x, float))
         return self._pool.submit(_worker_check, args, {
             "contact_point": None if contact_point is None else np.asarray(contact_point, float),
-            "target_bodies": tuple(int(b) for b in target_bodies)})
+            "target_bodies": tuple(int(b) for b in target_bodies),
+            "postures": tuple(np.asarray(a, float) for a in postures)})
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -23,6 +23,7 @@ from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable, JointActuator
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
+from diagram.systems.arm_postures import UndoPose, joint_way, remember
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
@@ -47,6 +48,8 @@ PLAN_TOLERANCE = 0.05       # rad: the joint-space move to the planned pre-grasp
 # Bodies this near the goal point are the touched surface: the palm face's half-diagonal
 # (half the hand's width plus a folded finger, half its thickness) and 1 cm: touching the
 # dashboard near its top edge brings the hand's side 5 mm from the dash top.
+ON_ROBOT = 0.005            # m: a goal point this near the robot's own body (and nearer it than
+                            # anything else) is on the robot: its arm hides what was clicked
 TOUCH_RADIUS = float(np.hypot(HAND_SIZE[1] / 2 + FINGER_THICKNESS, HAND_SIZE[0] / 2)) + 0.01
 PATH_DRAW_STEP = 0.05       # rad between the drawn palm points of a planned path
 PATH_SLOWEST = 0.4          # of max_step: a planned path's speed at safety_distance ...
@@ -153,6 +156,10 @@ class _Goal:
     p_goal: np.ndarray | None = None        # picked point in pelvis (m), None: hold
     normal: np.ndarray | None = None        # unit approach normal in pelvis (towards the robot)
     goal_seq: int = 0                        # seq of the last goal message handled
+    active_seq: int = 0                      # seq of the goal the arm pursues or holds (p_goal's)
+    refused_seq: int = 0                     # seq of the last goal message refused, and ...
+    refused_reason: str = ""                 # ... why: set when one is refused, and only then
+    note: str = ""                           # the last undo's outcome (until a goal is taken)
     goal_stamp: float | None = None
     goal_time: float | None = None           # simulation time the goal was accepted
     rejected_reason: str = ""                # why the last goal message was rejected, or ""
@@ -163,7 +170,14 @@ class _Goal:
     approach_axis: np.ndarray | None = None  # palm axis held during the approach (pelvis)
     depart_target: np.ndarray | None = None  # "depart": back out of the last contact to here
     depart_axis: np.ndarray | None = None    # ... keeping this palm axis
-    previous: tuple | None = None            # (p_goal, normal, stamp, seq) of the goal before
+    undo_pose: UndoPose | None = None        # where undo leads: the pose before the last goal
+    undo_to: UndoPose | None = None          # an undo under way leads there (after a depart)
+    undone: bool = False                     # at an undo's pose: the command holds there
+    arrivals: tuple = ()                     # arm postures of the last arrivals (check seeds)
+    way_to: str = ""                         # a joint-space way wanted or followed: "start"
+                                             # (the start pose, then the pre-grasp) or "undo"
+    way_q: np.ndarray | None = None          # ... to these arm joints
+    way_info: dict | None = None             # the last such way (arm_postures.joint_way)
     grasp: str = ""                          # a grasp goal ("wheel", "handle"), "" a point
     palm_x: np.ndarray | None = None         # a grasp's palm x axis (pelvis), None: roll free
     after_depart: str = "pregrasp"           # where "depart" leads: the goal's pre-grasp, or
@@ -485,9 +499,8 @@ class JacobianTransposeIntegrator(LeafSystem):
             X = buffer.lookup(self._base_name, msg.header.frame_id, msg.header.stamp)
         except TransformError as e:
             # The notes' try/catch: a point too old for the cache is skipped, not fatal.
-            return _replace(goal_state, goal_seq=msg.seq, checking=None,
-                            rejected_reason=f"goal seq {msg.seq} rejected: {e}",
-                            num_rejected=goal_state.num_rejected + 1)
+            return _refused(_replace(goal_state, checking=None), msg.seq,
+                            f"goal seq {msg.seq} rejected: {e}")
         normal = msg.normal
         if self._cfg.approach == "ray":
             # Back along the viewing ray: from the point towards the frame's origin (the camera).
@@ -507,7 +520,14 @@ class JacobianTransposeIntegrator(LeafSystem):
                 palm_x = -palm_x
         n = n / np.linalg.norm(n)
         p = np.asarray(p, float)
-        target_body, touch = self._bodies_at(context, p)
+        target_body, touch, on_robot = self._bodies_at(context, p)
+        if on_robot and self._cfg.approach != "none":
+            # A point on the robot's own arm or body (the arm between the camera and what was
+            # clicked): there is nothing there to touch once the arm moves.
+            return _refused(_replace(goal_state, checking=None), msg.seq, (
+                f"goal seq {msg.seq} rejected before moving: the picked point is on the "
+                f"robot's own {on_robot} (the arm is between the camera and what was "
+                f"clicked: click again once it is out of the way)"))
         prepared = {"p": p, "n": n, "stamp": msg.header.stamp, "seq": msg.seq,
                     "grasp": msg.grasp, "palm_x": palm_x, "target_body": target_body,
                     "touch": touch}
@@ -517,7 +537,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         approach = self._cfg.approach != "none"
         args = (q_full, p + self._cfg.standoff * n if approach else p, n if approach else None,
                 palm_x)
-        kwargs = {"contact_point": p if approach else None, "target_bodies": touch}
+        kwargs = {"contact_point": p if approach else None, "target_bodies": touch,
+                  "postures": goal_state.arrivals}
         if self._worker is not None:
             if pending is not None:
                 pending.future.cancel()              # superseded (if it has not started)
@@ -556,53 +577,65 @@ class JacobianTransposeIntegrator(LeafSystem):
             verdict = result.to_dict()
             if not result.feasible:
                 # Plan before execute: rejected before any joint moves, the old goal kept.
-                return _replace(goal_state, goal_seq=seq, feasibility=verdict,
-                                rejected_reason=f"goal seq {seq} rejected before moving: "
-                                                f"{result.reason}",
-                                num_rejected=goal_state.num_rejected + 1)
+                return _refused(_replace(goal_state, feasibility=verdict), seq,
+                                f"goal seq {seq} rejected before moving: {result.reason}")
             q_plan = result.q_arm
         fresh = self._fresh(context, goal_state, prepared["p"], prepared["n"],
                             prepared["stamp"], seq, grasp=prepared["grasp"],
                             palm_x=prepared["palm_x"])
+        # Found only from another seed than the measured pose: no collision-free pre-grasp
+        # near where the arm is; go by the start pose (a checked joint-space way), then reach.
+        via_start = result is not None and result.seed not in ("current", "") and \
+            self._cfg.approach != "none"
         return _replace(fresh, q_plan=q_plan if self._cfg.plan_posture else None,
                         q_pregrasp=q_plan, feasibility=verdict,
-                        target_body=prepared["target_body"], touch_bodies=prepared["touch"])
+                        target_body=prepared["target_body"], touch_bodies=prepared["touch"],
+                        **(self._way_home(fresh) if via_start else {}))
 
     def close(self) -> None:
         """Ends the feasibility worker's process (real-time mode), if there is one."""
         if self._worker is not None:
             self._worker.close()
 
-    def _bodies_at(self, context, p_pelvis: np.ndarray) -> tuple[int | None, tuple]:
+    def _bodies_at(self, context, p_pelvis: np.ndarray) -> tuple[int | None, tuple, str]:
         """(the body whose collision geometry is nearest the goal point, every body within
-        TOUCH_RADIUS of it): the target, and the surfaces the touching hand may come near (the
-        dashboard's face and the cabin's dash top at its edge), none of them an obstacle for
-        the hand."""
+        TOUCH_RADIUS of it, the name of the robot's own body if the point lies on it): the
+        target, and the surfaces the touching hand may come near (the dashboard's face and the
+        cabin's dash top at its edge), none of them an obstacle for the hand. On the robot:
+        within ON_ROBOT of one of its bodies and nearer that than anything else."""
         if not self._query_port.HasValue(context):
-            return None, ()
+            return None, (), ""
         q_full, _ = self._measured(context)
         pc = scratch_context(self._scratch, context)
         self._plant.SetPositions(pc, q_full)
         p_W = self._base.CalcPoseInWorld(pc) @ p_pelvis
         query = self._query_port.Eval(context)
-        hits = [h for h in query.ComputeSignedDistanceToPoint(p_W, max(TOUCH_RADIUS, 0.05))
-                if self._geometry_body.get(h.id_G) not in self._robot_bodies]
+        every = query.ComputeSignedDistanceToPoint(p_W, max(TOUCH_RADIUS, 0.05))
+        hits = [h for h in every if self._geometry_body.get(h.id_G) not in self._robot_bodies]
+        own = [h for h in every if self._geometry_body.get(h.id_G) in self._robot_bodies]
+        on_robot = ""
+        if own:
+            closest = min(own, key=lambda h: h.distance)
+            if closest.distance <= ON_ROBOT and all(h.distance > closest.distance
+                                                    for h in hits):
+                on_robot = self._plant.get_body(self._geometry_body[closest.id_G]).name()
         if not hits or min(h.distance for h in hits) > 0.05:
-            return None, ()
+            return None, (), on_robot
         nearest = self._geometry_body[min(hits, key=lambda h: h.distance).id_G]
         near = {self._geometry_body[h.id_G] for h in hits if h.distance <= TOUCH_RADIUS}
-        return nearest, tuple(sorted(near | {nearest}))
+        return nearest, tuple(sorted(near | {nearest})), on_robot
 
     def _fresh(self, context, goal_state: _Goal, p, n, stamp, seq, grasp: str = "",
                palm_x=None) -> _Goal:
-        """A goal at p with normal n (pelvis), its bookkeeping started afresh; the goal it
-        replaces is kept for undo."""
-        previous = goal_state.previous
-        if goal_state.p_goal is not None:
-            previous = (goal_state.p_goal, goal_state.normal, goal_state.goal_stamp,
-                        goal_state.goal_seq, goal_state.grasp, goal_state.palm_x)
-        return _replace(goal_state, p_goal=p, normal=n, previous=previous, grasp=grasp,
-                        palm_x=palm_x, after_depart="pregrasp",
+        """A goal at p with normal n (pelvis), its bookkeeping started afresh; the arm's pose
+        now (and the goal it held) is kept for undo."""
+        _, q_meas = self._measured(context)
+        undo_pose = UndoPose(q_meas.copy(), _held(goal_state), goal_state.phase,
+                             f"the pose the arm held before goal seq {seq}")
+        return _replace(goal_state, p_goal=p, normal=n, undo_pose=undo_pose, grasp=grasp,
+                        palm_x=palm_x, after_depart="pregrasp", active_seq=seq, note="",
+                        undo_to=None, undone=False, way_to="", way_q=None,
+                        retreat_home=False, retreat_steps=0,
                         goal_seq=seq, goal_stamp=stamp,
                         goal_time=context.get_time(), rejected_reason="", blocked_reason="",
                         phase="reaching" if self._cfg.approach == "none" else "pregrasp",
@@ -625,10 +658,14 @@ class JacobianTransposeIntegrator(LeafSystem):
             return new
         q_full, _ = self._measured(context)
         p = self._controlled_point(context, q_full)
-        retreat = RETREAT_STEPS if (old.blocked_reason and old.q_free is not None) else 0
-        new = _replace(new, retreat_home=False)
+        blocked = bool(old.blocked_reason and old.q_free is not None)
+        retreat = RETREAT_STEPS if blocked and not self._checked_ways() else 0
+        new = _replace(new, retreat_home=new.retreat_home and not blocked)
+        if blocked and self._checked_ways():
+            # Out of the jam by a collision-checked joint-space way to the start pose.
+            new = _replace(new, **self._way_home(new))
         if old.phase in ("contact", "holding", "release") and old.normal is not None and \
-                not retreat:
+                not blocked:
             # Leave a touched surface the way the palm came: back out along its normal by the
             # standoff, keeping the orientation, then by the start pose to the new pre-grasp.
             # From a grasp, the hand opens first ("release").
@@ -636,7 +673,24 @@ class JacobianTransposeIntegrator(LeafSystem):
                            phase_time=context.get_time(), left_bodies=old.touch_bodies,
                            depart_target=p + self._cfg.standoff * old.normal,
                            depart_axis=-old.normal)
-        return _replace(new, p_hand=p, error=self._target(new) - p, retreat_steps=retreat)
+        return _replace(new, p_hand=p, error=self._target(new) - p,
+                        retreat_steps=retreat or new.retreat_steps)
+
+    def _checked_ways(self) -> bool:
+        """The reach's ways back to the start pose are collision-checked joint-space ways
+        (a planner, and an approach; approach "none" keeps the 2013 retreat)."""
+        return self._planner is not None and self._cfg.approach != "none"
+
+    def _way_home(self, g: _Goal) -> dict:
+        """The changes that send the arm to the start pose first (then the pre-grasp): a
+        checked joint-space way, planned at the next step; without a planner the old retreat
+        (straight, unchecked, at most RETREAT_STEPS)."""
+        if g.q_home is None:
+            return {}
+        if self._checked_ways():
+            return {"way_to": "start", "way_q": g.q_home, "retreat_steps": 0,
+                    "retreat_home": False}
+        return {"retreat_home": True, "retreat_steps": RETREAT_STEPS}
 
     def _target(self, g: _Goal) -> np.ndarray:
         """Where the controlled point should be now."""
@@ -669,10 +723,9 @@ class JacobianTransposeIntegrator(LeafSystem):
             # Stop and undo drop a goal still being checked (it would start the arm after
             # them); undo then has done its work: the goal before that one goes on.
             g.checking.future.cancel()
-            g = _replace(g, checking=None, goal_seq=g.checking.seq,
-                         rejected_reason=f"goal seq {g.checking.seq} dropped: {cmd.kind} came "
-                                         f"while it was being checked",
-                         num_rejected=g.num_rejected + 1)
+            g = _refused(_replace(g, checking=None), g.checking.seq,
+                         f"goal seq {g.checking.seq} dropped: {cmd.kind} came while it was "
+                         f"being checked")
             if cmd.kind == "undo":
                 return g
         if cmd.kind == "stop":
@@ -681,22 +734,60 @@ class JacobianTransposeIntegrator(LeafSystem):
             state.get_mutable_discrete_state(self._xd).set_value(
                 np.concatenate([q_now, q_now, [t]]))
             return _replace(g, phase="stopped", phase_time=t, blocked_reason="", retreat_steps=0,
-                            arrived=False)
+                            arrived=False, way_to="", way_q=None, path=None, path_ref=None,
+                            undo_to=None, undone=False)
         if cmd.kind == "undo":
-            if g.previous is None:
-                return _replace(g, rejected_reason="undo: there is no earlier goal to return to",
-                                num_rejected=g.num_rejected + 1)
-            p, normal, stamp, seq, grasp, palm_x = g.previous
-            undone = self._fresh(context, g, p, normal, stamp, g.goal_seq, grasp, palm_x)
+            return self._undo(context, g)
+        return g
+
+    def _undo(self, context, g: _Goal) -> _Goal:
+        """Undo: back, in joint space, to the pose the arm held before the last goal (recorded
+        when that goal was taken), along a collision-checked way (the straight line, or the
+        planner's path where that is not free), not into the old goal's approach again; from
+        a touch the palm first departs along the normal. Undo records the pose it leaves, so a
+        second undo swaps back. While the hand is closed on a grasp it does nothing (open the
+        hand first), and says so."""
+        t = context.get_time()
+        pose = g.undo_pose
+        if pose is None:
+            return _replace(g, note="undo: nothing to return to: no goal has been taken yet")
+        if g.grasp and g.phase in ("contact", "holding", "release"):
+            return _replace(g, note=f"undo: nothing done: the hand holds the {g.grasp} grasp "
+                                    f"(open the hand first, then undo)")
+        _, q_meas = self._measured(context)
+        left = UndoPose(q_meas.copy(), _held(g), g.phase,
+                        f"the pose the arm held when undo came (goal seq {g.active_seq}, "
+                        f"{g.phase})" if g.active_seq else
+                        "the pose the arm held when undo came (no goal)")
+        g = _replace(g, undo_pose=left, undo_to=pose, blocked_reason="", retreat_steps=0,
+                     path=None, path_ref=None, path_index=0, q_plan=None, checking=None,
+                     note=f"undo: back to {pose.label}")
+        if g.phase in ("contact", "holding") and g.normal is not None and \
+                self._cfg.approach != "none":
             q_full, _ = self._measured(context)
             here = self._controlled_point(context, q_full)
-            if g.phase in ("contact", "holding", "release") and g.normal is not None:
-                undone = _replace(undone, phase="release" if g.grasp else "depart",
-                                  depart_target=here + self._cfg.standoff * g.normal,
-                                  depart_axis=-g.normal)
-            return _replace(undone, p_hand=here, error=self._target(undone) - here,
-                            retreat_steps=RETREAT_STEPS if g.blocked_reason else 0)
-        return g
+            return _replace(g, phase="depart", phase_time=t, after_depart="undo",
+                            left_bodies=g.touch_bodies, window_start=None,
+                            depart_target=here + self._cfg.standoff * g.normal,
+                            depart_axis=-g.normal, arrived=False)
+        return self._begin_undo(g, t)
+
+    def _begin_undo(self, g: _Goal, t: float) -> _Goal:
+        """The undo's joint-space move starts: the goal it returns to (None: the start, before
+        any goal) is the arm's goal again, the way there planned at the next step."""
+        pose = g.undo_to
+        p, n, stamp, seq, grasp, palm_x = pose.goal if pose.goal is not None else (
+            None, None, None, 0, "", None)
+        return _replace(g, p_goal=p, normal=n, goal_stamp=stamp, active_seq=seq, grasp=grasp,
+                        palm_x=palm_x, phase="undo", phase_time=t, goal_time=t,
+                        way_to="undo", way_q=pose.q_arm, way_info=None, path=None,
+                        path_ref=None, path_index=0, path_info=None, q_pregrasp=None,
+                        q_plan=None, hold_target=None, touch_point=None, approach_axis=None,
+                        depart_target=None, depart_axis=None, standoff=self._cfg.standoff,
+                        after_depart="pregrasp", target_body=None, touch_bodies=(),
+                        pregrasp_time=None, contact_time=None, contact_angle=None,
+                        last_error=None, pinned_steps=0, window_error=None, window_start=None,
+                        goal_clearance=None, arrived=False, undone=False, blocked_reason="")
 
     def _check_goal(self, context, state):
         old = context.get_abstract_state(self._goal_state).get_value()
@@ -766,10 +857,15 @@ class JacobianTransposeIntegrator(LeafSystem):
                 p = self._controlled_point(context, q_full)
                 return commit(q_to.copy(), _replace(g, p_hand=p, force=force,
                                                     error=self._target(g) - p))
-        if g.p_goal is None or g.blocked_reason or g.phase == "stopped":
+        if g.way_to and g.path is None and g.phase in ("pregrasp", "undo") and \
+                not g.blocked_reason:
+            g = self._plan_way(context, g, q_full, q_meas)
+        if g.phase == "undo":
+            return self._step_undo(context, g, q_full, q_meas, q_to, force, commit)
+        if g.p_goal is None or g.blocked_reason or g.phase == "stopped" or g.undone:
             p = self._controlled_point(context, q_full)
-            g = _replace(g, p_hand=p, force=force,
-                         error=self._target(g) - p if g.p_goal is not None else g.error)
+            g = _replace(g, p_hand=p, force=force, error=np.zeros(3) if g.undone else (
+                self._target(g) - p if g.p_goal is not None else g.error))
             state.get_mutable_abstract_state(self._goal_state).set_value(g)
             return EventStatus.Succeeded()
         if g.retreat_steps > 0:
@@ -802,7 +898,15 @@ class JacobianTransposeIntegrator(LeafSystem):
             X, J6 = self.palm_and_jacobian(context, q_full)
             p = X.translation()
             rot, angle = palm_pose_error(X.rotation().matrix(), -g.normal, g.palm_x)
+            departing = g.phase == "depart"
             g, updates = self._advance_phase(g, t, p, angle, force, X.rotation().matrix()[:, 2])
+            if departing and g.phase != "depart" and (
+                    g.phase == "undo" or g.way_to or g.retreat_steps):
+                # Off the touched surface: the joint-space way back (to the start pose, or an
+                # undo's) from the next step on. Not a Jᵀ step towards the new goal now: from
+                # the shifter that swept the hand into the rim (the goal's own body, which the
+                # damper leaves the hand free of), 881 N.
+                return commit(q_to.copy(), _replace(g, p_hand=p, force=force))
             target = self._target(g)
             error = target - p
             w = cfg.rotation_weight
@@ -828,24 +932,11 @@ class JacobianTransposeIntegrator(LeafSystem):
                     dq = straight_step(q_to, g.q_plan, cfg.max_step)
             following = g.phase == "pregrasp" and g.path is not None
             if following:
-                # Around a local minimum: waypoint by waypoint in joint space, the command
-                # max_step per step; the last one is done when the measured arm is there.
-                # Slower near obstacles (the arm lags its command): PATH_SLOWEST of max_step
-                # at safety_distance, full speed PATH_FULL_SPEED beyond it.
-                waypoint = g.path[g.path_index]
-                near = g.clearance if g.clearance is not None else cfg.influence_distance
-                share = (near - cfg.safety_distance) / PATH_FULL_SPEED
-                step = cfg.max_step * float(np.clip(share, PATH_SLOWEST, 1.0))
-                ref = g.path_ref + straight_step(g.path_ref, waypoint, step)
-                dq = ref + self._droop(context, q_full, ref) - q_to
-                last = g.path_index == len(g.path) - 1
-                at = float(np.max(np.abs(waypoint - ref))) <= 1e-9
-                g = _replace(g, path_ref=ref)
-                if at and not last:
-                    g = _replace(g, path_index=g.path_index + 1)
-                elif at and float(np.max(np.abs(q_meas - waypoint))) < PLAN_TOLERANCE:
+                # Around a local minimum, or back to the start pose: the path in joint space.
+                dq, g, done = self._follow(context, g, q_full, q_meas, q_to)
+                if done:
                     g = _replace(g, path=None, path_ref=None, window_start=None,
-                                 last_error=None)
+                                 last_error=None, way_to="", way_q=None)
                     following = False
             if cfg.repulsion and g.phase in ("pregrasp", "depart", "approach"):
                 # Khatib's potential field in the same Jᵀ step: each arm body within the
@@ -882,14 +973,16 @@ class JacobianTransposeIntegrator(LeafSystem):
                     q_new = np.clip(q_to + dq, q_meas - cfg.contact_lead,
                                     q_meas + cfg.contact_lead)
                     return commit(np.clip(q_new, self._lo, self._hi), _replace(
-                        g, p_hand=p, error=target - p, angle=angle, force=force, arrived=True))
+                        g, p_hand=p, error=target - p, angle=angle, force=force, arrived=True,
+                        arrivals=g.arrivals if g.arrived else remember(g.arrivals, q_meas)))
                 # Touching: hold the command the touch stopped at; the press stays what the
                 # arm had on at the touch (the sub-goal at most a few mm ahead). (Letting the
                 # palm settle flat from here swung the forearm into the shifter at the dashboard:
                 # that needs the collision-aware reach.)
                 return commit(q_to.copy(), _replace(
                     g, p_hand=p, error=error, angle=angle, force=force, arrived=True,
-                    q_free=g.q_free))
+                    q_free=g.q_free,
+                    arrivals=g.arrivals if g.arrived else remember(g.arrivals, q_meas)))
             # Progress in the approach is the palm's way along the normal, not the error to
             # a sub-goal that moves; along a planned path, the joint-space way left (rad).
             if phase == "approach":
@@ -973,7 +1066,9 @@ class JacobianTransposeIntegrator(LeafSystem):
             pinned_steps=pinned_steps, window_error=window_error, window_start=window_start,
             arrived=arrived, blocked_reason=blocked,
             phase="blocked" if blocked else phase,
-            q_free=q_new.copy() if (arrived and not blocked) else g.q_free))
+            q_free=q_new.copy() if (arrived and not blocked) else g.q_free,
+            arrivals=remember(g.arrivals, q_meas) if (arrived and not blocked
+                                                      and not g.arrived) else g.arrivals))
 
     def _palm_points(self, context, q_full: np.ndarray, waypoints) -> tuple:
         """Where the palm passes (pelvis, m) along straight joint-space segments from
@@ -1002,6 +1097,83 @@ class JacobianTransposeIntegrator(LeafSystem):
         tau_g = self._plant.CalcGravityGeneralizedForces(pc)[self._v_idx]
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(self._kp > 0, -tau_g / self._kp, 0.0)
+
+    def _follow(self, context, g: _Goal, q_full, q_meas, q_to):
+        """(dq, goal, done) of one step along the path being followed: waypoint by waypoint
+        in joint space, the command max_step per step; the last one is done when the measured
+        arm is there. Slower near obstacles (the arm lags its command): PATH_SLOWEST of
+        max_step at safety_distance, full speed PATH_FULL_SPEED beyond it. The command is the
+        reference plus the droop the PD-held arm has."""
+        cfg = self._cfg
+        waypoint = g.path[g.path_index]
+        near = g.clearance if g.clearance is not None else cfg.influence_distance
+        share = (near - cfg.safety_distance) / PATH_FULL_SPEED
+        step = cfg.max_step * float(np.clip(share, PATH_SLOWEST, 1.0))
+        ref = g.path_ref + straight_step(g.path_ref, waypoint, step)
+        dq = ref + self._droop(context, q_full, ref) - q_to
+        last = g.path_index == len(g.path) - 1
+        at = float(np.max(np.abs(waypoint - ref))) <= 1e-9
+        g = _replace(g, path_ref=ref)
+        if at and not last:
+            g = _replace(g, path_index=g.path_index + 1)
+        done = at and last and float(np.max(np.abs(q_meas - waypoint))) < PLAN_TOLERANCE
+        return dq, g, done
+
+    def _plan_way(self, context, g: _Goal, q_full, q_meas) -> _Goal:
+        """The joint-space way ``way_to`` asks for (arm_postures.joint_way), from the measured
+        pose: then followed. None for an undo: blocked, with the reason; none to the start
+        pose: the reach goes on from here (the damper, and a planned path if it stalls)."""
+        undo = g.way_to == "undo"
+        to = g.undo_to.label if undo else "the start pose"
+        waypoints, info = joint_way(self._planner, q_full, g.way_q, to=to, seed=g.goal_seq)
+        if waypoints:
+            return _replace(g, path=waypoints, path_index=0, path_ref=q_meas.copy(),
+                            way_info=info, window_start=None, last_error=None,
+                            note=f"{g.note}, by {info['reason']}" if undo else g.note)
+        if undo:
+            return _replace(g, way_to="", way_q=None, way_info=info, phase="blocked",
+                            blocked_reason=f"undo: no collision-free way back to {to}: "
+                                           f"{info['reason']}")
+        return _replace(g, way_to="", way_q=None, way_info=info)
+
+    def _step_undo(self, context, g: _Goal, q_full, q_meas, q_to, force, commit):
+        """One step of an undo's joint-space way; at its end the arm holds the pose ("idle"
+        at the start pose, else "arrived", or "holding" where it touched then). Blocked when
+        the way left falls by less than stall_progress (rad) in stall_time."""
+        cfg, t = self._cfg, context.get_time()
+        p = self._controlled_point(context, q_full)
+        _, clearance = self._near_pairs(context, q_full, exempt_hand=False)
+        least = clearance if g.goal_clearance is None or clearance is None else min(
+            clearance, g.goal_clearance)
+        g = _replace(g, p_hand=p, force=force, clearance=clearance, repelled=(),
+                     goal_clearance=least if least is not None else g.goal_clearance,
+                     error=np.zeros(3))
+        dq, g, done = self._follow(context, g, q_full, q_meas, q_to)
+        q_new = q_to + dq
+        if cfg.anti_windup:
+            q_new = np.clip(q_new, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
+        q_new = np.clip(q_new, self._lo, self._hi)
+        if done:
+            was = g.undo_to.phase
+            phase = ("holding" if was in ("contact", "holding") else was if was == "retreated"
+                     else "arrived" if g.p_goal is not None else "idle")
+            return commit(q_new, _replace(g, phase=phase, phase_time=t, way_to="", way_q=None,
+                                          path=None, path_ref=None, undo_to=None, undone=True,
+                                          arrived=g.p_goal is not None,
+                                          note=g.note + ": there"))
+        points = [q_meas] + list(g.path[g.path_index:])
+        left = float(sum(np.linalg.norm(b - a) for a, b in zip(points, points[1:],
+                                                                strict=False)))
+        if g.window_start is None:
+            g = _replace(g, window_start=t, window_error=left)
+        elif t - g.window_start >= cfg.stall_time - 1e-9:
+            if g.window_error - left < cfg.stall_progress:
+                return commit(q_to.copy(), _replace(g, phase="blocked", blocked_reason=(
+                    f"undo: no progress on the way back: {left:.3f} rad of it left, "
+                    f"{g.window_error - left:.3f} rad gained in the last "
+                    f"{t - g.window_start:.1f} s")))
+            g = _replace(g, window_start=t, window_error=left)
+        return commit(q_new, g)
 
     def _can_plan(self, g: _Goal, phase: str) -> bool:
         """A stall on the way to the pre-grasp that a planned path may get round: a planner,
@@ -1146,15 +1318,18 @@ class JacobianTransposeIntegrator(LeafSystem):
             if float(np.linalg.norm(g.depart_target - p)) <= cfg.pregrasp_tolerance:
                 if g.after_depart == "retreated":
                     return _replace(g, phase="retreated", phase_time=t), {}
+                if g.after_depart == "undo":
+                    return self._begin_undo(g, t), {}
                 # Off the surface: back to the start pose in joint space (from there every
-                # control has a free way in), then the pre-grasp.
+                # control has a free way in; a collision-checked way, the shifter's to the
+                # start pose passes through the rim), then the pre-grasp.
                 return _replace(g, phase="pregrasp", phase_time=t, window_start=None,
-                                retreat_home=True,
-                                retreat_steps=RETREAT_STEPS if g.q_home is not None else 0), {}
+                                **self._way_home(g)), {}
             return g, {}
         if g.phase == "pregrasp":
             off = float(np.linalg.norm(g.p_goal + g.standoff * g.normal - p))
-            if off <= cfg.pregrasp_tolerance and angle <= cfg.approach_cone_deg:
+            on_way = bool(g.way_to) and g.path is not None     # still on the way home
+            if off <= cfg.pregrasp_tolerance and angle <= cfg.approach_cone_deg and not on_way:
                 # A grasp keeps its whole target orientation on the way in.
                 return _replace(g, phase="approach", phase_time=t, pregrasp_time=since,
                                 window_start=None,
@@ -1191,13 +1366,14 @@ class JacobianTransposeIntegrator(LeafSystem):
     def _calc_status(self, context, out) -> None:
         g = context.get_abstract_state(self._goal_state).get_value()
         has_goal = g.p_goal is not None
-        if not has_goal:
+        undoing = g.phase == "undo" or (g.phase == "depart" and g.after_depart == "undo")
+        if not has_goal and not undoing and not g.blocked_reason:
             mode = "idle"
         elif g.phase == "stopped":
             mode = "stopped"
         elif g.blocked_reason:
             mode = "blocked"
-        elif g.arrived:
+        elif g.arrived and not undoing:
             mode = "arrived"
         else:
             mode = "reaching"
@@ -1208,7 +1384,8 @@ class JacobianTransposeIntegrator(LeafSystem):
 
         err = float(np.linalg.norm(g.error)) if has_goal else None
         out.set_value(ReachStatus(
-            mode=mode, phase=g.phase if has_goal else "idle", grasp=g.grasp,
+            mode=mode, phase=g.phase if (has_goal or mode != "idle") else "idle",
+            grasp=g.grasp,
             palm_x_pelvis=vec(g.palm_x),
             approach=self._cfg.approach,
             control_mode=self._cfg.mode, anti_windup=self._cfg.anti_windup,
@@ -1226,13 +1403,31 @@ class JacobianTransposeIntegrator(LeafSystem):
             goal_min_clearance=g.goal_clearance, feasibility=g.feasibility,
             checking=g.checking.seq if g.checking is not None else 0,
             path=g.path_info,
-            rejected=bool(g.rejected_reason), reason=g.blocked_reason or g.rejected_reason,
+            rejected=bool(g.rejected_reason),
+            reason=g.rejected_reason or g.blocked_reason or g.note,
+            active_seq=g.active_seq, refused_seq=g.refused_seq,
+            refused_reason=g.refused_reason, blocked_seq=g.active_seq if g.blocked_reason
+            else 0, blocked_reason=g.blocked_reason, undo=g.note, way=g.way_info,
             arrived=g.arrived, blocked=bool(g.blocked_reason), num_goals=g.num_goals,
             num_rejected=g.num_rejected, command=vec(self.command(context))))
 
 
 def _replace(goal: _Goal, **changes) -> _Goal:
     return dataclasses.replace(goal, **changes)
+
+
+def _refused(goal: _Goal, seq: int, reason: str) -> _Goal:
+    """The goal message ``seq`` refused (the arm's goal kept): the newest message's outcome
+    (goal_seq, rejected_reason) and the refusal's own record (refused_seq, refused_reason)."""
+    return _replace(goal, goal_seq=seq, rejected_reason=reason, refused_seq=seq,
+                    refused_reason=reason, num_rejected=goal.num_rejected + 1)
+
+
+def _held(g: _Goal) -> tuple | None:
+    """The goal the arm holds, as an UndoPose keeps it; None when there is none."""
+    if g.p_goal is None:
+        return None
+    return (g.p_goal, g.normal, g.goal_stamp, g.active_seq, g.grasp, g.palm_x)
 
 
 def finite_difference_jacobian(system: JacobianTransposeIntegrator, context, q_full: np.ndarray,

@@ -1,0 +1,251 @@
+"""Reaches in sequences, not only from the start pose (issue 22): after a touch the arm goes back
+to the start pose by a collision-checked joint-space way (the shifter's straight way there
+passes through the rim: 881 N), undo returns to the pose before the last goal, and a refused
+goal says its own reason, also while the arm is blocked. Every goal of every sequence: peak arm
+force at most 30 N and penetration at most 3 mm (ContactMonitor, per goal), and its outcome.
+
+The rig is benchmarks/reach_rig.py's with the defaults of the reach (the plan-before-execute
+check, the damper, the path planner) and no stereo: goals are the true surface points and
+normals (diagram/ground_truth.py), so the sequences run in seconds; one pipeline test clicks
+through the stereo cloud at 640x360 as examples/scripted_reach.py does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks.reach_rig import Rig
+from diagram.ground_truth import visible_surface_normal, visible_surface_point
+from diagram.types import ApproachTarget, Header, OperatorCommand
+from models import geometry as g
+
+pytestmark = pytest.mark.timeout(300)
+
+PEAK_FORCE = 30.0         # N, every goal
+PENETRATION = 0.003       # m, every goal
+PHASES = ("depart", "pregrasp", "approach", "contact", "holding", "release", "retreated",
+          "undo", "blocked", "idle", "arrived", "stopped")
+
+
+def _rig() -> Rig:
+    rig = Rig(approach="normal", feasibility_check=True, repulsion=True)
+    rig.monitor = rig.built.systems["contact_monitor"]
+    rig.mc = rig.monitor.GetMyContextFromRoot(rig.context)
+    rig.hand_ctrl = rig.built.systems["hand"]
+    rig.hc = rig.hand_ctrl.GetMyContextFromRoot(rig.context)
+    rig.cam = rig.built.plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(
+        rig.pc).translation()
+    rig.sim.AdvanceTo(0.1)
+    return rig
+
+
+def _stats(rig):
+    return rig.monitor.stats_output_port().Eval(rig.mc)
+
+
+def _until(rig, done, seconds: float):
+    """Steps 0.1 s at a time until ``done(status)`` or ``seconds`` have passed."""
+    t0 = rig.context.get_time()
+    while rig.context.get_time() - t0 < seconds - 1e-9:
+        rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+        if done(rig.status()):
+            break
+    return rig.status()
+
+
+def _reach(rig, name: str, seconds: float = 10.0):
+    """A goal on the named target's visible point (true normal): its status once it holds,
+    is blocked or refused, and its contact stats."""
+    rig.goal(visible_surface_point(name, rig.cam), frame="world",
+             normal=visible_surface_normal(name, rig.cam))
+    seq = rig.seq
+    status = _until(rig, lambda s: s.goal_seq == seq and (
+        s.phase in ("holding", "blocked") or s.rejected), seconds)
+    return status, _stats(rig)
+
+
+def _check_goal(name, status, stats, outcome="holding"):
+    print(f"{name}: {status.phase} ({status.reason[:90]}); peak {stats.goal_max_force:.1f} N "
+          f"{stats.goal_force_pair} in {stats.goal_force_phase or '-'}, deepest "
+          f"{stats.goal_max_depth * 1000:.2f} mm; way {status.way and status.way['reason']}")
+    assert status.phase == outcome, (name, status.reason)
+    if outcome != "refused":
+        assert stats.goal_seq == status.active_seq
+    assert stats.goal_max_force <= PEAK_FORCE, (name, stats)
+    assert stats.goal_max_depth <= PENETRATION, (name, stats)
+    if stats.goal_max_force > 0:
+        assert stats.goal_force_phase in PHASES and len(stats.goal_force_pair) == 2
+
+
+def test_shifter_then_wheel_goes_home_by_a_checked_way_and_never_presses_the_rim():
+    """Before: from the shifter, the depart's last step already drove Jᵀ towards the wheel's
+    pre-grasp and the straight joint-space retreat to the start pose swept r_hand_link into
+    the rim in phase pregrasp: 881 N (stereo clicks) / 944 N (this rig), while from the start
+    pose the wheel takes 8-18 N."""
+    rig = _rig()
+    status, stats = _reach(rig, "shifter_handle")
+    _check_goal("shifter", status, stats)
+    status, stats = _reach(rig, "steering_wheel")
+    _check_goal("wheel", status, stats)
+    assert status.way is not None and status.way["to"] == "the start pose"
+    assert status.way["found"] and status.way["checked"]
+    assert not status.way["straight"]        # the straight line passes the rim: planned
+    assert _stats(rig).run_max_force <= PEAK_FORCE
+
+
+def test_dashboard_shifter_wheel_hub_each_held_gently():
+    rig = _rig()
+    for name in ("dashboard", "shifter_handle", "steering_wheel", "steering_wheel_hub"):
+        status, stats = _reach(rig, name)
+        _check_goal(name, status, stats)
+        assert not status.rejected and status.feasibility["feasible"]
+
+
+def test_a_goal_on_the_robots_own_arm_is_refused_with_that_reason():
+    """After the dashboard the forearm hides the shifter from the camera: a click at the
+    shifter's pixel picks r_larm (scripted_reach's --target dashboard --target shifter_handle).
+    Before, the check searched postures for a point inside the forearm and refused with "puts
+    steering_wheel and r_hand_link 20 mm into each other"; that point is the arm's own."""
+    rig = _rig()
+    status, stats = _reach(rig, "dashboard")
+    _check_goal("dashboard", status, stats)
+    plant = rig.built.plant
+    body = plant.GetBodyByName("r_larm")
+    geometry = plant.GetCollisionGeometriesForBody(body)[0]
+    X_BG = rig.built.scene_graph.model_inspector().GetPoseInFrame(geometry)
+    forearm = (body.EvalPoseInWorld(rig.pc) @ X_BG).translation()     # inside the forearm
+    rig.goal(forearm, frame="world", normal=rig.cam - forearm)
+    status = _until(rig, lambda s: s.goal_seq == rig.seq, 0.2)
+    print(status.reason)
+    assert status.rejected and status.refused_seq == rig.seq == status.goal_seq
+    assert "on the robot's own r_larm" in status.reason
+    assert status.refused_reason == status.reason
+    assert status.active_seq == rig.seq - 1 and status.phase == "holding"
+
+
+def test_a_goal_refused_while_blocked_reports_its_own_reason_and_the_block_keeps_its_goal():
+    """A touch in the air, 5 cm below the palm, ends blocked (no contact beyond the point);
+    then a goal with a stale stamp and one with no collision-free pre-grasp are refused:
+    ``reason`` is each refusal's, not the block's, refused_seq/refused_reason name it, and
+    the block still belongs to its own goal (blocked_seq). A goal taken after that clears
+    both and is held."""
+    rig = _rig()
+    hand = np.array(rig.built.plant.GetFrameByName("r_palm").CalcPoseInWorld(
+        rig.pc).translation())
+    rig.goal(hand + np.array([0.0, 0.0, -0.05]), frame="world", normal=(0.0, 0.0, 1.0))
+    blocked = _until(rig, lambda s: s.blocked, 12.0)
+    stats = _stats(rig)
+    _check_goal("in the air", blocked, stats, outcome="blocked")
+    assert blocked.blocked_seq == 1 and blocked.reason == blocked.blocked_reason
+    block_reason = blocked.reason
+
+    rig.goal(hand, frame="left_camera_optical_frame", stamp=-1.0)   # before the cache
+    stale = _until(rig, lambda s: s.goal_seq == 2, 0.2)
+    print("stale:", stale.reason)
+    assert stale.rejected and stale.refused_seq == 2 and stale.goal_seq == 2
+    assert stale.reason == stale.refused_reason and stale.reason.startswith(
+        "goal seq 2 rejected")
+    assert block_reason not in stale.reason
+    assert stale.blocked and stale.blocked_seq == 1 and stale.blocked_reason == block_reason
+
+    # The dashboard behind the wheel (tests/test_collision.py): no collision-free pre-grasp.
+    rig.goal(np.array([0.58, -0.05, 0.80]), frame="world", normal=(-1.0, 0.0, 0.0))
+    refused = _until(rig, lambda s: s.goal_seq == 3, 2.0)
+    print("refused:", refused.reason)
+    assert refused.rejected and refused.refused_seq == 3
+    assert "rejected before moving: no collision-free" in refused.reason
+    assert refused.reason == refused.refused_reason and block_reason not in refused.reason
+    assert refused.blocked and refused.blocked_seq == 1
+    assert _stats(rig).goal_max_force <= PEAK_FORCE
+
+    status, stats = _reach(rig, "shifter_handle")
+    _check_goal("shifter after the block", status, stats)
+    assert not status.rejected and not status.blocked and status.reason == ""
+    assert status.refused_seq == 3 and "no collision-free" in status.refused_reason
+    assert status.way is not None and status.way["to"] == "the start pose"
+
+
+def _handle_goal(rig) -> None:
+    """A handle grasp from above on the shifter ball (the true sphere, as the fit gives it)."""
+    rig.seq += 1
+    up = np.array([0.0, 0.0, 1.0])
+    p = np.array(g.shifter_handle_center()) + g.SHIFTER_HANDLE_RADIUS * up
+    rig.reach.goal_input_port().FixValue(rig.rc, ApproachTarget(
+        Header(rig.context.get_time(), "world"), p, up, seq=rig.seq, grasp="handle"))
+
+
+def _command(rig, kind: str) -> None:
+    rig.commands = getattr(rig, "commands", 0) + 1
+    cmd = OperatorCommand(kind, rig.commands, "test")
+    rig.reach.operator_command_input_port().FixValue(rig.rc, cmd)
+    rig.hand_ctrl.operator_command_input_port().FixValue(rig.hc, cmd)
+
+
+def test_undo_after_opening_a_grasp_goes_back_to_the_pose_before_it_and_a_second_undo_swaps():
+    """Before: undo after "open" re-sent the handle grasp's approach, and the reach ended
+    BLOCKED in the repulsion's local minimum. Now undo drives the arm in joint space (a checked
+    way) back to the pose it held before the grasp goal (the start pose: "idle"); a second undo
+    swaps back to the retreated pose over the handle."""
+    rig = _rig()
+    q_start = rig.reach.command(rig.rc)
+    _handle_goal(rig)
+    hand = lambda: rig.hand_ctrl.status_output_port().Eval(rig.hc)  # noqa: E731
+    _until(rig, lambda s: hand().state == "grasped", 10.0)
+    grasp_stats = _stats(rig)
+    assert hand().state == "grasped", (rig.status().reason, hand())
+    _command(rig, "open")
+    status = _until(rig, lambda s: s.phase == "retreated" or s.blocked, 6.0)
+    _check_goal("handle grasp, open", status, _stats(rig), outcome="retreated")
+    assert grasp_stats.goal_max_force <= PEAK_FORCE
+    retreated = rig.reach.command(rig.rc)
+
+    _command(rig, "undo")
+    rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+    moving = rig.status()
+    assert moving.phase == "undo" and moving.mode == "reaching", moving
+    assert moving.reason.startswith("undo: back to the pose the arm held before goal seq 1")
+    status = _until(rig, lambda s: s.phase != "undo", 8.0)
+    print("undo:", status.mode, status.phase, status.reason, status.way)
+    assert status.mode == "idle" and status.phase == "idle" and not status.blocked
+    assert status.way["checked"] and status.way["found"]
+    assert status.reason.endswith(": there") and status.undo == status.reason
+    assert np.max(np.abs(rig.reach.command(rig.rc) - q_start)) < 0.1
+    assert _stats(rig).goal_max_force <= PEAK_FORCE
+    assert _stats(rig).goal_max_depth <= PENETRATION
+
+    _command(rig, "undo")                              # swaps back: over the handle again
+    status = _until(rig, lambda s: s.phase != "undo", 8.0)
+    print("second undo:", status.mode, status.phase, status.reason)
+    assert status.mode == "arrived" and status.phase == "retreated"
+    assert status.grasp == "handle" and status.active_seq == 1
+    assert "when undo came (goal seq 1, retreated)" in status.reason
+    assert np.max(np.abs(rig.reach.command(rig.rc) - retreated)) < 0.1
+    assert hand().state == "open"
+    assert _stats(rig).run_max_force <= PEAK_FORCE and _stats(rig).run_max_depth <= PENETRATION
+
+
+def test_undo_with_the_hand_closed_on_a_grasp_does_nothing_and_says_so():
+    rig = _rig()
+    _handle_goal(rig)
+    _until(rig, lambda s: s.phase in ("contact", "holding"), 10.0)
+    command = rig.reach.command(rig.rc)
+    _command(rig, "undo")
+    rig.sim.AdvanceTo(rig.context.get_time() + 0.2)
+    status = rig.status()
+    assert "open the hand first" in status.reason and status.phase in ("contact", "holding")
+    np.testing.assert_allclose(rig.reach.command(rig.rc), command, atol=0.02)
+
+
+def test_scripted_shifter_then_wheel_through_the_stereo_cloud():
+    """The issue's reproduction, in-process at 640x360: both held, the report's peak force per
+    goal at most 30 N (before: 881 N on the wheel, in pregrasp, r_hand_link on the rim)."""
+    from examples import scripted_reach
+
+    args = scripted_reach._parse(["--target", "shifter_handle", "--target", "steering_wheel",
+                                  "--resolution", "640x360", "--no-progress"])
+    report = scripted_reach.run(args)
+    for pick in report["picks"]:
+        print(pick["target"], pick["phase"], pick["peak_force"], pick["penetration_max"])
+        assert pick["phase"] == "holding", pick["blocked_reason"]
+        assert pick["peak_force"] <= PEAK_FORCE
+        assert pick["penetration_max"] <= PENETRATION
