@@ -249,3 +249,32 @@ def test_scripted_shifter_then_wheel_through_the_stereo_cloud():
         assert pick["phase"] == "holding", pick["blocked_reason"]
         assert pick["peak_force"] <= PEAK_FORCE
         assert pick["penetration_max"] <= PENETRATION
+
+
+def test_the_check_holds_the_coupled_fingers_as_they_are_not_exactly():
+    """InverseKinematics adds the hand's coupler constraint (r_finger_b = r_finger_a), which
+    SAP keeps to a few µrad: held exactly as measured (3 µrad apart after the hub), the program
+    was empty and every goal "out of the arm's joint limits" (the wheel's bottom and the
+    shifter after dashboard, shifter, wheel, hub)."""
+    from diagram.config import RIGHT_ARM_JOINTS, Config
+    from diagram.scene import set_start_pose
+    from diagram.systems.feasibility import PregraspFeasibility
+    from diagram.systems.jacobian_transpose import HAND_PARTS
+
+    config = Config()
+    check = PregraspFeasibility(config=config, arm_joints=RIGHT_ARM_JOINTS,
+                                hand_parts=HAND_PARTS)
+    context = check.diagram.CreateDefaultContext()
+    pc = check.plant.GetMyMutableContextFromRoot(context)
+    set_start_pose(check.plant, pc, config)
+    plant = check.plant
+    cam = plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(pc).translation()
+    X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
+    p = X_PW @ visible_surface_point("shifter_handle", cam)
+    n = X_PW.rotation() @ visible_surface_normal("shifter_handle", cam)
+    q = plant.GetPositions(pc)
+    for name, angle in (("r_finger_a", -3.106631), ("r_finger_b", -3.10663405)):
+        q[plant.GetJointByName(name).position_start()] = angle
+    verdict = check.check(context, q, p + config.reach.standoff * n, n)
+    print(verdict.reason, verdict.tries, verdict.seed)
+    assert verdict.feasible and verdict.seed == "current"

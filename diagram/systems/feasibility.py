@@ -36,6 +36,8 @@ MAJOR_ITERATIONS = 60     # SNOPT's major iteration limit per seed: bounds the t
 RANDOM_SEED = 13          # for the random seeds: the verdict is deterministic
 POSITION_TOLERANCE = 0.005  # m, half-width of the box around the pre-grasp point
 INFLUENCE_OFFSET = 0.05   # m beyond the bound where distances enter the constraint
+HELD_SLACK = 1e-3         # rad: the joints that are not the arm's are held this near where
+                          # they are (not exactly: the coupled fingers differ by µrad)
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,8 @@ class PregraspFeasibility:
         self._lo = np.array([j.position_lower_limits()[0] for j in joints])
         self._hi = np.array([j.position_upper_limits()[0] for j in joints])
         self._q_start = np.array([config.pose.joints[n] for n in arm_joints])
+        self._q_lo_all = self.plant.GetPositionLowerLimits()
+        self._q_hi_all = self.plant.GetPositionUpperLimits()
         self._snopt = SnoptSolver()
         # The clearance asked of every posture: where the damper holds the arm
         # (safety_distance + damper_margin), so that "feasible" means the reach can get there.
@@ -114,47 +118,28 @@ class PregraspFeasibility:
         the arm cannot touch without coming closer than that to something else is rejected
         here rather than found blocked at the end of the approach.
 
-        Seeds, every one deterministic: the measured pose (the cost draws the arm towards it),
-        the start pose, two random poses; if none gives a collision-free pre-grasp, the
-        problem again drawn towards the start pose and towards each of ``postures`` (arm
-        joints of earlier arrivals), each from itself. ``Feasibility.seed`` says which."""
+        Seeds (``_seeded``), every one deterministic, for the pose alone and then with the
+        clearance: the measured pose (the cost draws the arm towards it), the start pose, two
+        random poses; if none gives a solution, the problem again drawn towards the start pose
+        and towards each of ``postures`` (arm joints of earlier arrivals), each from itself.
+        ``Feasibility.seed`` says which found the posture."""
         cfg = self._cfg
         t0 = time.perf_counter()
         plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
-        q_now = q_full[self._q_idx]
-        ik, q, prog = self._pose_problem(plant_context, q_full, p_pregrasp, normal, palm_x,
-                                         q_now)
+        problem = (plant_context, q_full, p_pregrasp, normal, palm_x)
+        rng = np.random.default_rng(RANDOM_SEED)
+        randoms = [rng.uniform(self._lo, self._hi) for _ in range(SEEDS - 2)]
         # Kinematics alone first (cheap): without a pose at all, no collision check is needed.
-        reach, from_start = self._solve(prog, q, q_full, [q_now, self._q_start])
+        _, _, _, reach, reach_seed, tries = self._seeded(problem, None, None, postures,
+                                                          randoms)
         if reach is None:
             return Feasibility(False, (
                 f"no pre-grasp pose in reach: the {self._where(normal, palm_x)} is out of the "
-                f"arm's joint limits"), None, time.perf_counter() - t0, 2)
-        ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
-        rng = np.random.default_rng(RANDOM_SEED)
-        seeds = [q_now, self._q_start] + [rng.uniform(self._lo, self._hi)
-                                          for _ in range(SEEDS - 2)]
-        q_sol, found = self._solve(prog, q, q_full, [reach[self._q_idx], *seeds])
-        labels = ["start" if from_start else "current", "current", "start"] + \
-            ["random"] * (SEEDS - 2)
-        seed = labels[found] if q_sol is not None else ""
-        tries = 2 + len(seeds) + 1 if q_sol is None else 3
-        if q_sol is None:
-            # None near the measured pose: the same problem drawn towards the start pose and
-            # towards each earlier arrival's posture, each from itself ("no posture" must
-            # mean none that the reach could get to, not none near where the arm is now).
-            anchors = [("start", self._q_start)] if float(
-                np.max(np.abs(q_now - self._q_start))) > 1e-6 else []
-            anchors += [("arrival", np.asarray(a, float)) for a in postures]
-            for label, anchor in anchors:
-                ik, q, prog = self._pose_problem(plant_context, q_full, p_pregrasp, normal,
-                                                 palm_x, anchor)
-                ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
-                tries += 1
-                q_sol, _ = self._solve(prog, q, q_full, [anchor])
-                if q_sol is not None:
-                    seed = label
-                    break
+                f"arm's joint limits"), None, time.perf_counter() - t0, tries)
+        ik, q, prog, q_sol, seed, more = self._seeded(problem, self.bound,
+                                                      (reach[self._q_idx], reach_seed),
+                                                      postures, randoms)
+        tries += more
         q_touch = None
         if q_sol is not None and contact_point is not None:
             touch, q_touch = self._touch(diagram_context, q_full, q_sol, contact_point, normal,
@@ -227,6 +212,36 @@ class PregraspFeasibility:
             if exempt is not None:
                 manager.RemoveDeclaration(exempt)
 
+    def _seeded(self, problem, bound, hint, postures, randoms):
+        """(ik, q, prog, solution or None, seed label, tries) of the pose problem (with the
+        minimum-distance constraint at ``bound``; None: kinematics alone). First drawn towards
+        the measured pose, from ``hint`` (a solution and its label), the measured and start
+        poses and ``randoms``; then, if none of those solves it, drawn towards the start pose
+        and each of ``postures``, each from itself: SNOPT's 60 iterations from far away fail
+        where a nearer seed succeeds (after the hub the shifter was "out of the arm's joint
+        limits" from the measured and the start pose both, with the fingers 7 mrad further
+        open)."""
+        plant_context, q_full, point, normal, palm_x = problem
+        q_now = q_full[self._q_idx]
+        hints = [hint] if hint is not None else []
+        seeds = [h[0] for h in hints] + [q_now, self._q_start, *randoms]
+        labels = [h[1] for h in hints] + ["current", "start"] + ["random"] * len(randoms)
+        anchors = [("start", self._q_start)] if float(
+            np.max(np.abs(q_now - self._q_start))) > 1e-6 else []
+        anchors += [("arrival", np.asarray(a, float)) for a in postures]
+        trials = [(q_now, seeds, labels)] + [(a, [a], [label]) for label, a in anchors]
+        tries = 0
+        for anchor, seeds, labels in trials:
+            ik, q, prog = self._pose_problem(plant_context, q_full, point, normal, palm_x,
+                                             anchor)
+            if bound is not None:
+                ik.AddMinimumDistanceLowerBoundConstraint(bound, INFLUENCE_OFFSET)
+            solution, found = self._solve(prog, q, q_full, seeds)
+            tries += len(seeds) if solution is None else found + 1
+            if solution is not None:
+                return ik, q, prog, solution, labels[found], tries
+        return ik, q, prog, None, "", tries
+
     def _pose_problem(self, plant_context, q_full, point, normal, palm_x, q_near):
         """(ik, q, prog): the palm (r_hand when ``normal`` is None) within POSITION_TOLERANCE of
         ``point``, its axis within the cone of −normal (and x of palm_x), the other joints
@@ -238,7 +253,12 @@ class PregraspFeasibility:
         prog = ik.get_mutable_prog()
         others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
         if len(others):
-            prog.AddBoundingBoxConstraint(q_full[others], q_full[others], q[others])
+            # Where they are, within HELD_SLACK and their limits: InverseKinematics adds the
+            # hand's coupler constraint (r_finger_b = r_finger_a), which SAP's coupler keeps
+            # only to a few µrad; held exactly, two measured fingers 3 µrad apart made every
+            # goal "out of the arm's joint limits" (after the hub: an empty program).
+            held = np.clip(q_full[others], self._q_lo_all[others], self._q_hi_all[others])
+            prog.AddBoundingBoxConstraint(held - HELD_SLACK, held + HELD_SLACK, q[others])
         frame = self._hand if normal is None else self._palm
         p = np.asarray(point, float)
         ik.AddPositionConstraint(frame, np.zeros(3), self._base, p - POSITION_TOLERANCE,

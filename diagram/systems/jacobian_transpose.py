@@ -1210,11 +1210,12 @@ class JacobianTransposeIntegrator(LeafSystem):
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
         translational Jacobian on the masked joints): J_n·dq is how fast that point moves
-        away. The hand never counts against the goal's own body, nor, while it approaches
-        it, against the bodies within TOUCH_RADIUS of the goal point (``touch``: passed in the
-        approach, and the last goal's while it departs); while it approaches its
-        target, the rest of the arm does not either (a grasp wraps the rim with the forearm a
-        centimetre from it). Every other body counts all the way in."""
+        away. While the palm approaches its target (``exempt_hand``), the hand does not count
+        against the bodies within TOUCH_RADIUS of the goal point (``touch``) and no arm body
+        against the goal's own body (a grasp wraps the rim with the forearm a centimetre from
+        it); on the way to the pre-grasp the goal's body counts as any other (it did not: from
+        over the shifter a finger swept into the rim on the way to a rim goal, 260 N). Every
+        other body counts all the way in."""
         cfg = self._cfg
         if not self._query_port.HasValue(context):
             return [], None
@@ -1232,8 +1233,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                 a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
-            if (b == target and exempt_hand) or (a in self._hand_parts and (
-                    b == target or (b in touch and exempt_hand))):
+            if exempt_hand and (b == target or (a in self._hand_parts and b in touch)):
                 continue
             d = float(pair.distance)
             clearance = d if clearance is None else min(clearance, d)
