@@ -40,14 +40,20 @@ def random_sequence(seed: int, clicks: int) -> list[tuple[str, str]]:
     return out
 
 
-def run_sequence(seed: int, clicks: int, resolution=(640, 360)) -> dict:
+def run_sequence(seed: int, clicks: int, resolution=(640, 360),
+                 overrides: dict | None = None) -> dict:
+    """One sequence through the running example (``overrides``: Config sections)."""
     from diagram.config import Config
     from examples.operator import Operator
     from examples.session import OperatorSession
 
+    overrides = dict(overrides or {})
+    stereo = {"width": resolution[0], "height": resolution[1], "renderer": "vtk",
+              **overrides.pop("stereo", {})}
     cfg = Config().with_overrides(
-        stereo={"width": resolution[0], "height": resolution[1], "renderer": "vtk"},
-        meshcat={"port": 0}, server={"port": 0, "linger_after_error": 0.0})
+        stereo=stereo, meshcat={"port": 0, **overrides.pop("meshcat", {})},
+        server={"port": 0, "linger_after_error": 0.0, **overrides.pop("server", {})},
+        **overrides)
     out, err = io.StringIO(), io.StringIO()
     wall0 = time.perf_counter()
     session = OperatorSession(cfg, deterministic=True, port=0, stream=out, err_stream=err)
