@@ -308,7 +308,10 @@ def test_browser_click_on_the_shifter_handle_shows_the_accepted_point_and_grasps
             page.keyboard.press("3")
             page.locator("#cloud").click(position={"x": (u + 0.5) * scale,
                                                    "y": (v + 0.5) * scale})
-            page.keyboard.press("Enter")              # the preview's Execute
+            # The preview's Execute, once the selector's fit and the reach's verdict are in.
+            page.wait_for_function(
+                "() => !document.querySelector('#execute-button').disabled", timeout=60000)
+            page.keyboard.press("Enter")
             page.wait_for_function(
                 "() => document.querySelector('#pick-result').dataset.state === 'accepted'",
                 timeout=60000)
