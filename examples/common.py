@@ -135,8 +135,11 @@ def describe_pick(pick: dict) -> str:
     what the fit gave."""
     u, v = pick["pixel"]
     mode = pick.get("mode", "point")
-    head = f"pick #{pick['seq']} at pixel ({u:.1f}, {v:.1f})" + (
-        f" ({mode} mode)" if mode != "point" else "")
+    if mode == "goal":      # a goal given as a point (PICKREACH_GOAL_IN), not a pixel
+        head = f"pick #{pick['seq']}, a goal from {pick.get('source', 'another process')}"
+    else:
+        head = f"pick #{pick['seq']} at pixel ({u:.1f}, {v:.1f})" + (
+            f" ({mode} mode)" if mode != "point" else "")
     fit = pick.get("fit") or {}
     if pick["accepted"]:
         p = pick["point"]
