@@ -50,6 +50,7 @@ from diagram.systems.lcm_bridge import add_lcm
 from diagram.systems.markers import MeshcatMarkers
 from diagram.systems.path_planner import ArmPathPlanner
 from diagram.systems.preview_check import PreviewCheck
+from diagram.systems.recorder import add_recording
 from diagram.systems.stereo_depth import StereoDepthRenderer
 from diagram.systems.transform_store import StampedTransformStore
 
@@ -267,6 +268,7 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     if config.lcm.enabled:
         lcm = add_lcm(builder, config, scene, systems, click_queue=click_queue, lcm=lcm)
 
+    add_recording(builder, config, systems)      # config.recording: MCAP, live Foxglove
     diagram = builder.Build()
     diagram.set_name("pickreach")
     return BuiltDiagram(diagram=diagram, scene=scene, config=config, systems=systems,

@@ -307,6 +307,34 @@ class LcmConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """Recordings (issue 26; diagram/systems/recorder.py): the run's channels as an MCAP file
+    that Foxglove opens, and/or live over the Foxglove SDK's WebSocket server. Off unless asked
+    (examples: --record-mcap FILE.mcap, --foxglove; scripted_reach --report writes run.mcap)."""
+
+    path: str | None = None             # write the MCAP file here (None: no file)
+    live: bool = False                  # serve the same channels to Foxglove over WebSocket
+    host: str = "127.0.0.1"             # where the live server listens (this machine only; any
+                                        # other address prints a warning)
+    port: int = 8765                    # the live server's port (Foxglove's default; 0: any)
+    image_format: str = "jpeg"          # /stereo/left and /stereo/cloud_image: "jpeg" or "png"
+                                        # (lossless: a noisy camera image, several times the bytes)
+    jpeg_quality: int = 90
+    cloud_max_points: int = 20_000      # /stereo/points budget: every n-th pixel in both
+                                        # directions, the smallest n that keeps the grid within
+                                        # it (1024x544: every 6th)
+    disparity: bool = True              # /stereo/disparity: the whole disparity map, lossless
+                                        # (examples.repick picks in it to the bit); most of a
+                                        # recording's bytes
+    tf_rate: float = 20.0               # Hz, /tf (the transform store's named frames)
+    poll_period: float = 0.01           # s, how often a new stereo frame and new picks are
+                                        # looked for (stereo.poll_period)
+    status_period: float = 0.1          # s, /goal, /reach/status, /hand/status, /contact and
+                                        # /scene (the reach's rate)
+    compression: str = "zstd"           # MCAP chunk compression: "zstd", "lz4" or "none"
+
+
+@dataclass(frozen=True)
 class Config:
     plant: PlantConfig = field(default_factory=PlantConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
@@ -322,6 +350,7 @@ class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     lcm: LcmConfig = field(default_factory=LcmConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
     # Which parts build_diagram adds (tests build smaller diagrams).
     with_stereo: bool = True
     with_selector: bool = True

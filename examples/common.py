@@ -86,6 +86,7 @@ def add_config_flags(parser: argparse.ArgumentParser, d: Config | None = None) -
     g.add_argument("--time-step", type=_positive, default=d.plant.time_step, metavar="S",
                    help="plant time step (default %(default)s)")
     add_lcm_flags(parser, d)
+    add_recording_flags(parser, d)
 
 
 def add_lcm_flags(parser: argparse.ArgumentParser, d: Config | None = None) -> None:
@@ -101,6 +102,21 @@ def add_lcm_flags(parser: argparse.ArgumentParser, d: Config | None = None) -> N
     g.add_argument("--lcm-commands", action="store_true", default=d.lcm.commands,
                    help="with --lcm, also take clicks, commands and goals from LCM: any "
                         "process that can reach the URL can move the arm")
+
+
+def add_recording_flags(parser: argparse.ArgumentParser, d: Config | None = None) -> None:
+    """--record-mcap FILE.mcap, --foxglove (diagram/systems/recorder.py). The file is the
+    flag's alone, never a --config file's, so a reproduced run keeps the recording it came
+    from."""
+    d = d or Config()
+    g = parser.add_argument_group("recording (Foxglove: MCAP files and the live view)")
+    g.add_argument("--record-mcap", metavar="FILE.mcap", default=None,
+                   help="record the run's images, clouds, transforms, picks, goals and status "
+                        "into this MCAP file (open it in Foxglove with "
+                        "docs/foxglove_layout.json)")
+    g.add_argument("--foxglove", action="store_true", default=d.recording.live,
+                   help=f"the same channels live to Foxglove over WebSocket, on "
+                        f"{d.recording.host}:{d.recording.port} (recording.host/port)")
 
 
 def config_from_flags(args: argparse.Namespace, base: Config | None = None,
@@ -121,6 +137,13 @@ def config_from_flags(args: argparse.Namespace, base: Config | None = None,
         from diagram.systems.lcm_bridge import lcm_notices
 
         for line in lcm_notices(cfg.lcm):      # at start-up, before the diagram is built
+            print(line, file=sys.stderr if line.startswith("WARNING") else sys.stdout,
+                  flush=True)
+    if hasattr(args, "record_mcap"):
+        cfg = cfg.with_overrides(recording={"path": args.record_mcap, "live": args.foxglove})
+        from diagram.systems.recorder import recording_notices
+
+        for line in recording_notices(cfg.recording):
             print(line, file=sys.stderr if line.startswith("WARNING") else sys.stdout,
                   flush=True)
     return cfg.with_overrides(**overrides) if overrides else cfg

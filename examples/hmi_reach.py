@@ -15,6 +15,7 @@ import time
 
 from diagram.config import Config
 from diagram.systems.frame_gate import WallClock
+from diagram.systems.recorder import close_all as close_recordings
 from examples.common import (
     StopSignals,
     add_config_flags,
@@ -135,6 +136,10 @@ def _run(args, stop: StopSignals) -> int:
     try:
         print(f"Meshcat:   {meshcat.web_url()}", flush=True)
         print(f"Pick page: {server.url}", flush=True)
+        recorder = built.systems.get("recorder")
+        if recorder is not None and recorder.live_url:
+            print(f"Foxglove:  {recorder.live_url} (Open connection, Foxglove WebSocket)",
+                  flush=True)
         if not server.loopback_only:
             print(f"WARNING: the pick page listens on {args.host}:{server.port}, not only on "
                   f"this machine: anyone on that network with the token can move the arm; "
@@ -154,6 +159,7 @@ def _run(args, stop: StopSignals) -> int:
                 time.sleep(0.1)
     finally:
         session.close()
+        close_recordings()             # the MCAP file finalized, also after Ctrl-C
         stereo = built.systems.get("stereo")
         wall = time.perf_counter() - wall0
         t = session.time

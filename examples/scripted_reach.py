@@ -27,6 +27,7 @@ from diagram.cameras import pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
 from diagram.ground_truth import ground_truth, named_target_points, visible_surface_point
 from diagram.systems.click_selector import STAMP_TOLERANCE
+from diagram.systems.recorder import close_all as close_recordings
 from diagram.systems.shape_fit import angle_between_deg
 from diagram.types import Click
 from examples.common import (
@@ -162,6 +163,8 @@ def _parse(argv):
     add_config_flags(parser, base)
     args = parser.parse_args(argv)
     args.base_config = base
+    if args.report and args.record_mcap is None:     # every reported run leaves a recording
+        args.record_mcap = str(Path(args.report).with_name("run.mcap"))
     if len(args.at) != len(args.pick):
         parser.error(f"give one --at per --pick: {len(args.pick)} --pick and {len(args.at)} "
                      f"--at")
@@ -474,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:           # a signal while the diagram was being built
         return stop.exit_status or 130
     finally:
+        close_recordings()              # the MCAP file finalized, whatever happened
         stop.restore()
     for p in report["picks"]:
         if p.get("grasp"):
