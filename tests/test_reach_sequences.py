@@ -181,47 +181,73 @@ def _command(rig, kind: str) -> None:
     rig.hand_ctrl.operator_command_input_port().FixValue(rig.hc, cmd)
 
 
-def test_undo_after_opening_a_grasp_goes_back_to_the_pose_before_it_and_a_second_undo_swaps():
-    """Before: undo after "open" re-sent the handle grasp's approach, and the reach ended
-    BLOCKED in the repulsion's local minimum. Now undo drives the arm in joint space (a checked
-    way) back to the pose it held before the grasp goal (the start pose: "idle"); a second undo
-    swaps back to the retreated pose over the handle."""
+def test_undo_after_a_released_grasp_returns_to_the_pose_before_the_last_goal_not_its_grasp():
+    """Handle grasp, open, the wheel, undo. Before: undo re-sent the goal before the current
+    one, the handle grasp: its approach again, and the reach ended BLOCKED ("no progress: the
+    error went from 15.6 to 13.0 mm ...; a local minimum of the repulsion near shifter,
+    utorso"). Now undo drives the arm in joint space (a checked way) back to the pose it held
+    before the wheel goal: retreated over the handle, the hand open; a second undo swaps back
+    to the pose the first one left (holding the rim: where its depart ended, the standoff out
+    from the rim; arriving on the rim in joint space pressed 75 N); a third back over the
+    handle."""
     rig = _rig()
-    q_start = rig.reach.command(rig.rc)
     _handle_goal(rig)
     hand = lambda: rig.hand_ctrl.status_output_port().Eval(rig.hc)  # noqa: E731
     _until(rig, lambda s: hand().state == "grasped", 10.0)
-    grasp_stats = _stats(rig)
     assert hand().state == "grasped", (rig.status().reason, hand())
+    assert _stats(rig).goal_max_force <= PEAK_FORCE
     _command(rig, "open")
     status = _until(rig, lambda s: s.phase == "retreated" or s.blocked, 6.0)
     _check_goal("handle grasp, open", status, _stats(rig), outcome="retreated")
-    assert grasp_stats.goal_max_force <= PEAK_FORCE
     retreated = rig.reach.command(rig.rc)
+    status, stats = _reach(rig, "steering_wheel")       # from over the handle, under the rim
+    _check_goal("wheel after the grasp", status, stats)
 
     _command(rig, "undo")
     rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
     moving = rig.status()
-    assert moving.phase == "undo" and moving.mode == "reaching", moving
-    assert moving.reason.startswith("undo: back to the pose the arm held before goal seq 1")
-    status = _until(rig, lambda s: s.phase != "undo", 8.0)
+    assert moving.mode == "reaching" and moving.phase in ("depart", "undo"), moving
+    assert moving.reason.startswith("undo: back to the pose the arm held before goal seq 2")
+    status = _until(rig, lambda s: s.phase not in ("depart", "undo"), 10.0)
     print("undo:", status.mode, status.phase, status.reason, status.way)
-    assert status.mode == "idle" and status.phase == "idle" and not status.blocked
+    assert status.mode == "arrived" and status.phase == "retreated" and not status.blocked
+    assert status.grasp == "handle" and status.active_seq == 1 and hand().state == "open"
     assert status.way["checked"] and status.way["found"]
     assert status.reason.endswith(": there") and status.undo == status.reason
+    assert np.max(np.abs(rig.reach.command(rig.rc) - retreated)) < 0.1
+    _check_goal("undo", status, _stats(rig), outcome="retreated")
+
+    _command(rig, "undo")           # swaps back: to the rim, where its depart ended
+    status = _until(rig, lambda s: s.phase != "undo", 10.0)
+    print("second undo:", status.mode, status.phase, status.reason)
+    assert status.mode == "arrived" and status.phase == "retreated" and status.active_seq == 2
+    assert "when undo came (goal seq 2, holding)" in status.reason
+    along = np.subtract(status.hand_pelvis, status.goal_pelvis) @ status.normal_pelvis
+    assert along > 0.05                     # the standoff out from the rim, not on it
+    _check_goal("second undo", status, _stats(rig), outcome="retreated")
+
+    _command(rig, "undo")                              # and back over the handle
+    status = _until(rig, lambda s: s.phase not in ("depart", "undo"), 10.0)
+    _check_goal("third undo", status, _stats(rig), outcome="retreated")
+    assert _stats(rig).run_max_force <= PEAK_FORCE and _stats(rig).run_max_depth <= PENETRATION
+
+
+def test_undo_before_any_goal_does_nothing_and_after_the_first_goes_back_to_the_start_idle():
+    rig = _rig()
+    q_start = rig.reach.command(rig.rc)
+    _command(rig, "undo")
+    rig.sim.AdvanceTo(rig.context.get_time() + 0.1)
+    assert rig.status().reason == "undo: nothing to return to: no goal has been taken yet"
+    assert rig.status().mode == "idle"
+    status, stats = _reach(rig, "shifter_handle")
+    _check_goal("shifter", status, stats)
+    _command(rig, "undo")
+    status = _until(rig, lambda s: s.phase not in ("depart", "undo"), 10.0)
+    print("undo:", status.mode, status.phase, status.reason)
+    assert status.mode == "idle" and status.phase == "idle" and status.active_seq == 0
+    assert status.goal_pelvis is None and status.goal_seq == 1
     assert np.max(np.abs(rig.reach.command(rig.rc) - q_start)) < 0.1
     assert _stats(rig).goal_max_force <= PEAK_FORCE
-    assert _stats(rig).goal_max_depth <= PENETRATION
-
-    _command(rig, "undo")                              # swaps back: over the handle again
-    status = _until(rig, lambda s: s.phase != "undo", 8.0)
-    print("second undo:", status.mode, status.phase, status.reason)
-    assert status.mode == "arrived" and status.phase == "retreated"
-    assert status.grasp == "handle" and status.active_seq == 1
-    assert "when undo came (goal seq 1, retreated)" in status.reason
-    assert np.max(np.abs(rig.reach.command(rig.rc) - retreated)) < 0.1
-    assert hand().state == "open"
-    assert _stats(rig).run_max_force <= PEAK_FORCE and _stats(rig).run_max_depth <= PENETRATION
 
 
 def test_undo_with_the_hand_closed_on_a_grasp_does_nothing_and_says_so():

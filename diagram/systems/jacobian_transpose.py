@@ -23,7 +23,14 @@ from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable, JointActuator
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
-from diagram.systems.arm_postures import UndoPose, joint_way, remember
+from diagram.systems.arm_postures import (
+    UndoPose,
+    arrived_phase,
+    joint_way,
+    remember,
+    restored,
+    way_left,
+)
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
@@ -630,7 +637,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         """A goal at p with normal n (pelvis), its bookkeeping started afresh; the arm's pose
         now (and the goal it held) is kept for undo."""
         _, q_meas = self._measured(context)
-        undo_pose = UndoPose(q_meas.copy(), _held(goal_state), goal_state.phase,
+        undo_pose = UndoPose(q_meas.copy(), self.command(context), _held(goal_state),
+                             goal_state.phase,
                              f"the pose the arm held before goal seq {seq}")
         return _replace(goal_state, p_goal=p, normal=n, undo_pose=undo_pose, grasp=grasp,
                         palm_x=palm_x, after_depart="pregrasp", active_seq=seq, note="",
@@ -755,7 +763,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             return _replace(g, note=f"undo: nothing done: the hand holds the {g.grasp} grasp "
                                     f"(open the hand first, then undo)")
         _, q_meas = self._measured(context)
-        left = UndoPose(q_meas.copy(), _held(g), g.phase,
+        left = UndoPose(q_meas.copy(), self.command(context), _held(g), g.phase,
                         f"the pose the arm held when undo came (goal seq {g.active_seq}, "
                         f"{g.phase})" if g.active_seq else
                         "the pose the arm held when undo came (no goal)")
@@ -775,19 +783,7 @@ class JacobianTransposeIntegrator(LeafSystem):
     def _begin_undo(self, g: _Goal, t: float) -> _Goal:
         """The undo's joint-space move starts: the goal it returns to (None: the start, before
         any goal) is the arm's goal again, the way there planned at the next step."""
-        pose = g.undo_to
-        p, n, stamp, seq, grasp, palm_x = pose.goal if pose.goal is not None else (
-            None, None, None, 0, "", None)
-        return _replace(g, p_goal=p, normal=n, goal_stamp=stamp, active_seq=seq, grasp=grasp,
-                        palm_x=palm_x, phase="undo", phase_time=t, goal_time=t,
-                        way_to="undo", way_q=pose.q_arm, way_info=None, path=None,
-                        path_ref=None, path_index=0, path_info=None, q_pregrasp=None,
-                        q_plan=None, hold_target=None, touch_point=None, approach_axis=None,
-                        depart_target=None, depart_axis=None, standoff=self._cfg.standoff,
-                        after_depart="pregrasp", target_body=None, touch_bodies=(),
-                        pregrasp_time=None, contact_time=None, contact_angle=None,
-                        last_error=None, pinned_steps=0, window_error=None, window_start=None,
-                        goal_clearance=None, arrived=False, undone=False, blocked_reason="")
+        return _replace(g, **restored(g.undo_to, t, self._cfg.standoff))
 
     def _check_goal(self, context, state):
         old = context.get_abstract_state(self._goal_state).get_value()
@@ -900,6 +896,14 @@ class JacobianTransposeIntegrator(LeafSystem):
             rot, angle = palm_pose_error(X.rotation().matrix(), -g.normal, g.palm_x)
             departing = g.phase == "depart"
             g, updates = self._advance_phase(g, t, p, angle, force, X.rotation().matrix()[:, 2])
+            if departing and g.phase != "depart" and g.undo_pose is not None and \
+                    g.undo_pose.phase in ("contact", "holding"):
+                # Undo never drives the palm back into a surface in joint space (arriving on
+                # the rim that way pressed 75 N): a touch's undo pose is where its depart ends,
+                # the standoff out along the normal.
+                g = _replace(g, undo_pose=dataclasses.replace(
+                    g.undo_pose, q_arm=q_meas.copy(), q_command=q_to.copy(),
+                    phase="retreated"))
             if departing and g.phase != "depart" and (
                     g.phase == "undo" or g.way_to or g.retreat_steps):
                 # Off the touched surface: the joint-space way back (to the start pose, or an
@@ -941,13 +945,14 @@ class JacobianTransposeIntegrator(LeafSystem):
             if cfg.repulsion and g.phase in ("pregrasp", "depart", "approach"):
                 # Khatib's potential field in the same Jᵀ step: each arm body within the
                 # influence distance of the cabin or the robot's other bodies is pushed away
-                # at its closest point (the hand never from the goal's own body, and not at
-                # all while it approaches its target).
+                # at its closest point (the hand not from the goal's own body near the goal
+                # point, and not at all while it approaches its target).
                 # (Along a planned path the terms only measure: the path keeps its clearance,
                 # and a corrected step would leave it.)
                 dq, clearance, repelled = self._repulsion(
                     context, q_full, dq, exempt_hand=g.phase == "approach",
                     target=g.target_body, act=not following,
+                    goal=(g.p_goal, g.normal) if g.normal is not None else None,
                     touch=g.touch_bodies if g.phase == "approach" else (
                         g.left_bodies if g.phase == "depart" else ()))
                 biggest = float(np.max(np.abs(dq)))
@@ -988,9 +993,7 @@ class JacobianTransposeIntegrator(LeafSystem):
             if phase == "approach":
                 err = float((p - g.p_goal) @ g.normal)
             elif following:
-                points = [q_meas] + list(g.path[g.path_index:])
-                err = float(sum(np.linalg.norm(b - a)
-                                for a, b in zip(points, points[1:], strict=False)))
+                err = way_left(q_meas, g.path, g.path_index)
         base = q_to if cfg.mode == "commanded" else q_meas
         q_new = base + dq
         pinned_steps, blocked = g.pinned_steps, updates.get("blocked_reason", "")
@@ -1154,16 +1157,14 @@ class JacobianTransposeIntegrator(LeafSystem):
             q_new = np.clip(q_new, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
         q_new = np.clip(q_new, self._lo, self._hi)
         if done:
-            was = g.undo_to.phase
-            phase = ("holding" if was in ("contact", "holding") else was if was == "retreated"
-                     else "arrived" if g.p_goal is not None else "idle")
-            return commit(q_new, _replace(g, phase=phase, phase_time=t, way_to="", way_q=None,
-                                          path=None, path_ref=None, undo_to=None, undone=True,
-                                          arrived=g.p_goal is not None,
-                                          note=g.note + ": there"))
-        points = [q_meas] + list(g.path[g.path_index:])
-        left = float(sum(np.linalg.norm(b - a) for a, b in zip(points, points[1:],
-                                                                strict=False)))
+            # Held with the command of then (a touching palm presses as it did then).
+            phase = arrived_phase(g.undo_to, g.p_goal is not None)
+            q_held = np.clip(g.undo_to.q_command, q_meas - cfg.max_lead, q_meas + cfg.max_lead)
+            return commit(np.clip(q_held, self._lo, self._hi), _replace(
+                g, phase=phase, phase_time=t, way_to="", way_q=None, path=None, path_ref=None,
+                undo_to=None, undone=True, arrived=g.p_goal is not None,
+                note=g.note + ": there"))
+        left = way_left(q_meas, g.path, g.path_index)
         if g.window_start is None:
             g = _replace(g, window_start=t, window_error=left)
         elif t - g.window_start >= cfg.stall_time - 1e-9:
@@ -1205,7 +1206,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                         touch_point=origin if g.touch_point is not None else g.hold_target)
 
     def _near_pairs(self, context, q_full, exempt_hand: bool, target: int | None = None,
-                    touch: tuple = ()):
+                    touch: tuple = (), goal: tuple | None = None):
         """The arm bodies within the influence distance ρ of the cabin or the robot's other
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
@@ -1213,8 +1214,11 @@ class JacobianTransposeIntegrator(LeafSystem):
         away. While the palm approaches its target (``exempt_hand``), the hand does not count
         against the bodies within TOUCH_RADIUS of the goal point (``touch``) and no arm body
         against the goal's own body (a grasp wraps the rim with the forearm a centimetre from
-        it); on the way to the pre-grasp the goal's body counts as any other (it did not: from
-        over the shifter a finger swept into the rim on the way to a rim goal, 260 N). Every
+        it); on the way to the pre-grasp the hand does not count against the goal's body where
+        its closest point is within standoff + TOUCH_RADIUS of the goal point and on the
+        approach's side of it (``goal``: the point and the normal, pelvis), elsewhere it does:
+        before, it did not at all, and from below the rim (over the shifter) a finger swept
+        through the rim 2 cm from a rim goal on its way round to the pre-grasp, 260 N. Every
         other body counts all the way in."""
         cfg = self._cfg
         if not self._query_port.HasValue(context):
@@ -1223,7 +1227,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         inspector = query.inspector()
         pc = scratch_context(self._scratch, context)
         self._plant.SetPositions(pc, q_full)
-        R_PW = self._base.CalcPoseInWorld(pc).rotation().inverse()
+        X_WP = self._base.CalcPoseInWorld(pc)
+        R_PW = X_WP.rotation().inverse()
+        goal_W = X_WP @ goal[0] if goal is not None else None
+        normal_W = X_WP.rotation() @ goal[1] if goal is not None else None
         out, clearance = [], None
         for pair in query.ComputeSignedDistancePairwiseClosestPoints(cfg.influence_distance):
             a, b = self._geometry_body[pair.id_A], self._geometry_body[pair.id_B]
@@ -1235,10 +1242,17 @@ class JacobianTransposeIntegrator(LeafSystem):
                 continue
             if exempt_hand and (b == target or (a in self._hand_parts and b in touch)):
                 continue
-            d = float(pair.distance)
-            clearance = d if clearance is None else min(clearance, d)
             body = self._plant.get_body(a)
             p_BC = inspector.GetPoseInFrame(geometry) @ p_G
+            if b == target and a in self._hand_parts:
+                if goal_W is None:
+                    continue
+                off = body.body_frame().CalcPoseInWorld(pc) @ p_BC - goal_W
+                if float(np.linalg.norm(off)) <= self._cfg.standoff + TOUCH_RADIUS and \
+                        float(off @ normal_W) >= 0.0:
+                    continue
+            d = float(pair.distance)
+            clearance = d if clearance is None else min(clearance, d)
             J = self._plant.CalcJacobianTranslationalVelocity(
                 pc, JacobianWrtVariable.kV, body.body_frame(), p_BC, self._base, self._base)
             out.append(((R_PW @ normal) @ J[:, self._v_idx], d,
@@ -1246,7 +1260,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         return out, clearance
 
     def _repulsion(self, context, q_full, dq: np.ndarray, exempt_hand: bool,
-                   target: int | None = None, touch: tuple = (), act: bool = True):
+                   target: int | None = None, touch: tuple = (), act: bool = True,
+                   goal: tuple | None = None):
         """The Jᵀ step ``dq`` made collision-aware: (dq, least clearance m, "arm body/obstacle"
         of each pair that acted).
 
@@ -1262,7 +1277,7 @@ class JacobianTransposeIntegrator(LeafSystem):
            from closing in, which a push alone does not (it balances the task instead, and the
            hand stalls short of its pre-grasp)."""
         cfg = self._cfg
-        pairs, clearance = self._near_pairs(context, q_full, exempt_hand, target, touch)
+        pairs, clearance = self._near_pairs(context, q_full, exempt_hand, target, touch, goal)
         if not pairs or not act:
             return dq, clearance, ()
         rho, safe = cfg.influence_distance, cfg.safety_distance
