@@ -318,7 +318,7 @@ class RecordingConfig:
                                         # other address prints a warning)
     port: int = 8765                    # the live server's port (Foxglove's default; 0: any)
     image_format: str = "jpeg"          # /stereo/left and /stereo/cloud_image: "jpeg" or "png"
-                                        # (lossless: a noisy camera image, several times the bytes)
+                                        # (lossless: 7.7x the bytes, bench_recording)
     jpeg_quality: int = 90
     cloud_max_points: int = 20_000      # /stereo/points budget: every n-th pixel in both
                                         # directions, the smallest n that keeps the grid within

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 import weakref
 from pathlib import Path
 
@@ -192,6 +193,8 @@ class FoxgloveRecorder(LeafSystem):
                                     "cx": repr(intrinsics.cx), "cy": repr(intrinsics.cy)}
         self._sinks: _Sinks | None = None
         self._closed = False
+        # Diagnostics, not state: this thread's CPU seconds in the publish events, by job.
+        self.cpu_seconds = {"frames": 0.0, "tf": 0.0, "status": 0.0}
         w, h = intrinsics.width, intrinsics.height
         empty = OrganizedCloud(Header(-1.0, LEFT_FRAME), np.full((1, 1, 3), np.nan, np.float32),
                                np.zeros((1, 1, 3), np.uint8), intrinsics)
@@ -289,7 +292,9 @@ class FoxgloveRecorder(LeafSystem):
         did = False
         cloud = self._optional(self._cloud_port, context)
         if cloud is not None and cloud.header.stamp >= 0 and cloud.header.stamp > stamp:
+            cpu0 = time.thread_time()
             self._log_frame(sinks, context, cloud)
+            self.cpu_seconds["frames"] += time.thread_time() - cpu0
             did = True
         status = self._optional(self._selector_port, context)
         if status is not None:
@@ -339,7 +344,9 @@ class FoxgloveRecorder(LeafSystem):
         if not edges:
             return EventStatus.DidNothing()
         t = context.get_time()
+        cpu0 = time.thread_time()
         sinks.log("/tf", msg.frame_transforms(buffer, t, edges), t)
+        self.cpu_seconds["tf"] += time.thread_time() - cpu0
         return EventStatus.Succeeded()
 
     def _publish_status(self, context):
@@ -347,6 +354,7 @@ class FoxgloveRecorder(LeafSystem):
         if sinks is None:
             return EventStatus.DidNothing()
         t = context.get_time()
+        cpu0 = time.thread_time()
         rs = self._optional(self._reach_port, context)
         if rs is not None:
             sinks.log("/reach/status", msg.reach_status_json(rs), t)
@@ -363,6 +371,7 @@ class FoxgloveRecorder(LeafSystem):
         if stats is not None:
             sinks.log("/contact", msg.contact_json(stats, rs), t)
         self._log_scene(sinks, context, rs, t)
+        self.cpu_seconds["status"] += time.thread_time() - cpu0
         return EventStatus.Succeeded()
 
     def _log_scene(self, sinks: _Sinks, context, rs, t: float) -> None:
