@@ -24,6 +24,7 @@ from diagram.cameras import (
 )
 from diagram.click_queue import ClickQueue
 from diagram.config import Config, MeshcatConfig
+from diagram.page_publisher import PagePublisher
 from diagram.scene import (
     FRAME_TREE,
     Scene,
@@ -122,7 +123,7 @@ def start_meshcat(config: MeshcatConfig) -> Meshcat:
 def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = None,
                   click_queue: ClickQueue | None = None, pipelined_stereo: bool = False,
                   scheduled_clicks=(), wall_clock: WallClock | None = None,
-                  lcm: DrakeLcm | None = None) -> BuiltDiagram:
+                  lcm: DrakeLcm | None = None, page=None) -> BuiltDiagram:
     """Builds the plant, the stereo renderer, the transform store, the click selector and the
     Jacobian-transpose integrator (each as ``config`` enables), wired together.
 
@@ -134,6 +135,8 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     matching. None (the default) is deterministic: no frame is dropped.
     ``lcm``: with config.lcm.enabled, the DrakeLcm to publish and subscribe on (None makes one
     on config.lcm.url; diagram/systems/lcm_bridge.py).
+    ``page``: the pick page's server (a PickServer): a PagePublisher ("page") hands it the
+    frames, picks and status (diagram/page_publisher.py).
     """
     config = config or Config()
     _quiet_drake_texture_warning()
@@ -267,6 +270,9 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
         _add_meshcat(builder, config, scene, systems, meshcat)
     if config.lcm.enabled:
         lcm = add_lcm(builder, config, scene, systems, click_queue=click_queue, lcm=lcm)
+    if page is not None:
+        systems["page"] = PagePublisher.AddToBuilder(builder, sink=page, systems=systems,
+                                                     config=config)
 
     add_recording(builder, config, systems)      # config.recording: MCAP, live Foxglove
     diagram = builder.Build()

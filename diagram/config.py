@@ -257,8 +257,11 @@ class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 7001
     click_timeout: float = 2.0          # s an HTTP click waits for the simulation's answer
-    max_handlers: int = 32              # connections served at once (others wait, then 503)
-    request_deadline: float = 5.0       # s from a request's first byte to its last (else 408)
+    max_connections: int = 64           # HTTP connections open at once (more: 503), and as many
+                                        # WebSocket viewers (Tornado has no bound of its own)
+    header_timeout: float = 5.0         # s for a request's headers, also an idle keep-alive
+                                        # connection's wait (Tornado's idle_connection_timeout)
+    body_timeout: float = 5.0           # s for a request's body (Tornado's body_timeout)
     linger_after_error: float = 5.0     # s the page is still served after the simulation died,
                                         # so that an open page can say why (then exit 1)
 

@@ -14,6 +14,7 @@ import traceback
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import BuiltDiagram, build_diagram
+from diagram.click_queue import ClickQueue
 from diagram.config import Config
 from diagram.pick_server import PickServer
 from diagram.systems.frame_gate import WallClock
@@ -44,28 +45,26 @@ class OperatorSession:
         self.realtime_rate = realtime_rate
         self.clock = (WallClock(dataclasses.replace(cfg.realtime, rate=realtime_rate))
                       if realtime else None)
-        self.built: BuiltDiagram = build_diagram(cfg, meshcat=meshcat,
-                                                 pipelined_stereo=not synchronous_stereo,
-                                                 wall_clock=self.clock)
-        self.meshcat = self.built.meshcat
         host = cfg.server.host if host is None else host
         port = cfg.server.port if port is None else port
-        try:
-            self.server = PickServer(
-                click_queue=self.built.click_queue, host=host, port=port,
-                meshcat_url=self.meshcat.web_url() if self.meshcat is not None else None,
-                click_timeout=cfg.server.click_timeout, max_handlers=cfg.server.max_handlers,
-                request_deadline=cfg.server.request_deadline,
-                cloud_path=cfg.meshcat.cloud_path, token=token,
-                selector_config=cfg.selector, block_size=cfg.stereo.block_size,
-                standoff=cfg.reach.standoff)
-        except Exception:
-            self.built.close()
-            raise
+        # The page's server first: the diagram's PagePublisher ("page") publishes to it.
+        queue = ClickQueue()
+        self.server = PickServer(
+            click_queue=queue, host=host, port=port, click_timeout=cfg.server.click_timeout,
+            max_connections=cfg.server.max_connections,
+            header_timeout=cfg.server.header_timeout, body_timeout=cfg.server.body_timeout,
+            cloud_path=cfg.meshcat.cloud_path, token=token, selector_config=cfg.selector,
+            block_size=cfg.stereo.block_size, standoff=cfg.reach.standoff)
+        self.built: BuiltDiagram = build_diagram(cfg, meshcat=meshcat, click_queue=queue,
+                                                 pipelined_stereo=not synchronous_stereo,
+                                                 wall_clock=self.clock, page=self.server)
+        self.meshcat = self.built.meshcat
+        if self.meshcat is not None:
+            self.server.set_meshcat_url(self.meshcat.web_url())
         self.context = None
         self.simulator: Simulator | None = None
         self.log: EventLog | None = None
-        self.publisher: PagePublisher | None = None
+        self.publisher: PagePublisher = self.built.systems["page"]
         self.error: str | None = None       # the traceback of the exception that stopped it
         self.wall0 = None
 
@@ -82,10 +81,9 @@ class OperatorSession:
                 self.clock.attach(self.simulator)
             if self.meshcat is not None:
                 look_from_the_head_camera(self.built, self.context)
-            self.publisher = PagePublisher(self.built, self.server)
             self.log = EventLog(self._out)
             self.wall0 = time.perf_counter()
-            self.publisher.publish(self.context, [])
+            self.publisher.ForcedPublish(self.publisher.GetMyContextFromRoot(self.context))
         except Exception as e:
             self._failed(e)
         return self
@@ -110,10 +108,8 @@ class OperatorSession:
             self.simulator.AdvanceTo(t_next)
             if self.clock is not None:
                 self.clock.pace(self.simulator)
-            new_picks = self.log.update(self.context.get_time(),
-                                        *statuses(self.built, self.context),
-                                        hand_status=self.hand_status())
-            self.publisher.publish(self.context, new_picks)
+            self.log.update(self.context.get_time(), *statuses(self.built, self.context),
+                            hand_status=self.hand_status())   # the page: the "page" system
         except Exception as e:  # noqa: BLE001 - any event's exception: say so, stop cleanly
             self._failed(e)
             return False
