@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import concurrent.futures
+import os
 
 import pytest
 
 from diagram.click_queue import ClickQueue
 from diagram.pick_server import PickServer
 from tests.web.rig import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
     CloudPickConsumer,
     StereoSim,
+    new_tab,
     wait_until_serving,
 )
 
@@ -44,3 +48,21 @@ def background():
         yield pool
 
 
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing (Debian's chromium package); the browser tests "
+                    f"need it")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def page(browser):
+    tab = new_tab(browser, 1400, 1300, 20_000)
+    yield tab
+    tab.context.close()

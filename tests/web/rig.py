@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
@@ -315,19 +314,6 @@ def assert_json_error(reply: Reply, *statuses: int, mentions: str = "") -> str:
 
 # ---- the page in a real browser ------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def browser():
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (Debian's chromium package); the browser tests "
-                    f"need it")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield chromium
-        chromium.close()
-
-
 def new_tab(browser, width: int, height: int, timeout_ms: int):
     """A page in a fresh browser context whose ``errors`` list collects its script errors and
     console errors."""
@@ -339,13 +325,6 @@ def new_tab(browser, width: int, height: int, timeout_ms: int):
            if m.type == "error" else None)
     tab.errors = errors
     return tab
-
-
-@pytest.fixture
-def page(browser):
-    tab = new_tab(browser, 1400, 1300, 20_000)
-    yield tab
-    tab.context.close()
 
 
 def open_page(page, url: str, preview: bool = True, view_fps: int | None = 0) -> None:

@@ -3,13 +3,26 @@ clicks, malformed requests (also 1000+ generated ones), the probe, the lifecycle
 
 from __future__ import annotations
 
-from tests.web.rig import (  # the rig's names and the modules it imports
+import collections
+import concurrent.futures
+import http.client
+import json
+import math
+import re
+import socket
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tests.web.rig import (
     FRAME,
     STATUS,
     TOKEN_HEADER,
     WEB_DIR,
     H,
-    HealthCheck,
     PickServer,
     RequestError,
     StereoSim,
@@ -18,23 +31,10 @@ from tests.web.rig import (  # the rig's names and the modules it imports
     assert_json_error,
     assert_refused,
     cloud_image,
-    collections,
-    concurrent,
-    cv2,
-    given,
-    http,
-    json,
-    math,
-    np,
     parse_click_body,
     post_click,
-    pytest,
     raw_request,
-    re,
     request,
-    settings,
-    socket,
-    st,
     synthetic_cloud,
 )
 

@@ -2,27 +2,31 @@
 
 from __future__ import annotations
 
-from tests.web.rig import (  # the rig's names and the modules it imports
+import math
+import re
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from tests.web.rig import (
     CLOUD_PATH,
     FRAME,
     NO_MATCH_COLUMNS,
     PERIOD,
+    SCREENSHOT_DIR,
     STATUS,
     UNCERTAINTY,
-    DiagramBuilder,
     H,
     PickServer,
-    Simulator,
     StereoSim,
     W,
     cloud_image,
-    cv2,
     left_image,
-    math,
-    np,
+    new_tab,
     open_page,
-    pytest,
-    re,
     shown_numbers,
     synthetic_cloud,
 )
@@ -595,3 +599,66 @@ def test_browser_shift_click_on_the_real_stereo_cloud_is_accepted(page):
     assert page.errors == []
 
 
+
+
+@pytest.mark.timeout(120)
+def test_browser_the_page_fits_1280x720_with_the_image_readout_preview_arm_and_plot(
+        server, browser):
+    """At 1280x720 nothing scrolls; the image, the hover readout, the preview, the arm's state
+    and the plot are all on screen at once; the arm's internals wait behind "details"."""
+    from playwright.sync_api import expect
+
+    w, h = 1024, 544
+    image = np.zeros((h, w, 4), np.uint8)
+    image[..., 1] = np.linspace(40, 200, w, dtype=np.uint8)
+    image[..., 3] = 255
+    image[:, :60] = (255, 0, 0, 255)
+    server.publish_frame(image, 1.0, image[:, :, :3])
+    arm = {"mode": "reaching", "phase": "approach", "approach": "normal", "goal_seq": 3,
+           "goal_time": 0.5, "contact_force": 2.5, "arrive_tolerance": 0.01,
+           "reason": "goal #4 is out of reach: no collision-free pre-grasp pose",
+           "refused_seq": 4, "refused_reason": "goal #4 is out of reach: no collision-free "
+           "pre-grasp pose", "rejected": True, "goal_min_clearance": 0.02, "control_mode": "x"}
+    server.publish_status({"sim_time": 2.0, "goal": [0.45, -0.25, 0.1], "goal_frame": "pelvis",
+                           "hand_error": 0.031, "arm": arm, "hand": {"state": "open"},
+                           "camera": {"fx": 500.0, "fy": 500.0, "cx": w / 2, "cy": h / 2,
+                                      "width": w, "height": h}})
+    server.publish_picks([{"seq": n, "accepted": True, "reason": "", "source": "page",
+                           "pixel": [100 + 40 * n, 300], "image_stamp": 1.0,
+                           "point": {"frame": FRAME, "stamp": 1.0, "xyz": [0.1, 0.0, 0.8]}}
+                          for n in range(1, 5)])
+    tab = new_tab(browser, 1280, 720, 20_000)
+    try:
+        open_page(tab, server.url)
+        tab.wait_for_function("() => document.getElementById('cloud').naturalWidth > 0"
+                              " && window.pickreach.state.status !== null")
+        expect(tab.locator("#arm-state")).to_have_text("reaching")
+        assert tab.evaluate("() => document.documentElement.scrollHeight") <= 720
+        assert tab.evaluate("() => document.documentElement.scrollWidth") <= 1280
+        header = tab.locator("header").bounding_box()
+        assert header["height"] <= 40  # one row
+        for selector in ("#cloud", "#hover-readout", "#preview-panel", "#arm-state",
+                         "#arm-phase", "#arm-reason", "#arm-goal", "#hand-state",
+                         "#error-plot", "#pick-result"):
+            box = tab.locator(selector).bounding_box()
+            assert box is not None and box["height"] > 0, selector
+            assert box["y"] >= 0 and box["y"] + box["height"] <= 720, (selector, box)
+            assert box["x"] >= 0 and box["x"] + box["width"] <= 1280, (selector, box)
+        assert not tab.locator("#arm-status").is_visible()   # behind "details"
+        assert not tab.locator("#left").is_visible()         # behind its tab
+        expect(tab.locator("#arm-reason")).to_contain_text("goal #4 refused")
+        expect(tab.locator("#arm-goal")).to_contain_text("goal #3")
+        SCREENSHOT_DIR.mkdir(parents=True, exist_ok=True)
+        tab.screenshot(path=str(SCREENSHOT_DIR / "page_1280x720.png"))
+        # The hover readout says what is under the cursor, and clears when it leaves.
+        box = tab.locator("#cloud").bounding_box()
+        tab.mouse.move(box["x"] + 200, box["y"] + 200)
+        tab.wait_for_function("() => window.pickreach.state.hover !== null")
+        tab.mouse.move(box["x"] + 200, box["y"] + box["height"] + 300)
+        expect(tab.locator("#hover-readout")).to_have_text("move the cursor over the cloud image")
+        tab.locator("#arm-details summary").click()
+        assert tab.evaluate("() => document.documentElement.scrollHeight") <= 720
+        tab.screenshot(path=str(SCREENSHOT_DIR / "page_1280x720_details.png"))
+        assert tab.errors == []
+    finally:
+        tab.context.close()

@@ -2,23 +2,25 @@
 
 from __future__ import annotations
 
-from tests.web.rig import (  # the rig's names and the modules it imports
+import math
+import re
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tests.web.rig import (
     SCREENSHOT_DIR,
     Click,
     ClickQueue,
     PickServer,
     RunningExample,
     StereoSim,
-    math,
     mouse_at_pixel,
     new_tab,
-    np,
     open_page,
-    pytest,
-    re,
     sim_time_reached,
-    threading,
-    time,
     wait_until_serving,
 )
 

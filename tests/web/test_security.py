@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-from tests.web.rig import (  # the rig's names and the modules it imports
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from tests.web.rig import (
     CHROMIUM,
     CHROMIUM_ARGS,
     FRAME,
@@ -16,14 +23,9 @@ from tests.web.rig import (  # the rig's names and the modules it imports
     allowed_hosts,
     assert_json_error,
     assert_refused,
-    json,
-    np,
-    pytest,
     raw_request,
     request,
-    socket,
     synthetic_cloud,
-    time,
 )
 
 # ---- who may ask: Host, token, Origin, Content-Type ---------------------------------------
