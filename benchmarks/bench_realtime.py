@@ -163,13 +163,14 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
 
     from diagram.build import build_diagram, start_meshcat
     from diagram.cameras import camera_intrinsics, project_to_pixel
+    from diagram.click_queue import ClickQueue
     from diagram.config import Config
     from diagram.ground_truth import visible_surface_point
     from diagram.pick_server import PickServer
     from diagram.systems.frame_gate import WallClock
     from diagram.systems.stereo_depth import match_stereo
     from examples.common import EventLog
-    from examples.hmi_reach import PagePublisher, statuses
+    from examples.hmi_reach import statuses
 
     groups: dict[int, str] = {tid: "main" for tid in _task_cpu()}
     rng = np.random.default_rng(0)
@@ -182,13 +183,16 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     meshcat = start_meshcat(cfg.meshcat) if cfg.meshcat.enabled else None
     groups.update({t: "rest" for t in _task_cpu() if t not in groups})
     clock = WallClock(cfg.realtime)
-    built = build_diagram(cfg, meshcat=meshcat, pipelined_stereo=True, wall_clock=clock)
-    # The render engines' own threads (GL makes llvmpipe's when the diagram adds it).
-    groups.update({t: "render" for t in _task_cpu() if t not in groups})
-    server = PickServer(click_queue=built.click_queue, port=0,
+    queue = ClickQueue()
+    server = PickServer(click_queue=queue, port=0,
                         meshcat_url=meshcat.web_url() if meshcat is not None else None,
                         cloud_path=cfg.meshcat.cloud_path, selector_config=cfg.selector,
-                        block_size=cfg.stereo.block_size, standoff=cfg.reach.standoff).start()
+                        block_size=cfg.stereo.block_size, standoff=cfg.reach.standoff)
+    built = build_diagram(cfg, meshcat=meshcat, click_queue=queue, pipelined_stereo=True,
+                          wall_clock=clock, page=server)
+    # The render engines' own threads (GL makes llvmpipe's when the diagram adds it).
+    groups.update({t: "render" for t in _task_cpu() if t not in groups})
+    server.start()
     groups.update({t: "page" for t in _task_cpu() if t not in groups})
     context = built.create_context()
     sim = Simulator(built.diagram, context)
@@ -197,7 +201,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     clock.attach(sim)
     stereo, reach = built.systems["stereo"], built.systems["reach"]
     sc, rc = stereo.GetMyContextFromRoot(context), reach.GetMyContextFromRoot(context)
-    publisher = PagePublisher(built, server)
+    publisher = built.systems["page"]      # its periodic publish runs on this thread
     with contextlib.redirect_stdout(io.StringIO()):
         log = EventLog(stream=io.StringIO())
     main_tid = threading.main_thread().native_id
@@ -219,10 +223,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
         while context.get_time() < until - 1e-9:
             sim.AdvanceTo(min(context.get_time() + 0.05, until))
             clock.pace(sim)
-            t0 = time.thread_time()
-            publisher.publish(context, log.update(context.get_time(),
-                                                  *statuses(built, context)))
-            publish_cpu[0] += time.thread_time() - t0
+            log.update(context.get_time(), *statuses(built, context))
             samples.append((time.perf_counter(), context.get_time()))
             frame = stereo.frame(sc)
             if frame.index != render["seen"]:
@@ -270,7 +271,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     check0 = _worker_processes_cpu()
     total0 = _process_cpu()
     stats0, sim0, wall0 = stereo.stats(sc), context.get_time(), time.perf_counter()
-    publish_cpu[0] = render["wall"] = 0.0
+    publish0 = publisher.cpu_seconds
+    render["wall"] = 0.0
     thread = threading.Thread(target=client, daemon=True) if moving else None
     if thread is not None:
         thread.start()
@@ -296,6 +298,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     total1 = _process_cpu()
     stats1 = stereo.stats(sc)
     python = {t.native_id: t.name for t in threading.enumerate()}
+    publish_cpu[0] = publisher.cpu_seconds - publish0
     stop.set()
     if browser is not None:
         browser.stdin.close()

@@ -187,6 +187,7 @@ class PagePublisher(LeafSystem):
         self._frames = 0
         self._samples: collections.deque = collections.deque()  # (wall, sim, frames)
         self._outcomes: collections.OrderedDict[int, dict] = collections.OrderedDict()
+        self.cpu_seconds = 0.0   # thread CPU time spent in the publishes (benchmarks)
 
     @staticmethod
     def AddToBuilder(builder, *, sink, systems: Mapping, config,
@@ -233,6 +234,13 @@ class PagePublisher(LeafSystem):
                 "realtime_factor": sim_span / span, "window_s": span}
 
     def _publish(self, context):
+        t0 = time.thread_time()
+        try:
+            self._publish_now(context)
+        finally:
+            self.cpu_seconds += time.thread_time() - t0
+
+    def _publish_now(self, context) -> None:
         values = {name: self._value(context, name) for name in self._ports
                   if name not in ("cloud_image", "left_image", "kept_clouds")}
         cloud = values.get("point_cloud")

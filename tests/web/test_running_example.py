@@ -166,8 +166,10 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
         page.screenshot(path=str(shot))
         print(f"screenshot: {shot}; the page's part took {time.monotonic() - t_start:.1f} s")
         assert page.evaluate("() => document.documentElement.scrollWidth") <= 1280
+        assert page.evaluate("() => document.documentElement.scrollHeight") <= 720
         for selector in ("#cloud", "#hover-readout", "#preview-panel", "#arm-headline",
-                         "#error-plot", "#stop-button"):
+                         "#arm-state", "#hand-state", "#error-plot", "#stop-button",
+                         "#meshcat-pane"):
             box = page.locator(selector).bounding_box()
             assert box["y"] + box["height"] <= 720, selector
         assert errors == []
