@@ -130,20 +130,18 @@ class PregraspFeasibility:
         rng = np.random.default_rng(RANDOM_SEED)
         randoms = [rng.uniform(self._lo, self._hi) for _ in range(SEEDS - 2)]
         # Kinematics alone first (cheap): without a pose at all, no collision check is needed.
-        _, _, _, reach, reach_seed, tries = self._seeded(problem, None, None, postures,
-                                                          randoms)
+        _, _, _, reach, reach_seed, tries = self._seeded(problem, None, [], postures, randoms)
         if reach is None:
             return Feasibility(False, (
                 f"no pre-grasp pose in reach: the {self._where(normal, palm_x)} is out of the "
                 f"arm's joint limits"), None, time.perf_counter() - t0, tries)
-        ik, q, prog, q_sol, seed, more = self._seeded(problem, self.bound,
-                                                      (reach[self._q_idx], reach_seed),
-                                                      postures, randoms)
+        ik, q, prog, q_sol, seed, more = self._seeded(
+            problem, self.bound, [(reach[self._q_idx], reach_seed)], postures, randoms)
         tries += more
         q_touch = None
         if q_sol is not None and contact_point is not None:
             touch, q_touch = self._touch(diagram_context, q_full, q_sol, contact_point, normal,
-                                         palm_x, target_bodies)
+                                         palm_x, target_bodies, postures, randoms)
             if touch:
                 return Feasibility(False, touch, None, time.perf_counter() - t0, tries + 1)
         if q_sol is not None and cfg.path_planning:
@@ -172,10 +170,11 @@ class PregraspFeasibility:
             time.perf_counter() - t0, tries, distance)
 
     def _touch(self, diagram_context, q_full, q_pregrasp, point, normal, palm_x,
-               target_bodies) -> tuple[str, np.ndarray | None]:
+               target_bodies, postures=(), randoms=()) -> tuple[str, np.ndarray | None]:
         """("", the touching posture) if the palm can touch ``point`` (the cone, every body
         safety_distance from the others, the hand's pair with the target exempt), else (why
-        not, None)."""
+        not, None). Drawn towards the pre-grasp posture and seeded from it first, then as
+        ``_seeded`` does."""
         cfg = self._cfg
         plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
         manager = self._scene_graph.collision_filter_manager(
@@ -190,16 +189,16 @@ class PregraspFeasibility:
             exempt = manager.ApplyTransient(
                 CollisionFilterDeclaration().ExcludeBetween(hand, target))
         try:
-            ik, q, prog = self._pose_problem(plant_context, q_full, point, normal, palm_x,
-                                             q_pregrasp[self._q_idx])
-            reach, _ = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
-                                                     q_full[self._q_idx], self._q_start])
+            problem = (plant_context, q_full, point, normal, palm_x)
+            near = q_pregrasp[self._q_idx]
+            _, _, _, reach, _, _ = self._seeded(problem, None, [(near, "pregrasp")], postures,
+                                                randoms, near=near)
             if reach is None:
                 return (f"the palm cannot touch the point within the {cfg.approach_cone_deg:g}° "
                         f"cone (joint limits)"), None
-            ik.AddMinimumDistanceLowerBoundConstraint(self.bound, INFLUENCE_OFFSET)
-            touching, _ = self._solve(prog, q, q_full, [q_pregrasp[self._q_idx],
-                                                        reach[self._q_idx]])
+            _, _, _, touching, _, _ = self._seeded(
+                problem, self.bound, [(near, "pregrasp"), (reach[self._q_idx], "reach")],
+                postures, randoms, near=near)
             if touching is not None:
                 return "", touching
             self.plant.SetPositions(plant_context, reach)
@@ -212,24 +211,23 @@ class PregraspFeasibility:
             if exempt is not None:
                 manager.RemoveDeclaration(exempt)
 
-    def _seeded(self, problem, bound, hint, postures, randoms):
+    def _seeded(self, problem, bound, hints, postures, randoms, near=None):
         """(ik, q, prog, solution or None, seed label, tries) of the pose problem (with the
         minimum-distance constraint at ``bound``; None: kinematics alone). First drawn towards
-        the measured pose, from ``hint`` (a solution and its label), the measured and start
-        poses and ``randoms``; then, if none of those solves it, drawn towards the start pose
-        and each of ``postures``, each from itself: SNOPT's 60 iterations from far away fail
-        where a nearer seed succeeds (after the hub the shifter was "out of the arm's joint
-        limits" from the measured and the start pose both, with the fingers 7 mrad further
-        open)."""
+        ``near`` (the measured pose by default), from ``hints`` ((seed, label) pairs), the
+        measured and start poses and ``randoms``; then, if none of those solves it, drawn
+        towards the start pose and each of ``postures``, each from itself. SNOPT's 60
+        iterations from one seed can fail where another succeeds; a refusal should mean that
+        none of these postures is collision-free, not that the one near the arm is not."""
         plant_context, q_full, point, normal, palm_x = problem
         q_now = q_full[self._q_idx]
-        hints = [hint] if hint is not None else []
         seeds = [h[0] for h in hints] + [q_now, self._q_start, *randoms]
         labels = [h[1] for h in hints] + ["current", "start"] + ["random"] * len(randoms)
         anchors = [("start", self._q_start)] if float(
             np.max(np.abs(q_now - self._q_start))) > 1e-6 else []
         anchors += [("arrival", np.asarray(a, float)) for a in postures]
-        trials = [(q_now, seeds, labels)] + [(a, [a], [label]) for label, a in anchors]
+        first = q_now if near is None else near
+        trials = [(first, seeds, labels)] + [(a, [a], [label]) for label, a in anchors]
         tries = 0
         for anchor, seeds, labels in trials:
             ik, q, prog = self._pose_problem(plant_context, q_full, point, normal, palm_x,

@@ -908,8 +908,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                     g.phase == "undo" or g.way_to or g.retreat_steps):
                 # Off the touched surface: the joint-space way back (to the start pose, or an
                 # undo's) from the next step on. Not a Jᵀ step towards the new goal now: from
-                # the shifter that swept the hand into the rim (the goal's own body, which the
-                # damper leaves the hand free of), 881 N.
+                # the shifter that swept the hand into the rim (the goal's own body, against
+                # which the damper left the hand free), 881 N.
                 return commit(q_to.copy(), _replace(g, p_hand=p, force=force))
             target = self._target(g)
             error = target - p
@@ -1211,15 +1211,16 @@ class JacobianTransposeIntegrator(LeafSystem):
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
         translational Jacobian on the masked joints): J_n·dq is how fast that point moves
-        away. While the palm approaches its target (``exempt_hand``), the hand does not count
-        against the bodies within TOUCH_RADIUS of the goal point (``touch``) and no arm body
-        against the goal's own body (a grasp wraps the rim with the forearm a centimetre from
-        it); on the way to the pre-grasp the hand does not count against the goal's body where
-        its closest point is within standoff + TOUCH_RADIUS of the goal point and on the
-        approach's side of it (``goal``: the point and the normal, pelvis), elsewhere it does:
-        before, it did not at all, and from below the rim (over the shifter) a finger swept
-        through the rim 2 cm from a rim goal on its way round to the pre-grasp, 260 N. Every
-        other body counts all the way in."""
+        away. The hand does not count against ``touch``: while the palm approaches its target
+        the bodies within TOUCH_RADIUS of the goal point, while it departs the last goal's
+        (which it leaves from 0 mm: that was each next goal's least clearance). While the palm
+        approaches (``exempt_hand``) no arm body counts against the goal's own body (a grasp
+        wraps the rim with the forearm a centimetre from it). On the way to the pre-grasp the
+        hand does not count against the goal's body where its closest point is within
+        standoff + TOUCH_RADIUS of the goal point and on the approach's side of it (``goal``:
+        the point and the normal, pelvis); elsewhere it does (it did not at all: from below the
+        rim, over the shifter, a finger swept through the rim 2 cm from a rim goal on its way
+        round to the pre-grasp, 260 N). Every other body counts all the way in."""
         cfg = self._cfg
         if not self._query_port.HasValue(context):
             return [], None
@@ -1240,7 +1241,7 @@ class JacobianTransposeIntegrator(LeafSystem):
                 a, b, p_G, normal, geometry = b, a, pair.p_BCb, -pair.nhat_BA_W, pair.id_B
             if a not in self._arm_bodies or b in self._arm_bodies:
                 continue
-            if exempt_hand and (b == target or (a in self._hand_parts and b in touch)):
+            if (exempt_hand and b == target) or (a in self._hand_parts and b in touch):
                 continue
             body = self._plant.get_body(a)
             p_BC = inspector.GetPoseInFrame(geometry) @ p_G
