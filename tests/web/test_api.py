@@ -17,21 +17,19 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from diagram.pick_server import WEB_DIR, RequestError, parse_click_body
 from tests.web.rig import (
     FRAME,
     STATUS,
     TOKEN_HEADER,
-    WEB_DIR,
     H,
     PickServer,
-    RequestError,
     StereoSim,
     W,
     allowed,
     assert_json_error,
     assert_refused,
     cloud_image,
-    parse_click_body,
     post_click,
     raw_request,
     request,

@@ -9,18 +9,17 @@ import time
 import numpy as np
 import pytest
 
+from diagram.pick_server import LONG_POLL_WAIT, allowed_hosts
 from tests.web.rig import (
     CHROMIUM,
     CHROMIUM_ARGS,
     FRAME,
-    LONG_POLL_WAIT,
     TOKEN_HEADER,
     X_PELVIS_CAMERA,
     Click,
     ClickQueue,
     PickServer,
     W,
-    allowed_hosts,
     assert_json_error,
     assert_refused,
     raw_request,
