@@ -36,8 +36,6 @@ MAJOR_ITERATIONS = 60     # SNOPT's major iteration limit per seed: bounds the t
 RANDOM_SEED = 13          # for the random seeds: the verdict is deterministic
 POSITION_TOLERANCE = 0.005  # m, half-width of the box around the pre-grasp point
 INFLUENCE_OFFSET = 0.05   # m beyond the bound where distances enter the constraint
-HELD_SLACK = 1e-3         # rad: the joints that are not the arm's are held this near where
-                          # they are (not exactly: the coupled fingers differ by µrad)
 
 
 @dataclass(frozen=True)
@@ -251,12 +249,14 @@ class PregraspFeasibility:
         prog = ik.get_mutable_prog()
         others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
         if len(others):
-            # Where they are, within HELD_SLACK and their limits: InverseKinematics adds the
-            # hand's coupler constraint (r_finger_b = r_finger_a), which SAP's coupler keeps
-            # only to a few µrad; held exactly, two measured fingers 3 µrad apart made every
-            # goal "out of the arm's joint limits" (after the hub: an empty program).
+            # Where they are, within their limits, and on the linear equalities the program
+            # has on them: InverseKinematics adds the hand's coupler constraint (r_finger_b =
+            # r_finger_a), which SAP's coupler keeps only to a few µrad; held as measured, two
+            # fingers 3 µrad apart made every goal "out of the arm's joint limits" (after the
+            # hub: an empty program).
             held = np.clip(q_full[others], self._q_lo_all[others], self._q_hi_all[others])
-            prog.AddBoundingBoxConstraint(held - HELD_SLACK, held + HELD_SLACK, q[others])
+            held = _onto_equalities(prog, q, others, held)
+            prog.AddBoundingBoxConstraint(held, held, q[others])
         frame = self._hand if normal is None else self._palm
         p = np.asarray(point, float)
         ik.AddPositionConstraint(frame, np.zeros(3), self._base, p - POSITION_TOLERANCE,
@@ -304,6 +304,23 @@ class PregraspFeasibility:
         names = [self.plant.GetBodyFromFrameId(inspector.GetFrameId(g)).name()
                  for g in (best.id_A, best.id_B)]
         return float(best.distance), f"{names[0]} and {names[1]}"
+
+
+def _onto_equalities(prog, q, others: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """``held`` (values of the variables q[others]) moved the least way onto each linear
+    equality constraint of ``prog`` that is on those variables alone (the hand's coupler)."""
+    index = {q[int(i)].get_id(): k for k, i in enumerate(others)}
+    held = np.asarray(held, float).copy()
+    for binding in prog.linear_equality_constraints():
+        ids = [v.get_id() for v in binding.variables()]
+        if not all(i in index for i in ids):
+            continue
+        A = binding.evaluator().GetDenseA()
+        b = binding.evaluator().lower_bound()
+        k = [index[i] for i in ids]
+        x = held[k]
+        held[k] = x - A.T @ np.linalg.lstsq(A @ A.T, A @ x - b, rcond=None)[0]
+    return held
 
 
 def _gap(distance: float | None) -> str:
