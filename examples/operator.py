@@ -71,7 +71,8 @@ class Operator:
 
     def request(self, method: str, path: str, body: dict | None = None) -> tuple[int, dict]:
         data = None if body is None else json.dumps(body).encode()
-        req = urllib.request.Request(self.server.base_url + path, data=data, method=method,
+        req = urllib.request.Request(self.server.base_url.rstrip("/") + path, data=data,
+                                     method=method,
                                      headers={"X-Pickreach-Token": self.server.token,
                                               "Content-Type": "application/json"})
         try:
