@@ -185,10 +185,10 @@ class EventLog:
         self._out = stream or sys.stdout
         self._pick_seq = 0
         self._goal_seq = 0
-        self._rejected = 0
         self._goal = None
         self._mode = "idle"
         self._refused_seq = 0
+        self._undo = ""
         self._hand = ("open", 0)
         self.lines: list[str] = []
 
@@ -214,28 +214,23 @@ class EventLog:
         r = reach_status
         if r is None:
             return picks
-        refused_seq = getattr(r, "refused_seq", None)
-        if refused_seq is not None:
+        if r.refused_seq != self._refused_seq and r.refused_seq > 0:
             # The reach's own outcome of a pick's goal, with its own reason (the pick itself
             # was accepted: two outcomes of one click).
-            if refused_seq != self._refused_seq and refused_seq > 0:
-                self._refused_seq = refused_seq
-                self._say(t, f"goal #{refused_seq} refused: {r.refused_reason}")
-        elif r.num_rejected != self._rejected:
-            self._rejected = r.num_rejected
-            self._say(t, f"goal #{r.goal_seq} refused: {r.reason}")
-        if r.goal_seq != self._goal_seq and r.goal_time is not None and (
-                r.goal_pelvis is not None and not r.rejected):
-            self._goal_seq = r.goal_seq
+            self._refused_seq = r.refused_seq
+            self._say(t, f"goal #{r.refused_seq} refused: {r.refused_reason}")
+        if r.active_seq != self._goal_seq and r.active_seq > 0 and r.goal_time is not None \
+                and r.goal_pelvis is not None and r.phase != "undo":
+            self._goal_seq = r.active_seq
             self._goal = r.goal_pelvis
             self._mode = "reaching"
             what = f"{r.grasp} grasp" if r.grasp else "goal"
-            self._say(t, f"goal #{r.goal_seq} taken ({what}) in pelvis: {_xyz(r.goal_pelvis)} m, "
-                         f"hand error {r.hand_error_norm * 1000:.1f} mm")
-        elif r.goal_pelvis is not None and r.goal_pelvis != self._goal:
-            self._goal = r.goal_pelvis
-            self._mode = "reaching"
-            self._say(t, f"undo: back to the goal before, {_xyz(r.goal_pelvis)} m in pelvis")
+            self._say(t, f"goal #{r.active_seq} taken ({what}) in pelvis: "
+                         f"{_xyz(r.goal_pelvis)} m, hand error {r.hand_error_norm * 1000:.1f} mm")
+        if r.undo != self._undo:
+            self._undo = r.undo
+            if r.undo:
+                self._say(t, r.undo)
         state = r.phase if r.approach != "none" else r.mode
         if state != self._mode and r.goal_time is not None:
             self._say(t, _phase_line(r, t - r.goal_time, hand_status))
@@ -268,7 +263,9 @@ def _phase_line(r, since: float, hand=None) -> str:
     if r.phase == "stopped":
         return "stopped by the operator: the arm holds where it is (a new pick or undo goes on)"
     if r.phase == "blocked" or r.mode == "blocked":
-        return f"blocked {since:.1f} s after the goal: {r.reason}"
+        return f"goal #{r.blocked_seq} blocked {since:.1f} s after the goal: {r.blocked_reason}"
+    if r.phase == "undo":
+        return "undo: going back in joint space to the pose held before the last goal"
     if r.approach == "none" or r.phase in ("reaching", "arrived"):
         if r.mode == "arrived":
             return (f"arrived: hand error {r.hand_error_norm * 1000:.1f} mm, {since:.1f} s "

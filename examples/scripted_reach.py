@@ -40,6 +40,8 @@ from examples.common import (
 from models import geometry as model
 
 CHUNK = 0.05          # s of simulated time between looks at the diagram
+VISIBLE_TOLERANCE = 0.015   # m: a pixel shows a target whose visible surface point is this near
+VISIBLE_SHARE = 0.6         # ... and a click there sees it when this share of its window does
 
 
 @dataclass
@@ -66,6 +68,10 @@ class PickRecord:
     approach_error_deg: float | None = None
     penetration_max: float | None = None
     peak_force: float | None = None
+    peak_force_phase: str = ""          # the reach's phase at the step of the peak force
+    peak_force_pair: list | None = None  # (arm body, other body) of the peak force
+    peak_force_time: float | None = None
+    hidden: str = ""                    # a target hidden from the camera (what hides it)
     final_palm_error: float | None = None
     pick_error: float | None = None
     goal_pelvis: list | None = None
@@ -110,6 +116,10 @@ class PickRecord:
             "approach_error_deg": self.approach_error_deg,
             "penetration_max": self.penetration_max,
             "peak_force": self.peak_force,
+            "peak_force_phase": self.peak_force_phase,
+            "peak_force_pair": self.peak_force_pair,
+            "peak_force_time": self.peak_force_time,
+            "hidden": self.hidden,
             "final_palm_error": self.final_palm_error,
             "feasible": ({"verdict": self.feasibility["feasible"],
                           "seconds": round(self.feasibility["seconds"], 4),
@@ -194,6 +204,49 @@ def _truth_at_pixel(built: BuiltDiagram, context, frame, u: float, v: float):
     return pixel_points(z, k)[iv, iu]
 
 
+def _visible_pixel(built: BuiltDiagram, context, frame, target: str
+                   ) -> tuple[float, float, str]:
+    """Where to click ``target`` in ``frame``, as an operator clicks what is in view: the
+    projected pixel of its visible surface point if stereo has a point there and most of the
+    stereo points in the selector's window around it are on the target (a Drake depth render
+    at the frame's pose: a pixel shows the target when its true surface point is within
+    VISIBLE_TOLERANCE of the target's), else the pixel
+    nearest it whose window does; (u, v, "") or, when none does (an arm in front, say), the
+    projected pixel and "hidden: ..."."""
+    p_W = visible_surface_point(target, frame.X_WC.translation())
+    k = frame.cloud.intrinsics
+    u, v, _ = project_to_pixel(frame.X_WC, p_W, k)
+    p_C = frame.X_WC.inverse().multiply(p_W)
+    iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
+    if not (0 <= iu < k.width and 0 <= iv < k.height):
+        return u, v, "hidden: outside the image"
+    z, _ = ground_truth(built.scene_graph, context, built.config.stereo, frame.X_WC)
+    gap = np.linalg.norm(pixel_points(z, k) - p_C, axis=2)
+    # Of the stereo points in the selector's window (what its robust pick sees), the share on
+    # the target; and stereo at the pixel itself (an operator clicks a non-red pixel).
+    valid = np.isfinite(frame.cloud.xyz[:, :, 2])
+    on = valid & np.isfinite(gap) & (gap <= VISIBLE_TOLERANCE)
+    w = built.config.selector.window_radius
+    box = (2 * w + 1, 2 * w + 1)
+    count = cv2.boxFilter(valid.astype(np.float32), -1, box, normalize=False,
+                          borderType=cv2.BORDER_CONSTANT)
+    share = cv2.boxFilter(on.astype(np.float32), -1, box, normalize=False,
+                          borderType=cv2.BORDER_CONSTANT) / np.maximum(count, 1.0)
+    good = (share >= VISIBLE_SHARE) & on
+    if good[iv, iu]:
+        return u, v, ""
+    radius = max(4, int(0.05 * k.fx / max(p_C[2], 0.1)))    # 5 cm around it, in pixels
+    rows, cols = np.nonzero(good[max(0, iv - radius):iv + radius + 1,
+                                 max(0, iu - radius):iu + radius + 1])
+    if len(rows) == 0:
+        return u, v, (f"hidden: no pixel within {radius} px of {target}'s has stereo whose "
+                      f"window's points are {VISIBLE_SHARE:.0%} on it (at its own pixel "
+                      f"{share[iv, iu]:.0%}: something is in front)")
+    rows, cols = rows + max(0, iv - radius), cols + max(0, iu - radius)
+    best = int(np.argmin((cols - u) ** 2 + (rows - v) ** 2))
+    return float(cols[best]), float(rows[best]), ""
+
+
 def run(args, stop: StopSignals | None = None) -> dict:
     cfg = config_from_flags(args, args.base_config,
                             meshcat={"enabled": bool(args.meshcat or args.record)})
@@ -239,16 +292,16 @@ def run(args, stop: StopSignals | None = None) -> dict:
 
     def submit(plan: PickPlan, t: float) -> PickRecord:
         frame = _latest_frame(built, context)
+        hidden = ""
         if plan.target is not None:
-            p_W = visible_surface_point(plan.target, frame.X_WC.translation())
-            u, v, _ = project_to_pixel(frame.X_WC, p_W, frame.cloud.intrinsics)
+            u, v, hidden = _visible_pixel(built, context, frame, plan.target)
         else:
             u, v = plan.pixel
         ticket = queue.put(Click(float(u), float(v), frame.cloud.header.stamp, "script",
                                  mode=args.grasp or "point"))
         return PickRecord(plan, t, (u, v), frame.cloud.header.stamp, ticket,
                           image=np.ascontiguousarray(frame.cloud_rgba[:, :, :3]),
-                          grasp=args.grasp or "")
+                          grasp=args.grasp or "", hidden=hidden)
 
     while stop is None or not stop.requested:
         t = context.get_time()
@@ -293,15 +346,15 @@ def run(args, stop: StopSignals | None = None) -> dict:
         # The pick's point, once the selector accepted it (a rejected grasp keeps its seed).
         point = ((rec.result or {}).get("point") or {}) if (rec.result or {}).get("accepted") \
             else {}
-        if point and status.goal_seq == point.get("seq") and status.rejected:
-            # Rejected by the integrator (before moving: no collision-free pre-grasp; or a
-            # stamp too old): the arm kept its goal.
+        if point and status.refused_seq == point.get("seq"):
+            # Refused by the reach (before moving: no collision-free pre-grasp; a stamp too
+            # old; a point on the robot): the arm kept its goal. Its own reason.
             rec.feasibility = status.feasibility
-            rec.blocked_reason = status.reason
+            rec.blocked_reason = status.refused_reason
             rec.phase = "rejected"
             rec.done_at = t
             next_target_time = t
-        elif point and status.goal_seq == point.get("seq"):   # the integrator has this pick
+        elif point and status.active_seq == point.get("seq"):   # the reach pursues this pick
             rec.goal_pelvis = list(status.goal_pelvis)
             rec.final_hand_error = status.hand_error_norm
             rec.feasibility = status.feasibility
@@ -309,7 +362,8 @@ def run(args, stop: StopSignals | None = None) -> dict:
             rec.path = status.path
             if rec.arrived_at is None and status.mode == "arrived":
                 rec.arrived_at = t
-            rec.blocked_reason = status.reason if status.blocked else ""
+            rec.blocked_reason = (status.blocked_reason if status.blocked
+                                  and status.blocked_seq == point.get("seq") else "")
             rec.normal = list(status.normal_pelvis) if status.normal_pelvis else None
             rec.phase = status.phase
             rec.pregrasp_time = status.pregrasp_time
@@ -333,9 +387,12 @@ def run(args, stop: StopSignals | None = None) -> dict:
                 rec.arrived_at = (rec.at + rec.time_to_grasp if rec.time_to_grasp is not None
                                   else None)
             stats = monitor.stats_output_port().Eval(monitor.GetMyContextFromRoot(context))
-            if stats.goal_seq == status.goal_seq:
+            if stats.goal_seq == point.get("seq"):
                 rec.penetration_max = stats.goal_max_depth
                 rec.peak_force = stats.goal_max_force
+                rec.peak_force_phase = stats.goal_force_phase
+                rec.peak_force_pair = list(stats.goal_force_pair)
+                rec.peak_force_time = stats.goal_force_time
         settled = rec.arrived_at is not None and t - rec.arrived_at >= args.settle - 1e-9
         timed_out = t - rec.at >= args.timeout - 1e-9
         if rec.result is not None and (settled or timed_out or rec.blocked_reason) and (

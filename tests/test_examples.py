@@ -379,16 +379,23 @@ def test_stop_and_undo_through_the_running_example_s_api():
                                                    and not arm().get("checking")):
             pass
         assert arm().get("mode") == "reaching", arm()
-        nothing = post("api/undo", {})
-        assert nothing["accepted"] and nothing["command"] == "undo"
         stopped = post("api/stop", {})
         assert stopped["accepted"] and stopped["command"] == "stop"
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and arm().get("mode") != "stopped":
             pass
         assert arm().get("mode") == "stopped"
+        # Undo: back, in joint space, to the pose the arm held before goal 1 (the start pose).
+        undone = post("api/undo", {})
+        assert undone["accepted"] and undone["command"] == "undo"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+                arm().get("phase") == "idle" and "undo" in arm().get("reason", "")):
+            pass
+        assert arm().get("phase") == "idle", arm()
+        assert "before goal seq 1" in arm()["reason"], arm()
     finally:
         code, output = app.stop()
     assert code == 130, output
-    assert "undo: there is no earlier goal" in output
     assert "stopped by the operator" in output
+    assert "undo: back to the pose the arm held before goal seq 1" in output, output[-2000:]
