@@ -60,7 +60,8 @@ def assert_bounded(outcome) -> None:
         assert outcome.reason, outcome.to_dict()
 
 
-def test_point_handle_open_wheel_stop_undo_refused_point_as_the_operator_does_it(operator):
+def test_point_handle_open_wheel_stop_undo_open_undo_refused_point_as_the_operator_does_it(
+        operator):
     """The issue's sequence, through the page's API, with Meshcat drawing every step. The
     handle grasp comes before the wheel's: with the hand open on the rim, the forearm hides
     the shifter from the cameras (a handle click there is rejected: no sphere there)."""
@@ -103,10 +104,21 @@ def test_point_handle_open_wheel_stop_undo_refused_point_as_the_operator_does_it
     assert op.command("stop")["accepted"]
     session.run_until(session.time + 0.5)
     assert op.status()["arm"]["phase"] == "stopped"
+    # Undo with the hand closed on the wheel does nothing, and says why.
     assert op.command("undo")["accepted"]
-    session.run_until(session.time + 4.0)
+    session.run_until(session.time + 0.5)
+    arm = op.status()["arm"]
+    assert "open the hand first" in arm["reason"], arm["reason"]
+    # Open, then undo: back in joint space to the pose held before the wheel's goal.
+    assert op.command("open")["accepted"]
+    session.run_until(session.time + 1.5)
+    assert op.command("undo")["accepted"]
+    session.run_until(session.time + 5.0)
     arm = op.status()["arm"]
     assert not arm["blocked"], arm["reason"]
+    assert arm["reason"].startswith(f"undo: back to the pose the arm held before goal seq "
+                                    f"{wheel.seq}") and arm["reason"].endswith("there"), arm
+    assert any("undo: back to the pose" in line for line in session.log.lines)
 
     p, n = TARGETS["dashboard behind the rim, low (rim, column)"]
     refused = op.click_and_follow(p, name="dashboard behind the rim, low")

@@ -759,7 +759,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         pose = g.undo_pose
         if pose is None:
             return _replace(g, note="undo: nothing to return to: no goal has been taken yet")
-        if g.grasp and g.phase in ("contact", "holding", "release"):
+        hand = self._hand_port.Eval(context) if self._hand_port.HasValue(context) else None
+        if (g.grasp and g.phase in ("contact", "holding", "release")) or (
+                hand is not None and hand.closed_on_object):
+            # Also after a stop: the phase is then "stopped", the hand still on the object.
             return _replace(g, note=f"undo: nothing done: the hand holds the {g.grasp} grasp "
                                     f"(open the hand first, then undo)")
         _, q_meas = self._measured(context)
