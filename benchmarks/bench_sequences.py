@@ -124,7 +124,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--resolution", default="640x360", help="WxH (default %(default)s)")
     parser.add_argument("--json", metavar="FILE", help="also write every click's record")
+    parser.add_argument("--from", dest="from_dir", metavar="DIR",
+                        help="summarize a campaign's sequence trials instead of running them "
+                             "(python -m benchmarks.campaign run "
+                             "benchmarks/campaigns/sequences.yaml --out DIR runs them on Ray)")
     args = parser.parse_args(argv)
+    if args.from_dir:
+        from pathlib import Path
+
+        from benchmarks.campaign import read_trials
+
+        runs = [{"seed": r["trial"]["sequence"], "clicks": r["report"]["picks"],
+                 "error": r["report"]["run"]["error"]}
+                for r in read_trials(Path(args.from_dir))
+                if r.get("status") == "ok" and r["trial"].get("kind") == "sequence"]
+        failed = [r for r in read_trials(Path(args.from_dir)) if r.get("status") != "ok"]
+        print(summarize(runs))
+        for r in failed:
+            print(f"trial {r['id']} failed: {r.get('error', '')[:200]}")
+        return 0
     w, h = (int(x) for x in args.resolution.lower().split("x"))
     runs = []
     for k in range(args.sequences):
