@@ -168,7 +168,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     from diagram.ground_truth import visible_surface_point
     from diagram.pick_server import PickServer
     from diagram.systems.frame_gate import WallClock
-    from diagram.systems.stereo_depth import match_stereo
+    from diagram.systems.stereo_match import match_stereo
     from examples.common import EventLog
     from examples.hmi_reach import statuses
 

@@ -40,13 +40,9 @@ from diagram.build import BuiltDiagram, build_diagram  # noqa: E402
 from diagram.cameras import camera_intrinsics, pixel_points, render_cameras  # noqa: E402
 from diagram.config import Config, StereoConfig  # noqa: E402
 from diagram.ground_truth import ground_truth  # noqa: E402
-from diagram.systems.stereo_depth import (  # noqa: E402
-    NoiseBank,
-    StereoFrame,
-    compute_frame,
-    depth_sigma,
-    match_stereo,
-)
+from diagram.systems.stereo_frame import NoiseBank, StereoFrame, compute_frame  # noqa: E402
+from diagram.systems.stereo_match import match_stereo  # noqa: E402
+from diagram.systems.stereo_triangulate import depth_sigma  # noqa: E402
 from models.geometry import SEAT_TOP_Z, shifter_handle_center  # noqa: E402
 
 TEXTURED_BODIES = ("dashboard", "steering_wheel")   # with the cabin's floor mat and seat

@@ -11,6 +11,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def freeze(*arrays: np.ndarray) -> None:
+    """Make ``arrays`` read-only (a message's arrays are shared, never copied)."""
+    for a in arrays:
+        a.flags.writeable = False
+
+
 @dataclass(frozen=True)
 class Header:
     """When (simulation seconds) and in which frame a piece of data was captured."""

@@ -16,7 +16,7 @@ from diagram.click_queue import ClickQueue
 from diagram.config import Config, SelectorConfig
 from diagram.ground_truth import ground_truth, visible_surface_point
 from diagram.systems.click_selector import robust_pick, single_pixel_pick
-from diagram.systems.stereo_depth import LEFT_FRAME
+from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud
 
 pytestmark = pytest.mark.timeout(300)

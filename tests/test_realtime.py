@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-import diagram.systems.stereo_depth as stereo_depth
+import diagram.systems.stereo_frame as stereo_frame
 from diagram.build import build_diagram
 from diagram.cameras import camera_intrinsics, project_to_pixel
 from diagram.config import Config
@@ -32,13 +32,13 @@ SLOW_MATCH = 0.4                # s the slowed matcher takes at least (4 stereo 
 
 def _slow_matcher(monkeypatch) -> None:
     """The real match_stereo, made slow on purpose: a loaded matcher."""
-    real = stereo_depth.match_stereo
+    real = stereo_frame.match_stereo
 
     def slow(*args, **kwargs):
         time.sleep(SLOW_MATCH)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(stereo_depth, "match_stereo", slow)
+    monkeypatch.setattr(stereo_frame, "match_stereo", slow)
 
 
 def _run(built, context, until: float, clock: WallClock | None = None, seen=None):

@@ -10,12 +10,9 @@ from pydrake.systems.analysis import Simulator
 from diagram.build import build_diagram
 from diagram.cameras import camera_intrinsics
 from diagram.ground_truth import ground_truth
-from diagram.systems.stereo_depth import (
-    LEFT_FRAME,
-    cloud_image,
-    disparity_to_xyz,
-    match_stereo,
-)
+from diagram.systems.stereo_frame import LEFT_FRAME, cloud_image
+from diagram.systems.stereo_match import match_stereo
+from diagram.systems.stereo_triangulate import disparity_to_xyz
 from tests.conftest import bare_config
 
 pytestmark = pytest.mark.timeout(300)
@@ -207,7 +204,7 @@ def test_match_stereo_with_the_pair_alone_matches_as_the_system_does():
     from pydrake.math import RigidTransform
 
     from diagram.config import StereoConfig
-    from diagram.systems.stereo_depth import compute_frame
+    from diagram.systems.stereo_frame import compute_frame
 
     h, w = 240, 400
     big = _texture(h, w + 80, seed=3)
@@ -224,7 +221,7 @@ def test_match_stereo_with_the_pair_alone_matches_as_the_system_does():
 
 # ------------------------------------------------------------------------------- cheaper frames
 def test_percentile_equals_numpys_to_the_bit():
-    from diagram.systems.stereo_depth import percentile
+    from diagram.systems.stereo_match import percentile
 
     rng = np.random.default_rng(7)
     for n in (1, 2, 5, 20001, 300000):

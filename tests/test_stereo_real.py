@@ -18,7 +18,7 @@ from benchmarks.bench_stereo import (  # noqa: E402
     real_pair,
     stock_sgbm,
 )
-from diagram.systems.stereo_depth import estimate_noise_sigma, match_stereo  # noqa: E402
+from diagram.systems.stereo_match import estimate_noise_sigma, match_stereo  # noqa: E402
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -20,7 +20,8 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 from diagram.click_queue import ClickQueue
 from diagram.config import GraspConfig, SelectorConfig
 from diagram.systems import shape_fit
-from diagram.systems.stereo_depth import LEFT_FRAME, cloud_from_disparity, depth_sigma
+from diagram.systems.stereo_frame import LEFT_FRAME
+from diagram.systems.stereo_triangulate import cloud_from_disparity, depth_sigma
 from diagram.systems.transform_store import TransformBuffer, TransformError
 from diagram.types import (
     CLICK_MODES,

@@ -11,7 +11,7 @@ from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from diagram.systems.stereo_depth import LEFT_FRAME
+from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.types import CameraIntrinsics, Header, OrganizedCloud
 
 STAMP_PROPERTY = "userData"

@@ -14,7 +14,7 @@ from diagram.lcm.pickreach_lcm import goal_t, status_t
 from diagram.systems.click_selector import SelectorStatus
 from diagram.systems.lcm_commands import LcmInputStats
 from diagram.systems.lcm_messages import cloud_message, goal_message, pick_message, status_message
-from diagram.systems.stereo_depth import LEFT_FRAME
+from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.types import CameraIntrinsics, Header, OrganizedCloud, ReachStatus
 
 

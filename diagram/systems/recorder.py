@@ -38,7 +38,7 @@ from diagram.scene import FRAME_TREE
 from diagram.systems import foxglove_messages as msg
 from diagram.systems.click_selector import PickResult, SelectorStatus
 from diagram.systems.contact_monitor import ArmContactStats
-from diagram.systems.stereo_depth import LEFT_FRAME
+from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.systems.transform_store import TransformBuffer
 from diagram.types import CameraIntrinsics, HandStatus, Header, OrganizedCloud, ReachStatus
 

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from diagram.systems.click_selector import STAMP_TOLERANCE
 from diagram.systems.recorder import METADATA_NAME
-from diagram.systems.stereo_depth import cloud_from_disparity
+from diagram.systems.stereo_triangulate import cloud_from_disparity
 from diagram.types import CameraIntrinsics, Header, OrganizedCloud
 
 
