@@ -41,7 +41,7 @@ from diagram.cameras import camera_intrinsics, project_to_pixel  # noqa: E402
 from diagram.config import Config  # noqa: E402
 from diagram.ground_truth import ground_truth  # noqa: E402
 from diagram.systems import shape_fit  # noqa: E402
-from diagram.systems.click_selector import robust_pick  # noqa: E402
+from diagram.systems.click_pick import robust_pick  # noqa: E402
 from diagram.types import Click  # noqa: E402
 from models import geometry as g  # noqa: E402
 

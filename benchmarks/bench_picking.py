@@ -1,4 +1,4 @@
-"""Robust pick (click_selector.robust_pick) versus the seed's single-pixel pick.
+"""Robust pick (click_pick.robust_pick) versus the seed's single-pixel pick.
 
 Run from the repository root as ``python -m benchmarks.bench_picking`` (or
 ``python benchmarks/bench_picking.py``); ``--quick`` uses 200 clicks instead of 1000.
@@ -45,7 +45,7 @@ from benchmarks.bench_stereo import (  # noqa: E402
 )
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import SelectorConfig  # noqa: E402
-from diagram.systems.click_selector import (  # noqa: E402
+from diagram.systems.click_pick import (  # noqa: E402
     NORMAL_WINDOW,
     PLANE_FIT,
     PickResult,

@@ -247,6 +247,9 @@ class PagePublisher(LeafSystem):
         if cloud is not None and cloud.header.stamp >= 0 and cloud.header.stamp != (
                 self._frame_stamp):
             self._publish_frame(context, cloud, values)
+        kept = self._value(context, "kept_clouds")
+        if kept is not None:
+            self._sink.publish_kept_clouds(kept)
         sel = values.get("selector_status")
         if sel is not None:
             picks = [r.to_dict() for r in sel.since(self._pick_seq)]

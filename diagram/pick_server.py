@@ -460,6 +460,15 @@ class PickServer:
             self.left.publish(left, stamp, pose)
         self._wake("frame")
 
+    def publish_kept_clouds(self, clouds: object) -> None:
+        """The selector's kept clouds as they are now (see publish_frame): the selector files
+        a frame's cloud in its own update, so they are handed after each update, not only
+        with a new frame."""
+        if not (hasattr(clouds, "find") and hasattr(clouds, "clouds")):
+            raise TypeError(f"clouds must be the selector's kept clouds (find, clouds), got "
+                            f"{type(clouds).__name__}")
+        self._clouds = clouds
+
     def publish_status(self, status: Mapping) -> None:
         """The latest status (sim_time, goal, hand_error, arm, camera, cloud_path, ...)."""
         if not isinstance(status, Mapping):

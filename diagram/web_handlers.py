@@ -87,15 +87,17 @@ class WebServer:
         self.loop = IOLoop.current()
         self.new_frame = locks.Condition()
         pick = self.pick
-        app = Application([
-            (r"/", PageHandler), (r"/index\.html", PageHandler),
-            (r"/static/([A-Za-z0-9_-][A-Za-z0-9_.-]{0,99})", StaticHandler, {"path": WEB_DIR}),
-            (r"/api/stream", StreamHandler), (r"/api/frame", ImageHandler, {"slot": pick.cloud}),
-            (r"/api/left", ImageHandler, {"slot": pick.left}), (r"/api/status", StatusHandler),
-            (r"/api/config", ConfigHandler), (r"/api/probe", ProbeHandler),
-            (r"/api/click", ClickHandler), (r"/api/(stop|undo)", CommandHandler),
-            (r"/api/hand", HandHandler),
-        ], default_handler_class=NotFoundHandler, web=self, pick=pick,
+        # "/+": a client that joins "http://host:port/" and "/api/click" sends "//api/click"
+        # (examples/operator.py does); http.server took it for "/api/click", so does this.
+        app = Application([(r"/+" + path, *rest) for path, *rest in (
+            (r"", PageHandler), (r"index\.html", PageHandler),
+            (r"static/([A-Za-z0-9_-][A-Za-z0-9_.-]{0,99})", StaticHandler, {"path": WEB_DIR}),
+            (r"api/stream", StreamHandler), (r"api/frame", ImageHandler, {"slot": pick.cloud}),
+            (r"api/left", ImageHandler, {"slot": pick.left}), (r"api/status", StatusHandler),
+            (r"api/config", ConfigHandler), (r"api/probe", ProbeHandler),
+            (r"api/click", ClickHandler), (r"api/(stop|undo)", CommandHandler),
+            (r"api/hand", HandHandler))],
+            default_handler_class=NotFoundHandler, web=self, pick=pick,
             log_function=self._log_request, websocket_max_message_size=4096,
             websocket_ping_interval=10.0, compress_response=False)
         self._http = _BoundedHTTPServer(

@@ -21,7 +21,8 @@ import json
 import sys
 
 from diagram.config import GraspConfig, SelectorConfig
-from diagram.systems.click_selector import ClickToPointSelector, PickResult, robust_pick
+from diagram.systems.click_pick import PickResult, robust_pick
+from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.recording_reader import Recording
 from diagram.systems.transform_store import TransformBuffer
 from diagram.types import CLICK_MODES, ApproachTarget, Click

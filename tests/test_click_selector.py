@@ -15,7 +15,7 @@ from diagram.cameras import camera_intrinsics, pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
 from diagram.config import Config, SelectorConfig
 from diagram.ground_truth import ground_truth, visible_surface_point
-from diagram.systems.click_selector import robust_pick, single_pixel_pick
+from diagram.systems.click_pick import robust_pick, single_pixel_pick
 from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.types import CameraIntrinsics, Click, Header, OrganizedCloud
 
@@ -311,7 +311,7 @@ def _synthetic_plane_trial(rng, nu, nv, pitch, noise, blur=1, along_ray=False):
     """One noisy nu×nv grid on a random plane ~0.5-1 m in front of a camera at the origin:
     (fit_plane's PlaneFit, the true normal). ``blur`` > 1 correlates the errors in blur×blur
     patches (a box filter, scaled back to std ``noise``): blur² points per independent one."""
-    from diagram.systems.click_selector import fit_plane
+    from diagram.systems.click_pick import fit_plane
 
     n = np.array([rng.normal(0, 0.5), rng.normal(0, 0.5), -1.0])
     n /= np.linalg.norm(n)
@@ -373,7 +373,7 @@ def _plane_cloud(normal, distance, width=160, height=120, noise=0.0, seed=0, sta
 
 
 def test_plane_fit_normal_points_to_the_camera_and_fallbacks_use_the_camera_ray():
-    from diagram.systems.click_selector import CAMERA_RAY, PLANE_FIT
+    from diagram.systems.click_pick import CAMERA_RAY, PLANE_FIT
 
     n_true = np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
     for sign in (1.0, -1.0):        # the same plane written with either normal
@@ -416,7 +416,8 @@ def test_plane_fit_normal_points_to_the_camera_and_fallbacks_use_the_camera_ray(
 def test_approach_target_port_carries_the_picked_point_with_its_normal_and_standoff():
     from pydrake.common.value import AbstractValue
 
-    from diagram.systems.click_selector import CAMERA_RAY, PLANE_FIT, ClickToPointSelector
+    from diagram.systems.click_pick import CAMERA_RAY, PLANE_FIT
+    from diagram.systems.click_selector import ClickToPointSelector
 
     n_true = np.array([0.2, 0.5, -1.0]) / np.linalg.norm([0.2, 0.5, -1.0])
     cloud = _plane_cloud(n_true, -0.7, noise=0.001, stamp=0.5)
@@ -453,7 +454,7 @@ def test_normal_of_picks_on_the_flat_dashboard_is_within_3_degrees_of_the_model(
     # The dashboard's rear face is the plane x = DASH_FACE_X of the vehicle (= world) frame,
     # its normal -x (towards the robot); in the left camera's optical frame at the capture
     # pose X_WC that is R_CW·(-x).
-    from diagram.systems.click_selector import NORMAL_WINDOW
+    from diagram.systems.click_pick import NORMAL_WINDOW
     from models import geometry
 
     cfg = picking_config()                      # 1024x544, the default

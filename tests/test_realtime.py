@@ -20,7 +20,7 @@ from diagram.build import build_diagram
 from diagram.cameras import camera_intrinsics, project_to_pixel
 from diagram.config import Config
 from diagram.ground_truth import visible_surface_point
-from diagram.systems.click_selector import robust_pick
+from diagram.systems.click_pick import robust_pick
 from diagram.systems.frame_gate import WallClock
 from diagram.types import Click
 from tests.conftest import full_config

@@ -221,7 +221,7 @@ def command_from_bytes(data: bytes) -> OperatorCommand:
 def goal_from_bytes(data: bytes) -> Click:
     """PICKREACH_GOAL_IN bytes as a Click carrying the goal (``extra["goal"]``: frame, stamp
     or None for the latest transforms, point, normal), which the selector resolves
-    (click_selector.goal_result)."""
+    (click_grasp.goal_result)."""
     msg = _decode(goal_in_t, data)
     goal = {"frame": msg.header.frame_name, "stamp": stamp_of(msg.header.utime),
             "point": tuple(float(x) for x in msg.point),

@@ -36,7 +36,8 @@ from pydrake.systems.sensors import ImageRgba8U
 from diagram.config import Config, RecordingConfig
 from diagram.scene import FRAME_TREE
 from diagram.systems import foxglove_messages as msg
-from diagram.systems.click_selector import PickResult, SelectorStatus
+from diagram.systems.click_pick import PickResult
+from diagram.systems.click_selector import SelectorStatus
 from diagram.systems.contact_monitor import ArmContactStats
 from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.systems.transform_store import TransformBuffer

@@ -442,6 +442,8 @@ def _servable(method: str, target: str) -> bool:
     """Whether a well-formed request of this method and target would succeed (Tornado routes
     the path as sent, percent-encoding and all)."""
     path = target.split("?", 1)[0]
+    if path.startswith("/"):  # "//api/status" is "/api/status" (as http.server took it)
+        path = "/" + path.lstrip("/")
     if method in ("GET", "HEAD"):
         return path in GET_ROUTES or path in STATIC_FILES
     return method == "POST" and path == "/api/click"
