@@ -14,6 +14,13 @@ from models.geometry import FINGER_CLOSED, FINGER_OPEN
 RIGHT_ARM_JOINTS = ("r_arm_shy", "r_arm_shx", "r_arm_shz", "r_arm_ely", "r_arm_wrz", "r_arm_wry")
 WAIST_JOINTS = ("back_bkz", "back_bky")
 NECK_JOINTS = ("neck_ry",)
+# Constants with one meaning, read wherever they are needed (the fields below that default to
+# them keep the tunable in the tree).
+# A click's image stamp matches a kept cloud's capture stamp within this (s): far below any
+# stereo period, far above the rounding of a stamp that went through JSON or a text field.
+STAMP_TOLERANCE = 1e-3
+STANDOFF = 0.08         # m, pre-grasp: the palm this far out along the normal (ReachConfig)
+BLOCK_SIZE = 5          # px, SGBM's matching window (StereoConfig); the pick's correlation unit
 
 
 @dataclass(frozen=True)
@@ -75,7 +82,7 @@ class StereoConfig:
                                         # (1024x544; the cabin's views need 29-132 px, the
                                         # nearest 1% is the robot's own shoulder), 0.21-1.7 m
                                         # at 640x360
-    block_size: int = 5                 # SGBM matching window (odd)
+    block_size: int = BLOCK_SIZE        # SGBM matching window (odd)
     mode: str = "sgbm3way"              # "sgbm", "sgbm3way", "hh" (OpenCV StereoSGBM modes)
     uniqueness_ratio: int = 15          # % margin the best match must win by
     speckle_window: int = 100           # px, speckle regions smaller than this are removed
@@ -145,7 +152,7 @@ class ReachConfig:
     # normal, "ray" along the camera ray, "none" drives r_hand onto the point, position only,
     # as the 2013 notes did (and filters hand-control collisions so that it can get there).
     approach: str = "normal"
-    standoff: float = 0.08              # m, pre-grasp: the palm this far out along the normal
+    standoff: float = STANDOFF          # m, pre-grasp: the palm this far out along the normal
     rotation_weight: float = 0.15       # m per rad: e = [w·θ, position error]
     iterations: int = 4                 # Jᵀ iterations on the model per step (approach modes;
                                         # "none" takes one, as in 2013)

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from diagram.config import STANDOFF
+
 
 def freeze(*arrays: np.ndarray) -> None:
     """Make ``arrays`` read-only (a message's arrays are shared, never copied)."""
@@ -70,7 +72,7 @@ class ApproachTarget:
     normal: np.ndarray
     normal_source: str = "camera ray"
     normal_sigma_deg: float | None = None
-    standoff: float = 0.08
+    standoff: float = STANDOFF
     seq: int = 0
     # A grasp (issue 12): "wheel" or "handle" ("" for a point pick), the palm's x axis (along
     # the finger hinges) that the grasp needs, unit and perpendicular to the normal (None:

@@ -20,7 +20,7 @@ import dataclasses
 import json
 import sys
 
-from diagram.config import GraspConfig, SelectorConfig
+from diagram.config import BLOCK_SIZE, STANDOFF, GraspConfig, SelectorConfig
 from diagram.systems.click_pick import PickResult, robust_pick
 from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.recording_reader import Recording
@@ -57,14 +57,14 @@ def repick(path, stamp: float, u: float, v: float, mode: str = "point") -> PickR
     recording = Recording(path)
     cfg = recording.run_config()
     selector_cfg = _section(cfg, "selector", SelectorConfig)
-    block = ((cfg or {}).get("stereo") or {}).get("block_size", 5)
+    block = ((cfg or {}).get("stereo") or {}).get("block_size", BLOCK_SIZE)
     cloud = recording.cloud(stamp)
     click = Click(float(u), float(v), cloud.header.stamp, "repick", mode=mode)
     result = robust_pick(cloud, click, selector_cfg, block)
     if result.accepted and mode != "point":
         selector = ClickToPointSelector(
             config=selector_cfg, block_size=block, grasp=_section(cfg, "grasp", GraspConfig),
-            standoff=((cfg or {}).get("reach") or {}).get("standoff", 0.08))
+            standoff=((cfg or {}).get("reach") or {}).get("standoff", STANDOFF))
         result, _ = selector.resolve_grasp(cloud, click, result, (), transforms_from(recording),
                                            cloud.header.stamp)
     if result.accepted:

@@ -25,8 +25,8 @@ from tqdm import tqdm
 from diagram.build import BuiltDiagram, build_diagram
 from diagram.cameras import pixel_points, project_to_pixel
 from diagram.click_queue import ClickQueue
+from diagram.config import STAMP_TOLERANCE
 from diagram.ground_truth import ground_truth, named_target_points, visible_surface_point
-from diagram.systems.click_selector import STAMP_TOLERANCE
 from diagram.systems.recorder import close_all as close_recordings
 from diagram.systems.shape_fit import angle_between_deg
 from diagram.types import Click

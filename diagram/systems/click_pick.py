@@ -11,13 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diagram.config import SelectorConfig
+from diagram.config import BLOCK_SIZE, SelectorConfig
 from diagram.systems.stereo_triangulate import depth_sigma
 from diagram.types import ApproachTarget, Click, OrganizedCloud, PointStamped
 
-# A click's image stamp matches a kept cloud's capture stamp within this (s): far below any
-# stereo period, far above the rounding of a stamp that went through JSON or a text field.
-STAMP_TOLERANCE = 1e-3
 # Neighbouring disparities share SGBM's window and its smoothness term: errors stay correlated
 # over about 1.5 block widths, so a window of N points holds N / (1.5·block)² independent ones
 # (calibrated with benchmarks/bench_picking.py: median |error_z| / σz ≈ 0.67 at the default
@@ -126,7 +123,7 @@ def _sigma_z(cloud: OrganizedCloud, z: float, n_effective: float) -> float:
 
 
 def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
-                block_size: int = 5, normal_radius: int | None = None) -> PickResult:
+                block_size: int = BLOCK_SIZE, normal_radius: int | None = None) -> PickResult:
     """The improvement the 2013 notes propose: a coherent constellation of points around the click.
 
     1. Take the valid points in a (2r+1)² window around the pixel.

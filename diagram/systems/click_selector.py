@@ -18,11 +18,10 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.click_queue import ClickQueue
-from diagram.config import GraspConfig, SelectorConfig
+from diagram.config import BLOCK_SIZE, STAMP_TOLERANCE, STANDOFF, GraspConfig, SelectorConfig
 from diagram.systems.click_grasp import HANDLE_DIRECTIONS, goal_result, resolve_grasp
 from diagram.systems.click_pick import (
     CAMERA_RAY,
-    STAMP_TOLERANCE,
     PickResult,
     rejected,
     robust_pick,
@@ -125,13 +124,13 @@ class SelectorStatus:
     clicks_taken: int = 0                 # ClickQueue number of the last click taken
     next_scheduled: int = 0               # index of the next scheduled click
     # The latest accepted pick with its normal (same seq, header and point as ``picked``).
-    approach: ApproachTarget = field(default_factory=lambda: _no_approach(0.08))
+    approach: ApproachTarget = field(default_factory=lambda: _no_approach(STANDOFF))
     command: OperatorCommand = field(default_factory=lambda: OperatorCommand("stop", 0))
     command_answers: tuple = ()           # (queue number, answer dict) of recent commands
     seeds: tuple = ()                     # wheel-mode seeds pooled: (time, stamp, frame, xyz)
     # The newest preview (Click.preview): what executing it would make the goal (seq = the
     # preview's own number, 1, 2, ...; 0 = none yet), and its result as the page shows it.
-    preview: ApproachTarget = field(default_factory=lambda: _no_approach(0.08))
+    preview: ApproachTarget = field(default_factory=lambda: _no_approach(STANDOFF))
     preview_result: PickResult | None = None
     num_previews: int = 0
 
@@ -190,7 +189,7 @@ class ClickToPointSelector(LeafSystem):
     """
 
     def __init__(self, *, config: SelectorConfig, click_queue: ClickQueue | None = None,
-                 scheduled_clicks=(), block_size: int = 5, standoff: float = 0.08,
+                 scheduled_clicks=(), block_size: int = BLOCK_SIZE, standoff: float = STANDOFF,
                  normal_radius: int | None = None, grasp: GraspConfig | None = None) -> None:
         super().__init__()
         self._grasp_cfg = grasp or GraspConfig()

@@ -16,7 +16,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
-from diagram.systems.click_selector import STAMP_TOLERANCE
+from diagram.config import STAMP_TOLERANCE
 from diagram.systems.recorder import METADATA_NAME
 from diagram.systems.stereo_triangulate import cloud_from_disparity
 from diagram.types import CameraIntrinsics, Header, OrganizedCloud
