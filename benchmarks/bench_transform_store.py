@@ -26,10 +26,8 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 
 from benchmarks.report import print_table  # noqa: E402
-from diagram.systems.transform_store import (  # noqa: E402
-    StampedTransformStore,
-    TransformBuffer,
-)
+from diagram.systems.transform_buffer import TransformBuffer  # noqa: E402
+from diagram.systems.transform_store import StampedTransformStore  # noqa: E402
 from diagram.types import Header, PointStamped  # noqa: E402
 
 PLANT_STEP = 0.001  # s, discrete plant time step

@@ -24,7 +24,7 @@ from diagram.config import BLOCK_SIZE, STANDOFF, GraspConfig, SelectorConfig
 from diagram.systems.click_pick import PickResult, robust_pick
 from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.recording_reader import Recording
-from diagram.systems.transform_store import TransformBuffer
+from diagram.systems.transform_buffer import TransformBuffer
 from diagram.types import CLICK_MODES, ApproachTarget, Click
 from examples.common import describe_pick
 

@@ -17,15 +17,15 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 from pydrake.systems.primitives import LogVectorOutput
 
-from diagram.systems.transform_store import (
+from diagram.systems.transform_buffer import (
     STAMP_TOLERANCE,
     ConnectivityError,
     ExtrapolationError,
     FrameNotFoundError,
-    StampedTransformStore,
     TransformBuffer,
     TransformError,
 )
+from diagram.systems.transform_store import StampedTransformStore
 from diagram.types import Header, PointStamped
 
 TOL = 1e-12

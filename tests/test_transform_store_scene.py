@@ -8,7 +8,7 @@ from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
 from diagram.scene import FRAME_TREE
-from diagram.systems.transform_store import ExtrapolationError, TransformError
+from diagram.systems.transform_buffer import ExtrapolationError, TransformError
 from diagram.types import Header, PointStamped
 from tests.conftest import bare_config
 

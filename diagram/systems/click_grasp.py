@@ -11,7 +11,7 @@ import numpy as np
 from diagram.config import STAMP_TOLERANCE, GraspConfig
 from diagram.systems import shape_fit
 from diagram.systems.click_pick import PickResult, rejected
-from diagram.systems.transform_store import TransformBuffer, TransformError
+from diagram.systems.transform_buffer import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, Click, Header, OrganizedCloud, PointStamped
 from models import geometry as model
 

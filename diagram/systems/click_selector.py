@@ -28,7 +28,7 @@ from diagram.systems.click_pick import (
 )
 from diagram.systems.stereo_frame import LEFT_FRAME
 from diagram.systems.stereo_triangulate import cloud_from_disparity
-from diagram.systems.transform_store import TransformBuffer
+from diagram.systems.transform_buffer import TransformBuffer
 from diagram.types import (
     CLICK_MODES,
     ApproachTarget,

@@ -32,7 +32,7 @@ from diagram.systems.arm_postures import (
     way_left,
 )
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
-from diagram.systems.transform_store import TransformBuffer, TransformError
+from diagram.systems.transform_buffer import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
 from models.geometry import FINGER_THICKNESS, HAND_SIZE
 

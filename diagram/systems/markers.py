@@ -11,7 +11,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
-from diagram.systems.transform_store import TransformBuffer
+from diagram.systems.transform_buffer import TransformBuffer
 from diagram.types import ApproachTarget, Header, PointStamped, ReachStatus
 from models.geometry import HAND_SIZE
 

@@ -23,7 +23,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
-from diagram.systems.transform_store import TransformBuffer, TransformError
+from diagram.systems.transform_buffer import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, Header
 
 PELVIS = "pelvis"

@@ -40,7 +40,7 @@ from diagram.systems.click_pick import PickResult
 from diagram.systems.click_selector import SelectorStatus
 from diagram.systems.contact_monitor import ArmContactStats
 from diagram.systems.stereo_frame import LEFT_FRAME
-from diagram.systems.transform_store import TransformBuffer
+from diagram.systems.transform_buffer import TransformBuffer
 from diagram.types import CameraIntrinsics, HandStatus, Header, OrganizedCloud, ReachStatus
 
 PELVIS = "pelvis"
