@@ -198,8 +198,6 @@ class PagePublisher(LeafSystem):
             system = systems.get(system_name)
             if system is None:
                 continue
-            if name == "kept_clouds" and not hasattr(system, port_name):
-                expose_kept_clouds(system)
             sources[name] = getattr(system, port_name)()
         stereo = systems.get("stereo")
         publisher = builder.AddNamedSystem("page", PagePublisher(
@@ -291,18 +289,3 @@ class PagePublisher(LeafSystem):
             image.data, stamp, left.data[:, :, :3] if left is not None else None,
             clouds=self._value(context, "kept_clouds"), X_WC=values.get("X_WC"),
             X_pelvis_camera=X_pelvis_camera)
-
-
-def expose_kept_clouds(selector) -> None:
-    """Gives a ClickToPointSelector the ``kept_clouds`` output port the page's probe reads:
-    its history of clouds as it is (an immutable snapshot; the probe looks clouds up in it on
-    the server's thread, so the server keeps no second copy). A stopgap until the selector
-    declares the port itself (click_selector.py is another engineer's): it reads the
-    selector's history state, and must run before the diagram is built."""
-    index = selector._history
-    model = selector.CreateDefaultContext().get_abstract_state(index).Clone()
-    port = selector.DeclareAbstractOutputPort(
-        "kept_clouds", lambda: model.Clone(),
-        lambda ctx, out: out.set_value(ctx.get_abstract_state(index).get_value()),
-        {selector.abstract_state_ticket(index)})
-    selector.kept_clouds_output_port = lambda: port

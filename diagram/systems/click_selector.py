@@ -163,6 +163,7 @@ class ClickToPointSelector(LeafSystem):
         - approach_target
         - operator_command
         - preview_target
+        - kept_clouds
         - status
 
     Every ``config.period`` seconds an unrestricted update (1) files the input cloud by its
@@ -240,6 +241,12 @@ class ClickToPointSelector(LeafSystem):
             "operator_command", lambda: AbstractValue.Make(initial.command),
             lambda ctx, out: out.set_value(self._get_status(ctx).command),
             {self.abstract_state_ticket(self._status)})
+        # The clouds kept, as they are (an immutable _History): the page's hover probe looks
+        # them up on the server's thread, so the process keeps one cloud history.
+        self._kept_port = self.DeclareAbstractOutputPort(
+            "kept_clouds", lambda: AbstractValue.Make(_History()),
+            lambda ctx, out: out.set_value(ctx.get_abstract_state(self._history).get_value()),
+            {self.abstract_state_ticket(self._history)})
         self._preview_port = self.DeclareAbstractOutputPort(
             "preview_target", lambda: AbstractValue.Make(initial.preview),
             lambda ctx, out: out.set_value(self._get_status(ctx).preview),
@@ -263,6 +270,9 @@ class ClickToPointSelector(LeafSystem):
 
     def approach_target_output_port(self):
         return self._approach_port
+
+    def kept_clouds_output_port(self):
+        return self._kept_port
 
     def preview_target_output_port(self):
         return self._preview_port
