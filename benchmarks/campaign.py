@@ -276,7 +276,9 @@ def run_campaign(campaign_path, out, *, address: str | None = None,
     with open(out / "trials.jsonl", "a") as f:
         try:
             while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
+                # With a timeout, so that Ctrl-C reaches the driver between waits (a wait
+                # without one holds the signal until a trial finishes).
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
                 for ref in ready:
                     trial = pending.pop(ref)
                     record = {"id": trial_id(trial), "trial": trial}
