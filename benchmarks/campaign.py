@@ -244,7 +244,10 @@ def run_campaign(campaign_path, out, *, address: str | None = None,
     out.mkdir(parents=True, exist_ok=True)
     trials = expand(campaign)
     done = {r["id"] for r in read_trials(out)}
-    todo = [t for t in trials if trial_id(t) not in done]
+    # Submitted in a seeded shuffled order: a campaign stopped part way has covered its axes
+    # evenly, not its first cases only (the ids, and so the resume, do not depend on it).
+    order = np.random.default_rng(campaign.get("seed", 0)).permutation(len(trials))
+    todo = [trials[i] for i in order if trial_id(trials[i]) not in done]
     retries = campaign.get("max_retries", 2) if max_retries is None else max_retries
     print(f"campaign {campaign['name']}: {len(trials)} trials, {len(trials) - len(todo)} "
           f"already in {out / 'trials.jsonl'}, {len(todo)} to run", file=stream, flush=True)
