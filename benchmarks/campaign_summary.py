@@ -81,12 +81,16 @@ def _settings(trial: dict) -> dict:
 
 
 def _short(reason: str) -> str:
-    """A reason without its numbers' detail: what kind of refusal or block it was."""
-    reason = reason or ""
-    for cut in (":", ";", "("):
-        head = reason.split(cut, 1)[0] if cut in reason[:60] else reason
-        reason = head
-    return reason.strip()[:60]
+    """A reason without its numbers and details: what kind of refusal or block it was."""
+    import re
+
+    reason = re.sub(r"^goal seq \d+ ", "", reason or "")
+    reason = re.sub(r"\([^)]*\)", "", reason)
+    reason = re.sub(r"[-+]?\d+(\.\d+)?", "N", reason)
+    parts = [p.strip() for p in reason.split(":")]
+    keep = 2 if parts and parts[0] in ("rejected before moving", "wheel fit rejected",
+                                        "handle fit rejected") else 1
+    return ": ".join(parts[:keep])[:60].strip()
 
 
 def _pct(values, q) -> float:
@@ -116,11 +120,13 @@ def table(picks: list[dict], records: list[dict]) -> str:
     for axis in axes or ["all"]:
         groups: dict = collections.defaultdict(list)
         for p in picks:
-            groups[str(p.get(axis, "all")) if axis != "all" else "all"].append(p)
+            groups[str(p.get(axis, "–")) if axis != "all" else "all"].append(p)
         for value, group in sorted(groups.items()):
             k, n = sum(p["success"] for p in group), len(group)
             lo, hi = wilson(k, n)
-            forces = [p["peak_force"] for p in group]
+            # Forces over the goals that moved the arm (not the refused or rejected clicks).
+            forces = [p["peak_force"] for p in group
+                      if p["outcome"] not in ("rejected", "refused")]
             reasons = collections.Counter(p["reason"] for p in group if p["reason"])
             lines.append(
                 f"{axis:12} {value[:26]:26} {n:4d} {k / n:8.0%} "
@@ -166,7 +172,8 @@ def plots(picks: list[dict], out: Path) -> list[Path]:
         ci = [wilson(int(sum(groups[n])), len(groups[n])) for n in names]
         below = [r - lo for r, (lo, _) in zip(rates, ci, strict=True)]
         above = [hi - r for r, (_, hi) in zip(rates, ci, strict=True)]
-        ax.bar(names, rates, yerr=np.array([below, above]), capsize=4)
+        # (a rate of 1 or 0 sits on its interval's end: rounding may put it a hair outside)
+        ax.bar(names, rates, yerr=np.maximum(np.array([below, above]), 0.0), capsize=4)
         ax.set_ylim(0, 1.05)
         ax.set_title(f"success by {key} (95% CI)")
         ax.tick_params(axis="x", rotation=30)

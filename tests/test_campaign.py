@@ -123,5 +123,5 @@ def test_summarize_gives_the_numbers_counted_by_hand(tmp_path):
     assert " 2.80 " in hub                                  # p90: 1 + 0.9 * 2 mm
     assert "15.0" in hub and "19.5" in hub and "20.0" in hub  # force median, p95, max
     dash = next(line for line in text.splitlines() if line.startswith("target       dash"))
-    assert "0%" in dash and "goal seq 1 rejected before moving ×1" in dash
+    assert "0%" in dash and "rejected before moving: no way ×1" in dash
     assert "4 trials (1 failed), 3 picks" in text
