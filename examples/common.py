@@ -185,7 +185,6 @@ class EventLog:
         self._out = stream or sys.stdout
         self._pick_seq = 0
         self._goal_seq = 0
-        self._goal = None
         self._mode = "idle"
         self._refused_seq = 0
         self._undo = ""
@@ -222,7 +221,6 @@ class EventLog:
         if r.active_seq != self._goal_seq and r.active_seq > 0 and r.goal_time is not None \
                 and r.goal_pelvis is not None and r.phase != "undo":
             self._goal_seq = r.active_seq
-            self._goal = r.goal_pelvis
             self._mode = "reaching"
             what = f"{r.grasp} grasp" if r.grasp else "goal"
             self._say(t, f"goal #{r.active_seq} taken ({what}) in pelvis: "
