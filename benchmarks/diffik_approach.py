@@ -17,18 +17,19 @@ The Drake side (``build_diffik_approach``):
   only (the output is their six velocities). Task frame ``pickreach_robot::pelvis``.
 - Roll free: the palm centre at the pre-grasp point p + standoff·n and the back point at
   p + (standoff + 0.15)·n put the palm's +z along −n and leave the roll about it to the QP.
-- ``DiffIkApproachCommand`` (ours, a small LeafSystem) is the phase machine and the integrator:
-  every Δt it feeds the measured positions and the targets to the QP, reads the commanded
-  velocity and integrates it into the arm's desired positions (q(t) = q_k + v_k·(t − t_k) between
-  steps, v_d = v_k, clamped to the joint limits), the same closed loop as our commanded mode
-  (error from the measured pose, integrated onto the command). Phases as ours: "pregrasp" until
-  the palm is within pregrasp_tolerance of the pre-grasp point and within approach_cone_deg of
-  −n; then "approach": both targets move along −n at approach_speed (down to overtravel past
-  the point); "contact" once the hand feels more than contact_force from a cabin body (the same
-  sum as ours, checked at ours' goal_check_period between steps and at every step): the command
-  freezes where it is, as ours does at the touch; "holding" hold_settle later. As ours, a touch
-  more than CONTACT_WINDOW before the picked surface, or overtravel past it without one, ends
-  "blocked" (the command frozen).
+- ``DiffIkApproachCommand`` (ours, a small LeafSystem) runs the reach's own approach sequencer
+  (``diagram.reach.sequencer``: the same phases, targets and transition rules as our
+  integrator's, no phase machine of its own) and integrates: every Δt it feeds the measured
+  positions and the sequencer's target to the QP, reads the commanded velocity and integrates
+  it into the arm's desired positions (q(t) = q_k + v_k·(t − t_k) between steps, v_d = v_k,
+  clamped to the joint limits), the same closed loop as our commanded mode (error from the
+  measured pose, integrated onto the command). "pregrasp" until the palm is within
+  pregrasp_tolerance of the pre-grasp point and within approach_cone_deg of −n; "approach":
+  the target moves along −n at approach_speed, at most the sequencer's lead ahead of the palm;
+  "contact" once the hand feels more than contact_force from a cabin body (checked at ours'
+  goal_check_period between steps and at every step): the command freezes where it is, as
+  ours does at the touch; "holding" hold_settle later. A touch more than CONTACT_WINDOW before
+  the picked surface, or overtravel past it without one, ends "blocked" (the command frozen).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from pydrake.multibody.inverse_kinematics import DifferentialInverseKinematicsSy
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import ContactResults
-from pydrake.multibody.tree import FixedOffsetFrame, ScopedName
+from pydrake.multibody.tree import BodyIndex, FixedOffsetFrame, ScopedName
 from pydrake.planning import (
     CollisionCheckerParams,
     DofMask,
@@ -66,8 +67,11 @@ from pydrake.systems.primitives import ConstantVectorSource, MatrixGain
 
 from benchmarks.reach_rig import add_scene_with_command
 from diagram.config import Config, ReachConfig
+from diagram.contact_forces import contacts_between, total_force
+from diagram.reach import sequencer as seq
+from diagram.reach.collision_terms import ARM_BODIES
+from diagram.reach.integrator import HAND_BODY, PALM_FRAME
 from diagram.scene import add_models, set_start_pose
-from diagram.systems.jacobian_transpose import ARM_BODIES, CONTACT_WINDOW, HAND_BODY, PALM_FRAME
 
 ROBOT = "pickreach_robot"
 BASE = "pelvis"
@@ -90,45 +94,29 @@ def palm_angle_deg(X_palm: RigidTransform, normal: np.ndarray) -> float:
 
 def hand_force(plant, plant_context, robot) -> float:
     """|F| summed over the point contacts between the hand and a body that is not the robot's
-    (N): what JacobianTransposeIntegrator._hand_force sums, from the plant's contact results."""
+    (N): what JacobianTransposeIntegrator.hand_force sums, from the plant's contact results."""
     results = plant.get_contact_results_output_port().Eval(plant_context)
     return hand_force_from(results, plant, robot)
 
 
 def hand_force_from(results: ContactResults, plant, robot) -> float:
-    hand = plant.GetBodyByName(HAND_BODY).index()
-    robot_bodies = set(plant.GetBodyIndices(robot))
-    total = 0.0
-    for i in range(results.num_point_pair_contacts()):
-        info = results.point_pair_contact_info(i)
-        a, b = info.bodyA_index(), info.bodyB_index()
-        other = b if a == hand else a if b == hand else None
-        if other is not None and other not in robot_bodies:
-            total += float(np.linalg.norm(info.contact_force()))
-    return total
+    return total_force(results, [plant.GetBodyByName(HAND_BODY).index()],
+                       plant.GetBodyIndices(robot))
 
 
 def arm_cabin_contacts(plant, plant_context, robot) -> tuple[float, float, tuple]:
     """(total |F| N, deepest penetration m, (arm body, other body) of the largest force) over
-    the contacts between an arm body (jacobian_transpose.ARM_BODIES) and a body that is not the
-    robot's: reach_rig.Rig.arm_contacts summed, for either diagram."""
+    the contacts between an arm body (reach.collision_terms.ARM_BODIES) and a body that is not
+    the robot's: reach_rig.Rig.arm_contacts summed, for either diagram."""
     results = plant.get_contact_results_output_port().Eval(plant_context)
-    arm = {plant.GetBodyByName(n).index() for n in ARM_BODIES}
-    robot_bodies = set(plant.GetBodyIndices(robot))
-    force = depth = biggest = 0.0
-    names: tuple = ()
-    for i in range(results.num_point_pair_contacts()):
-        info = results.point_pair_contact_info(i)
-        a, b = info.bodyA_index(), info.bodyB_index()
-        if b in arm:
-            a, b = b, a
-        if a in arm and b not in robot_bodies:
-            f = float(np.linalg.norm(info.contact_force()))
-            force += f
-            depth = max(depth, float(info.point_pair().depth))
-            if f > biggest:
-                biggest, names = f, (plant.get_body(a).name(), plant.get_body(b).name())
-    return force, depth, names
+    arm = [plant.GetBodyByName(n).index() for n in ARM_BODIES]
+    found = contacts_between(results, arm, plant.GetBodyIndices(robot))
+    if not found:
+        return 0.0, 0.0, ()
+    biggest = max(found, key=lambda c: c.force)
+    names = ((plant.get_body(BodyIndex(biggest.body)).name(),
+              plant.get_body(BodyIndex(biggest.other)).name()) if biggest.force > 0 else ())
+    return (sum(c.force for c in found), max(max(c.depth for c in found), 0.0), names)
 
 
 # ------------------------------------------------------------------------------ Drake's side
@@ -221,19 +209,11 @@ def make_diffik(reach: ReachConfig, setup: DiffIkSetup):
 
 
 @dataclass(frozen=True)
-class ApproachState:
-    """DiffIkApproachCommand's abstract state (pelvis frame, s of simulated time)."""
+class ApproachState(seq.SequencerState):
+    """DiffIkApproachCommand's abstract state (pelvis frame, s of simulated time): the
+    sequencer's fields (diagram/reach/sequencer.py), and the run's own counts."""
 
-    p_goal: np.ndarray | None = None
-    normal: np.ndarray | None = None
-    goal_time: float = 0.0
-    phase: str = "idle"              # idle, pregrasp, approach, contact, holding, blocked
-    reason: str = ""                 # why it ended blocked
-    approach_start: float | None = None
-    pregrasp_time: float | None = None   # s after the goal
-    contact_time: float | None = None    # s after the goal
-    contact_angle: float | None = None   # deg, palm +z vs −n at contact
-    contact_error: float | None = None   # m, palm centre to the picked point at contact
+    reason: str = ""                     # why it ended blocked
     steps: int = 0                       # QP evaluations
     zero_steps: int = 0                  # QP outputs exactly zero with the palm off its target
 
@@ -242,11 +222,14 @@ class ApproachState:
 
 
 class DiffIkApproachCommand(LeafSystem):
-    """Phases, targets and the integration of DiffIK's velocities into the arm's desired state.
+    """The reach's approach sequencer (diagram.reach.sequencer, the same phases and rules as
+    our integrator's) driving Drake's DiffIK, and the integration of DiffIK's velocities into
+    the arm's desired state.
 
     Inputs ``robot_state`` (the simulated plant's), ``contact_results`` and
     ``commanded_velocity`` (DiffIK's, the six arm joints); outputs ``desired_cartesian_poses``
-    (BusValue for DiffIK) and ``arm_desired_state`` ([q, v] for JointCommandMux)."""
+    (BusValue for DiffIK: the sequencer's target for the palm, and a point BACK_DISTANCE out
+    along n behind it) and ``arm_desired_state`` ([q, v] for JointCommandMux)."""
 
     def __init__(self, *, plant, robot, reach: ReachConfig, time_step: float, keys,
                  velocity_order) -> None:
@@ -262,6 +245,8 @@ class DiffIkApproachCommand(LeafSystem):
         self._hi = np.array([j.position_upper_limits()[0] for j in joints])
         self._n = n = len(joints)
         self._nq = plant.num_positions()
+        self._hand = (plant.GetBodyByName(HAND_BODY).index(),)
+        self._robot_bodies = tuple(plant.GetBodyIndices(robot))
         self._scratch = plant.CreateDefaultContext()    # kinematics only, never simulated
         self._state_port = self.DeclareVectorInputPort("robot_state",
                                                        plant.num_multibody_states())
@@ -282,7 +267,8 @@ class DiffIkApproachCommand(LeafSystem):
             "desired_cartesian_poses", lambda: AbstractValue.Make(bus), self._calc_poses,
             # Not on commanded_velocity: DiffIK's output depends on these poses.
             {self.all_state_ticket(), self.time_ticket(),
-             self.input_port_ticket(self._state_port.get_index())})
+             self.input_port_ticket(self._state_port.get_index()),
+             self.input_port_ticket(self._contact_port.get_index())})
         self._desired_port = self.DeclareVectorOutputPort(
             "arm_desired_state", BasicVector(2 * n), self._calc_desired,
             {self.time_ticket(), self.discrete_state_ticket(self._xd)})
@@ -308,49 +294,42 @@ class DiffIkApproachCommand(LeafSystem):
 
     def set_goal(self, context, p_pelvis, n_pelvis) -> None:
         n = np.asarray(n_pelvis, float)
+        t = context.get_time()
         context.get_mutable_abstract_state(self._g).set_value(ApproachState(
-            p_goal=np.asarray(p_pelvis, float), normal=n / np.linalg.norm(n),
-            goal_time=context.get_time(), phase="pregrasp"))
+            p_goal=np.asarray(p_pelvis, float), normal=n / np.linalg.norm(n), goal_time=t,
+            phase="pregrasp", phase_time=t, standoff=self._cfg.standoff))
 
-    # maths
+    # measurement
     def _measured_palm(self, context) -> RigidTransform:
         x = self._state_port.Eval(context)
         self._plant.SetPositions(self._scratch, np.asarray(x[: self._nq]))
         return palm_pose(self._plant, self._scratch)
 
-    def _pregrasp_reached(self, g: ApproachState, X: RigidTransform) -> bool:
-        cfg = self._cfg
-        off = float(np.linalg.norm(g.p_goal + cfg.standoff * g.normal - X.translation()))
-        return off <= cfg.pregrasp_tolerance and palm_angle_deg(X, g.normal) <= \
-            cfg.approach_cone_deg
+    def _force(self, context) -> float:
+        return total_force(self._contact_port.Eval(context), self._hand, self._robot_bodies)
 
-    def _along(self, g: ApproachState, t: float, approach_start: float | None) -> float:
-        """The palm target's distance out along n from the picked point."""
-        cfg = self._cfg
-        if approach_start is None:
-            return cfg.standoff
-        return max(cfg.standoff - cfg.approach_speed * (t - approach_start), -cfg.overtravel)
+    def _measure(self, context, g: ApproachState) -> seq.Measurement:
+        """What the sequencer needs, as our integrator measures it."""
+        X = self._measured_palm(context)
+        return seq.Measurement(t=context.get_time(), p=X.translation(),
+                               angle=palm_angle_deg(X, g.normal),
+                               z_palm=X.rotation().matrix()[:, 2], force=self._force(context),
+                               dt=self._h)
 
-    def _advance(self, context, g: ApproachState) -> ApproachState:
-        """The phase this state has at this time (pregrasp -> approach on the measured palm),
-        the same predicate in the output and in the step, so the QP evaluated in a step sees
-        the targets of the phase the step switches to."""
-        if g.phase == "pregrasp" and self._pregrasp_reached(g, self._measured_palm(context)):
-            t = context.get_time()
-            return dataclasses.replace(g, phase="approach", approach_start=t,
-                                       pregrasp_time=t - g.goal_time)
-        return g
+    def _advance(self, context, g: ApproachState) -> seq.Step:
+        """The sequencer's step at this state and time: the same in the output and in the
+        step, so the QP evaluated in a step sees the targets of the state the step stores."""
+        return seq.advance(g, self._measure(context, g), self._cfg)
 
     def _calc_poses(self, context, out) -> None:
-        g = self._advance(context, self.state(context))
+        g = self.state(context)
         bus = out.get_mutable_value()
-        if g.p_goal is None:
+        if g.p_goal is None or g.phase not in ("pregrasp", "approach"):
             X = self._measured_palm(context)
             palm, back = X.translation(), X.translation() - BACK_DISTANCE * \
                 X.rotation().matrix()[:, 2]
         else:
-            s = self._along(g, context.get_time(), g.approach_start)
-            palm = g.p_goal + s * g.normal
+            palm = self._advance(context, g).target
             back = palm + BACK_DISTANCE * g.normal
         bus.Set(self._keys[0], Value(RigidTransform(palm)))
         bus.Set(self._keys[1], Value(RigidTransform(back)))
@@ -377,68 +356,61 @@ class DiffIkApproachCommand(LeafSystem):
         return EventStatus.Succeeded()
 
     def _freeze(self, context, state) -> None:
-        """The command stops where it is now."""
+        """The command stops where it is now (as ours at a touch or a block)."""
         q = self._command_now(context)
         state.get_mutable_discrete_state(self._xd).set_value(
             np.concatenate([q, np.zeros(self._n), [context.get_time()]]))
 
-    def _touch(self, context, state, g: ApproachState) -> ApproachState:
-        """As ours: the command stops; a touch more than CONTACT_WINDOW before the picked
-        surface is an obstacle (blocked), else contact."""
-        t = context.get_time()
-        self._freeze(context, state)
-        X = self._measured_palm(context)
-        along = float((X.translation() - g.p_goal) @ g.normal)
-        if along > CONTACT_WINDOW:
-            return dataclasses.replace(g, phase="blocked", reason=(
-                f"touched an obstacle {along * 1000:.0f} mm before the picked surface"))
-        return dataclasses.replace(
-            g, phase="contact", contact_time=t - g.goal_time,
-            contact_angle=palm_angle_deg(X, g.normal),
-            contact_error=float(np.linalg.norm(X.translation() - g.p_goal)))
-
-    def _force(self, context) -> float:
-        return hand_force_from(self._contact_port.Eval(context), self._plant, self._robot)
+    def _settle(self, context, state, step: seq.Step) -> bool:
+        """Stores a step that touched or ended blocked (the command frozen); False if the
+        step goes on reaching."""
+        g = step.state
+        if step.blocked:
+            self._freeze(context, state)
+            state.get_mutable_abstract_state(self._g).set_value(dataclasses.replace(
+                g, phase="blocked", reason=step.blocked))
+            return True
+        if g.phase not in ("pregrasp", "approach"):
+            self._freeze(context, state)
+            state.get_mutable_abstract_state(self._g).set_value(g)
+            return True
+        return False
 
     def _check_contact(self, context, state):
+        """Between steps, as ours: a touch in the approach (sequencer.touch), and contact's
+        hold_settle (the sequencer's rule)."""
         g = self.state(context)
-        if g.phase == "approach" and self._force(context) > self._cfg.contact_force:
-            state.get_mutable_abstract_state(self._g).set_value(self._touch(context, state, g))
-            return EventStatus.Succeeded()
-        if g.phase == "contact" and context.get_time() - g.goal_time - g.contact_time >= \
-                self._cfg.hold_settle - 1e-9:
-            state.get_mutable_abstract_state(self._g).set_value(
-                dataclasses.replace(g, phase="holding"))
-            return EventStatus.Succeeded()
+        if g.phase == "approach":
+            m = self._measure(context, g)
+            if m.force > self._cfg.contact_force:
+                touched, blocked = seq.touch(g, m, self._cfg)
+                self._settle(context, state, seq.Step(touched, None, "contact", blocked))
+                return EventStatus.Succeeded()
+        if g.phase == "contact":
+            step = seq.advance(g, self._measure(context, g), self._cfg)
+            if step.state is not g:
+                state.get_mutable_abstract_state(self._g).set_value(step.state)
+                return EventStatus.Succeeded()
         return EventStatus.DidNothing()
 
     def _step(self, context, state):
         g = self.state(context)
         if g.phase not in ("pregrasp", "approach"):
             return EventStatus.DidNothing()
-        if g.phase == "approach" and self._force(context) > self._cfg.contact_force:
-            state.get_mutable_abstract_state(self._g).set_value(self._touch(context, state, g))
+        step = self._advance(context, g)
+        if self._settle(context, state, step):
             return EventStatus.Succeeded()
-        g = self._advance(context, g)
-        # The QP, at this state and time, in reach.joints order.
+        # The QP, at this state and time (its targets step.target), in reach.joints order.
         v = np.asarray(self._v_port.Eval(context), float)[self._order]
         t = context.get_time()
         q = self._command_now(context)
         # Clamp so that the command stays within the limits over the coming step.
         v = (np.clip(q + v * self._h, self._lo, self._hi) - q) / self._h
         X = self._measured_palm(context)
-        if g.phase == "approach" and float((X.translation() - g.p_goal) @ g.normal) < \
-                -self._cfg.overtravel:
-            self._freeze(context, state)
-            state.get_mutable_abstract_state(self._g).set_value(dataclasses.replace(
-                g, phase="blocked", reason=f"no contact {self._cfg.overtravel * 1000:.0f} mm "
-                f"beyond the picked point"))
-            return EventStatus.Succeeded()
-        target = g.p_goal + self._along(g, t, g.approach_start) * g.normal
-        zero = not np.any(v) and float(np.linalg.norm(X.translation() - target)) > 1e-3
+        zero = not np.any(v) and float(np.linalg.norm(X.translation() - step.target)) > 1e-3
         state.get_mutable_discrete_state(self._xd).set_value(np.concatenate([q, v, [t]]))
         state.get_mutable_abstract_state(self._g).set_value(dataclasses.replace(
-            g, steps=g.steps + 1, zero_steps=g.zero_steps + int(zero)))
+            step.state, steps=g.steps + 1, zero_steps=g.zero_steps + int(zero)))
         return EventStatus.Succeeded()
 
 

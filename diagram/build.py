@@ -25,6 +25,9 @@ from diagram.cameras import (
 from diagram.click_queue import ClickQueue
 from diagram.config import Config, MeshcatConfig
 from diagram.page_publisher import PagePublisher
+from diagram.reach.collision_terms import ARM_BODIES, HAND_PARTS
+from diagram.reach.intake import TOUCH_RADIUS
+from diagram.reach.integrator import JacobianTransposeIntegrator
 from diagram.scene import (
     FRAME_TREE,
     Scene,
@@ -40,12 +43,6 @@ from diagram.systems.feasibility import FeasibilityWorker, PregraspFeasibility
 from diagram.systems.frame_gate import FrameGate, WallClock
 from diagram.systems.gravity_feedforward import GravityFeedForward
 from diagram.systems.hand_controller import HandController
-from diagram.systems.jacobian_transpose import (
-    ARM_BODIES,
-    HAND_PARTS,
-    TOUCH_RADIUS,
-    JacobianTransposeIntegrator,
-)
 from diagram.systems.joint_command import JointCommand
 from diagram.systems.lcm_bridge import add_lcm
 from diagram.systems.markers import MeshcatMarkers
@@ -142,127 +139,18 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     _quiet_drake_texture_warning()
     builder = DiagramBuilder()
     scene = add_scene(builder, config)
-    plant = scene.plant
-    systems: dict = {"plant": plant, "scene_graph": scene.scene_graph}
-
-    # Joint commands: start pose, neck scan, and the arm and hand controllers' commands (Drake
-    # primitives; the inputs exist, and are connected below, exactly when with_reach).
-    mux = builder.AddNamedSystem("joint_command", JointCommand(
-        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
-        arm_joints=config.reach.joints if config.with_reach else (),
-        hand_joints=(config.hand.joint,) if config.with_reach else (),
-        neck_scan=config.neck_scan))
-    builder.Connect(mux.desired_state_output_port(), plant.get_desired_state_input_port(
-        scene.robot))
-    systems["joint_command"] = mux
-
-    if config.plant.gravity_feedforward:
-        gff = builder.AddNamedSystem("gravity_feedforward",
-                                     GravityFeedForward(plant=plant, robot=scene.robot))
-        builder.Connect(plant.get_state_output_port(), gff.get_input_port(0))
-        builder.Connect(gff.get_output_port(0), plant.get_actuation_input_port(scene.robot))
-        systems["gravity_feedforward"] = gff
-    else:
-        zero = builder.AddNamedSystem("zero_actuation", ConstantVectorSource(
-            [0.0] * plant.num_actuated_dofs(scene.robot)))
-        builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
-
-    # Stamped transforms of the named frames.
-    store = builder.AddNamedSystem("transforms", StampedTransformStore(
-        plant=plant, tree=FRAME_TREE, period=config.transforms.period,
-        cache_duration=config.transforms.cache_duration, static=welded_edges(plant)))
-    builder.Connect(plant.get_state_output_port(), store.robot_state_input_port())
-    systems["transforms"] = store
-
-    stereo = None
+    systems: dict = {"plant": scene.plant, "scene_graph": scene.scene_graph}
+    _add_joint_commands(builder, config, scene, systems)
+    _add_transforms(builder, config, scene, systems)
     if config.with_stereo:
-        add_stereo_renderer(scene.scene_graph, config.stereo)
-        color_camera, _ = render_cameras(config.stereo)
-        X_HL, X_HR = camera_poses_in_head(plant)
-        stereo = builder.AddNamedSystem("stereo", StereoDepthRenderer(
-            plant=plant, config=config.stereo, intrinsics=camera_intrinsics(config.stereo),
-            color_camera=color_camera, X_HeadLeft=X_HL, X_HeadRight=X_HR,
-            cloud_stride=_cloud_stride(config), pipelined=pipelined_stereo))
-        builder.Connect(scene.scene_graph.get_query_output_port(),
-                        stereo.query_object_input_port())
-        systems["stereo"] = stereo
-        if wall_clock is not None:
-            gate = FrameGate.AddToBuilder(builder, clock=wall_clock, name="stereo.frame_gate")
-            builder.Connect(gate.frame_gate_output_port(), stereo.frame_gate_input_port())
-            systems["stereo.frame_gate"] = gate
-
+        _add_stereo(builder, config, scene, systems, pipelined_stereo, wall_clock)
     if click_queue is None:
         click_queue = ClickQueue()
-    if stereo is not None and config.with_selector:
-        selector = builder.AddNamedSystem("selector", ClickToPointSelector(
-            config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
-            block_size=config.stereo.block_size, standoff=config.reach.standoff,
-            grasp=config.grasp))
-        builder.Connect(stereo.point_cloud_output_port(), selector.point_cloud_input_port())
-        builder.Connect(store.transforms_output_port(), selector.transforms_input_port())
-        systems["selector"] = selector
-
+    if "stereo" in systems and config.with_selector:
+        _add_selector(builder, config, systems, click_queue, scheduled_clicks)
     if config.with_reach:
-        feasibility = (PregraspFeasibility(config=config, arm_joints=config.reach.joints,
-                                           hand_parts=HAND_PARTS)
-                       if config.reach.feasibility_check else None)
-        planner = (ArmPathPlanner(arm_joints=config.reach.joints, arm_bodies=ARM_BODIES,
-                                  hand_parts=HAND_PARTS, clearance=config.reach.path_clearance,
-                                  max_checks=config.reach.path_max_checks)
-                   if config.reach.path_planning and feasibility is not None else None)
-        # Real-time mode, check_in_worker: the checks run in a process of their own (the
-        # simulation goes on meanwhile).
-        worker = (FeasibilityWorker(config=config, arm_joints=config.reach.joints,
-                                    hand_parts=HAND_PARTS)
-                  if feasibility is not None and wall_clock is not None
-                  and config.reach.check_in_worker else None)
-        reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
-            plant=plant, config=config.reach, feasibility=feasibility, planner=planner,
-            feasibility_worker=worker))
-        builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
-        builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
-        builder.Connect(plant.get_contact_results_output_port(),
-                        reach.contact_results_input_port())
-        builder.Connect(scene.scene_graph.get_query_output_port(),
-                        reach.query_object_input_port())
-        builder.Connect(reach.desired_state_output_port(), mux.arm_desired_state_input_port())
-        if "selector" in systems:
-            builder.Connect(systems["selector"].approach_target_output_port(),
-                            reach.goal_input_port())
-            builder.Connect(systems["selector"].operator_command_output_port(),
-                            reach.operator_command_input_port())
-        systems["reach"] = reach
-        if "selector" in systems:
-            # The preview's verdict: the reach's intake and the same feasibility check.
-            preview = builder.AddNamedSystem("preview_check", PreviewCheck(
-                plant=plant, config=config.reach, feasibility=feasibility,
-                period=config.selector.period, touch_radius=TOUCH_RADIUS,
-                robot_bodies=plant.GetBodyIndices(scene.robot)))
-            builder.Connect(systems["selector"].preview_target_output_port(),
-                            preview.preview_target_input_port())
-            builder.Connect(store.transforms_output_port(), preview.transforms_input_port())
-            builder.Connect(plant.get_state_output_port(), preview.robot_state_input_port())
-            builder.Connect(scene.scene_graph.get_query_output_port(),
-                            preview.query_object_input_port())
-            systems["preview_check"] = preview
-        # The hand closes once a grasp's palm touches, and opens on command or for a new goal.
-        hand = builder.AddNamedSystem("hand", HandController(plant=plant, config=config.hand))
-        builder.Connect(plant.get_state_output_port(), hand.robot_state_input_port())
-        builder.Connect(plant.get_contact_results_output_port(),
-                        hand.contact_results_input_port())
-        builder.Connect(reach.status_output_port(), hand.reach_status_input_port())
-        builder.Connect(hand.desired_state_output_port(), mux.hand_desired_state_input_port())
-        builder.Connect(hand.status_output_port(), reach.hand_status_input_port())
-        if "selector" in systems:
-            builder.Connect(systems["selector"].operator_command_output_port(),
-                            hand.operator_command_input_port())
-        systems["hand"] = hand
-        monitor = builder.AddNamedSystem("contact_monitor", ContactMonitor(
-            plant=plant, arm_bodies=ARM_BODIES, robot=scene.robot))
-        builder.Connect(plant.get_contact_results_output_port(),
-                        monitor.contact_results_input_port())
-        builder.Connect(reach.status_output_port(), monitor.reach_status_input_port())
-        systems["contact_monitor"] = monitor
+        add_reach(builder, config, scene, systems, wall_clock)
+        _add_hand_and_monitor(builder, config, scene, systems)
 
     if meshcat is None and config.meshcat.enabled:
         meshcat = start_meshcat(config.meshcat)
@@ -280,6 +168,143 @@ def build_diagram(config: Config | None = None, *, meshcat: Meshcat | None = Non
     return BuiltDiagram(diagram=diagram, scene=scene, config=config, systems=systems,
                         meshcat=meshcat, click_queue=click_queue,
                         lcm=lcm if config.lcm.enabled else None)
+
+
+def _add_joint_commands(builder, config: Config, scene: Scene, systems: dict) -> None:
+    """Joint commands: start pose, neck scan, and the arm and hand controllers' commands (Drake
+    primitives; the inputs exist, and are connected below, exactly when with_reach); the
+    actuation: gravity feed-forward or zero."""
+    plant = scene.plant
+    mux = builder.AddNamedSystem("joint_command", JointCommand(
+        joint_names=scene.actuated_joints, q_start=start_positions(scene, config),
+        arm_joints=config.reach.joints if config.with_reach else (),
+        hand_joints=(config.hand.joint,) if config.with_reach else (),
+        neck_scan=config.neck_scan))
+    builder.Connect(mux.desired_state_output_port(), plant.get_desired_state_input_port(
+        scene.robot))
+    systems["joint_command"] = mux
+    if config.plant.gravity_feedforward:
+        gff = builder.AddNamedSystem("gravity_feedforward",
+                                     GravityFeedForward(plant=plant, robot=scene.robot))
+        builder.Connect(plant.get_state_output_port(), gff.get_input_port(0))
+        builder.Connect(gff.get_output_port(0), plant.get_actuation_input_port(scene.robot))
+        systems["gravity_feedforward"] = gff
+    else:
+        zero = builder.AddNamedSystem("zero_actuation", ConstantVectorSource(
+            [0.0] * plant.num_actuated_dofs(scene.robot)))
+        builder.Connect(zero.get_output_port(), plant.get_actuation_input_port(scene.robot))
+
+
+def _add_transforms(builder, config: Config, scene: Scene, systems: dict) -> None:
+    """Stamped transforms of the named frames."""
+    plant = scene.plant
+    store = builder.AddNamedSystem("transforms", StampedTransformStore(
+        plant=plant, tree=FRAME_TREE, period=config.transforms.period,
+        cache_duration=config.transforms.cache_duration, static=welded_edges(plant)))
+    builder.Connect(plant.get_state_output_port(), store.robot_state_input_port())
+    systems["transforms"] = store
+
+
+def _add_stereo(builder, config: Config, scene: Scene, systems: dict, pipelined: bool,
+                wall_clock: WallClock | None) -> None:
+    """The stereo renderer (and, in real-time mode, its frame gate)."""
+    plant = scene.plant
+    add_stereo_renderer(scene.scene_graph, config.stereo)
+    color_camera, _ = render_cameras(config.stereo)
+    X_HL, X_HR = camera_poses_in_head(plant)
+    stereo = builder.AddNamedSystem("stereo", StereoDepthRenderer(
+        plant=plant, config=config.stereo, intrinsics=camera_intrinsics(config.stereo),
+        color_camera=color_camera, X_HeadLeft=X_HL, X_HeadRight=X_HR,
+        cloud_stride=_cloud_stride(config), pipelined=pipelined))
+    builder.Connect(scene.scene_graph.get_query_output_port(),
+                    stereo.query_object_input_port())
+    systems["stereo"] = stereo
+    if wall_clock is not None:
+        gate = FrameGate.AddToBuilder(builder, clock=wall_clock, name="stereo.frame_gate")
+        builder.Connect(gate.frame_gate_output_port(), stereo.frame_gate_input_port())
+        systems["stereo.frame_gate"] = gate
+
+
+def _add_selector(builder, config: Config, systems: dict, click_queue: ClickQueue,
+                  scheduled_clicks) -> None:
+    selector = builder.AddNamedSystem("selector", ClickToPointSelector(
+        config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
+        block_size=config.stereo.block_size, standoff=config.reach.standoff,
+        grasp=config.grasp))
+    builder.Connect(systems["stereo"].point_cloud_output_port(),
+                    selector.point_cloud_input_port())
+    builder.Connect(systems["transforms"].transforms_output_port(),
+                    selector.transforms_input_port())
+    systems["selector"] = selector
+
+
+def add_reach(builder, config: Config, scene: Scene, systems: dict,
+              wall_clock: WallClock | None) -> None:
+    """The reach (its plan-before-execute check, path planner and, in real-time mode with
+    check_in_worker, the check's worker process) and the preview's check, wired to the plant,
+    the transform store, the arm's joint command and the selector."""
+    plant, store, query = scene.plant, systems["transforms"], scene.scene_graph
+    feasibility = (PregraspFeasibility(config=config, arm_joints=config.reach.joints,
+                                       hand_parts=HAND_PARTS)
+                   if config.reach.feasibility_check else None)
+    planner = (ArmPathPlanner(arm_joints=config.reach.joints, arm_bodies=ARM_BODIES,
+                              hand_parts=HAND_PARTS, clearance=config.reach.path_clearance,
+                              max_checks=config.reach.path_max_checks)
+               if config.reach.path_planning and feasibility is not None else None)
+    # Real-time mode, check_in_worker: the checks run in a process of their own (the
+    # simulation goes on meanwhile).
+    worker = (FeasibilityWorker(config=config, arm_joints=config.reach.joints,
+                                hand_parts=HAND_PARTS)
+              if feasibility is not None and wall_clock is not None
+              and config.reach.check_in_worker else None)
+    reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
+        plant=plant, config=config.reach, feasibility=feasibility, planner=planner,
+        feasibility_worker=worker))
+    builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
+    builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
+    builder.Connect(plant.get_contact_results_output_port(), reach.contact_results_input_port())
+    builder.Connect(query.get_query_output_port(), reach.query_object_input_port())
+    builder.Connect(reach.desired_state_output_port(),
+                    systems["joint_command"].arm_desired_state_input_port())
+    systems["reach"] = reach
+    selector = systems.get("selector")
+    if selector is None:
+        return
+    builder.Connect(selector.approach_target_output_port(), reach.goal_input_port())
+    builder.Connect(selector.operator_command_output_port(), reach.operator_command_input_port())
+    # The preview's verdict: the reach's intake and the same feasibility check.
+    preview = builder.AddNamedSystem("preview_check", PreviewCheck(
+        plant=plant, config=config.reach, feasibility=feasibility,
+        period=config.selector.period, touch_radius=TOUCH_RADIUS,
+        robot_bodies=plant.GetBodyIndices(scene.robot)))
+    builder.Connect(selector.preview_target_output_port(), preview.preview_target_input_port())
+    builder.Connect(store.transforms_output_port(), preview.transforms_input_port())
+    builder.Connect(plant.get_state_output_port(), preview.robot_state_input_port())
+    builder.Connect(query.get_query_output_port(), preview.query_object_input_port())
+    systems["preview_check"] = preview
+
+
+def _add_hand_and_monitor(builder, config: Config, scene: Scene, systems: dict) -> None:
+    """The hand (it closes once a grasp's palm touches, and opens on command or for a new
+    goal) and the contact monitor, both reading the reach's status."""
+    plant, reach = scene.plant, systems["reach"]
+    hand = builder.AddNamedSystem("hand", HandController(plant=plant, config=config.hand))
+    builder.Connect(plant.get_state_output_port(), hand.robot_state_input_port())
+    builder.Connect(plant.get_contact_results_output_port(), hand.contact_results_input_port())
+    builder.Connect(reach.status_output_port(), hand.reach_status_input_port())
+    builder.Connect(hand.desired_state_output_port(),
+                    systems["joint_command"].hand_desired_state_input_port())
+    builder.Connect(hand.status_output_port(), reach.hand_status_input_port())
+    if "selector" in systems:
+        builder.Connect(systems["selector"].operator_command_output_port(),
+                        hand.operator_command_input_port())
+    systems["hand"] = hand
+    monitor = builder.AddNamedSystem("contact_monitor", ContactMonitor(
+        plant=plant, arm_bodies=ARM_BODIES, robot=scene.robot))
+    builder.Connect(plant.get_contact_results_output_port(),
+                    monitor.contact_results_input_port())
+    builder.Connect(reach.status_output_port(), monitor.reach_status_input_port())
+    systems["contact_monitor"] = monitor
 
 
 def _cloud_stride(config: Config) -> int:

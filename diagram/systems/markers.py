@@ -10,6 +10,7 @@ from pydrake.geometry import Box, Cylinder, Meshcat, MeshcatCone, Rgba, Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import EventStatus, LeafSystem
 
+from diagram.reach.maths import rotation_between
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_buffer import TransformBuffer
 from diagram.types import ApproachTarget, Header, PointStamped, ReachStatus
@@ -46,21 +47,9 @@ X_PALM_BOX = RigidTransform([0.0, 0.0, -HAND_SIZE[0] / 2])
 
 def align_axis(z_from: np.ndarray, z_to: np.ndarray) -> RotationMatrix:
     """The smallest rotation taking unit ``z_from`` onto unit ``z_to`` (the integrator's
-    pre-grasp orientation: the palm's +z turned onto -normal, roll left free)."""
-    cross = np.cross(z_from, z_to)
-    sin, cos = float(np.linalg.norm(cross)), float(z_from @ z_to)
-    if sin < 1e-12:
-        if cos > 0:
-            return RotationMatrix()
-        # Opposite: a half turn about any axis perpendicular to z_from.
-        axis = np.cross(z_from, [1.0, 0.0, 0.0])
-        if np.linalg.norm(axis) < 1e-6:
-            axis = np.cross(z_from, [0.0, 1.0, 0.0])
-        axis /= np.linalg.norm(axis)
-        return RotationMatrix(2.0 * np.outer(axis, axis) - np.eye(3))
-    k = cross / sin
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return RotationMatrix(np.eye(3) + sin * K + (1.0 - cos) * K @ K)
+    pre-grasp orientation: the palm's +z turned onto -normal, roll left free): the reach's
+    own smallest rotation (diagram.reach.maths)."""
+    return rotation_between(z_from, z_to)
 
 
 def _rgba(color: tuple, alpha: float = 1.0) -> Rgba:

@@ -5,8 +5,10 @@ would resolve the click (the robust pick, and in wheel and handle modes the fit 
 it gives) and publishes it on ``preview_target``. This system makes of it what the reach's
 goal intake makes of a goal: the point and normal in ``pelvis`` at the pick's stamp (through
 the TransformBuffer), the grasp's palm x in the sense nearer the palm's x now, the bodies the
-touch may come near, and the plan-before-execute verdict of the same ``PregraspFeasibility``
-the reach asks. The page enables Execute only for a verdict that says the goal is taken.
+touch may come near (the reach's own intake code, diagram/reach/intake.py: a point on the
+robot's own body is refused as the reach refuses it), and the plan-before-execute verdict of
+the same ``PregraspFeasibility`` the reach asks. The page enables Execute only for a verdict
+that says the goal is taken.
 """
 
 from __future__ import annotations
@@ -18,17 +20,16 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import QueryObject
-from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
+from diagram.reach.intake import TOUCH_RADIUS, BodiesAt, on_robot_reason, take
 from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_buffer import TransformBuffer, TransformError
 from diagram.types import ApproachTarget, Header
 
 PELVIS = "pelvis"
 PALM_FRAME = "r_palm"
-NEAR = 0.05   # m: a goal point farther than this from every body lies on nothing
 
 
 @dataclass(frozen=True)
@@ -70,20 +71,16 @@ class PreviewCheck(LeafSystem):
     """
 
     def __init__(self, *, plant, config: ReachConfig, feasibility=None, period: float = 0.05,
-                 touch_radius: float = 0.069, robot_bodies=()) -> None:
+                 touch_radius: float = TOUCH_RADIUS, robot_bodies=()) -> None:
         super().__init__()
         if not period > 0:
             raise ValueError(f"period={period!r} must be positive")
         self._plant = plant
         self._cfg = config
         self._feasibility = feasibility
-        self._touch_radius = float(touch_radius)
         self._palm = plant.GetFrameByName(PALM_FRAME)
         self._base = plant.GetFrameByName(PELVIS)
-        self._robot_bodies = frozenset(robot_bodies)
-        self._geometry_body = {g: BodyIndex(b) for b in range(plant.num_bodies())
-                               for g in plant.GetCollisionGeometriesForBody(
-                                   plant.get_body(BodyIndex(b)))}
+        self._bodies = BodiesAt(plant, robot_bodies, touch_radius)
         self._scratch = declare_scratch_plant_context(self, plant)
         self._feasibility_scratch = (feasibility.declare_context(self)
                                      if feasibility is not None else None)
@@ -131,62 +128,42 @@ class PreviewCheck(LeafSystem):
         return EventStatus.Succeeded()
 
     def check(self, context, target: ApproachTarget) -> PreviewVerdict:
-        """The verdict on ``target`` (a preview; seq > 0), as the reach would give it."""
+        """The verdict on ``target`` (a preview; seq > 0), as the reach would give it: the
+        reach's own intake (diagram.reach.intake.take), then the same feasibility check."""
         seq = target.seq
         if target.header.stamp < 0:
             return PreviewVerdict(seq, False, "the preview was rejected by the selector")
-        buffer = self._transforms_port.Eval(context)
-        try:
-            X = buffer.lookup(PELVIS, target.header.frame_id, target.header.stamp)
-        except TransformError as e:
-            return PreviewVerdict(seq, False, f"the goal would be rejected: {e}")
         cfg = self._cfg
-        normal = np.asarray(target.normal, float)
-        if cfg.approach == "ray":
-            length = float(np.linalg.norm(target.point))
-            if length > 1e-9:
-                normal = -np.asarray(target.point, float) / length
-        p = np.asarray(X @ target.point, float)
-        n = X.rotation() @ normal
-        n = n / np.linalg.norm(n)
         pc = scratch_context(self._scratch, context)
         q_full = np.asarray(self._state_port.Eval(context))[:self._plant.num_positions()]
         self._plant.SetPositions(pc, q_full)
-        palm_x = None
-        if target.palm_x is not None and cfg.approach != "none":
-            palm_x = X.rotation() @ target.palm_x
-            x_now = self._plant.CalcRelativeTransform(pc, self._base, self._palm).rotation(
-            ).matrix()[:, 0]
-            if float(palm_x @ x_now) < 0:
-                palm_x = -palm_x
+        x_palm = self._plant.CalcRelativeTransform(pc, self._base, self._palm).rotation(
+        ).matrix()[:, 0]
+        query = self._query_port.Eval(context) if self._query_port.HasValue(context) else None
+        try:
+            got = take(target, self._transforms_port.Eval(context), PELVIS, cfg.approach,
+                       X_base_world=self._base.CalcPoseInWorld(pc), x_palm=x_palm,
+                       bodies=self._bodies, query=query)
+        except TransformError as e:
+            return PreviewVerdict(seq, False, f"the goal would be rejected: {e}")
+        p, n = got.p, got.n
         approach = cfg.approach != "none"
         pre = p + cfg.standoff * n if approach else p
         common = dict(seq=seq, goal_pelvis=tuple(p), pregrasp_pelvis=tuple(pre),
                       normal_pelvis=tuple(n) if approach else None, grasp=target.grasp)
+        if got.on_robot and approach:
+            return PreviewVerdict(taken=False, reason=(
+                "the reach would refuse it before moving: "
+                + on_robot_reason(seq, got.on_robot).split(": ", 1)[1]), **common)
         if self._feasibility is None:
             return PreviewVerdict(taken=True, reason="taken (no feasibility check configured)",
                                   **common)
         t0 = time.perf_counter()
         result = self._feasibility.check(
             scratch_context(self._feasibility_scratch, context), q_full, pre,
-            n if approach else None, palm_x, contact_point=p if approach else None,
-            target_bodies=self._bodies_at(context, pc, p))
+            n if approach else None, got.palm_x, contact_point=p if approach else None,
+            target_bodies=got.touch)
         reason = "the reach would take it" if result.feasible else (
             f"the reach would refuse it before moving: {result.reason}")
         return PreviewVerdict(taken=bool(result.feasible), reason=reason, checked=True,
                               seconds=time.perf_counter() - t0, **common)
-
-    def _bodies_at(self, context, pc, p_pelvis: np.ndarray) -> tuple:
-        """The bodies within touch_radius of the goal point (and the nearest one): the surfaces
-        the touching hand may come near, as the reach's intake finds them."""
-        if not self._query_port.HasValue(context):
-            return ()
-        p_W = self._base.CalcPoseInWorld(pc) @ p_pelvis
-        query = self._query_port.Eval(context)
-        hits = [h for h in query.ComputeSignedDistanceToPoint(p_W, max(self._touch_radius, NEAR))
-                if self._geometry_body.get(h.id_G) not in self._robot_bodies]
-        if not hits or min(h.distance for h in hits) > NEAR:
-            return ()
-        nearest = self._geometry_body[min(hits, key=lambda h: h.distance).id_G]
-        near = {self._geometry_body[h.id_G] for h in hits if h.distance <= self._touch_radius}
-        return tuple(sorted(near | {nearest}))
