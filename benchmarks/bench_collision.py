@@ -40,12 +40,9 @@ from benchmarks.diffik_approach import DiffIkSetup, build_diffik_approach  # noq
 from benchmarks.reach_rig import Rig, reach_config  # noqa: E402
 from benchmarks.report import print_header, print_table, progress  # noqa: E402
 from diagram.config import Config, ReachConfig  # noqa: E402
+from diagram.reach.collision_terms import ARM_BODIES, HAND_PARTS  # noqa: E402
+from diagram.reach.intake import TOUCH_RADIUS  # noqa: E402
 from diagram.systems.feasibility import PregraspFeasibility  # noqa: E402
-from diagram.systems.jacobian_transpose import (  # noqa: E402
-    ARM_BODIES,
-    HAND_PARTS,
-    TOUCH_RADIUS,
-)
 from models import geometry as g  # noqa: E402
 
 DURATION = 12.0

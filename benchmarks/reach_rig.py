@@ -1,16 +1,18 @@
 """The reach rig shared by bench_reach and tests/test_jacobian_transpose.py: the robot in the
-cabin with the transform store and the JacobianTransposeIntegrator, the goal fixed on the
-integrator's input, and the reach target set."""
+cabin with the transform store and the JacobianTransposeIntegrator (diagram/reach/), the goal
+fixed on the integrator's input, and the reach target set."""
 
 from __future__ import annotations
 
 import numpy as np
+from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.analysis import Simulator
 
 from diagram.build import build_diagram
 from diagram.config import Config
+from diagram.contact_forces import contacts_between
+from diagram.reach.collision_terms import ARM_BODIES
 from diagram.scene import add_scene, start_positions
-from diagram.systems.jacobian_transpose import ARM_BODIES
 from diagram.systems.joint_command import JointCommandMux
 from diagram.types import ApproachTarget, Header, ReachStatus
 
@@ -86,31 +88,18 @@ class Rig:
         """Total contact force (N) between the right arm and ``body``."""
         plant = self.built.plant
         results = plant.get_contact_results_output_port().Eval(self.pc)
-        other = plant.GetBodyByName(body).index()
-        arm = {plant.GetBodyByName(n).index() for n in
-               ("r_hand_link", "r_wrist", "r_larm", "r_uarm")}
-        total = 0.0
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            pair = {info.bodyA_index(), info.bodyB_index()}
-            if other in pair and pair & arm:
-                total += float(np.linalg.norm(info.contact_force()))
-        return total
+        other = int(plant.GetBodyByName(body).index())
+        arm = [plant.GetBodyByName(n).index() for n in
+               ("r_hand_link", "r_wrist", "r_larm", "r_uarm")]
+        return sum(c.force for c in contacts_between(results, arm) if c.other == other)
 
     def arm_contacts(self) -> list[tuple[str, str, float, float]]:
         """(arm body, other body, penetration depth m, |force| N) of every contact between an
         arm body and a body that is not the robot's."""
         plant = self.built.plant
-        robot = self.built.scene.robot
         results = plant.get_contact_results_output_port().Eval(self.pc)
-        arm = {plant.GetBodyByName(n).index() for n in ARM_BODIES}
-        out = []
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            a, b = plant.get_body(info.bodyA_index()), plant.get_body(info.bodyB_index())
-            if b.index() in arm:
-                a, b = b, a
-            if a.index() in arm and b.model_instance() != robot:
-                out.append((a.name(), b.name(), float(info.point_pair().depth),
-                            float(np.linalg.norm(info.contact_force()))))
-        return out
+        arm = [plant.GetBodyByName(n).index() for n in ARM_BODIES]
+        return [(plant.get_body(BodyIndex(c.body)).name(),
+                 plant.get_body(BodyIndex(c.other)).name(), c.depth, c.force)
+                for c in contacts_between(results, arm,
+                                          plant.GetBodyIndices(self.built.scene.robot))]
