@@ -31,8 +31,9 @@ def bare():
 # `make test` runs on two xdist workers. In file order some of the slowest files (the
 # running example's browser tests, the operator scenarios) came late, and one worker ran them
 # alone while the other idled. tests/durations.json holds each test's last measured duration; the suite
-# runs its files longest first, so the two workers finish together. `make test
-# PYTEST_ARGS=--record-durations` measures it again (a test it does not know counts as 1 s).
+# runs its files longest first, so the two workers finish together.
+# `make test PYTEST_ARGS=--record-durations` measures it again (a test it does not know
+# counts as 1 s).
 
 DURATIONS = Path(__file__).with_name("durations.json")
 _UNKNOWN = 1.0      # s, where a test without a measured duration is placed
