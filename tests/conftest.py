@@ -30,8 +30,8 @@ def bare():
 # ------------------------------------------------------------------ the order of the suite
 # `make test` runs on two xdist workers. In file order some of the slowest files (the
 # running example's browser tests, the operator scenarios) came late, and one worker ran them
-# alone while the other idled. tests/durations.json holds each test's last measured duration; the suite
-# runs its files longest first, so the two workers finish together.
+# alone while the other idled. tests/durations.json holds each test's last measured
+# duration; the suite runs its files longest first, so the two workers finish together.
 # `make test PYTEST_ARGS=--record-durations` measures it again (a test it does not know
 # counts as 1 s).
 
