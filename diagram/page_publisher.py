@@ -1,9 +1,12 @@
 """The bridge from the diagram to the pick page: a LeafSystem whose periodic publish reads its
-input ports and hands the page server what the page shows (``page_status`` says what that is)."""
+input ports and hands the page server what the page shows (``page_status`` says what that is),
+and the hover probe that answers "what would a click here pick" from the selector's own kept
+clouds (``HoverProbe``)."""
 
 from __future__ import annotations
 
 import collections
+import math
 import time
 from collections.abc import Mapping
 
@@ -11,13 +14,17 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from diagram.config import STAMP_TOLERANCE
+from diagram.systems.click_selector import robust_pick
 from diagram.systems.transform_store import TransformError
+from diagram.types import Click
 
 CAMERA_FRAME = "left_camera_optical_frame"
 BASE_FRAME = "pelvis"
 RATE_WINDOW = 2.0     # wall seconds over which the page's achieved rates are measured
 OUTCOMES_KEPT = 16    # the goal outcomes of the last picks, for the page's markers
 PUBLISH_PERIOD = 0.05  # s of simulated time between publishes
+POSES_KEPT = 200      # camera poses of recent frames, by stamp (for the probe)
 
 # Input ports by name: the system and the output port they come from (BuiltDiagram.systems).
 SOURCES = {
@@ -116,6 +123,94 @@ def arm_of(rs, config) -> dict:
     arm["path"] = ({k: rs.path[k] for k in ("found", "waypoints", "seconds", "reason")}
                    if rs.path else None)
     return arm
+
+
+class HoverProbe:
+    """What a click at (u, v) on the image stamped ``stamp`` would pick: ``robust_pick`` (the
+    selector's function and settings) in the selector's kept cloud of that stamp, the point and
+    normal also in pelvis. Fed from the simulation thread (``add``, ``set_clouds``), asked from
+    the server's (``probe``): it reads and swaps immutable snapshots only."""
+
+    def __init__(self, selector_config, block_size: int, standoff: float) -> None:
+        self._config, self._block_size, self._standoff = selector_config, block_size, standoff
+        self._clouds = None                  # the selector's kept clouds (immutable)
+        self._poses: tuple = ()              # ((stamp, X_WC, X_pelvis_camera), ...)
+        self._restored: tuple | None = None  # (stamp, OrganizedCloud): the last probed
+
+    def set_clouds(self, clouds) -> None:
+        if not (hasattr(clouds, "find") and hasattr(clouds, "clouds")):
+            raise TypeError(f"clouds must be the selector's kept clouds (find, clouds), got "
+                            f"{type(clouds).__name__}")
+        self._clouds = clouds
+
+    def add(self, stamp: float, clouds, X_WC, X_pelvis_camera) -> list | None:
+        """Files the camera's poses (RigidTransform or 4x4) of the frame stamped ``stamp`` and
+        the kept clouds (None: unchanged); returns X_WC row-major 3x4 (the page's) or None."""
+        X_W, X_P = _pose_matrix("X_WC", X_WC), _pose_matrix("X_pelvis_camera", X_pelvis_camera)
+        if clouds is not None:
+            self.set_clouds(clouds)
+        horizon = stamp - self._config.history - STAMP_TOLERANCE
+        self._poses = tuple(p for p in self._poses[-POSES_KEPT:] if p[0] >= horizon
+                            and abs(p[0] - stamp) > STAMP_TOLERANCE) + ((stamp, X_W, X_P),)
+        return None if X_W is None else [float(f"{x:.6g}") for x in X_W[:3].ravel()]
+
+    def probe(self, u: float, v: float, stamp: float) -> dict:
+        """The answer of GET /api/probe; ``available`` False (with a reason) for a stamp not
+        kept; ValueError for a pixel outside the image."""
+        kept, restored = self._clouds, self._restored
+        stamps = [c.stamp for c in kept.clouds] if kept is not None else []
+        if restored is not None and abs(restored[0] - stamp) <= STAMP_TOLERANCE:
+            cloud = restored[1]
+        else:
+            cloud = kept.find(stamp) if kept is not None else None
+            if cloud is not None:
+                self._restored = (cloud.header.stamp, cloud)
+        if cloud is None:  # an answer, not an error: the page may ask about any frame it shows
+            reason = ("no stereo cloud is kept for probing yet" if not stamps else
+                      f"no cloud stamped {stamp!r} is kept by the selector: the {len(stamps)} "
+                      f"kept cover [{stamps[0]!r}, {stamps[-1]!r}] s")
+            return {"u": u, "v": v, "stamp": stamp, "available": False, "accepted": False,
+                    "reason": reason}
+        w, h = cloud.width, cloud.height
+        if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+            raise ValueError(f"pixel (u={u!r}, v={v!r}) is outside the {w}x{h} image: u must "
+                             f"be in [-0.5, {w - 0.5}), v in [-0.5, {h - 0.5})")
+        result = robust_pick(cloud, Click(u, v, image_stamp=stamp, source="probe"),
+                             self._config, self._block_size)
+        at, X_WC, X_PC = min(self._poses, key=lambda p: abs(p[0] - cloud.header.stamp),
+                             default=(math.inf, None, None))
+        if abs(at - cloud.header.stamp) > STAMP_TOLERANCE:
+            X_WC = X_PC = None
+        iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
+        out: dict = {"u": u, "v": v, "stamp": cloud.header.stamp, "available": True,
+                     "pixel": [iu, iv], "stereo_here": bool(np.isfinite(cloud.xyz[iv, iu, 2])),
+                     "accepted": result.accepted, "reason": result.reason,
+                     "frame": cloud.header.frame_id, "point": None, "depth": None,
+                     "uncertainty": result.uncertainty, "support": result.support,
+                     "normal": None, "normal_source": result.normal_source,
+                     "normal_sigma_deg": result.normal_sigma_deg, "standoff": self._standoff,
+                     "pelvis_frame": BASE_FRAME, "point_pelvis": None, "normal_pelvis": None,
+                     "X_WC": X_WC, "X_pelvis_camera": X_PC}
+        if result.accepted:
+            p = np.asarray(result.point.point, dtype=float)
+            n = np.asarray(result.normal, dtype=float)
+            out.update(point=p, depth=float(p[2]), normal=n / np.linalg.norm(n))
+            if X_PC is not None:
+                out["point_pelvis"] = X_PC[:3, :3] @ p + X_PC[:3, 3]
+                out["normal_pelvis"] = X_PC[:3, :3] @ out["normal"]
+        return out
+
+
+def _pose_matrix(name: str, X) -> np.ndarray | None:
+    """A 4x4 float copy of a RigidTransform (or 4x4 array), or None."""
+    if X is None:
+        return None
+    as_matrix = getattr(X, "GetAsMatrix4", None)
+    matrix = np.array(as_matrix() if callable(as_matrix) else X, dtype=float)
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        raise ValueError(f"{name} must be a RigidTransform or a finite 4x4 array, got shape "
+                         f"{matrix.shape}")
+    return matrix
 
 
 def port_values(built, context) -> dict:

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from diagram.pick_server import LONG_POLL_WAIT, allowed_hosts
+from diagram.pick_server import allowed_hosts
 from tests.web.rig import (
     CHROMIUM,
     CHROMIUM_ARGS,
@@ -167,27 +167,18 @@ def test_the_hosts_allowed_for_a_bind_address():
 
 
 @pytest.mark.timeout(30)
-def test_frame_after_a_stamp_waits_for_a_new_frame(server, sim, background):
+def test_a_script_polls_the_frame_with_its_etag(server, sim):
+    """Scripts poll GET /api/frame with If-None-Match (the page has the push; no long poll)."""
     sim.step()
     first = request(server, "GET", "/api/frame")
-    stamp = float(first.headers["x-stamp"])
-    assert request(server, "GET", f"/api/frame?after={stamp - 0.1!r}").status == 200  # at once
-    waiting = background.submit(request, server, "GET", f"/api/frame?after={stamp!r}")
-    deadline = time.monotonic() + 10
-    while server.long_polls_waiting == 0 and time.monotonic() < deadline:
-        assert not waiting.done()
-    assert server.long_polls_waiting == 1
-    sim.step()  # publishes the next frame: the waiting request is answered with it
-    reply = waiting.result(timeout=10)
-    assert reply.status == 200 and float(reply.headers["x-stamp"]) == sim.time > stamp
-    assert reply.headers["etag"] != first.headers["etag"]
-    t0 = time.monotonic()  # nothing new within LONG_POLL_WAIT: 204 with the latest stamp
-    idle = request(server, "GET", f"/api/frame?after={sim.time!r}")
-    assert idle.status == 204 and idle.body == b"" and float(idle.headers["x-stamp"]) == sim.time
-    assert time.monotonic() - t0 >= LONG_POLL_WAIT - 0.05
-    for bad in ("x", "nan", "inf", "1&after=2"):
-        assert_json_error(request(server, "GET", f"/api/frame?after={bad}"), 400,
-                          mentions="must be one finite stamp")
+    etag = {"If-None-Match": first.headers["etag"]}
+    same = request(server, "GET", "/api/frame", headers=etag)
+    assert same.status == 304 and same.body == b"" and same.headers["etag"] == etag[
+        "If-None-Match"]
+    sim.step()  # publishes the next frame
+    newer = request(server, "GET", "/api/frame", headers=etag)
+    assert newer.status == 200 and float(newer.headers["x-stamp"]) == sim.time
+    assert newer.headers["etag"] != first.headers["etag"]
 
 
 # ---- another web site in the same browser ----------------------------------------------------

@@ -38,7 +38,7 @@ def test_two_hundred_trickling_sockets_are_all_closed_at_the_header_timeout(queu
                 sock.sendall(b"GET /api/status HTTP/1.1\r\nX-Trickle: ")
             while len(closed) < n:
                 web = server._web
-                conns = list(web._http._connections)
+                conns = list(web.http._connections)
                 most_open = max(most_open, len(conns))
                 most_buffered = max(most_buffered, max(
                     (c.stream._read_buffer_size for c in conns if c.stream), default=0))
@@ -136,7 +136,7 @@ def test_fifty_viewers_get_each_frame_encoded_once_and_a_slow_one_only_the_newes
             received = [await next_frame(ws) for ws in viewers]
             assert {h["stamp"] for h, _ in received} == {0.1 * k}
             assert len({data for _, data in received}) == 1   # one encoding, sent to all
-            assert received[0][0]["content_type"] == "image/png"
+            assert received[0][0]["content_type"] == "image/jpeg"
             for ws in viewers:
                 ws.write_message(json.dumps({"ack": "cloud"}))
             if k == 1:
