@@ -405,14 +405,15 @@ class _Xvfb:
             self.proc.wait(timeout=10)
 
 
-def _case_in_subprocess(case: dict, display: str | None) -> dict:
+def _case_in_subprocess(case: dict, display: str | None, cwd: str | None = None) -> dict:
+    """One live case in a new process, of this checkout or of the one at ``cwd``."""
     env = dict(os.environ)
     env.pop("DISPLAY", None)
     if case["renderer"] == "gl":
         env["DISPLAY"] = display
     out = subprocess.run([sys.executable, "-m", "benchmarks.bench_realtime", "--case",
                           json.dumps(case)], env=env, capture_output=True, text=True,
-                         timeout=600)
+                         timeout=1200, cwd=cwd)
     if out.returncode != 0:
         raise RuntimeError(f"case {case} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -527,6 +528,33 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
 TARGET_HZ = {"vtk": 5.0, "gl": 8.0}
 
 
+def compare_table(against: str, seconds: float, repeats: int) -> None:
+    """The page's costs, vtk with the arm moving and the page open, in the checkout at
+    ``against`` ("before") and in this one ("after"), alternating, ``repeats`` times each: on
+    a machine whose load changes, before and after then see the same load."""
+    rows = []
+    for i in range(repeats):
+        for label, cwd in (("before", against), ("after", None)):
+            case = {"renderer": "vtk", "moving": True, "page": True, "seconds": seconds}
+            progress(f"compare {label} {i + 1}/{repeats}: {case}")
+            r = _case_in_subprocess(case, None, cwd=cwd)
+            b, per_wall = r["browser_parts"], r["sim_s"] / r["wall_s"]
+            rows.append([label, f"{i + 1}", f"{r['rtf']:.2f}", f"{r['frames'] / r['sim_s']:.1f}",
+                         f"{r['cpu']['page'] * 1000:.0f}", f"{b['renderer'] * 1000:.0f}",
+                         f"{b['gpu'] * 1000:.0f}", f"{sum(b.values()) * 1000:.0f}",
+                         f"{r['cpu']['page'] * per_wall * 1000:.0f}",
+                         f"{b['renderer'] * per_wall * 1000:.0f}"])
+    print_table(
+        f"Table 0. The page's CPU before ({against}) and after (this checkout), same run: vtk, "
+        f"arm moving, page open, 1024x544, {seconds:g} simulated s per row",
+        ["tree", "run", "RTF", "stereo Hz", "page ms/s", "renderer ms/s", "gpu ms/s",
+         "browser ms/s", "page ms/wall s", "renderer ms/wall s"], rows, left=2, notes=[
+            "ms/s = CPU ms per simulated second (the target's unit); ms/wall s = the same per "
+            "wall second (RTF below 1 multiplies per-simulated-second costs that run by the "
+            "wall clock: the status push, the 3-D view's redraws); page = the PickServer's "
+            "threads + the publisher; renderer = Chromium's page renderer process."])
+
+
 def _budget_row(r: dict) -> list[str]:
     """Table 1b's row for one live case."""
     c = {g: v * 1000 for g, v in r["cpu"].items()}
@@ -618,6 +646,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stereo", action="append", default=[], metavar="FIELD=VALUE",
                         help="a StereoConfig override for the live cases, the value as JSON "
                              "(e.g. --stereo coarse_to_fine=true); repeatable")
+    parser.add_argument("--against", default=None, metavar="DIR",
+                        help="only the page's costs, before (a checkout at DIR) and after "
+                             "(this one), alternating")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per tree with --against")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.case is not None:                        # one live case, in this process
@@ -640,6 +672,10 @@ def main(argv: list[str] | None = None) -> int:
             stereo[name] = json.loads(value)
         except json.JSONDecodeError:
             stereo[name] = value                      # a bare string, e.g. mode=sgbm
+    if args.against is not None:
+        print_header("pickreach: the page's CPU, before and after")
+        compare_table(args.against, args.seconds, args.repeats)
+        return 0
     renderers = ("vtk",) if args.quick else tuple(args.renderers.split(","))
     have_browser = os.path.exists(CHROMIUM)
     pages = (False,) if args.no_page or not have_browser else \

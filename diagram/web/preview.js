@@ -201,7 +201,7 @@ export function checkPreview(status) {
   const verdict = status.preview_verdict;
   const resolved = preview.resolved;
   if (resolved && resolved.preview && verdict && verdict.seq === resolved.preview_seq
-      && preview.verdict !== verdict) {
+      && JSON.stringify(preview.verdict) !== JSON.stringify(verdict)) {  // each status is new
     preview.verdict = verdict;
     if (preview.probe && verdict.goal_pelvis) {
       preview.probe.point_pelvis = verdict.goal_pelvis;

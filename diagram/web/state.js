@@ -16,6 +16,16 @@ export const ACK_FADE_MS = 4000;      // a command's acknowledgement fades after
 
 export const $ = (id) => document.getElementById(id);
 
+// Text and data attributes written only when they change: each write makes the browser lay
+// out and paint again, and most of a status pushed is what the page shows already.
+export function setText(el, text) {
+  if (el.textContent !== text) el.textContent = text;
+}
+
+export function setData(el, key, value) {
+  if (el.dataset[key] !== value) el.dataset[key] = value;
+}
+
 export const state = {
   displayedStamp: null,   // stamp of the cloud image on screen
   displayedSize: null,    // its [width, height] in pixels

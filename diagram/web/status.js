@@ -1,7 +1,9 @@
 // The arm as a status: its state in a word, the phase in words, what an operator reads (the
 // goal it holds, a refused goal's reason, error, force, hand), a plot of the hand error, and
 // the internals behind "details".
-import { $, PLOT_SECONDS, degrees, mm, seconds, state, vectorOf, xyzOf, xyzText } from "./state.js";
+import {
+  $, PLOT_SECONDS, degrees, mm, seconds, setData, setText, state, vectorOf, xyzOf, xyzText,
+} from "./state.js";
 import { setConnection } from "./api.js";
 import { checkPreview, recordPick, showGoalOutcomes } from "./preview.js";
 
@@ -104,7 +106,7 @@ function armState(arm, phase, blocked) {
 function showGoal(status, arm) {
   const goal = vectorOf(status.goal);
   if (!goal) {
-    $("arm-goal").textContent = "goal: none yet";
+    setText($("arm-goal"), "goal: none yet");
     return;
   }
   const since = Number.isFinite(arm.goal_time) && Number.isFinite(status.sim_time)
@@ -113,12 +115,12 @@ function showGoal(status, arm) {
   const camera = vectorOf(status.goal_camera);
   const cameraFrame = status.goal_camera_frame || "left_camera_optical_frame";
   const width = Math.max(base.length, cameraFrame.length) + 1;
-  $("arm-goal").textContent = [
+  setText($("arm-goal"), [
     `goal #${arm.goal_seq ?? "?"}: ${since}`,
     `  ${(base + ":").padEnd(width)} ${xyzText(goal)}`,
     `  ${(cameraFrame + ":").padEnd(width)} ${camera ? xyzText(camera) : "?"}`
       + (Number.isFinite(status.goal_stamp) ? ` at stamp ${seconds(status.goal_stamp)}` : ""),
-  ].join("\n");
+  ].join("\n"));
 }
 
 // Hand error against simulated time, the arrival tolerance dashed, the goal's time marked.
@@ -189,16 +191,16 @@ function showRates(status) {
   const hz = Number.isFinite(rates.stereo_hz) ? rates.stereo_hz.toFixed(1) : "?";
   const rtf = Number.isFinite(rates.realtime_factor) ? rates.realtime_factor.toFixed(2) : "?";
   const el = $("rates");
-  el.textContent = `stereo ${hz} Hz · realtime ${rtf}×`;
-  el.dataset.slow = String(Number.isFinite(rates.realtime_factor) && rates.realtime_factor < 0.8);
+  setText(el, `stereo ${hz} Hz · realtime ${rtf}×`);
+  setData(el, "slow", String(Number.isFinite(rates.realtime_factor) && rates.realtime_factor < 0.8));
 }
 
 // The hand: open, closing, grasped (both fingers on the object) or missed, with why.
 function showHand(hand) {
   const el = $("hand-state");
   if (!hand || typeof hand !== "object") {
-    el.dataset.state = "";
-    el.textContent = "hand: ?";
+    setData(el, "state", "");
+    setText(el, "hand: ?");
     return;
   }
   const forces = Array.isArray(hand.finger_forces)
@@ -207,8 +209,8 @@ function showHand(hand) {
   if (hand.state === "grasped") text += ` — both fingers on the object (${forces})`;
   else if (hand.state === "closing") text += ` — fingers at ${Number(hand.angle).toFixed(2)} rad (${forces})`;
   else if (hand.state === "missed") text += ` — ${hand.reason || "no reason given"}`;
-  el.dataset.state = hand.state;
-  el.textContent = text;
+  setData(el, "state", hand.state);
+  setText(el, text);
 }
 
 // Error and force, the two numbers an operator watches while the arm moves.
@@ -218,7 +220,7 @@ function showMeasures(status, arm) {
     parts.push(`contact force ${arm.contact_force.toFixed(1)} N`);
   }
   if (Number.isFinite(arm.goal_min_clearance)) parts.push(`clearance ${mm(arm.goal_min_clearance)} mm`);
-  $("arm-measures").textContent = parts.join(" · ");
+  setText($("arm-measures"), parts.join(" · "));
 }
 
 function showArm(status) {
@@ -227,33 +229,34 @@ function showArm(status) {
   const [phase, words] = describePhase(arm, status);
   const blocked = mode === "blocked" || phase === "blocked";
   const word = armState(arm, phase, blocked);
-  $("arm-state").dataset.state = word;
-  $("arm-state").textContent = word;
+  setData($("arm-state"), "state", word);
+  setText($("arm-state"), word);
   showGoal(status, arm);
   showHand(status.hand);
   showMeasures(status, arm);
   drawErrorPlot(status, arm);
   showRates(status);
   const phaseEl = $("arm-phase");
-  phaseEl.dataset.phase = blocked ? "blocked" : phase;
-  phaseEl.textContent = words;
-  $("arm-mode").dataset.mode = mode;
-  $("arm-mode").textContent = `mode: ${mode || "?"}`;
+  setData(phaseEl, "phase", blocked ? "blocked" : phase);
+  setText(phaseEl, words);
+  setData($("arm-mode"), "mode", mode);
+  setText($("arm-mode"), `mode: ${mode || "?"}`);
   // A block's reason is in the phase line, in red; a refused goal message here, in red, with
   // its number (the goal held is the one the goal line names).
   const reason = $("arm-reason");
   const text = typeof arm.reason === "string" ? arm.reason.trim() : "";
   const refused = arm.rejected === true || (Number(arm.refused_seq) > 0 && arm.refused_reason
     && arm.refused_reason === text);
-  reason.hidden = text === "" || blocked;
-  reason.dataset.mode = mode;
-  reason.dataset.rejected = refused ? "true" : "false";
-  reason.textContent = refused && Number(arm.refused_seq) > 0 && arm.refused_seq !== arm.goal_seq
-    ? `goal #${arm.refused_seq} refused: ${text}` : text;
+  if (reason.hidden !== (text === "" || blocked)) reason.hidden = text === "" || blocked;
+  setData(reason, "mode", mode);
+  setData(reason, "rejected", refused ? "true" : "false");
+  setText(reason, refused && Number(arm.refused_seq) > 0 && arm.refused_seq !== arm.goal_seq
+    ? `goal #${arm.refused_seq} refused: ${text}` : text);
 
   const facts = approachFacts(arm);
   const list = $("arm-approach");
-  list.replaceChildren(...facts.flatMap(([key, label, value]) => {
+  const factsKey = JSON.stringify(facts);
+  if (list.dataset.facts !== factsKey) list.replaceChildren(...facts.flatMap(([key, label, value]) => {
     const dt = document.createElement("dt");
     dt.textContent = label;
     const dd = document.createElement("dd");
@@ -261,7 +264,8 @@ function showArm(status) {
     dd.textContent = value;
     return [dt, dd];
   }));
-  list.hidden = facts.length === 0;
+  list.dataset.facts = factsKey;
+  if (list.hidden !== (facts.length === 0)) list.hidden = facts.length === 0;
 
   const lines = [];
   const goalXyz = xyzOf(status.goal);
@@ -280,7 +284,7 @@ function showArm(status) {
     if (ARM_SHOWN.has(key)) continue;
     lines.push(`${key}: ${typeof value === "object" ? JSON.stringify(value) : value}`);
   }
-  $("arm-status").textContent = lines.join("\n");
+  setText($("arm-status"), lines.join("\n"));
 }
 
 // Each status pushed (or fetched after the push was lost).

@@ -249,6 +249,16 @@ function viewRenderer(pane) {
   return renderer;
 }
 
+// Meshcat replaces the stereo cloud's object at every publish and disposes the old one's
+// material; three.js then deletes that material's shader program and compiles the same
+// program again for the next cloud (getProgramInfoLog was the page's costliest JavaScript in
+// a CPU profile, and the compile is the GPU process's). A points material is not disposed
+// here, so its program stays compiled: the renderer's record of the material is a WeakMap
+// entry, collected with it; the geometry (the cloud's buffers) is still disposed.
+function keepPointsPrograms() {
+  MeshCat.THREE.PointsMaterial.prototype.dispose = function keepProgram() {};
+}
+
 function startViewer() {
   const pane = $("meshcat-pane");
   throttleAnimationFrames(VIEW_FPS);
@@ -256,6 +266,7 @@ function startViewer() {
     note3d("The Meshcat script loaded but defines no MeshCat.Viewer.");
     return;
   }
+  keepPointsPrograms();
   try {
     state.viewer = new MeshCat.Viewer(pane, true, viewRenderer(pane));
   } catch (error) {
