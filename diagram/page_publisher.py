@@ -213,6 +213,23 @@ def _pose_matrix(name: str, X) -> np.ndarray | None:
     return matrix
 
 
+def jsonable(value: object, _depth: int = 0) -> object:
+    """A JSON-safe deep copy: numpy scalars and arrays become numbers and lists, non-finite
+    floats become null, objects with ``to_dict`` are expanded, anything else becomes its str."""
+    if _depth > 32 or value is None or isinstance(value, (bool, str, int)):
+        return value if _depth <= 32 else str(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (np.generic, np.ndarray)):
+        return jsonable(value.tolist(), _depth + 1)
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v, _depth + 1) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v, _depth + 1) for v in value]
+    to_dict = getattr(value, "to_dict", None)
+    return jsonable(to_dict(), _depth + 1) if callable(to_dict) else str(value)
+
+
 def port_values(built, context) -> dict:
     """The SOURCES' values in a built diagram's root ``context`` (tests, the terminal)."""
     out = {}

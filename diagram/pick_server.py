@@ -34,7 +34,7 @@ from tornado.web import HTTPError
 
 from diagram.click_queue import ClickQueue
 from diagram.config import BLOCK_SIZE, STANDOFF, SelectorConfig, ServerConfig
-from diagram.page_publisher import HoverProbe
+from diagram.page_publisher import HoverProbe, jsonable
 from diagram.types import CLICK_MODES, OperatorCommand
 
 WEB_DIR = Path(__file__).resolve().parent / "web"  # the only folder files are served from
@@ -79,40 +79,32 @@ def parse_body(body: bytes, fields: Mapping[str, tuple]) -> dict:
         raise RequestError(400, f"body is not valid JSON: {error.msg} at line {error.lineno} "
                                 f"column {error.colno}; expected an object of {names}") from None
     except RecursionError:
-        raise RequestError(400, "body JSON is nested too deeply; expected a flat JSON "
-                                "object") from None
-    if not isinstance(data, dict):
+        raise RequestError(400, "body JSON is nested too deeply; expected a flat object") from None
+    if not isinstance(data, dict) or set(data) - set(fields):
         raise RequestError(400, f"body must be a JSON object of {names}; got a JSON "
-                                f"{_json_kind(data)}")
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise RequestError(400, f"unknown field {unknown[0]!r}; allowed fields are {names}")
+                                f"{_json_kind(data)}" if not isinstance(data, dict) else
+                           f"unknown field {sorted(set(data) - set(fields))[0]!r}; allowed "
+                           f"fields are {names}")
     out = {}
     for name, (kind, default) in fields.items():
-        value = data.get(name, default)
+        value = out[name] = data.get(name, default)
         what = NUMBER if kind is NUMBER else "true or false" if kind is bool else (
             f"one of {', '.join(kind)}")
         if name not in data and default is None:
             raise RequestError(400, f"missing field {name!r}: expected {what}" + (
                 " (u = column, v = row in image pixels, stamp = image stamp in s)"
                 if kind is NUMBER else ""))
+        if kind is NUMBER and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise RequestError(400, f"field {name!r} must be {what}, got a JSON "
+                                    f"{_json_kind(value)}")
         if kind is NUMBER:
-            try:
-                number = math.nan if isinstance(value, bool) else float(value)
-            except (TypeError, ValueError):
-                number = math.nan
-            except OverflowError:
-                number = math.inf
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise RequestError(400, f"field {name!r} must be {what}, got a JSON "
-                                        f"{_json_kind(value)}")
-            if not math.isfinite(number):
-                raise RequestError(400, f"field {name!r} must be {what}, got {number!r}")
-            value = number
-        elif not (isinstance(value, bool) if kind is bool else value in kind and
-                  isinstance(value, str)):
+            out[name] = float(value) if isinstance(value, float) or abs(value) < 1e308 else (
+                math.inf)  # an int too large for a float
+            if not math.isfinite(out[name]):
+                raise RequestError(400, f"field {name!r} must be {what}, got {out[name]!r}")
+        elif not (isinstance(value, bool) if kind is bool else isinstance(value, str)
+                  and value in kind):
             raise RequestError(400, f"field {name!r} must be {what}; got {value!r}"[:200])
-        out[name] = value
     return out
 
 
@@ -127,23 +119,6 @@ def _json_kind(value: object) -> str:
         return f"boolean ({json.dumps(value)})"
     return {type(None): "null", str: "string", list: "array", dict: "object"}.get(
         type(value), "number")
-
-
-def jsonable(value: object, _depth: int = 0) -> object:
-    """A JSON-safe deep copy: numpy scalars and arrays become numbers and lists, non-finite
-    floats become null, objects with ``to_dict`` are expanded, anything else becomes its str."""
-    if _depth > 32 or value is None or isinstance(value, (bool, str, int)):
-        return value if _depth <= 32 else str(value)
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, (np.generic, np.ndarray)):
-        return jsonable(value.tolist(), _depth + 1)
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v, _depth + 1) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v, _depth + 1) for v in value]
-    to_dict = getattr(value, "to_dict", None)
-    return jsonable(to_dict(), _depth + 1) if callable(to_dict) else str(value)
 
 
 def json_bytes(payload: object) -> bytes:

@@ -1,15 +1,7 @@
 """The PickServer's routes on Tornado, on its own IOLoop thread (diagram/pick_server.py holds
 what is served). Tornado bounds slow clients (``idle_connection_timeout`` for the headers,
 ``body_timeout``, ``max_header_size``, ``max_body_size``, WebSocket pings) and serves the files;
-here are the checks of who may ask, a bound on open connections, and the push.
-
-Who may ask (each refusal is JSON ``{"error": "..."}``, counted in ``refusals``): every request
-needs a ``Host`` that is an address the server was bound to (``allowed_hosts``; else 403: DNS
-rebinding); every ``/api/*`` call and the WebSocket the run's token (header ``X-Pickreach-Token``
-or query ``token``; else 403; the page and ``/static/*`` need none); every POST no ``Origin`` but
-the page's own (``null`` included) and no cross-site ``Sec-Fetch-Site`` (else 403), ``Content-Type:
-application/json`` (else 415) and a Content-Length up to 4096 bytes; the WebSocket's
-``check_origin`` takes only the page's origin.
+here are the checks of who may ask (``_Checked``), a bound on connections, and the push.
 
 Routes: ``/``, ``/static/<name>``; ``/api/stream`` (WebSocket) pushes ``frame`` (binary: a 4-byte
 length, a JSON header (kind, stamp, pose, content_type), the JPEG) and ``status`` (JSON) messages,
@@ -79,15 +71,16 @@ class WebServer:
     def _run(self) -> None:
         asyncio.set_event_loop(asyncio.new_event_loop())
         self.loop, pick = IOLoop.current(), self.pick
+        files = {"path": ps.WEB_DIR, "default_filename": "index.html"}
         # "/+": a client that joins "http://host:port/" and "/api/click" sends "//api/click".
         app = Application([(r"/+" + path, *rest) for path, *rest in (
-            (r"(?:index\.html)?", PageHandler),
-            (r"static/([A-Za-z0-9_-][A-Za-z0-9_.-]{0,99})", StaticHandler, {"path": ps.WEB_DIR}),
+            (r"()", StaticHandler, files), (r"(index\.html)", StaticHandler, files),
+            (r"static/([A-Za-z0-9_-][A-Za-z0-9_.-]{0,99})", StaticHandler, files),
             (r"api/stream", StreamHandler), (r"api/(frame|left|status|config|probe)", GetHandler),
             (r"api/(click|stop|undo|hand)", PostHandler))],
             default_handler_class=NotFoundHandler, web=self, pick=pick,
             websocket_max_message_size=4096, websocket_ping_interval=10.0,
-            websocket_ping_timeout=30.0, log_function=lambda handler: None)
+            log_function=lambda handler: None)
         self.http = _BoundedHTTPServer(
             app, idle_connection_timeout=pick.header_timeout, body_timeout=pick.body_timeout,
             max_header_size=MAX_HEADER_BYTES, max_body_size=MAX_BODY_BYTES,
@@ -104,15 +97,11 @@ class WebServer:
             self._thread.join(timeout=5.0)
         self.pool.shutdown(wait=False, cancel_futures=True)
 
-    async def _shutdown(self) -> None:
+    def _shutdown(self) -> None:
         self.http.stop()
         for viewer in list(self.viewers):
             viewer.close(1001, "the server stopped")
-        try:
-            await asyncio.wait_for(self.http.close_all_connections(), 2.0)
-        except asyncio.TimeoutError:
-            pass
-        self.loop.stop()
+        self.loop.add_callback(self.loop.stop)   # then close(all_fds) closes the connections
 
     def connections(self) -> dict[str, int]:
         return {"http": len(self.http._connections), "viewers": len(self.viewers)}
@@ -306,30 +295,19 @@ class NotFoundHandler(_Checked, RequestHandler):
 
     def prepare(self) -> None:
         super().prepare()
-        raise ps.RequestError(404, f"no resource at {self.request.path[:80]!r}; the API is /, "
-                                f"/static/<name>, /api/stream, /api/frame, /api/left, "
-                                f"/api/status, /api/config, /api/probe, /api/click, /api/stop, "
-                                f"/api/undo, /api/hand")
-
-
-class PageHandler(_Checked, RequestHandler):
-    api = False
-
-    def get(self) -> None:
-        # The page's URL carries the token: no Referer with it to Meshcat's or other servers.
-        self.set_header("Referrer-Policy", "no-referrer")
-        self.set_header("Content-Type", "text/html; charset=utf-8")
-        self.finish((ps.WEB_DIR / "index.html").read_bytes())
-
-    head = get
+        raise ps.RequestError(404, f"no resource at {self.request.path[:80]!r}; see the routes "
+                                   f"in diagram/web_handlers.py: /, /static/<name>, /api/...")
 
 
 class StaticHandler(_Checked, StaticFileHandler):
+    """The page and its files (``web/``); its URL carries the token: no Referer with it."""
+
     api = False
 
     def set_default_headers(self) -> None:
-        self.set_header("Cache-Control", "no-cache")
-        self.set_header("X-Content-Type-Options", "nosniff")
+        for name, value in (("Cache-Control", "no-cache"), ("X-Content-Type-Options", "nosniff"),
+                            ("Referrer-Policy", "no-referrer")):
+            self.set_header(name, value)
 
 
 class GetHandler(_Checked, RequestHandler):
@@ -346,16 +324,15 @@ class GetHandler(_Checked, RequestHandler):
             kind = "cloud image" if what == "frame" else "left camera image"
             raise ps.RequestError(503, f"no {kind} has been published yet", {"Retry-After": "1"})
         version, stamp, body, content_type, pose, _ = encoded
-        etag = f'"{self.pick._instance}-{slot.kind}-{version}"'
+        self.etag = f'"{self.pick._instance}-{slot.kind}-{version}"'   # a new stamp: a new one
         self.set_header("Content-Type", content_type)
         self.set_header("X-Stamp", repr(stamp))
-        self.set_header("Etag", etag)
         if pose is not None:  # the view: X_WC, row-major 3x4
             self.set_header("X-Camera-Pose", ",".join(f"{x:.6g}" for x in pose))
-        if etag in (self.request.headers.get("If-None-Match") or ""):
-            self.set_status(304)
-            body = None
-        self.finish(body)
+        self.finish(body)   # Tornado answers a matching If-None-Match with 304
+
+    def compute_etag(self) -> str | None:
+        return getattr(self, "etag", None)
 
     head = get
 

@@ -1,6 +1,6 @@
 // The server: the run's token on every call, the one WebSocket that pushes frames and status,
 // and what the header says about the connection.
-import { $, state } from "./state.js";
+import { $, setData, setText, state } from "./state.js";
 
 // The run's token, from the URL the server printed (http://127.0.0.1:7001/?token=...); every
 // /api/* call sends it as a header (the WebSocket, which cannot, in its query).
@@ -38,18 +38,20 @@ async function showRefusal(response) {
   el.textContent = TOKEN ? `refused by the server: ${message}`
     : "this page needs the run's token: open the URL the example printed "
       + "(http://…/?token=…)";
+  el.title = el.textContent;
 }
 
 export function setConnection(ok) {
   const el = $("connection");
   if (refusalShown) return;
   if (state.stopped) {      // the simulation died: say that, not "unreachable"
-    el.dataset.state = "stopped";
-    el.textContent = state.stopped;
+    setData(el, "state", "stopped");
+    setText(el, state.stopped);
+    el.title = state.stopped;  // the header may cut it
     return;
   }
-  el.dataset.state = ok ? "ok" : "lost";
-  el.textContent = ok ? "connected" : "server unreachable, retrying…";
+  setData(el, "state", ok ? "ok" : "lost");
+  setText(el, ok ? "connected" : "server unreachable, retrying…");
 }
 
 export async function fetchConfig() {
