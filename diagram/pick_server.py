@@ -284,7 +284,7 @@ class PickServer:
 
     @property
     def serving(self) -> bool:
-        return self._web is not None and self._web.alive
+        return self._web is not None and self._web._thread.is_alive()
 
     @property
     def connections(self) -> dict[str, int]:

@@ -49,10 +49,9 @@ class WebServer:
     def __init__(self, pick: ps.PickServer) -> None:
         self.pick, self._sockets = pick, bind_sockets(pick._port, pick.host or None)
         self.port = int(self._sockets[0].getsockname()[1])
-        self.loop: IOLoop | None = None
+        self.loop = IOLoop(make_current=False)   # runs on the thread; callbacks from any
         self._thread = threading.Thread(target=self._run, name=f"PickServer:{self.port}",
                                         daemon=True)
-        self._started = threading.Event()
         self.viewers: set[StreamHandler] = set()
         self.pool = ThreadPoolExecutor(32, "PickServer")  # encodes, probes, waits on answers
         self.probes = 0                                   # being computed now
@@ -60,17 +59,12 @@ class WebServer:
         self.status = (0, "")                             # (version, message), newest pushed
         self._encoding, self._status_at, self._status_timer = False, -math.inf, None
 
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
-    def start(self) -> None:
+    def start(self) -> None:   # the sockets listen already: clients wait in their backlog
         self._thread.start()
-        self._started.wait(10.0)
 
     def _run(self) -> None:
-        asyncio.set_event_loop(asyncio.new_event_loop())
-        self.loop, pick = IOLoop.current(), self.pick
+        asyncio.set_event_loop(self.loop.asyncio_loop)
+        pick = self.pick
         files = {"path": ps.WEB_DIR, "default_filename": "index.html"}
         # "/+": a client that joins "http://host:port/" and "/api/click" sends "//api/click".
         app = Application([(r"/+" + path, *rest) for path, *rest in (
@@ -87,12 +81,11 @@ class WebServer:
             max_buffer_size=4 * MAX_BODY_BYTES)
         self.http.max_connections = pick.max_connections
         self.http.add_sockets(self._sockets)
-        self._started.set()
         self.loop.start()
         self.loop.close(all_fds=True)
 
     def stop(self) -> None:
-        if self.loop is not None and self.alive:
+        if self._thread.is_alive():
             self.loop.add_callback(self._shutdown)
             self._thread.join(timeout=5.0)
         self.pool.shutdown(wait=False, cancel_futures=True)
@@ -114,8 +107,7 @@ class WebServer:
 
     def wake(self, what: str) -> None:
         """From any thread: a new frame or status was published."""
-        if self.loop is not None:
-            self.loop.add_callback(self._push_frames if what == "frame" else self._push_status)
+        self.loop.add_callback(self._push_frames if what == "frame" else self._push_status)
 
     async def _push_frames(self) -> None:
         """Encodes the newest image of each kind a viewer wants, once, and offers it to all."""

@@ -230,6 +230,9 @@ def test_browser_says_the_simulation_stopped_then_that_pickreach_was_restarted(q
     server.publish_stopped("the simulation stopped at t=0.30 s: RuntimeError: injected")
     expect(connection).to_have_attribute("data-state", "stopped")
     expect(connection).to_have_text(re.compile("the simulation stopped at t=0.30 s"))
+    SCREENSHOT_DIR.mkdir(parents=True, exist_ok=True)
+    page.set_viewport_size({"width": 1280, "height": 720})
+    page.screenshot(path=str(SCREENSHOT_DIR / "stopped.png"))
     port = server.port
     server.stop()
     page.wait_for_function("() => window.pickreach.state.statusFailures > 1")
@@ -247,7 +250,7 @@ def test_browser_says_the_simulation_stopped_then_that_pickreach_was_restarted(q
 
 
 def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refused_goal(
-        browser, tmp_path):
+        browser):
     """The real example at 1280x720, wheel mode: the preview is the fitted grasp with the
     reach's verdict, and Execute sends it; a target the reach would refuse previews with
     Execute off and the reason; executed anyway (no preview), the pick is accepted and its
@@ -290,7 +293,7 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
         expect(text).to_contain_text("torus fit: the grasp point")
         expect(text).to_contain_text("the reach would take it")
         expect(execute).to_be_enabled()
-        page.screenshot(path=str(tmp_path / "wheel_preview.png"))
+        page.screenshot(path=str(SCREENSHOT_DIR / "wheel_preview.png"))
         resolved = page.evaluate("() => window.pickreach.state.preview.resolved")
         with page.expect_response(lambda r: r.url.endswith("/api/click")
                                   and not (r.request.post_data_json or {}).get("preview")
@@ -310,7 +313,7 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
         expect(text).to_contain_text("Execute is off: the reach would refuse it before moving")
         expect(panel).to_have_attribute("data-verdict", "refused")
         expect(execute).to_be_disabled()
-        page.screenshot(path=str(tmp_path / "refused_preview.png"))
+        page.screenshot(path=str(SCREENSHOT_DIR / "refused_preview.png"))
         page.keyboard.press("Enter")                              # does nothing
         page.keyboard.press("Escape")
         page.locator("#preview-toggle").uncheck()
@@ -322,7 +325,14 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
             f"Pick #{refused['seq']} accepted, but the reach refused its goal")
         page.wait_for_function("(n) => window.pickreach.state.marks.some("
                                "(m) => m.seq === n && m.goalRefused)", arg=refused["seq"])
-        page.screenshot(path=str(tmp_path / "refused_goal.png"))
+        page.screenshot(path=str(SCREENSHOT_DIR / "refused_goal.png"))
+        page.locator("#preview-toggle").check()                   # handle mode, previewed
+        page.keyboard.press("3")
+        page.mouse.click(*pixel_of("shifter_handle"))
+        expect(panel).to_have_attribute("data-state", "preview")
+        expect(text).to_contain_text("fit")
+        page.screenshot(path=str(SCREENSHOT_DIR / "handle_preview.png"))
+        assert page.evaluate("() => document.documentElement.scrollHeight") <= 720
         errors = [e for e in page.errors if "net::" not in e]
         assert not errors, errors
     finally:
