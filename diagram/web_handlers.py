@@ -37,10 +37,14 @@ _log = logging.getLogger("diagram.pick_server")
 MAX_HEADER_BYTES = 16384        # a request's start line and headers (Tornado: else closed)
 MAX_BODY_BYTES = 65536          # Tornado's own limit (else 400, closed); ours is 4096 (413)
 MAX_PROBES = 2                  # probes computed at once (beyond: 503)
-# The status goes to the viewers at most twice a wall second (a pick, a stop or a preview's
-# verdict at once): an operator reads its numbers no faster, and each push costs the page a
-# layout and the server an encoding (bench_realtime: 5 a second were a third of the page's CPU).
-STATUS_PUSH_PERIOD = 0.5
+# The status goes to the viewers at most twice a wall second, and while the simulation runs
+# at most once per STATUS_SIM_PERIOD simulated s (a slow simulation's status changes slowly:
+# the page does the same work per simulated second at any real-time factor); a pick, a stop,
+# a preview's verdict or a change with the simulated time standing still go at once, and what
+# is held back goes within STATUS_HELD wall s. An operator reads its numbers no faster, and each
+# push costs the page a layout and the server an encoding (bench_realtime: 5 a wall second were
+# a third of the page server's CPU, and most of the page's layouts, at a real-time factor 0.1).
+STATUS_PUSH_PERIOD, STATUS_SIM_PERIOD, STATUS_HELD = 0.5, 0.2, 5.0
 
 
 class WebServer:
@@ -58,6 +62,7 @@ class WebServer:
         self.frames: dict[str, tuple[int, bytes]] = {}    # kind -> (version, message), newest
         self.status = (0, "")                             # (version, message), newest pushed
         self._encoding, self._status_at, self._status_timer = False, -math.inf, None
+        self._status_sim = None                           # its sim_time
 
     def start(self) -> None:   # the sockets listen already: clients wait in their backlog
         self._thread.start()
@@ -135,18 +140,23 @@ class WebServer:
 
     def _push_status(self) -> None:
         urgent = self.pick.urgent_version > self.status[0]   # a pick, a stop, a verdict
-        if self._status_timer is not None and urgent:
+        sim, shown = self.pick._status.get("sim_time"), self._status_sim
+        held = (isinstance(sim, float) and isinstance(shown, float)
+                and 0 < sim - shown < STATUS_SIM_PERIOD)
+        wait = (self._status_at + (STATUS_HELD if held else STATUS_PUSH_PERIOD)
+                - time.monotonic())
+        if self._status_timer is not None and (urgent or not held):
             self.loop.remove_timeout(self._status_timer)
         elif self._status_timer is not None:
             return
-        wait = self._status_at + STATUS_PUSH_PERIOD - time.monotonic()
         self._status_timer = self.loop.call_later(0.0 if urgent else max(0.0, wait),
                                                   self._send_status)
 
     def _send_status(self) -> None:
         self._status_timer = None
         if self.viewers:
-            self._status_at = time.monotonic()
+            self._status_at, self._status_sim = time.monotonic(), self.pick._status.get(
+                "sim_time")
             self.refresh_status()
             for viewer in list(self.viewers):
                 viewer.send_status()   # to those that have not got this version

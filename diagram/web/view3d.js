@@ -194,26 +194,49 @@ function connectViewer(isReconnect) {
   });
 }
 
-// Meshcat's viewer draws on every animation frame. In a browser without a GPU each draw of
-// the cloud costs milliseconds of CPU on the cores the simulation runs on, so the page's 3-D
-// view draws at most VIEW_FPS (2) frames a second (?view_fps=N sets it; 0: every frame). The
-// page itself never asks for animation frames, so only the viewer is slowed.
+// Meshcat's viewer draws on every animation frame it is dirty (any message: the arm moves,
+// the cloud is replaced). In a browser without a GPU each draw costs milliseconds of CPU on
+// the cores the simulation runs on, so the page's 3-D view draws at most VIEW_FPS (2) frames
+// a wall second (?view_fps=N sets it; 0: every frame) and, while the simulation runs, at most
+// VIEW_PER_SIM_S (4) per simulated second: a slow simulation's scene changes slowly, and is
+// drawn no more often per simulated motion than a real-time one. The pointer or a key in the
+// view (orbiting) draws at the wall rate; nothing waits more than VIEW_HELD_MS. The page
+// itself never asks for animation frames, so only the viewer is slowed.
 const VIEW_FPS = (() => {
   const value = Number(new URLSearchParams(window.location.search).get("view_fps"));
   return Number.isFinite(value) && value >= 0 && new URLSearchParams(window.location.search)
     .has("view_fps") ? value : 2;
 })();
+const VIEW_PER_SIM_S = 4;
+const VIEW_HELD_MS = 5000;
+const drawn = { wall: -Infinity, sim: null, touched: false };
+
+function viewMayDraw(now) {
+  const sim = state.status && state.status.sim_time;
+  if (drawn.touched || !Number.isFinite(sim) || !Number.isFinite(drawn.sim)
+      || now - drawn.wall >= VIEW_HELD_MS) return true;
+  return !(sim > drawn.sim && sim - drawn.sim < 1 / VIEW_PER_SIM_S);
+}
 
 function throttleAnimationFrames(fps) {
   if (!(fps > 0)) return;
   const frame = window.requestAnimationFrame.bind(window);
-  let last = 0;
+  for (const kind of ["pointerdown", "pointermove", "wheel", "keydown"]) {  // orbiting
+    $("meshcat-pane").addEventListener(kind, (e) => {
+      if (kind !== "pointermove" || e.buttons) drawn.touched = true;
+    }, true);
+  }
   window.requestAnimationFrame = (callback) => {
-    const wait = Math.max(0, last + 1000 / fps - performance.now());
-    return setTimeout(() => frame((time) => {
-      last = performance.now();
-      callback(time);
-    }), wait);
+    const attempt = () => setTimeout(() => {
+      if (!viewMayDraw(performance.now())) { attempt(); return; }
+      frame((time) => {
+        drawn.wall = performance.now();
+        drawn.sim = state.status ? state.status.sim_time : null;
+        drawn.touched = false;
+        callback(time);
+      });
+    }, Math.max(0, drawn.wall + 1000 / fps - performance.now()));
+    return attempt();
   };
 }
 
