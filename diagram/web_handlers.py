@@ -31,20 +31,21 @@ from tornado.web import Application, HTTPError, RequestHandler, StaticFileHandle
 from tornado.websocket import WebSocketClosedError, WebSocketHandler
 
 from diagram import pick_server as ps
+from diagram.pick_server import RequestError
 from diagram.types import Click, OperatorCommand
 
 _log = logging.getLogger("diagram.pick_server")
 MAX_HEADER_BYTES = 16384        # a request's start line and headers (Tornado: else closed)
 MAX_BODY_BYTES = 65536          # Tornado's own limit (else 400, closed); ours is 4096 (413)
 MAX_PROBES = 2                  # probes computed at once (beyond: 503)
-# The status goes to the viewers at most twice a wall second, and while the simulation runs
-# at most once per STATUS_SIM_PERIOD simulated s (a slow simulation's status changes slowly:
-# the page does the same work per simulated second at any real-time factor); a pick, a stop,
-# a preview's verdict or a change with the simulated time standing still go at once, and what
-# is held back goes within STATUS_HELD wall s. An operator reads its numbers no faster, and each
-# push costs the page a layout and the server an encoding (bench_realtime: 5 a wall second were
-# a third of the page server's CPU, and most of the page's layouts, at a real-time factor 0.1).
-STATUS_PUSH_PERIOD, STATUS_SIM_PERIOD, STATUS_HELD = 0.5, 0.2, 5.0
+# The status goes to the viewers at most twice a wall second and, while the simulation runs,
+# twice a simulated second: a slow simulation's page does per simulated second what a
+# real-time one's does (its status changes as slowly). A pick, a stop, a preview's verdict or a
+# change with the simulated time standing still go at once; what is held back goes within
+# STATUS_HELD wall s. An operator reads its numbers no faster, and each push costs the page a
+# layout and the server an encoding (bench_realtime: 5 a wall second were a third of the page
+# server's CPU at a real-time factor of 0.1).
+STATUS_PUSH_PERIOD, STATUS_SIM_PERIOD, STATUS_HELD = 0.5, 0.5, 5.0
 
 
 class WebServer:
@@ -211,7 +212,7 @@ class _Checked:
         if host is not None and ":" not in host.rsplit("]", 1)[-1]:
             host += ":80"  # a Host without a port names the default one
         if host not in allowed:
-            raise ps.RequestError(403, f"Host {', '.join(repr(v[:80]) for v in values) or 'none'} "
+            raise RequestError(403, f"Host {', '.join(repr(v[:80]) for v in values) or 'none'} "
                                     f"is not an address of this server; allowed: "
                                     f"{', '.join(allowed)} (a page reached under another name, "
                                     f"e.g. by DNS rebinding, may not use it)", refusal="host",
@@ -220,15 +221,15 @@ class _Checked:
         return host
 
     def check_token(self) -> None:
-        given = self.request.headers.get_list(ps.TOKEN_HEADER) + [v.decode("utf-8", "replace") for v
-                                                               in self.request.query_arguments
-                                                               .get(ps.TOKEN_PARAMETER, [])]
+        given = self.request.headers.get_list(ps.TOKEN_HEADER) + [
+            v.decode("utf-8", "replace") for v in
+            self.request.query_arguments.get(ps.TOKEN_PARAMETER, [])]
         where = (f"send it as the header {ps.TOKEN_HEADER} or the query parameter "
                  f"{ps.TOKEN_PARAMETER}; it is in the page's URL that the server printed")
         expected = self.pick.token.encode()
         if not given or not all(hmac.compare_digest(v.strip().encode("utf-8", "replace"),
                                                     expected) for v in given):
-            raise ps.RequestError(403, f"wrong token: {where}" if given else
+            raise RequestError(403, f"wrong token: {where}" if given else
                                f"this API call needs the run's token: {where}", refusal="token")
 
     def check_post(self, host: str) -> None:
@@ -237,23 +238,23 @@ class _Checked:
         own, headers, body = f"http://{host}", self.request.headers, self.request.body
         origins = headers.get_list("Origin")
         if origins and (len(origins) != 1 or origins[0].strip().lower() != own):
-            raise ps.RequestError(403, f"Origin {', '.join(repr(v[:80]) for v in origins)} is not "
+            raise RequestError(403, f"Origin {', '.join(repr(v[:80]) for v in origins)} is not "
                                     f"this page's origin {own}: another web page may not move "
                                     f"the arm", refusal="origin", origin=origins[0][:200])
         site = (headers.get("Sec-Fetch-Site") or "").strip().lower()
         if site not in ("", "same-origin", "none"):
-            raise ps.RequestError(403, f"Sec-Fetch-Site {site[:40]!r}: the browser says this "
+            raise RequestError(403, f"Sec-Fetch-Site {site[:40]!r}: the browser says this "
                                     f"request comes from another site; only the page itself "
                                     f"may move the arm", refusal="origin")
         kind = headers.get("Content-Type")
         if kind is None or kind.split(";", 1)[0].strip().lower() != "application/json":
-            raise ps.RequestError(415, f"Content-Type must be application/json, got "
+            raise RequestError(415, f"Content-Type must be application/json, got "
                                     f"{'none' if kind is None else repr(kind[:80])}",
                                refusal="content-type")
         if "Content-Length" not in headers:
-            raise ps.RequestError(411, "a Content-Length header is required")
+            raise RequestError(411, "a Content-Length header is required")
         if len(body) > ps.MAX_CLICK_BODY_BYTES:
-            raise ps.RequestError(413, f"body of {len(body)} bytes is larger than the "
+            raise RequestError(413, f"body of {len(body)} bytes is larger than the "
                                     f"{ps.MAX_CLICK_BODY_BYTES}-byte limit")
 
     def set_default_headers(self) -> None:
@@ -266,7 +267,7 @@ class _Checked:
         self.finish(ps.json_bytes(payload))
 
     def log_exception(self, typ, value, tb) -> None:
-        if isinstance(value, ps.RequestError) and value.refusal is not None:
+        if isinstance(value, RequestError) and value.refusal is not None:
             self.pick.counts[value.refusal] += 1
             _log.info("PickServer: refused %s %r from %s: %s", self.request.method,
                       self.request.uri[:200], self.request.remote_ip, value.message)
@@ -279,7 +280,7 @@ class _Checked:
         error = kwargs.get("exc_info", (None, None))[1]
         self.clear_header("Etag")
         message = httputil.responses.get(status_code, "error")
-        if isinstance(error, ps.RequestError):
+        if isinstance(error, RequestError):
             for key, value in error.headers.items():
                 self.set_header(key, value)
             message = error.message
@@ -297,7 +298,7 @@ class NotFoundHandler(_Checked, RequestHandler):
 
     def prepare(self) -> None:
         super().prepare()
-        raise ps.RequestError(404, f"no resource at {self.request.path[:80]!r}; see the routes "
+        raise RequestError(404, f"no resource at {self.request.path[:80]!r}; see the routes "
                                    f"in diagram/web_handlers.py: /, /static/<name>, /api/...")
 
 
@@ -324,7 +325,7 @@ class GetHandler(_Checked, RequestHandler):
         encoded = await self.web.run(slot.encoded, slot.script_format)
         if encoded is None:
             kind = "cloud image" if what == "frame" else "left camera image"
-            raise ps.RequestError(503, f"no {kind} has been published yet", {"Retry-After": "1"})
+            raise RequestError(503, f"no {kind} has been published yet", {"Retry-After": "1"})
         version, stamp, body, content_type, pose, _ = encoded
         self.etag = f'"{self.pick._instance}-{slot.kind}-{version}"'   # a new stamp: a new one
         self.set_header("Content-Type", content_type)
@@ -348,16 +349,16 @@ class GetHandler(_Checked, RequestHandler):
                 values.append(math.nan)
             if not math.isfinite(values[-1]):
                 shown = "missing" if not given else repr(given[-1][:40].decode("utf-8", "replace"))
-                raise ps.RequestError(400, f"{name}={shown}: /api/probe needs ?u=&v=&stamp=, "
-                                           f"each one finite number ({name} = {what})")
+                raise RequestError(400, f"{name}={shown}: /api/probe needs ?u=&v=&stamp=, "
+                                        f"each one finite number ({name} = {what})")
         if self.web.probes >= MAX_PROBES:
-            raise ps.RequestError(503, f"{MAX_PROBES} probes are being computed; ask again after "
+            raise RequestError(503, f"{MAX_PROBES} probes are being computed; ask again after "
                                     f"the answer to the last one", {"Retry-After": "1"})
         self.web.probes += 1
         try:
             self.send_json(200, ps.jsonable(await self.web.run(self.pick.hover.probe, *values)))
         except ValueError as error:   # a pixel outside the image
-            raise ps.RequestError(400, str(error)) from None
+            raise RequestError(400, str(error)) from None
         finally:
             self.web.probes -= 1
 

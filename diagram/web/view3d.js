@@ -197,17 +197,16 @@ function connectViewer(isReconnect) {
 // Meshcat's viewer draws on every animation frame it is dirty (any message: the arm moves,
 // the cloud is replaced). In a browser without a GPU each draw costs milliseconds of CPU on
 // the cores the simulation runs on, so the page's 3-D view draws at most VIEW_FPS (2) frames
-// a wall second (?view_fps=N sets it; 0: every frame) and, while the simulation runs, at most
-// VIEW_PER_SIM_S (4) per simulated second: a slow simulation's scene changes slowly, and is
-// drawn no more often per simulated motion than a real-time one. The pointer or a key in the
-// view (orbiting) draws at the wall rate; nothing waits more than VIEW_HELD_MS. The page
-// itself never asks for animation frames, so only the viewer is slowed.
+// a wall second (?view_fps=N sets it; 0: every frame) and, while the simulation runs, as many
+// per simulated second: a slow simulation's scene is drawn as often per simulated motion as a
+// real-time one's, no more (its scene changes as slowly). The pointer or a key in the view
+// (orbiting) draws at the wall rate; nothing waits more than VIEW_HELD_MS. The page itself
+// never asks for animation frames, so only the viewer is slowed.
 const VIEW_FPS = (() => {
   const value = Number(new URLSearchParams(window.location.search).get("view_fps"));
   return Number.isFinite(value) && value >= 0 && new URLSearchParams(window.location.search)
     .has("view_fps") ? value : 2;
 })();
-const VIEW_PER_SIM_S = 4;
 const VIEW_HELD_MS = 5000;
 const drawn = { wall: -Infinity, sim: null, touched: false };
 
@@ -215,7 +214,7 @@ function viewMayDraw(now) {
   const sim = state.status && state.status.sim_time;
   if (drawn.touched || !Number.isFinite(sim) || !Number.isFinite(drawn.sim)
       || now - drawn.wall >= VIEW_HELD_MS) return true;
-  return !(sim > drawn.sim && sim - drawn.sim < 1 / VIEW_PER_SIM_S);
+  return !(sim > drawn.sim && sim - drawn.sim < 1 / VIEW_FPS);
 }
 
 function throttleAnimationFrames(fps) {
@@ -227,16 +226,16 @@ function throttleAnimationFrames(fps) {
     }, true);
   }
   window.requestAnimationFrame = (callback) => {
-    const attempt = () => setTimeout(() => {
-      if (!viewMayDraw(performance.now())) { attempt(); return; }
+    const attempt = (wait) => setTimeout(() => {
+      if (!viewMayDraw(performance.now())) { attempt(1000 / fps); return; }  // ask again then
       frame((time) => {
         drawn.wall = performance.now();
         drawn.sim = state.status ? state.status.sim_time : null;
         drawn.touched = false;
         callback(time);
       });
-    }, Math.max(0, drawn.wall + 1000 / fps - performance.now()));
-    return attempt();
+    }, wait);
+    return attempt(Math.max(0, drawn.wall + 1000 / fps - performance.now()));
   };
 }
 
