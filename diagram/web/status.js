@@ -228,8 +228,8 @@ function showArm(status) {
   const mode = typeof arm.mode === "string" ? arm.mode : "";
   const [phase, words] = describePhase(arm, status);
   const blocked = mode === "blocked" || phase === "blocked";
-  const word = armState(arm, phase, blocked);
-  setData($("arm-state"), "state", word);
+  const word = status.stopped ? "stopped" : armState(arm, phase, blocked);  // a dead simulation
+  setData($("arm-state"), "state", status.stopped ? "blocked" : word);
   setText($("arm-state"), word);
   showGoal(status, arm);
   showHand(status.hand);
@@ -237,8 +237,8 @@ function showArm(status) {
   drawErrorPlot(status, arm);
   showRates(status);
   const phaseEl = $("arm-phase");
-  setData(phaseEl, "phase", blocked ? "blocked" : phase);
-  setText(phaseEl, words);
+  setData(phaseEl, "phase", blocked || status.stopped ? "blocked" : phase);
+  setText(phaseEl, status.stopped || words);   // a dead simulation's reason, whole, in red
   setData($("arm-mode"), "mode", mode);
   setText($("arm-mode"), `mode: ${mode || "?"}`);
   // A block's reason is in the phase line, in red; a refused goal message here, in red, with
