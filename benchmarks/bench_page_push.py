@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                 f", frame age p50 {r['age_p50_ms']:.0f} ms, p95 {r['age_p95_ms']:.0f} ms, max "
                 f"{r['age_max_ms']:.0f} ms, {r['frames_per_viewer']:.1f} frames per viewer")
         print(f"{n:3d} viewers: realtime factor {r['realtime_factor']:.2f}, stereo "
-              f"{r['stereo_hz_sim']:.1f} Hz (simulated), {r['encodings']} PNG encodings{ages}",
+              f"{r['stereo_hz_sim']:.1f} Hz (simulated), {r['encodings']} JPEG encodings{ages}",
               flush=True)
     return 0
 
