@@ -5,6 +5,8 @@ CPU budget (what one frame costs, what the rest leaves it, the rate that allows)
 deterministic loop at three resolutions.
 
     python -m benchmarks.bench_realtime [--quick] [--seconds S] [--renderers vtk,gl]
+    python -m benchmarks.bench_realtime --against DIR [--repeats N]   # the page's CPU, before
+                                      # (a checkout at DIR) and after (this one), alternating
 
 Each live case runs in its own process (RenderEngineGl and VTK do not share one well, and the
 thread accounting wants a clean process), as hmi_reach's loop does: 50 ms chunks, WallClock
