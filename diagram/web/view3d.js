@@ -210,11 +210,15 @@ const VIEW_FPS = (() => {
 const VIEW_HELD_MS = 5000;
 const drawn = { wall: -Infinity, sim: null, touched: false };
 
+// Whether a draw may start now; if so it counts as drawn at once, so that a second chain of
+// animation frames (Meshcat may run more than one) firing in the same tick waits its turn.
 function viewMayDraw(now) {
   const sim = state.status && state.status.sim_time;
-  if (drawn.touched || !Number.isFinite(sim) || !Number.isFinite(drawn.sim)
-      || now - drawn.wall >= VIEW_HELD_MS) return true;
-  return !(sim > drawn.sim && sim - drawn.sim < 1 / VIEW_FPS);
+  const may = now - drawn.wall >= 1000 / VIEW_FPS - 1 && (drawn.touched || !Number.isFinite(sim)
+    || !Number.isFinite(drawn.sim) || now - drawn.wall >= VIEW_HELD_MS
+    || !(sim > drawn.sim && sim - drawn.sim < 1 / VIEW_FPS));
+  if (may) Object.assign(drawn, { wall: now, sim: Number.isFinite(sim) ? sim : null, touched: false });
+  return may;
 }
 
 function throttleAnimationFrames(fps) {
@@ -228,12 +232,7 @@ function throttleAnimationFrames(fps) {
   window.requestAnimationFrame = (callback) => {
     const attempt = (wait) => setTimeout(() => {
       if (!viewMayDraw(performance.now())) { attempt(1000 / fps); return; }  // ask again then
-      frame((time) => {
-        drawn.wall = performance.now();
-        drawn.sim = state.status ? state.status.sim_time : null;
-        drawn.touched = false;
-        callback(time);
-      });
+      frame(callback);
     }, wait);
     return attempt(Math.max(0, drawn.wall + 1000 / fps - performance.now()));
   };
