@@ -153,50 +153,19 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
         return rejected(pixel, click)
     iu, iv = pixel
     r = cfg.window_radius
-    v0, v1 = max(iv - r, 0), min(iv + r + 1, cloud.height)
-    u0, u1 = max(iu - r, 0), min(iu + r + 1, cloud.width)
-    xyz = cloud.xyz[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
-    rgb = cloud.rgb[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
-    vv, uu = np.mgrid[v0:v1, u0:u1]
-    dist2 = ((uu - iu) ** 2 + (vv - iv) ** 2).reshape(-1)
-    valid = np.isfinite(xyz[:, 2])
-    if not valid.any():
+    window = _window_points(cloud, iu, iv, r)
+    if window is None:
         return rejected(f"pixel ({iu}, {iv}) is invalid (red) and has no stereo point within "
                         f"{r} px", click)
-    xyz, rgb, dist2 = xyz[valid], rgb[valid], dist2[valid]
-    du = (uu.reshape(-1) - iu)[valid]
-    dv = (vv.reshape(-1) - iv)[valid]
-    nearest = np.argsort(dist2, kind="stable")[: min(5, len(dist2))]
-    z_seed = float(np.median(xyz[nearest, 2]))
-    keep = np.abs(xyz[:, 2] - z_seed) <= cfg.depth_gate
-    if cfg.color_gate is not None:
-        rgb_seed = np.median(rgb[nearest], axis=0)
-        keep &= np.linalg.norm(rgb - rgb_seed, axis=1) <= cfg.color_gate
-    pts, du, dv = xyz[keep], du[keep], dv[keep]
-    for _ in range(2):
-        if len(pts) < 3:
-            break
-        med = np.median(pts, axis=0)
-        mad = np.median(np.abs(pts - med), axis=0) * 1.4826
-        mad = np.maximum(mad, 1e-4)
-        inl = np.all(np.abs(pts - med) <= cfg.mad_k * mad, axis=1)
-        if inl.all():
-            break
-        pts, du, dv = pts[inl], du[inl], dv[inl]
+    pts, du, dv = _surface_inliers(*window, cfg)
     support = int(len(pts))
     if support < cfg.min_support:
         return rejected(f"only {support} stereo points support pixel ({iu}, {iv}) within {r} px "
                         f"and {cfg.depth_gate * 1000:.0f} mm of its surface; need "
                         f"min_support={cfg.min_support}", click)
     if not np.isfinite(cloud.xyz[iv, iu, 2]):
-        # A red pixel is filled from its surroundings only when it sits inside the supporting
-        # surface (points on all four sides), not beside it: next to an edge the neighbours
-        # may belong to another surface than the one under the click.
-        sides = int(np.any(du > 0)) + int(np.any(du < 0)) + int(np.any(dv > 0)) + int(
-            np.any(dv < 0))
-        quadrants = len({(int(np.sign(a)), int(np.sign(b))) for a, b in zip(du, dv, strict=True)
-                         if a != 0 and b != 0})
-        if sides < 4 or quadrants < 4:
+        quadrants = _not_surrounded(du, dv)
+        if quadrants is not None:
             return rejected(f"pixel ({iu}, {iv}) is invalid (red) and at the edge of the stereo "
                             f"points around it (support in {quadrants} of 4 quadrants within "
                             f"{r} px); click on the surface itself", click)
@@ -215,6 +184,61 @@ def robust_pick(cloud: OrganizedCloud, click: Click, cfg: SelectorConfig,
     return PickResult(True, "", (click.u, click.v), cloud.header.stamp,
                       PointStamped(cloud.header, centre), support, sigma, click.source,
                       normal=normal, normal_source=source, normal_sigma_deg=normal_sigma)
+
+
+def _window_points(cloud: OrganizedCloud, iu: int, iv: int, r: int):
+    """The valid points of the (2r+1)² window around pixel (iu, iv): (xyz, rgb, squared pixel
+    distance to the click, du, dv), float64; None when the window has none."""
+    v0, v1 = max(iv - r, 0), min(iv + r + 1, cloud.height)
+    u0, u1 = max(iu - r, 0), min(iu + r + 1, cloud.width)
+    xyz = cloud.xyz[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
+    rgb = cloud.rgb[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    dist2 = ((uu - iu) ** 2 + (vv - iv) ** 2).reshape(-1)
+    valid = np.isfinite(xyz[:, 2])
+    if not valid.any():
+        return None
+    du = (uu.reshape(-1) - iu)[valid]
+    dv = (vv.reshape(-1) - iv)[valid]
+    return xyz[valid], rgb[valid], dist2[valid], du, dv
+
+
+def _surface_inliers(xyz, rgb, dist2, du, dv, cfg: SelectorConfig):
+    """The clicked surface's points (and their du, dv): within ``depth_gate`` (and
+    ``color_gate``) of the points nearest the click, then per-axis median/MAD outliers out at
+    ``mad_k`` robust sigmas (twice at most)."""
+    nearest = np.argsort(dist2, kind="stable")[: min(5, len(dist2))]
+    z_seed = float(np.median(xyz[nearest, 2]))
+    keep = np.abs(xyz[:, 2] - z_seed) <= cfg.depth_gate
+    if cfg.color_gate is not None:
+        rgb_seed = np.median(rgb[nearest], axis=0)
+        keep &= np.linalg.norm(rgb - rgb_seed, axis=1) <= cfg.color_gate
+    pts, du, dv = xyz[keep], du[keep], dv[keep]
+    for _ in range(2):
+        if len(pts) < 3:
+            break
+        med = np.median(pts, axis=0)
+        mad = np.median(np.abs(pts - med), axis=0) * 1.4826
+        mad = np.maximum(mad, 1e-4)
+        inl = np.all(np.abs(pts - med) <= cfg.mad_k * mad, axis=1)
+        if inl.all():
+            break
+        pts, du, dv = pts[inl], du[inl], dv[inl]
+    return pts, du, dv
+
+
+def _not_surrounded(du, dv) -> int | None:
+    """None when the supporting points surround a red clicked pixel (on all four sides and in
+    all four quadrants), else the number of quadrants they are in.
+
+    A red pixel is filled from its surroundings only when it sits inside the supporting
+    surface, not beside it: next to an edge the neighbours may belong to another surface
+    than the one under the click."""
+    sides = int(np.any(du > 0)) + int(np.any(du < 0)) + int(np.any(dv > 0)) + int(
+        np.any(dv < 0))
+    quadrants = len({(int(np.sign(a)), int(np.sign(b))) for a, b in zip(du, dv, strict=True)
+                     if a != 0 and b != 0})
+    return quadrants if sides < 4 or quadrants < 4 else None
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,12 +6,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import ContactResults
 from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.framework import EventStatus, LeafSystem
 
+from diagram.contact_forces import contacts_between
 from diagram.types import ReachStatus
 
 
@@ -99,20 +99,13 @@ class ContactMonitor(LeafSystem):
         # window of its own; an undo's way counts under the goal it returns to).
         seq = status.active_seq if status is not None else old.goal_seq
         depth, force, pair, force_pair = 0.0, 0.0, (), ()
-        results = self._contact_port.Eval(context)
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            a, b = int(info.bodyA_index()), int(info.bodyB_index())
-            if b in self._arm:
-                a, b = b, a
-            if a not in self._arm or b in self._robot:
-                continue
-            d = float(info.point_pair().depth)
-            f = float(np.linalg.norm(info.contact_force()))
-            if f > force:
-                force, force_pair = f, (self._names[a], self._names[b])
-            if d > depth:
-                depth, pair = d, (self._names[a], self._names[b])
+        for c in contacts_between(self._contact_port.Eval(context), self._arm,
+                                  exclude=self._robot):
+            names = (self._names[c.body], self._names[c.other])
+            if c.force > force:
+                force, force_pair = c.force, names
+            if c.depth > depth:
+                depth, pair = c.depth, names
         if seq == old.goal_seq and depth <= old.goal_max_depth and force <= old.goal_max_force:
             return EventStatus.DidNothing()
         fresh = seq != old.goal_seq

@@ -10,12 +10,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import ContactResults
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from diagram.config import HandConfig
+from diagram.contact_forces import contacts_between
 from diagram.types import HandStatus, OperatorCommand, ReachStatus
 
 FINGER_BODIES = ("r_finger_a_link", "r_finger_b_link")
@@ -24,17 +24,12 @@ GRASP_PHASES = ("contact", "holding")
 
 def finger_contact_forces(results: ContactResults, fingers: tuple, robot_bodies: frozenset
                           ) -> tuple[dict, dict]:
-    """For each finger body, {other body index: |F| (N)} of its point contacts with bodies
-    that are not the robot's."""
+    """For each finger body, {other body index (int): |F| (N)} of its point contacts with
+    bodies that are not the robot's (``contact_forces.contacts_between``)."""
     forces: tuple[dict, dict] = ({}, {})
-    for i in range(results.num_point_pair_contacts()):
-        info = results.point_pair_contact_info(i)
-        a, b = info.bodyA_index(), info.bodyB_index()
-        f = float(np.linalg.norm(info.contact_force()))
-        for k, finger in enumerate(fingers):
-            other = b if a == finger else a if b == finger else None
-            if other is not None and other not in robot_bodies:
-                forces[k][other] = forces[k].get(other, 0.0) + f
+    for k, finger in enumerate(fingers):
+        for c in contacts_between(results, (finger,), exclude=robot_bodies):
+            forces[k][c.other] = forces[k].get(c.other, 0.0) + c.force
     return forces
 
 
@@ -142,38 +137,59 @@ class HandController(LeafSystem):
         forces = (sum(per_body[0].values()), sum(per_body[1].values()))
         touched = [{b for b, f in side.items() if f > cfg.touch_force} for side in per_body]
         touching = (bool(touched[0]), bool(touched[1]))
+        # The operator first, then the reach goal; then the closing or opening goes on.
         changes: dict = {}
-
-        def become(name: str, **more) -> None:
-            changes.update(state=name, since=t, **more)
-
-        # The operator first, then the reach goal.
-        if self._command_port.HasValue(context):
-            cmd = self._command_port.Eval(context)
-            if cmd.seq > h.command_seq and cmd.kind in ("open", "close"):
-                h = dataclasses.replace(h, command_seq=cmd.seq, touch_since=None, lost_since=None)
-                if cmd.kind == "open":
-                    become("opening", command="open", target=cfg.open_angle,
-                           closed_on_object=False, reason="opened by the operator")
-                else:
-                    become("closing", command="close", goal_seq=0, closed_on_object=False,
-                           reason="closed by the operator", target=max(s.target, angle))
-            elif cmd.seq > h.command_seq:
-                h = dataclasses.replace(h, command_seq=cmd.seq)
-        reach = self._reach_port.Eval(context) if self._reach_port.HasValue(context) else None
-        state_now = changes.get("state", s.state)
-        if reach is not None and not changes:
-            grasp_goal = bool(reach.grasp) and reach.goal_seq > 0
-            if grasp_goal and reach.phase in GRASP_PHASES and reach.goal_seq != s.goal_seq \
-                    and state_now in ("open", "opening"):
-                become("closing", command="close", goal_seq=reach.goal_seq,
-                       closed_on_object=False, reason="", target=max(s.target, angle))
-            elif s.goal_seq and reach.goal_seq != s.goal_seq and state_now in (
-                    "closing", "grasped", "missed"):
-                become("opening", command="open", target=cfg.open_angle, goal_seq=0,
-                       closed_on_object=False, reason="a new goal")
-        state_now = changes.get("state", s.state)
+        h = self._operator(context, h, angle, changes, t)
+        if not changes:
+            self._follow_reach(context, s, angle, changes, t)
         target = changes.pop("target", s.target)
+        h, target = self._progress(h, angle, target, touched, touching, changes, t)
+        new = dataclasses.replace(s, angle=angle, target=float(target), touching=touching,
+                                  finger_forces=forces, **changes)
+        state.get_mutable_abstract_state(self._hand).set_value(dataclasses.replace(h, status=new))
+        return EventStatus.Succeeded()
+
+    def _operator(self, context, h: _Hand, angle: float, changes: dict, t: float) -> _Hand:
+        """An operator "open" or "close" not yet handled: its state change into ``changes``;
+        the hand with the command's number taken."""
+        if not self._command_port.HasValue(context):
+            return h
+        cmd, cfg, s = self._command_port.Eval(context), self._cfg, h.status
+        if cmd.seq <= h.command_seq:
+            return h
+        if cmd.kind not in ("open", "close"):
+            return dataclasses.replace(h, command_seq=cmd.seq)
+        if cmd.kind == "open":
+            _become(changes, "opening", t, command="open", target=cfg.open_angle,
+                    closed_on_object=False, reason="opened by the operator")
+        else:
+            _become(changes, "closing", t, command="close", goal_seq=0, closed_on_object=False,
+                    reason="closed by the operator", target=max(s.target, angle))
+        return dataclasses.replace(h, command_seq=cmd.seq, touch_since=None, lost_since=None)
+
+    def _follow_reach(self, context, s: HandStatus, angle: float, changes: dict,
+                      t: float) -> None:
+        """Closing once a grasp's palm has touched; opening for a new goal."""
+        if not self._reach_port.HasValue(context):
+            return
+        reach = self._reach_port.Eval(context)
+        grasp_goal = bool(reach.grasp) and reach.goal_seq > 0
+        if grasp_goal and reach.phase in GRASP_PHASES and reach.goal_seq != s.goal_seq \
+                and s.state in ("open", "opening"):
+            _become(changes, "closing", t, command="close", goal_seq=reach.goal_seq,
+                    closed_on_object=False, reason="", target=max(s.target, angle))
+        elif s.goal_seq and reach.goal_seq != s.goal_seq and s.state in (
+                "closing", "grasped", "missed"):
+            _become(changes, "opening", t, command="open", target=self._cfg.open_angle,
+                    goal_seq=0, closed_on_object=False, reason="a new goal")
+
+    def _progress(self, h: _Hand, angle: float, target: float, touched: list, touching: tuple,
+                  changes: dict, t: float) -> tuple[_Hand, float]:
+        """The state the hand is in (after ``changes``) carried on a period: closing until
+        both fingers hold one body (or "missed"), holding the grasp, opening until open.
+        Returns the hand with its touch and loss clocks, and the finger target."""
+        cfg, s = self._cfg, h.status
+        state_now = changes.get("state", s.state)
         touch_since, lost_since = h.touch_since, h.lost_since
         # Closed on an object: both fingers on the same body (one finger on the rim and the
         # other on the dashboard is not a grasp).
@@ -184,34 +200,43 @@ class HandController(LeafSystem):
                     touch_since = t
                 target = min(angle + cfg.squeeze, cfg.closed_angle)
                 if t - touch_since >= cfg.settle - 1e-9:
-                    become("grasped", closed_on_object=True, reason="")
+                    _become(changes, "grasped", t, closed_on_object=True, reason="")
             else:
                 touch_since = None
-                target = min(target + cfg.closing_speed * cfg.period, cfg.closed_angle)
-                if touching[0] or touching[1]:
-                    # One side on something: press with a third of the squeeze while the arm
-                    # centres the hand (the integrator gives way towards that finger).
-                    target = min(target, angle + cfg.squeeze / 3)
-                stalled = (target - angle > 0.2 and s.since is not None
-                           and t - s.since > (cfg.closed_angle - cfg.open_angle)
-                           / cfg.closing_speed + 1.0)
-                if angle >= cfg.closed_angle - 0.05 or stalled:
-                    side = ("finger a" if touching[0] else "finger b" if touching[1]
-                            else "neither finger")
-                    become("missed", closed_on_object=False,
-                           reason=f"closed to {angle:.2f} rad with only {side} touching")
+                target = self._closing_target(s, angle, target, touching, changes, t)
         elif state_now == "grasped":
             if both:
                 lost_since = None
             else:
                 lost_since = t if lost_since is None else lost_since
                 if t - lost_since >= cfg.settle - 1e-9:
-                    become("missed", closed_on_object=False,
-                           reason="lost the contact on one side")
+                    _become(changes, "missed", t, closed_on_object=False,
+                            reason="lost the contact on one side")
         elif state_now == "opening" and abs(angle - cfg.open_angle) <= cfg.open_tolerance:
-            become("open")
-        new = dataclasses.replace(s, angle=angle, target=float(target), touching=touching,
-                                  finger_forces=forces, **changes)
-        h = dataclasses.replace(h, status=new, touch_since=touch_since, lost_since=lost_since)
-        state.get_mutable_abstract_state(self._hand).set_value(h)
-        return EventStatus.Succeeded()
+            _become(changes, "open", t)
+        return dataclasses.replace(h, touch_since=touch_since, lost_since=lost_since), target
+
+    def _closing_target(self, s: HandStatus, angle: float, target: float, touching: tuple,
+                        changes: dict, t: float) -> float:
+        """Closing without both contacts: the next target, and "missed" at the closed limit or
+        when the fingers have stalled."""
+        cfg = self._cfg
+        target = min(target + cfg.closing_speed * cfg.period, cfg.closed_angle)
+        if touching[0] or touching[1]:
+            # One side on something: press with a third of the squeeze while the arm centres
+            # the hand (the integrator gives way towards that finger).
+            target = min(target, angle + cfg.squeeze / 3)
+        stalled = (target - angle > 0.2 and s.since is not None
+                   and t - s.since > (cfg.closed_angle - cfg.open_angle)
+                   / cfg.closing_speed + 1.0)
+        if angle >= cfg.closed_angle - 0.05 or stalled:
+            side = ("finger a" if touching[0] else "finger b" if touching[1]
+                    else "neither finger")
+            _become(changes, "missed", t, closed_on_object=False,
+                    reason=f"closed to {angle:.2f} rad with only {side} touching")
+        return target
+
+
+def _become(changes: dict, name: str, t: float, **more) -> None:
+    """Records a change of the hand's state to ``name`` at time ``t`` (with ``more`` fields)."""
+    changes.update(state=name, since=t, **more)

@@ -183,6 +183,50 @@ def fit_torus(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, R: flo
     if n_pts < min_inliers:
         return _too_few_points(n_pts, min_inliers, base)
     rng = np.random.default_rng(rng_seed)
+    best, hypotheses = _torus_ransac(points, normals, seeds, R, r, rng, iterations,
+                                     inlier_distance, seed_distance, radius_tolerance)
+    if best is None:
+        return ShapeFit(accepted=False, reason=(
+            f"no torus of radius {R * 1000:.0f} mm (tube {r * 1000:.0f} mm) passes within "
+            f"{2 * seed_distance * 1000:.0f} mm of the clicked point(s): of {iterations} "
+            f"samples, {hypotheses} had about the right radius and none went through the "
+            f"seeds"), hypotheses=hypotheses, **base)
+    c, a = best
+    inl = np.abs(torus_distance(points, c, a, R, r)) < inlier_distance
+    its_total, converged = 0, False
+    for _ in range(3):
+        if inl.sum() < 6:
+            break
+        c, a, _, its, converged = _refine_torus(points, inl, c, a, R, r)
+        its_total += its
+        d = torus_distance(points, c, a, R, r)
+        scale = max(1.4826 * float(np.median(np.abs(d[inl]))), 5e-4)
+        inl = np.abs(d) < min(3 * scale, inlier_distance)
+    d = torus_distance(points, c, a, R, r)
+    count = int(inl.sum())
+    residual = float(np.sqrt(np.mean(d[inl] ** 2))) if count else None
+    if float(a @ (-c)) < 0:
+        a = -a
+    seed_d = tuple(float(x) for x in np.abs(torus_distance(seeds, c, a, R, r)))
+    free = (_refine_torus(points, inl, c, a, R, r, free_radius=True)[2] if count >= 6
+            else None)
+    clutter = _clutter(d, count, inlier_distance)
+    out = dict(center=c, axis=a, residual=residual, inliers=count, seed_distances=seed_d,
+               free_radius=float(free) if free is not None else None, iterations=its_total,
+               hypotheses=hypotheses, clutter=clutter, **base)
+    reason = _check(count, min_inliers, residual, max_residual, seed_d, seed_distance,
+                    converged, free, R, radius_tolerance, "torus", "major radius",
+                    clutter, max_clutter)
+    return ShapeFit(accepted=not reason, reason=reason, **out)
+
+
+def _torus_ransac(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, R: float,
+                  r: float, rng, iterations: int, inlier_distance: float, seed_distance: float,
+                  radius_tolerance: float) -> tuple[tuple | None, int]:
+    """fit_torus's RANSAC: ((centre, axis) of the hypothesis with the most points within
+    ``inlier_distance``, None if none passes near the seeds), the number of hypotheses of
+    about the right radius."""
+    n_pts = len(points)
     tube = points - r * normals
     near = np.flatnonzero(np.linalg.norm(points - seeds[0], axis=1) < 3 * r + 0.01)
     if len(near) < 3:
@@ -203,59 +247,30 @@ def fit_torus(points: np.ndarray, normals: np.ndarray, seeds: np.ndarray, R: flo
         count = int(np.sum(np.abs(torus_distance(score_pts, c, a, R, r)) < inlier_distance))
         if count > best_count:
             best, best_count = (c, a), count
-    hypotheses = int(ok.sum())
-    if best is None:
-        return ShapeFit(accepted=False, reason=(
-            f"no torus of radius {R * 1000:.0f} mm (tube {r * 1000:.0f} mm) passes within "
-            f"{2 * seed_distance * 1000:.0f} mm of the clicked point(s): of {iterations} "
-            f"samples, {hypotheses} had about the right radius and none went through the "
-            f"seeds"), hypotheses=hypotheses, **base)
-    c, a = best
+    return best, int(ok.sum())
 
-    def refine(c, a, inl, free_radius=False):
-        a0 = a / np.linalg.norm(a)
-        e1, e2 = _perpendicular_basis(a0)
-        pts = points[inl]
 
-        def unpack(x):
-            axis = a0 + x[3] * e1 + x[4] * e2
-            return x[:3], axis / np.linalg.norm(axis), (x[5] if free_radius else R)
+def _refine_torus(points: np.ndarray, inl: np.ndarray, c: np.ndarray, a: np.ndarray, R: float,
+                  r: float, free_radius: bool = False):
+    """Gauss-Newton on the torus's centre and axis (and its major radius if ``free_radius``)
+    over ``points[inl]``: (centre, unit axis, major radius, iterations, converged)."""
+    a0 = a / np.linalg.norm(a)
+    e1, e2 = _perpendicular_basis(a0)
+    pts = points[inl]
 
-        def res(x):
-            cc, aa, RR = unpack(x)
-            return torus_distance(pts, cc, aa, RR, r)
+    def unpack(x):
+        axis = a0 + x[3] * e1 + x[4] * e2
+        return x[:3], axis / np.linalg.norm(axis), (x[5] if free_radius else R)
 
-        x0 = np.concatenate([c, [0.0, 0.0], [R] if free_radius else []])
-        steps = np.full(x0.size, 1e-6)
-        x, its, conv = _gauss_newton(res, x0, steps)
+    def res(x):
         cc, aa, RR = unpack(x)
-        return cc, aa, RR, its, conv
+        return torus_distance(pts, cc, aa, RR, r)
 
-    inl = np.abs(torus_distance(points, c, a, R, r)) < inlier_distance
-    its_total, converged = 0, False
-    for _ in range(3):
-        if inl.sum() < 6:
-            break
-        c, a, _, its, converged = refine(c, a, inl)
-        its_total += its
-        d = torus_distance(points, c, a, R, r)
-        scale = max(1.4826 * float(np.median(np.abs(d[inl]))), 5e-4)
-        inl = np.abs(d) < min(3 * scale, inlier_distance)
-    d = torus_distance(points, c, a, R, r)
-    count = int(inl.sum())
-    residual = float(np.sqrt(np.mean(d[inl] ** 2))) if count else None
-    if float(a @ (-c)) < 0:
-        a = -a
-    seed_d = tuple(float(x) for x in np.abs(torus_distance(seeds, c, a, R, r)))
-    free = refine(c, a, inl, free_radius=True)[2] if count >= 6 else None
-    clutter = _clutter(d, count, inlier_distance)
-    out = dict(center=c, axis=a, residual=residual, inliers=count, seed_distances=seed_d,
-               free_radius=float(free) if free is not None else None, iterations=its_total,
-               hypotheses=hypotheses, clutter=clutter, **base)
-    reason = _check(count, min_inliers, residual, max_residual, seed_d, seed_distance,
-                    converged, free, R, radius_tolerance, "torus", "major radius",
-                    clutter, max_clutter)
-    return ShapeFit(accepted=not reason, reason=reason, **out)
+    x0 = np.concatenate([c, [0.0, 0.0], [R] if free_radius else []])
+    steps = np.full(x0.size, 1e-6)
+    x, its, conv = _gauss_newton(res, x0, steps)
+    cc, aa, RR = unpack(x)
+    return cc, aa, RR, its, conv
 
 
 def _too_few_points(n_pts: int, min_inliers: int, base: dict) -> ShapeFit:

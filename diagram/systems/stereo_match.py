@@ -95,17 +95,9 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
     right = cv2.cvtColor(right_rgb, cv2.COLOR_RGB2GRAY)
     sgbm = {"block_size": block_size, "mode": mode, "uniqueness_ratio": uniqueness_ratio,
             "lr_max_diff": lr_max_diff}
-    if coarse_to_fine:
-        disparity = _coarse_disparity(left, right, min_disparity, int(num_disparities),
-                                      speckle_window, speckle_range, **sgbm)
-        iterations, window, basin, max_std = (COARSE_REFINE_ITERATIONS, COARSE_WINDOW,
-                                              COARSE_BASIN, COARSE_MAX_STD)
-        iterations = iterations if refine_iterations > 0 else 0      # 0 = no refinement
-    else:
-        disparity = _sgbm(left, right, min_disparity, int(num_disparities), speckle_window,
-                          speckle_range, **sgbm)
-        iterations, window, basin, max_std = (refine_iterations, REFINE_WINDOW, REFINE_BASIN,
-                                              REFINE_MAX_STD)
+    disparity, (iterations, window, basin, max_std) = _sgbm_stage(
+        left, right, min_disparity, int(num_disparities), speckle_window, speckle_range,
+        coarse_to_fine, refine_iterations, sgbm)
     invalid = np.isnan(disparity)
     sigma = None
     if texture_threshold > 0 or iterations > 0:
@@ -119,6 +111,21 @@ def match_stereo(left_rgb: np.ndarray, right_rgb: np.ndarray,
         disparity = refine_subpixel(left, right, disparity, window, iterations,
                                     noise_sigma=sigma, max_step=basin, max_std=max_std)
     return disparity
+
+
+def _sgbm_stage(left: np.ndarray, right: np.ndarray, min_disparity: int, num_disparities: int,
+                speckle_window: int, speckle_range: int, coarse_to_fine: bool,
+                refine_iterations: int, sgbm: dict) -> tuple[np.ndarray, tuple]:
+    """match_stereo's SGBM, at full resolution or coarse to fine: (disparity, the sub-pixel
+    stage's (iterations, window, basin, max_std) that go with it)."""
+    if coarse_to_fine:
+        disparity = _coarse_disparity(left, right, min_disparity, num_disparities,
+                                      speckle_window, speckle_range, **sgbm)
+        iterations = COARSE_REFINE_ITERATIONS if refine_iterations > 0 else 0  # 0 = none
+        return disparity, (iterations, COARSE_WINDOW, COARSE_BASIN, COARSE_MAX_STD)
+    disparity = _sgbm(left, right, min_disparity, num_disparities, speckle_window,
+                      speckle_range, **sgbm)
+    return disparity, (refine_iterations, REFINE_WINDOW, REFINE_BASIN, REFINE_MAX_STD)
 
 
 def check_matcher_options(width: int, *, num_disparities: int, block_size: int, mode: str,
@@ -318,14 +325,7 @@ def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np
         return disparity
     if noise_sigma is None:
         noise_sigma = max(estimate_noise_sigma(left_gray), QUANTIZATION_SIGMA)
-    # Work on the box around the valid pixels only (a margin beyond the window's half-width,
-    # so every valid pixel's window sums hold image data, as on the whole image): SGBM leaves
-    # the left min+num disparity columns and uniform borders empty.
-    h, w = valid.shape
-    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
-    margin = window // 2 + 1
-    r0, r1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, h)
-    c0, c1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, w)
+    r0, r1, c0, c1 = _valid_box(valid, window)
     box = (slice(r0, r1), slice(c0, c1))
     left = left_gray[box].astype(np.float32)
     right = right_gray.astype(np.float32)            # whole: the warp reads left of the box
@@ -333,53 +333,81 @@ def refine_subpixel(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np
     d = np.where(valid_box, disparity[box], np.float32(0)).astype(np.float32)
     start = d.copy()
     xs, ys = _pixel_grid(r0, r1, c0, c1)
-    k = (window, window)
-    n = np.float32(window * window)
-    grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    scratch = np.empty_like(left)
+    sums = _BlockSums(window, left)
+    den, start_cost = _align(left, right, d, xs, ys, sums, iterations)
+    # Noise σ moves the step by σ·√(2/Σg²) <= max_std  <=>  Σg² >= 2σ²/max_std².
+    candidate = valid_box & (np.abs(d - start) <= max_step) & (
+        den >= 2.0 * noise_sigma ** 2 / max_std ** 2)
+    r = _residual(left, right, xs - d, ys)
+    sr = sums.sum(r)
+    better = candidate & (sums.zero_mean(sums.product(r, r), sr, sr) < start_cost)
+    out = disparity.astype(np.float32, copy=True)
+    np.copyto(out[box], d, where=better)
+    return out
 
-    def block_sum(x: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(x, -1, k, normalize=False)
 
-    def product_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return block_sum(np.multiply(a, b, out=scratch))
+def _valid_box(valid: np.ndarray, window: int) -> tuple[int, int, int, int]:
+    """(r0, r1, c0, c1): the box around the valid pixels, with a margin beyond the window's
+    half-width so that every valid pixel's window sums hold image data, as on the whole image
+    (SGBM leaves the left min+num disparity columns and uniform borders empty)."""
+    h, w = valid.shape
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
+    margin = window // 2 + 1
+    return (max(rows[0] - margin, 0), min(rows[-1] + margin + 1, h),
+            max(cols[0] - margin, 0), min(cols[-1] + margin + 1, w))
 
-    def zero_mean(total: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> np.ndarray:
+
+class _BlockSums:
+    """Window sums over one box (unnormalised box filters), sharing one scratch image."""
+
+    def __init__(self, window: int, like: np.ndarray) -> None:
+        self._k = (window, window)
+        self._n = np.float32(window * window)
+        self._scratch = np.empty_like(like)
+
+    def sum(self, x: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(x, -1, self._k, normalize=False)
+
+    def product(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Σab."""
+        return self.sum(np.multiply(a, b, out=self._scratch))
+
+    def zero_mean(self, total: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> np.ndarray:
         """Σab - Σa·Σb/n, in place in ``total``."""
-        np.multiply(sa, sb, out=scratch)
-        np.divide(scratch, n, out=scratch)
-        total -= scratch
+        np.multiply(sa, sb, out=self._scratch)
+        np.divide(self._scratch, self._n, out=self._scratch)
+        total -= self._scratch
         return total
 
-    def residual(xm: np.ndarray) -> np.ndarray:
-        r = cv2.remap(right, xm, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        return np.subtract(left, r, out=r)
 
-    start_cost = None
+def _residual(left: np.ndarray, right: np.ndarray, xm: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """L(u) − R(xm): the right image warped to the columns ``xm``, subtracted from the left."""
+    r = cv2.remap(right, xm, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    return np.subtract(left, r, out=r)
+
+
+def _align(left: np.ndarray, right: np.ndarray, d: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+           sums: _BlockSums, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """``iterations`` Gauss-Newton steps of refine_subpixel on ``d`` (in place): (the last
+    step's zero-mean Σg², the zero-mean squared difference at the start)."""
+    grad_right = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    start_cost = den = None
     for _ in range(iterations):
         xm = xs - d
-        r = residual(xm)
+        r = _residual(left, right, xm, ys)
         g = cv2.remap(grad_right, xm, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        sr = block_sum(r)
+        sr = sums.sum(r)
         if start_cost is None:                  # zero-mean sum of squared differences
-            start_cost = zero_mean(product_sum(r, r), sr, sr)
-        sg = block_sum(g)
-        num = zero_mean(product_sum(g, r), sg, sr)
-        den = zero_mean(product_sum(g, g), sg, sg)
+            start_cost = sums.zero_mean(sums.product(r, r), sr, sr)
+        sg = sums.sum(g)
+        num = sums.zero_mean(sums.product(g, r), sg, sr)
+        den = sums.zero_mean(sums.product(g, g), sg, sg)
         with np.errstate(divide="ignore", invalid="ignore"):
             # R(u - d - δ) ≈ R(u - d) - δ·g, so minimising Σ(r + δ·g)² gives δ = -Σg·r/Σg².
             step = np.negative(np.divide(num, den, out=num), out=num)
         step[~(den > 1e-3)] = 0.0
         d += np.clip(step, -1.0, 1.0, out=step)
-    # Noise σ moves the step by σ·√(2/Σg²) <= max_std  <=>  Σg² >= 2σ²/max_std².
-    candidate = valid_box & (np.abs(d - start) <= max_step) & (
-        den >= 2.0 * noise_sigma ** 2 / max_std ** 2)
-    r = residual(xs - d)
-    sr = block_sum(r)
-    better = candidate & (zero_mean(product_sum(r, r), sr, sr) < start_cost)
-    out = disparity.astype(np.float32, copy=True)
-    np.copyto(out[box], d, where=better)
-    return out
+    return den, start_cost
 
 
 _GRIDS: dict = {}
