@@ -38,6 +38,7 @@ from diagram.scene import (
 )
 from diagram.systems.click_selector import ClickToPointSelector
 from diagram.systems.cloud_visualizer import CloudVisualizer, cloud_stride_for
+from diagram.systems.command_router import CommandRouter
 from diagram.systems.contact_monitor import ContactMonitor
 from diagram.systems.feasibility import FeasibilityWorker, PregraspFeasibility
 from diagram.systems.frame_gate import FrameGate, WallClock
@@ -51,6 +52,7 @@ from diagram.systems.preview_check import PreviewCheck
 from diagram.systems.recorder import add_recording
 from diagram.systems.stereo_depth import StereoDepthRenderer
 from diagram.systems.transform_store import StampedTransformStore
+from diagram.types import OperatorCommand
 
 
 @dataclass
@@ -227,8 +229,16 @@ def _add_stereo(builder, config: Config, scene: Scene, systems: dict, pipelined:
 
 def _add_selector(builder, config: Config, systems: dict, click_queue: ClickQueue,
                   scheduled_clicks) -> None:
+    # Operator commands take the clicks' door; the router passes them on to the reach and
+    # the hand.
+    systems["commands"] = builder.AddNamedSystem("commands", CommandRouter(
+        period=config.selector.period, click_queue=click_queue,
+        scheduled_commands=[tc for tc in scheduled_clicks
+                            if isinstance(tc[1], OperatorCommand)]))
     selector = builder.AddNamedSystem("selector", ClickToPointSelector(
-        config=config.selector, click_queue=click_queue, scheduled_clicks=scheduled_clicks,
+        config=config.selector, click_queue=click_queue,
+        scheduled_clicks=[tc for tc in scheduled_clicks
+                          if not isinstance(tc[1], OperatorCommand)],
         block_size=config.stereo.block_size, standoff=config.reach.standoff,
         grasp=config.grasp))
     builder.Connect(systems["stereo"].point_cloud_output_port(),
@@ -271,7 +281,8 @@ def add_reach(builder, config: Config, scene: Scene, systems: dict,
     if selector is None:
         return
     builder.Connect(selector.approach_target_output_port(), reach.goal_input_port())
-    builder.Connect(selector.operator_command_output_port(), reach.operator_command_input_port())
+    builder.Connect(systems["commands"].operator_command_output_port(),
+                    reach.operator_command_input_port())
     # The preview's verdict: the reach's intake and the same feasibility check.
     preview = builder.AddNamedSystem("preview_check", PreviewCheck(
         plant=plant, config=config.reach, feasibility=feasibility,
@@ -296,7 +307,7 @@ def _add_hand_and_monitor(builder, config: Config, scene: Scene, systems: dict) 
                     systems["joint_command"].hand_desired_state_input_port())
     builder.Connect(hand.status_output_port(), reach.hand_status_input_port())
     if "selector" in systems:
-        builder.Connect(systems["selector"].operator_command_output_port(),
+        builder.Connect(systems["commands"].operator_command_output_port(),
                         hand.operator_command_input_port())
     systems["hand"] = hand
     monitor = builder.AddNamedSystem("contact_monitor", ContactMonitor(

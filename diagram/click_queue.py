@@ -6,7 +6,9 @@ received messages. The ClickToPointSelector reads the clicks after the number it
 Context (``pending``), without removing them, so that an update that is computed but not
 committed (a test calling ``CalcUnrestrictedUpdate``, a cloned Context) loses nothing; once the
 simulator has committed the update, a publish event hands the results back (``commit``), which
-resolves the tickets and lets the clicks leave the queue.
+resolves the tickets and lets the clicks leave the queue. Operator commands take the same door
+and are numbered with the clicks; the CommandRouter consumes them as the selector consumes the
+clicks, each reading and committing only its own ``kind`` ("command" or "click").
 """
 
 from __future__ import annotations
@@ -15,6 +17,17 @@ import threading
 from collections.abc import Mapping
 
 from diagram.types import Click, OperatorCommand
+
+KINDS = ("click", "command")
+"""What a consumer takes from the queue: "command" an OperatorCommand, "click" anything else."""
+
+
+def _of_kind(ticket: ClickTicket, kind: str | None) -> bool:
+    if kind is None:
+        return True
+    if kind not in KINDS:
+        raise ValueError(f"kind={kind!r} must be one of {', '.join(KINDS)} (or None: all)")
+    return isinstance(ticket.click, OperatorCommand) == (kind == "command")
 
 
 class ClickTicket:
@@ -72,27 +85,31 @@ class ClickQueue:
                                        f"waiting for the simulation"})
         return ticket
 
-    def pending(self, after: int) -> list[tuple[int, Click | OperatorCommand]]:
+    def pending(self, after: int, kind: str | None = None
+                ) -> list[tuple[int, Click | OperatorCommand]]:
         """(number, click) of the clicks numbered above ``after`` that are still queued, oldest
-        first. Reading removes nothing."""
+        first; of one ``kind`` only when given (KINDS). Reading removes nothing."""
         with self._lock:
-            return [(t.index, t.click) for t in self._items if t.index > after]
+            return [(t.index, t.click) for t in self._items
+                    if t.index > after and _of_kind(t, kind)]
 
-    def commit(self, upto: int, results: Mapping[int, dict]) -> None:
-        """The clicks numbered up to ``upto`` are handled: resolve their tickets with
-        ``results`` (by number) and take them out of the queue."""
+    def commit(self, upto: int, results: Mapping[int, dict], kind: str | None = None) -> None:
+        """The clicks numbered up to ``upto`` (of ``kind`` only, when given) are handled: resolve
+        their tickets with ``results`` (by number) and take them out of the queue."""
         with self._lock:
-            done = [t for t in self._items if t.index <= upto]
-            self._items = [t for t in self._items if t.index > upto]
+            done = [t for t in self._items if t.index <= upto and _of_kind(t, kind)]
+            self._items = [t for t in self._items
+                           if not (t.index <= upto and _of_kind(t, kind))]
         for ticket in done:
             ticket.resolve(results.get(ticket.index, {
                 "accepted": False, "seq": None,
                 "reason": "the selector's result for this click is no longer kept"}))
 
-    def first_index(self) -> int | None:
-        """The number of the oldest queued click, None when the queue is empty."""
+    def first_index(self, kind: str | None = None) -> int | None:
+        """The number of the oldest queued click (of ``kind``, when given), None when there is
+        none."""
         with self._lock:
-            return self._items[0].index if self._items else None
+            return next((t.index for t in self._items if _of_kind(t, kind)), None)
 
     def wait_received(self, count: int, timeout: float) -> bool:
         """Blocks until more than ``count`` clicks have been received in all, or for

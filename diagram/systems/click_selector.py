@@ -41,6 +41,7 @@ from diagram.types import (
 )
 
 RECENT_RESULTS = 256      # results kept in the status: more than a full ClickQueue
+RECENT_ANSWERS = 16       # preview answers kept for the tickets
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,8 +126,7 @@ class SelectorStatus:
     next_scheduled: int = 0               # index of the next scheduled click
     # The latest accepted pick with its normal (same seq, header and point as ``picked``).
     approach: ApproachTarget = field(default_factory=lambda: _no_approach(STANDOFF))
-    command: OperatorCommand = field(default_factory=lambda: OperatorCommand("stop", 0))
-    command_answers: tuple = ()           # (queue number, answer dict) of recent commands
+    answers: tuple = ()                   # (queue number, answer dict) of recent previews
     seeds: tuple = ()                     # wheel-mode seeds pooled: (time, stamp, frame, xyz)
     # The newest preview (Click.preview): what executing it would make the goal (seq = the
     # preview's own number, 1, 2, ...; 0 = none yet), and its result as the page shows it.
@@ -161,7 +161,6 @@ class ClickToPointSelector(LeafSystem):
         output_ports:
         - picked_point
         - approach_target
-        - operator_command
         - preview_target
         - kept_clouds
         - status
@@ -173,7 +172,8 @@ class ClickToPointSelector(LeafSystem):
     newest one), so the point has that cloud's stamp and frame and nobody has to click twice.
 
     The update only reads the queue (clicks are numbered; the number of the last one taken is
-    in the Context), so computing it twice, or on a cloned Context, loses no click. A per-step
+    in the Context), so computing it twice, or on a cloned Context, loses no click. Operator
+    commands in the queue are the CommandRouter's: the selector leaves them there. A per-step
     publish event answers the tickets of the clicks that the committed state has taken and
     lets them leave the queue. Both are also forced events (``CalcForcedUnrestrictedUpdate``,
     ``ForcedPublish``), so a test can fire them directly.
@@ -214,6 +214,10 @@ class ClickToPointSelector(LeafSystem):
         self._queue = click_queue
         self._schedule = tuple(sorted(((float(t), c) for t, c in scheduled_clicks),
                                       key=lambda tc: tc[0]))
+        for t, c in self._schedule:
+            if isinstance(c, OperatorCommand):
+                raise ValueError(f"scheduled {c!r} at t={t!r}: operator commands are the "
+                                 f"CommandRouter's (scheduled_commands), not the selector's")
         self._block = block_size
         self._cloud_port = self.DeclareAbstractInputPort(
             "point_cloud", AbstractValue.Make(_placeholder_cloud()))
@@ -237,10 +241,6 @@ class ClickToPointSelector(LeafSystem):
             "approach_target", lambda: AbstractValue.Make(initial.approach),
             lambda ctx, out: out.set_value(self._get_status(ctx).approach),
             {self.abstract_state_ticket(self._status)})
-        self._command_port = self.DeclareAbstractOutputPort(
-            "operator_command", lambda: AbstractValue.Make(initial.command),
-            lambda ctx, out: out.set_value(self._get_status(ctx).command),
-            {self.abstract_state_ticket(self._status)})
         # The clouds kept, as they are (an immutable _History): the page's hover probe looks
         # them up on the server's thread, so the process keeps one cloud history.
         self._kept_port = self.DeclareAbstractOutputPort(
@@ -261,9 +261,6 @@ class ClickToPointSelector(LeafSystem):
 
     def transforms_input_port(self):
         return self._transforms_port
-
-    def operator_command_output_port(self):
-        return self._command_port
 
     def picked_point_output_port(self):
         return self._picked_port
@@ -322,18 +319,44 @@ class ClickToPointSelector(LeafSystem):
     def _update(self, context, state):
         history = context.get_abstract_state(self._history).get_value()
         status = self._get_status(context)
-        cloud = self._cloud_port.Eval(context)
-        newest = history.newest_stamp()
-        changed = False
-        if cloud.header.stamp >= 0 and (newest is None
-                                        or cloud.header.stamp > newest + STAMP_TOLERANCE):
-            horizon = cloud.header.stamp - self._cfg.history - STAMP_TOLERANCE
-            history = _History(tuple(c for c in history.clouds if c.stamp >= horizon)
-                               + (_Kept.of(cloud),))
+        filed = self._file(history, self._cloud_port.Eval(context))
+        if filed is not None:
+            history = filed
             state.get_mutable_abstract_state(self._history).set_value(history)
-            changed = True
-
         now = context.get_time()
+        due, next_scheduled, taken = self._due(status, now)
+        if not due:
+            return EventStatus.Succeeded() if filed is not None else EventStatus.DidNothing()
+        buffer = (self._transforms_port.Eval(context)
+                  if self._transforms_port.HasValue(context) else None)
+        restored: dict = {}
+        for click, index in due:
+            result, kept_seeds = self._resolve_click(history, click, restored, status.seeds,
+                                                     buffer, now)
+            if getattr(click, "preview", False):
+                status = self._with_preview(status, result, index)
+            else:
+                status = self._with_pick(status, result, index, kept_seeds)
+        state.get_mutable_abstract_state(self._status).set_value(dataclasses.replace(
+            status, clicks_taken=taken, next_scheduled=next_scheduled))
+        return EventStatus.Succeeded()
+
+    def _file(self, history: _History, cloud: OrganizedCloud) -> _History | None:
+        """The history with ``cloud`` filed by its stamp (and the clouds older than
+        ``config.history`` dropped), None when it holds nothing newer."""
+        newest = history.newest_stamp()
+        if cloud.header.stamp < 0 or (newest is not None
+                                      and cloud.header.stamp <= newest + STAMP_TOLERANCE):
+            return None
+        horizon = cloud.header.stamp - self._cfg.history - STAMP_TOLERANCE
+        return _History(tuple(c for c in history.clouds if c.stamp >= horizon)
+                        + (_Kept.of(cloud),))
+
+    def _due(self, status: SelectorStatus, now: float
+             ) -> tuple[list[tuple[Click, int | None]], int, int]:
+        """(the clicks to resolve now: the scheduled ones due, then those the queue has beyond
+        the last one taken, each with its queue number or None; the next scheduled index; the
+        queue number of the last click taken)."""
         due: list[tuple[Click, int | None]] = []
         n = status.next_scheduled
         while n < len(self._schedule) and self._schedule[n][0] <= now + STAMP_TOLERANCE:
@@ -341,68 +364,45 @@ class ClickToPointSelector(LeafSystem):
             n += 1
         taken = status.clicks_taken
         if self._queue is not None:
-            for index, click in self._queue.pending(taken):
+            for index, click in self._queue.pending(taken, kind="click"):
                 due.append((click, index))
                 taken = index
-        if not due:
-            return EventStatus.Succeeded() if changed else EventStatus.DidNothing()
-        seq, picked, approach = status.seq, status.picked, status.approach
-        acc, rej = status.num_accepted, status.num_rejected
-        command, answers = status.command, list(status.command_answers)
-        seeds = status.seeds
-        preview, preview_result = status.preview, status.preview_result
-        num_previews = status.num_previews
-        buffer = (self._transforms_port.Eval(context)
-                  if self._transforms_port.HasValue(context) else None)
-        results, restored = [], {}
-        for click, index in due:
-            if isinstance(click, OperatorCommand):
-                # Stop and undo take the clicks' door, in order; the integrator acts on them.
-                if click.kind in OperatorCommand.KINDS:
-                    command = OperatorCommand(click.kind, command.seq + 1, click.source)
-                    answer = {"accepted": True, "command": click.kind, "seq": command.seq,
-                              "reason": ""}
-                else:
-                    answer = {"accepted": False, "command": click.kind, "seq": None,
-                              "reason": f"unknown command {click.kind!r}; known: "
-                                        f"{', '.join(OperatorCommand.KINDS)}"}
-                if index is not None:
-                    answers.append((index, answer))
-                continue
-            result, kept_seeds = self._resolve_click(history, click, restored, seeds, buffer,
-                                                     now)
-            if getattr(click, "preview", False):
-                # The same resolution as executing it, but no goal, no pick number, no seed.
-                num_previews += 1
-                target = (self._target_of(result, num_previews) if result.accepted
-                          else dataclasses.replace(preview, seq=num_previews))
-                preview = target
-                preview_result = dataclasses.replace(
-                    result, seq=0, click_index=index,
-                    normal=target.normal if result.accepted else result.normal)
-                if index is not None:
-                    answers.append((index, {**preview_result.to_dict(), "preview": True,
-                                            "preview_seq": num_previews}))
-                continue
-            seeds = kept_seeds
-            seq += 1
-            if result.accepted:
-                acc += 1
-                # One click, one number: the goal made of pick #seq is goal seq #seq.
-                approach = self._target_of(result, seq)
-                picked = PointStamped(approach.header, approach.point, seq)
-                # The normal as the port carries it (ApproachTarget normalizes it again).
-                result = dataclasses.replace(result, point=picked, normal=approach.normal)
-            else:
-                rej += 1
-            results.append(dataclasses.replace(result, seq=seq, click_index=index))
-        recent = (status.recent + tuple(results))[-RECENT_RESULTS:]
-        state.get_mutable_abstract_state(self._status).set_value(SelectorStatus(
-            seq=seq, num_accepted=acc, num_rejected=rej, picked=picked, recent=recent,
-            clicks_taken=taken, next_scheduled=n, approach=approach, command=command,
-            command_answers=tuple(answers[-16:]), seeds=seeds, preview=preview,
-            preview_result=preview_result, num_previews=num_previews))
-        return EventStatus.Succeeded()
+        return due, n, taken
+
+    def _with_preview(self, status: SelectorStatus, result: PickResult, index: int | None
+                      ) -> SelectorStatus:
+        """A preview resolved: the same resolution as executing it, but no goal, no pick number,
+        no seed."""
+        num = status.num_previews + 1
+        target = (self._target_of(result, num) if result.accepted
+                  else dataclasses.replace(status.preview, seq=num))
+        preview_result = dataclasses.replace(
+            result, seq=0, click_index=index,
+            normal=target.normal if result.accepted else result.normal)
+        answers = status.answers
+        if index is not None:
+            answers = (answers + ((index, {**preview_result.to_dict(), "preview": True,
+                                           "preview_seq": num}),))[-RECENT_ANSWERS:]
+        return dataclasses.replace(status, num_previews=num, preview=target,
+                                   preview_result=preview_result, answers=answers)
+
+    def _with_pick(self, status: SelectorStatus, result: PickResult, index: int | None,
+                   seeds: tuple) -> SelectorStatus:
+        """A click to execute resolved: numbered, and the goal if it is accepted."""
+        seq = status.seq + 1
+        if result.accepted:
+            # One click, one number: the goal made of pick #seq is goal seq #seq.
+            approach = self._target_of(result, seq)
+            picked = PointStamped(approach.header, approach.point, seq)
+            # The normal as the port carries it (ApproachTarget normalizes it again).
+            result = dataclasses.replace(result, point=picked, normal=approach.normal)
+            changes = dict(num_accepted=status.num_accepted + 1, approach=approach,
+                           picked=picked)
+        else:
+            changes = dict(num_rejected=status.num_rejected + 1)
+        recent = (status.recent + (dataclasses.replace(result, seq=seq, click_index=index),)
+                  )[-RECENT_RESULTS:]
+        return dataclasses.replace(status, seq=seq, seeds=seeds, recent=recent, **changes)
 
     def _resolve_click(self, history: _History, click: Click, restored: dict, seeds: tuple,
                        buffer, now: float) -> tuple[PickResult, tuple]:
@@ -429,13 +429,13 @@ class ClickToPointSelector(LeafSystem):
 
     def _answer_tickets(self, context):
         status = self._get_status(context)
-        first = self._queue.first_index()
+        first = self._queue.first_index(kind="click")
         if first is None or first > status.clicks_taken:
             return EventStatus.DidNothing()
         results = {r.click_index: r.to_dict() for r in status.recent
                    if r.click_index is not None}
-        results.update(status.command_answers)
-        self._queue.commit(status.clicks_taken, results)
+        results.update(status.answers)
+        self._queue.commit(status.clicks_taken, results, kind="click")
         return EventStatus.Succeeded()
 
 

@@ -83,6 +83,9 @@ def add_lcm(builder, config: Config, scene, systems: dict, *, click_queue: Click
         builder.Connect(reach.status_output_port(), convert.reach_status_input_port())
         if selector is not None:
             builder.Connect(selector.status_output_port(), convert.selector_status_input_port())
+        if "commands" in systems:
+            builder.Connect(systems["commands"].operator_command_output_port(),
+                            convert.operator_command_input_port())
         if receiver is not None:
             builder.Connect(receiver.stats_output_port(), convert.lcm_input_input_port())
         for name, channel, lcm_type, port in (

@@ -87,10 +87,10 @@ def _num(x) -> float:
     return float(x) if x is not None else math.nan
 
 
-def status_message(reach, now: float, selector=None, inputs=None) -> status_t:
-    """ReachStatus (with the selector's counts and the LCM input's counters, when given) as
-    PICKREACH_STATUS. Refusals: ReachStatus's refused_seq and refused_reason where it has
-    them, else its rejected flag and reason."""
+def status_message(reach, now: float, selector=None, inputs=None, command=None) -> status_t:
+    """ReachStatus (with the selector's counts, the LCM input's counters and the operator
+    command in force, when given) as PICKREACH_STATUS. Refusals: ReachStatus's refused_seq
+    and refused_reason where it has them, else its rejected flag and reason."""
     msg = status_t()
     msg.header = header(0, now, PELVIS)
     if reach is not None:
@@ -117,10 +117,9 @@ def status_message(reach, now: float, selector=None, inputs=None) -> status_t:
         msg.pick_seq = int(selector.seq)
         msg.num_accepted, msg.num_rejected = int(selector.num_accepted), int(
             selector.num_rejected)
-        command = selector.command
-        if command.seq > 0:
-            msg.last_command, msg.command_seq = command.kind, int(command.seq)
-            msg.command_source = command.source
+    if command is not None and command.seq > 0:
+        msg.last_command, msg.command_seq = command.kind, int(command.seq)
+        msg.command_source = command.source
     if inputs is not None:
         msg.commands_enabled = True
         msg.lcm_received, msg.lcm_forwarded = inputs.received, inputs.forwarded

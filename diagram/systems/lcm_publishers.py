@@ -15,7 +15,7 @@ from diagram.systems.click_selector import SelectorStatus
 from diagram.systems.lcm_commands import LcmInputStats
 from diagram.systems.lcm_messages import cloud_message, goal_message, pick_message, status_message
 from diagram.systems.stereo_frame import LEFT_FRAME
-from diagram.types import CameraIntrinsics, Header, OrganizedCloud, ReachStatus
+from diagram.types import CameraIntrinsics, Header, OperatorCommand, OrganizedCloud, ReachStatus
 
 
 class PickPublisher(LeafSystem):
@@ -91,6 +91,7 @@ class ReachStatusToLcm(LeafSystem):
         - reach_status
         - selector_status (optional)
         - lcm_input (optional)
+        - operator_command (optional)
         output_ports:
         - goal
         - status
@@ -104,6 +105,8 @@ class ReachStatusToLcm(LeafSystem):
             "selector_status", AbstractValue.Make(SelectorStatus()))
         self._input_port = self.DeclareAbstractInputPort(
             "lcm_input", AbstractValue.Make(LcmInputStats()))
+        self._command_port = self.DeclareAbstractInputPort(
+            "operator_command", AbstractValue.Make(OperatorCommand("stop", 0)))
         self._goal_port = self.DeclareAbstractOutputPort(
             "goal", lambda: AbstractValue.Make(goal_t()), self._calc_goal)
         self._status_port = self.DeclareAbstractOutputPort(
@@ -117,6 +120,9 @@ class ReachStatusToLcm(LeafSystem):
 
     def lcm_input_input_port(self):
         return self._input_port
+
+    def operator_command_input_port(self):
+        return self._command_port
 
     def goal_output_port(self):
         return self._goal_port
@@ -133,7 +139,8 @@ class ReachStatusToLcm(LeafSystem):
     def _calc_status(self, context, out) -> None:
         out.set_value(status_message(self._reach_port.Eval(context), context.get_time(),
                                      self._optional(self._selector_port, context),
-                                     self._optional(self._input_port, context)))
+                                     self._optional(self._input_port, context),
+                                     self._optional(self._command_port, context)))
 
 
 class StereoCloudToLcm(LeafSystem):
