@@ -3,6 +3,7 @@ palm frame, read back through Meshcat's own scene tree."""
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 
 import numpy as np
@@ -127,6 +128,13 @@ def material(meshcat, path: str) -> dict:
 def hex_color(rgb) -> int:
     r, g, b = (int(round(c * 255)) for c in rgb)
     return (r << 16) | (g << 8) | b
+
+
+def same_color(packed: int, rgb) -> bool:
+    """Whether a three.js colour is ``rgb`` to within one level per channel (Meshcat rounds a
+    channel down or to the nearest)."""
+    channels = ((packed >> 16) & 255, (packed >> 8) & 255, packed & 255)
+    return all(abs(c - x * 255) <= 1.0 for c, x in zip(channels, rgb, strict=True))
 
 
 # ---- the diagram ---------------------------------------------------------------------------
@@ -353,3 +361,191 @@ def test_a_path_planned_round_a_local_minimum_is_drawn_where_the_palm_goes(meshc
     straight = float(np.linalg.norm(palm[-1] - palm[0]))
     print(f"palm travel {travel * 1000:.0f} mm, ends {straight * 1000:.0f} mm apart")
     assert travel > 0.04 and travel > 2 * straight
+
+
+# ---- every drawing path, with the inputs given (no reach, no selector) -----------------------
+
+STAMP = 0.2          # s, the fits' and the picks' stamp: the transform store holds it by 0.3
+
+
+def build_fixed(meshcat):
+    """The robot, the transform store and the markers alone: their picked point, approach
+    target and reach status ports are free for a test to give. Advanced to 0.3 s."""
+    config = Config(with_stereo=False, with_selector=False, with_reach=False)
+    built = build_diagram(config, meshcat=meshcat)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sim.Initialize()
+    sim.AdvanceTo(0.3)
+    markers = built.systems["markers"]
+    mc = markers.GetMyContextFromRoot(context)
+    X_WP = markers.transforms_input_port().Eval(mc).lookup("world", "pelvis", STAMP)
+    np.testing.assert_allclose(X_WP.GetAsMatrix4(), built.plant.GetFrameByName(
+        "pelvis").CalcPoseInWorld(built.plant.GetMyContextFromRoot(context)).GetAsMatrix4(),
+        atol=1e-9)  # the pelvis sits still: tf at the stamp is where it is now
+    return built, context, sim, markers, mc, X_WP
+
+
+def line_points(meshcat, path: str) -> np.ndarray:
+    """The world points (n x 3) of the line Meshcat holds at ``path``."""
+    message = unpack(meshcat._GetPackedObject(path))
+    assert message["object"]["object"]["type"] == "Line"
+    ext_type, raw = message["object"]["geometries"][0]["data"]["attributes"]["position"]["array"]
+    assert ext_type == 0x17                                  # Float32Array
+    points = np.frombuffer(raw, "<f4").reshape(-1, 3).astype(float)
+    X = world_matrix(meshcat, path)
+    return points @ X[:3, :3].T + X[:3, 3]
+
+
+def grasp_target(seq: int, fit: dict, normal, palm_x, point) -> ApproachTarget:
+    return ApproachTarget(Header(STAMP, "pelvis"), np.asarray(point, float),
+                          np.asarray(normal, float), seq=seq, grasp="wheel",
+                          palm_x=np.asarray(palm_x, float), fit=fit)
+
+
+def test_a_torus_fit_is_outlined_and_its_grasp_frame_drawn_through_tf_at_its_stamp(meshcat):
+    from diagram.systems.markers import OUTLINE_OFFSET, OUTLINE_POINTS, YELLOW
+
+    built, context, sim, markers, mc, X_WP = build_fixed(meshcat)
+    path = markers.path
+    assert not shown(meshcat, path("fit"))
+    c, a = np.array([0.5, -0.3, 0.3]), np.array([-0.8, 0.0, 0.6])
+    R, r = 0.18, 0.015
+    normal, palm_x = np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    point = c + np.array([0.0, -R, 0.0])
+    fit = {"accepted": True, "shape": "torus", "center": c.tolist(), "axis": a.tolist(),
+           "radius": R, "tube_radius": r}
+    markers.approach_target_input_port().FixValue(mc, grasp_target(1, fit, normal, palm_x, point))
+    sim.AdvanceTo(0.36)                  # the periodic publish at 0.35 draws the new fit
+    assert shown(meshcat, path("fit/outline/0")) and shown(meshcat, path("fit/grasp"))
+    assert same_color(material(meshcat, path("fit/outline/1"))["color"], YELLOW)
+    # In pelvis: the tube's inner and outer edges in the centre plane, the crest lifted along
+    # the axis, each OUTLINE_OFFSET proud of the tube's surface.
+    a_unit = a / np.linalg.norm(a)
+    proud = r + OUTLINE_OFFSET
+    X_PW = X_WP.inverse()
+    for k, (radius, lift) in enumerate(((R - proud, 0.0), (R, proud), (R + proud, 0.0))):
+        ring = line_points(meshcat, path(f"fit/outline/{k}")) @ X_PW.rotation().matrix().T \
+            + X_PW.translation()
+        assert len(ring) == OUTLINE_POINTS + 1
+        along = (ring - c) @ a_unit
+        across = np.linalg.norm((ring - c) - np.outer(along, a_unit), axis=1)
+        np.testing.assert_allclose(along, lift, atol=1e-6)
+        np.testing.assert_allclose(across, radius, atol=1e-6)
+        np.testing.assert_allclose(ring[0], ring[-1], atol=1e-6)       # closed
+    # The grasp frame: at the grasp point, +z along -normal, x along palm_x.
+    grasp = world_matrix(meshcat, path("fit/grasp"))
+    np.testing.assert_allclose(grasp[:3, 3], X_WP.multiply(point), atol=1e-9)
+    np.testing.assert_allclose(grasp[:3, 2], X_WP.rotation().multiply(-normal), atol=1e-9)
+    np.testing.assert_allclose(grasp[:3, 0], X_WP.rotation().multiply(palm_x), atol=1e-9)
+    # Drawn in the few publishes after the target changed, then left as it is.
+    sim.AdvanceTo(0.61)
+    assert markers.last_sent(mc) == 0 and shown(meshcat, path("fit/outline/2"))
+
+
+def test_a_sphere_fit_is_three_great_circles_and_a_refused_fit_is_hidden(meshcat):
+    from diagram.systems.markers import OUTLINE_OFFSET
+
+    built, context, sim, markers, mc, X_WP = build_fixed(meshcat)
+    path = markers.path
+    c, radius = np.array([0.45, -0.35, 0.05]), 0.03
+    normal = np.array([-0.6, 0.0, 0.8])
+    fit = {"accepted": True, "shape": "sphere", "center": c.tolist(), "radius": radius}
+    target = ApproachTarget(Header(STAMP, "pelvis"), c - radius * normal, normal, seq=1,
+                            grasp="handle", fit=fit)
+    port = markers.approach_target_input_port()
+    port.FixValue(mc, target)
+    markers.ForcedPublish(mc)
+    X_PW = X_WP.inverse()
+    for k, flat in enumerate((2, 0, 1)):   # the circles in the xy, yz and xz planes of pelvis
+        ring = line_points(meshcat, path(f"fit/outline/{k}")) @ X_PW.rotation().matrix().T \
+            + X_PW.translation()
+        np.testing.assert_allclose(np.linalg.norm(ring - c, axis=1), radius + OUTLINE_OFFSET,
+                                   atol=1e-6)
+        np.testing.assert_allclose(ring[:, flat], c[flat], atol=1e-6)
+    # No palm_x: the grasp frame's x is some axis across the normal, its z along -normal.
+    grasp = world_matrix(meshcat, path("fit/grasp"))
+    np.testing.assert_allclose(grasp[:3, 2], X_WP.rotation().multiply(-normal), atol=1e-9)
+    assert abs(grasp[:3, 0] @ grasp[:3, 2]) < 1e-9
+    assert shown(meshcat, path("fit"))
+    # A refused fit (the next pick) hides the outline and the grasp frame.
+    port.FixValue(mc, dataclasses.replace(target, seq=2, fit={**fit, "accepted": False}))
+    sim.AdvanceTo(0.41)
+    assert not shown(meshcat, path("fit"))
+
+
+def test_the_picked_point_the_trail_and_the_repelled_bodies_are_drawn_where_they_are(meshcat):
+    from diagram.systems.jacobian_transpose import ARM_BODIES
+    from diagram.systems.markers import REPELLED_SCALE, SKY_BLUE
+    from diagram.types import PointStamped, ReachStatus
+
+    built, context, sim, markers, mc, X_WP = build_fixed(meshcat)
+    path = markers.path
+    plant, pc = built.plant, built.plant.GetMyContextFromRoot(context)
+    assert not shown(meshcat, path("picked_point"))
+    p = np.array([0.4, -0.2, 0.1])
+    markers.picked_point_input_port().FixValue(mc, PointStamped(Header(STAMP, "pelvis"), p, 1))
+    markers.reach_status_input_port().FixValue(mc, ReachStatus(repelled=("r_larm/dashboard",)))
+    sim.AdvanceTo(0.41)
+    assert shown(meshcat, path("picked_point"))
+    np.testing.assert_allclose(world_matrix(meshcat, path("picked_point"))[:3, 3],
+                               X_WP.multiply(p), atol=1e-9)
+    # The trail ends where the hand is at the last draw (0.4 s: the plant has not moved since).
+    trail = line_points(meshcat, path("hand_trail"))
+    assert len(trail) >= 2
+    assert same_color(material(meshcat, path("hand_trail"))["color"], SKY_BLUE)
+    hand = plant.GetFrameByName("r_hand").CalcPoseInWorld(pc).translation()
+    np.testing.assert_allclose(trail[-1], hand, atol=2e-3)
+    # The pushed body in orange over itself, a little larger; the others hidden.
+    for name in ARM_BODIES:
+        assert shown(meshcat, path(f"repelled/{name}/0")) == (name == "r_larm"), name
+    X_WB = plant.GetBodyByName("r_larm").EvalPoseInWorld(pc)
+    inspector = built.scene_graph.model_inspector()
+    g = plant.GetCollisionGeometriesForBody(plant.GetBodyByName("r_larm"))[0]
+    X_BG = inspector.GetPoseInFrame(g)
+    drawn = world_matrix(meshcat, path("repelled/r_larm/0"))
+    # (drawn at 0.40 s; the arm, settling on its hold, moves well under 0.1 mm by 0.41 s)
+    np.testing.assert_allclose(drawn[:3, 3], X_WB.multiply(X_BG).translation(), atol=1e-4)
+    np.testing.assert_allclose(drawn[:3, :3], X_WB.multiply(X_BG).rotation().matrix()
+                               * REPELLED_SCALE, atol=1e-4)
+    # Nothing pushed any more: hidden at the next draw.
+    markers.reach_status_input_port().FixValue(mc, ReachStatus())
+    sim.AdvanceTo(0.46)
+    assert not shown(meshcat, path("repelled/r_larm"))
+
+
+def test_the_stereo_cloud_is_drawn_once_per_frame_at_its_capture_pose_with_its_stamp(meshcat):
+    """CloudVisualizer in the built diagram (real stereo at 320x176): the update records each
+    new frame's stamp, the publish at the end of that step draws it, once."""
+    from diagram.systems.cloud_visualizer import STAMP_PROPERTY
+
+    config = Config(with_reach=False, with_selector=False).with_overrides(
+        stereo={"width": 320, "height": 176})
+    built = build_diagram(config, meshcat=meshcat)
+    context = built.create_context()
+    sim = Simulator(built.diagram, context)
+    sim.Initialize()
+    stereo, viz = built.systems["stereo"], built.systems["stereo.cloud_visualizer"]
+    vc, path = viz.GetMyContextFromRoot(context), config.meshcat.cloud_path
+    sim.AdvanceTo(0.05)
+    frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+    assert viz.drawn_stamp(vc) == frame.cloud.header.stamp == 0.0
+    message = unpack(meshcat._GetPackedObject(path))
+    _, raw = message["object"]["geometries"][0]["data"]["attributes"]["position"]["array"]
+    xyz = frame.cloud.xyz[::viz._stride, ::viz._stride].reshape(-1, 3)
+    assert len(raw) // 12 == int(np.isfinite(xyz[:, 2]).sum()) > 100
+    np.testing.assert_allclose(world_matrix(meshcat, path), frame.X_WC.GetAsMatrix4(),
+                               atol=1e-6)
+    assert unpack(meshcat._GetPackedProperty(f"{path}/<object>", STAMP_PROPERTY))[
+        "value"] == 0.0
+    # Deleted from Meshcat, the same frame is not drawn again; the next frame is.
+    meshcat.Delete(path)
+    period = 1.0 / config.stereo.rate_hz
+    sim.AdvanceTo(period - 0.01)
+    assert not meshcat.HasPath(path)
+    sim.AdvanceTo(period + 0.01)
+    frame = stereo.frame(stereo.GetMyContextFromRoot(context))
+    assert viz.drawn_stamp(vc) == frame.cloud.header.stamp == pytest.approx(period)
+    assert meshcat.HasPath(path)
+    assert unpack(meshcat._GetPackedProperty(f"{path}/<object>", STAMP_PROPERTY))[
+        "value"] == pytest.approx(period)

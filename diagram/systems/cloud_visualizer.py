@@ -67,13 +67,13 @@ class CloudVisualizer(LeafSystem):
     ``point_cloud`` is the stereo system's OrganizedCloud (points in its camera frame, NaN where
     stereo failed) and ``camera_pose`` that camera's world pose at the capture (the stereo
     system's ``X_WC``). Every ``period`` seconds a discrete update looks at the input's stamp;
-    if it differs from the stamp last drawn (the Context's one discrete state element, NaN
-    before the first) it draws the cloud (``draw_cloud``) and records the stamp. The drawing is
-    done in the update rather than in a publish event because the record and the draw must see
-    the same input: at one time Drake publishes before it updates, and the stereo system's
-    update in between changes the input. Discrete updates see the stereo system's unrestricted
-    update of the same time, so a new frame is drawn at once. Clouds with a negative stamp (no
-    capture yet) are not drawn.
+    if it differs from the stamp recorded (the Context's one discrete state element, NaN
+    before the first) it records the new one: that cloud is to be drawn. Discrete updates see
+    the stereo system's unrestricted update of the same time, so a new frame is recorded at
+    once. A per-step publish event draws (``draw_cloud``) when the recorded stamp is not the
+    one Meshcat holds and the input still carries that very cloud (at one time Drake publishes
+    before it updates: the publish at the end of the next step sees the input the update saw);
+    it does nothing otherwise. Clouds with a negative stamp (no capture yet) are not drawn.
     """
 
     def __init__(self, *, meshcat: Meshcat, path: str, period: float, point_size: float,
@@ -97,7 +97,11 @@ class CloudVisualizer(LeafSystem):
         self._pose_port = self.DeclareAbstractInputPort("camera_pose",
                                                         AbstractValue.Make(RigidTransform()))
         self._drawn = self.DeclareDiscreteState([math.nan])
-        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._draw_if_new)
+        # The stamp of the cloud Meshcat holds from this system: Meshcat's state, not the
+        # Context's (changed only by the draw that sends it).
+        self._in_meshcat = math.nan
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._note_if_new)
+        self.DeclarePerStepPublishEvent(self._draw_if_noted)
 
     def point_cloud_input_port(self):
         return self._cloud_port
@@ -110,15 +114,25 @@ class CloudVisualizer(LeafSystem):
         return self._path
 
     def drawn_stamp(self, context) -> float:
-        """The stamp of the cloud last drawn (NaN before the first)."""
+        """The stamp of the newest cloud recorded to draw (NaN before the first); the publish at
+        the end of the step that recorded it draws it."""
         return float(context.get_discrete_state(self._drawn).GetAtIndex(0))
 
-    def _draw_if_new(self, context, discrete_state) -> EventStatus:
-        cloud: OrganizedCloud = self._cloud_port.Eval(context)
-        stamp = float(cloud.header.stamp)
+    def _note_if_new(self, context, discrete_state) -> EventStatus:
+        stamp = float(self._cloud_port.Eval(context).header.stamp)
         if stamp < 0 or stamp == self.drawn_stamp(context):
             return EventStatus.DidNothing()
+        discrete_state.get_mutable_vector(self._drawn).SetAtIndex(0, stamp)
+        return EventStatus.Succeeded()
+
+    def _draw_if_noted(self, context) -> EventStatus:
+        stamp = self.drawn_stamp(context)
+        if math.isnan(stamp) or stamp == self._in_meshcat:
+            return EventStatus.DidNothing()
+        cloud: OrganizedCloud = self._cloud_port.Eval(context)
+        if float(cloud.header.stamp) != stamp:      # the input moved on: the next update
+            return EventStatus.DidNothing()          # records the newer cloud
         draw_cloud(self._meshcat, self._path, cloud, self._pose_port.Eval(context),
                    point_size=self._point_size, stride=self._stride)
-        discrete_state.get_mutable_vector(self._drawn).SetAtIndex(0, stamp)
+        self._in_meshcat = stamp
         return EventStatus.Succeeded()

@@ -62,8 +62,8 @@ SENT_DECIMALS = 6     # a transform or line within 1e-6 (m, rotation entries) of
 
 class _Commands:
     """Meshcat commands collected for one draw, each under a key (kind, path) with a value to
-    compare: ``send`` issues those whose value differs from ``sent`` (all when ``sent`` is
-    None) and returns the values now in Meshcat."""
+    compare: ``send`` issues those whose value differs from what a _Mirror says Meshcat holds
+    (all when told to) and records the values sent there."""
 
     def __init__(self) -> None:
         self._items: dict[tuple, tuple] = {}
@@ -84,19 +84,32 @@ class _Commands:
         self._items[("visible", path)] = (
             visible, lambda m: m.SetProperty(path, "visible", visible))
 
-    def send(self, meshcat: Meshcat, sent: dict | None) -> tuple[dict, int]:
-        """(the values Meshcat now holds, the number of commands sent)."""
-        now = dict(sent or {})
+    def send(self, meshcat: Meshcat, mirror: _Mirror, everything: bool = False) -> int:
+        """Issues the commands whose value ``mirror`` does not hold (every one if
+        ``everything``); returns how many were sent."""
         count = 0
         for key, (value, issue) in self._items.items():
-            if sent is None or sent.get(key, _UNSENT) != value:
+            if everything or mirror.held.get(key, _UNSENT) != value:
                 issue(meshcat)
-                now[key] = value
+                mirror.held[key] = value
                 count += 1
-        return now, count
+        mirror.last_sent = count
+        return count
 
 
 _UNSENT = object()
+
+
+class _Mirror:
+    """What the markers have put in Meshcat: {(kind, path): value} as _Commands compares them,
+    and how many commands the last draw sent. It mirrors Meshcat's scene (a state outside the
+    diagram, changed only by the publish events that send to it), so it lives beside the
+    Meshcat handle rather than in a Context: a cloned Context's publish compares with what
+    Meshcat really holds. Dropping it costs one full resend, nothing else."""
+
+    def __init__(self) -> None:
+        self.held: dict = {}
+        self.last_sent = 0
 
 
 class MeshcatMarkers(LeafSystem):
@@ -133,10 +146,13 @@ class MeshcatMarkers(LeafSystem):
     vermillion, bluish green and blue (Okabe-Ito) for x, y and z.
 
     The trail is the last TRAIL_POINTS hand positions, sampled every publish period into the
-    Context's abstract state. Drawing happens in the same periodic unrestricted update, which
-    sends only the commands whose value changed since it last sent them (what Meshcat holds is
-    kept in the Context beside the trail: without that an idle arm cost the browser some 250
-    unchanged messages a second); ForcedPublish sends every command (and records nothing).
+    Context's abstract state by a periodic unrestricted update, which also notes when the
+    approach target's seq changed (its fit is drawn in the few draws after that only). A
+    periodic publish event at the same times draws: it computes every marker's command from
+    the Context (the trail as the update at that time makes it: at one time Drake publishes
+    first) and sends only those whose value differs from what Meshcat holds (a _Mirror of the
+    markers' part of Meshcat's scene: without that an idle arm cost the browser some 250
+    unchanged messages a second); ForcedPublish sends every command.
     """
 
     def __init__(self, *, meshcat: Meshcat, plant, publish_period: float = 0.05,
@@ -174,14 +190,13 @@ class MeshcatMarkers(LeafSystem):
         # (seq, simulated time) of the newest approach target seen: its fit is sent to Meshcat
         # in the few publishes after it changes, not at every one.
         self._fit_seen = self.DeclareAbstractState(AbstractValue.Make((0, -1.0)))
-        # What the markers last sent Meshcat, {(kind, path): value} (_Commands.send), and how
-        # many commands the last update sent.
-        self._sent = self.DeclareAbstractState(AbstractValue.Make(({}, 0)))
+        self._mirror = _Mirror()
         self._period = publish_period
         # At t = 0 only the initialization creates the objects; sampling and drawing start one
         # period later.
         self.DeclareInitializationPublishEvent(self._create)
         self.DeclarePeriodicUnrestrictedUpdateEvent(publish_period, publish_period, self._sample)
+        self.DeclarePeriodicPublishEvent(publish_period, publish_period, self._publish)
         self.DeclareForcedPublishEvent(self._draw)  # ForcedPublish draws now, as Drake's
         # MeshcatVisualizer does
 
@@ -209,39 +224,55 @@ class MeshcatMarkers(LeafSystem):
         self._plant.SetPositionsAndVelocities(pc, self._state_port.Eval(context))
         return pc
 
-    def last_sent(self, context) -> int:
-        """How many Meshcat commands the last periodic draw sent (the unchanged ones are not)."""
-        return context.get_abstract_state(self._sent).get_value()[1]
+    def last_sent(self, context=None) -> int:
+        """How many Meshcat commands the last draw sent (a periodic one skips those Meshcat
+        already holds). What Meshcat holds is not the Context's: ``context`` is not needed."""
+        return self._mirror.last_sent
 
-    def _sample(self, context, state):
-        """Samples the trail, notes a new fit, and sends Meshcat what changed."""
+    def _seen(self, context) -> tuple[int, float]:
+        """(seq, time) of the newest approach target, as the update at this time records it."""
         seen = context.get_abstract_state(self._fit_seen).get_value()
         if self._target_port.HasValue(context):
             seq = self._target_port.Eval(context).seq
             if seq != seen[0]:
-                seen = (seq, context.get_time())
-                state.get_mutable_abstract_state(self._fit_seen).set_value(seen)
+                return seq, context.get_time()
+        return seen
+
+    def _trail_now(self, context) -> np.ndarray:
+        """The trail with the hand's position now, as the update at this time records it."""
         trail = context.get_abstract_state(self._trail).get_value()
         p = self._hand.CalcPoseInWorld(self._plant_context(context)).translation()
-        if not (len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3):
-            trail = np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]])
+        if len(trail) and np.linalg.norm(trail[-1] - p) < 1e-3:
+            return trail
+        return np.vstack([trail[-(TRAIL_POINTS - 1):], p[None, :]])
+
+    def _sample(self, context, state):
+        """Samples the trail and notes a new approach target (drawing is the publish's)."""
+        seen = self._seen(context)
+        if seen != context.get_abstract_state(self._fit_seen).get_value():
+            state.get_mutable_abstract_state(self._fit_seen).set_value(seen)
+        trail = self._trail_now(context)
+        if trail is not context.get_abstract_state(self._trail).get_value():
             state.get_mutable_abstract_state(self._trail).set_value(trail)
+        return EventStatus.Succeeded()
+
+    def _publish(self, context) -> EventStatus:
+        """Periodic: sends Meshcat the commands whose value it does not hold yet."""
         out = _Commands()
-        self._commands(context, out, trail, seen[1])
-        sent = out.send(self._meshcat, context.get_abstract_state(self._sent).get_value()[0])
-        state.get_mutable_abstract_state(self._sent).set_value(sent)
+        self._commands(context, out, self._trail_now(context), self._seen(context)[1])
+        out.send(self._meshcat, self._mirror)
         return EventStatus.Succeeded()
 
     def _draw(self, context) -> None:
         """ForcedPublish: every command sent, whatever Meshcat holds."""
         out = _Commands()
-        self._commands(context, out, context.get_abstract_state(self._trail).get_value(),
-                       context.get_abstract_state(self._fit_seen).get_value()[1])
-        out.send(self._meshcat, None)
+        self._commands(context, out, self._trail_now(context), self._seen(context)[1])
+        out.send(self._meshcat, self._mirror, everything=True)
 
     def _create(self, context) -> None:
         m, path = self._meshcat, self.path
         m.Delete(self._prefix)
+        self._mirror = _Mirror()
         m.SetObject(path("picked_point"), Sphere(0.012), _rgba(ORANGE, 0.9))
         m.SetObject(path("goal"), Sphere(0.016), _rgba(BLUISH_GREEN, 0.5))
         # The arrow: a unit-length shaft scaled to the standoff each draw, and a head whose
@@ -276,7 +307,7 @@ class MeshcatMarkers(LeafSystem):
 
     def _commands(self, context, out: _Commands, trail: np.ndarray, seen: float) -> None:
         """Every marker's Meshcat command for the Context's inputs, the trail and the fit's
-        time given (the update passes the values it is about to store)."""
+        time given (the values the update at this time stores)."""
         path = self.path
         if len(trail) >= 2:
             out.line(path("hand_trail"), trail.T, 2.0, _rgba(SKY_BLUE))
