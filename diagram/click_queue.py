@@ -22,12 +22,13 @@ KINDS = ("click", "command")
 """What a consumer takes from the queue: "command" an OperatorCommand, "click" anything else."""
 
 
-def _of_kind(ticket: ClickTicket, kind: str | None) -> bool:
-    if kind is None:
-        return True
-    if kind not in KINDS:
+def _check_kind(kind: str | None) -> None:
+    if kind is not None and kind not in KINDS:
         raise ValueError(f"kind={kind!r} must be one of {', '.join(KINDS)} (or None: all)")
-    return isinstance(ticket.click, OperatorCommand) == (kind == "command")
+
+
+def _of_kind(ticket: ClickTicket, kind: str | None) -> bool:
+    return kind is None or isinstance(ticket.click, OperatorCommand) == (kind == "command")
 
 
 class ClickTicket:
@@ -66,6 +67,7 @@ class ClickQueue:
         self._items: list[ClickTicket] = []
         self._received = 0
         self._maxlen = maxlen
+        self._snapshot: tuple[float, tuple] | None = None    # (time, items) of pending(at=)
 
     @property
     def maxlen(self) -> int:
@@ -85,17 +87,28 @@ class ClickQueue:
                                        f"waiting for the simulation"})
         return ticket
 
-    def pending(self, after: int, kind: str | None = None
+    def pending(self, after: int, kind: str | None = None, at: float | None = None
                 ) -> list[tuple[int, Click | OperatorCommand]]:
         """(number, click) of the clicks numbered above ``after`` that are still queued, oldest
-        first; of one ``kind`` only when given (KINDS). Reading removes nothing."""
+        first; of one ``kind`` only when given (KINDS). Reading removes nothing.
+
+        ``at``: the simulated time of the reading. Readers that pass the same time see the
+        same arrivals (those queued at the first such reading), so the selector and the
+        CommandRouter split one arrival order between them: a command sent after a click is
+        never taken before it."""
+        _check_kind(kind)
         with self._lock:
-            return [(t.index, t.click) for t in self._items
-                    if t.index > after and _of_kind(t, kind)]
+            items = self._items
+            if at is not None:
+                if self._snapshot is None or self._snapshot[0] != at:
+                    self._snapshot = (at, tuple(self._items))
+                items = self._snapshot[1]
+            return [(t.index, t.click) for t in items if t.index > after and _of_kind(t, kind)]
 
     def commit(self, upto: int, results: Mapping[int, dict], kind: str | None = None) -> None:
         """The clicks numbered up to ``upto`` (of ``kind`` only, when given) are handled: resolve
         their tickets with ``results`` (by number) and take them out of the queue."""
+        _check_kind(kind)
         with self._lock:
             done = [t for t in self._items if t.index <= upto and _of_kind(t, kind)]
             self._items = [t for t in self._items
@@ -108,6 +121,7 @@ class ClickQueue:
     def first_index(self, kind: str | None = None) -> int | None:
         """The number of the oldest queued click (of ``kind``, when given), None when there is
         none."""
+        _check_kind(kind)
         with self._lock:
             return next((t.index for t in self._items if _of_kind(t, kind)), None)
 

@@ -111,3 +111,22 @@ def test_bad_arguments_are_named():
         queue = ClickQueue()
         queue.put(Click(1.0, 2.0))
         queue.pending(0, kind="typo")
+
+
+def test_readers_at_one_time_split_one_arrival_order_between_them():
+    """The selector reads the clicks, then a command arrives, then the router reads at the same
+    simulated time: the command waits for the next reading, so it is never taken before the
+    click that came first (and an uncommitted reading repeated at that time sees the same)."""
+    queue = ClickQueue()
+    click = queue.put(Click(1.0, 2.0, 0.0, "test"))
+    assert queue.pending(0, kind="click", at=1.0) == [(click.index, click.click)]
+    stop = queue.put(OperatorCommand("stop", source="test"))
+    assert queue.pending(0, kind="command", at=1.0) == []
+    assert queue.pending(0, kind="click", at=1.0) == [(click.index, click.click)]
+    assert queue.pending(0, kind="command", at=1.02) == [(stop.index, stop.click)]
+    assert queue.pending(0) == [(click.index, click.click), (stop.index, stop.click)]
+    queue.commit(stop.index, {stop.index: {"accepted": True}}, kind="command")
+    assert stop.done() and not click.done() and queue.first_index(kind="click") == click.index
+    assert queue.first_index(kind="command") is None
+    with pytest.raises(ValueError, match="kind='typo'"):
+        queue.first_index(kind="typo")

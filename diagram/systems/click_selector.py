@@ -364,7 +364,7 @@ class ClickToPointSelector(LeafSystem):
             n += 1
         taken = status.clicks_taken
         if self._queue is not None:
-            for index, click in self._queue.pending(taken, kind="click"):
+            for index, click in self._queue.pending(taken, kind="click", at=now):
                 due.append((click, index))
                 taken = index
         return due, n, taken

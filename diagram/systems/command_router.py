@@ -112,7 +112,8 @@ class CommandRouter(LeafSystem):
             n += 1
         taken = status.taken
         if self._queue is not None:
-            for index, command in self._queue.pending(taken, kind="command"):
+            for index, command in self._queue.pending(taken, kind="command",
+                                                      at=context.get_time()):
                 due.append((command, index))
                 taken = index
         if not due:
