@@ -475,7 +475,7 @@ def test_a_sphere_fit_is_three_great_circles_and_a_refused_fit_is_hidden(meshcat
 
 
 def test_the_picked_point_the_trail_and_the_repelled_bodies_are_drawn_where_they_are(meshcat):
-    from diagram.systems.jacobian_transpose import ARM_BODIES
+    from diagram.reach.collision_terms import ARM_BODIES
     from diagram.systems.markers import REPELLED_SCALE, SKY_BLUE
     from diagram.types import PointStamped, ReachStatus
 

@@ -158,7 +158,7 @@ class MeshcatMarkers(LeafSystem):
     def __init__(self, *, meshcat: Meshcat, plant, publish_period: float = 0.05,
                  prefix: str = "/pickreach", scene_graph=None) -> None:
         super().__init__()
-        from diagram.systems.jacobian_transpose import ARM_BODIES
+        from diagram.reach.collision_terms import ARM_BODIES
 
         # Each arm body's collision shapes and their poses in the body (constant).
         self._arm_shapes = {}
