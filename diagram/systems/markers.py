@@ -221,7 +221,11 @@ class MeshcatMarkers(LeafSystem):
 
     def _plant_context(self, context):
         pc = scratch_context(self._scratch, context)
-        self._plant.SetPositionsAndVelocities(pc, self._state_port.Eval(context))
+        x = self._state_port.Eval(context)
+        # Set only when it differs: setting invalidates the scratch's kinematics, which one
+        # draw reads three times (the hand, the palm, the repelled bodies).
+        if not np.array_equal(self._plant.GetPositionsAndVelocities(pc), x):
+            self._plant.SetPositionsAndVelocities(pc, x)
         return pc
 
     def last_sent(self, context=None) -> int:
