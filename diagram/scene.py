@@ -21,6 +21,10 @@ from diagram.config import Config
 from models import MODELS_DIR
 
 RENDERER = "vtk"
+# Approach "none" (position only): the hand and forearm may pass through the wheel and the
+# shifter (_filter_hand_controls; the planning scene filters the same pairs).
+HAND_CONTROL_FILTER = (("r_hand_link", "r_wrist", "r_larm", "r_finger_a_link",
+                        "r_finger_b_link"), ("steering_wheel", "shifter"))
 
 # docs/architecture.md frame name -> the plant frame that carries it.
 NAMED_FRAMES = {
@@ -72,8 +76,8 @@ class Scene:
 
 def add_models(parser: Parser, plant: MultibodyPlant):
     """The vehicle and the robot, the pelvis welded to the seat: (vehicle, robot) instances.
-    Every copy of the scene (the simulated plant, the feasibility check's, the path planner's,
-    Drake DiffIK's in the benchmarks) is made with this."""
+    Every copy of the scene (the simulated plant, the planning scene of the feasibility check
+    and the path planner, Drake DiffIK's in the benchmarks) is made with this."""
     (vehicle,) = parser.AddModels(str(MODELS_DIR / "vehicle.sdf"))
     (robot,) = parser.AddModels(str(MODELS_DIR / "robot.sdf"))
     plant.WeldFrames(plant.GetFrameByName("seat", vehicle), plant.GetFrameByName("pelvis", robot))
@@ -125,12 +129,12 @@ def _filter_hand_controls(plant, scene_graph, robot, vehicle) -> None:
     notes did (no orientation, no path planning): the hand and forearm then pass through the
     wheel rim and the shifter, and still collide with the dashboard, console, cabin and robot.
     With an approach the palm stops on the surface by contact, unfiltered."""
+    hand, control = HAND_CONTROL_FILTER
     hand_geoms = GeometrySet()
-    for body_name in ("r_hand_link", "r_wrist", "r_larm", "r_finger_a_link",
-                      "r_finger_b_link"):
+    for body_name in hand:
         hand_geoms.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, robot)))
     controls = GeometrySet()
-    for body_name in ("steering_wheel", "shifter"):
+    for body_name in control:
         controls.Add(plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name, vehicle)))
     scene_graph.collision_filter_manager().Apply(
         CollisionFilterDeclaration().ExcludeBetween(hand_geoms, controls))

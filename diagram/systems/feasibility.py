@@ -2,34 +2,38 @@
 Drake's InverseKinematics decides whether the reach can get there without coming too close to
 anything.
 
-``PregraspFeasibility`` holds its own copy of the plant and scene graph (the same models, so
-the same collision geometry and filters) and solves, from a few deterministic seeds, for arm
-joints that put the palm at the pre-grasp point, its axis within the approach cone of −normal
-(and, for a grasp, its x within the cone of palm_x), every collision pair at least ``bound``
-apart (safety_distance, plus damper_margin when the damper is on: where the damper holds the
-arm), the other joints where they are. For an approach it then asks the same of the touch: the
-palm on the point itself, the hand's pairs with the target's own body filtered out for that
-solve (a transient collision filter in the private scene graph's Context). A target whose
+``PregraspFeasibility`` works on the process's planning scene (diagram/reach/
+planning_scene.py: one RobotDiagram of the same models, so the same collision geometry and
+filters, and its SceneGraphCollisionChecker, shared with the path planner) and solves, from a
+few deterministic seeds, for arm joints that put the palm at the pre-grasp point, its axis
+within the approach cone of −normal (and, for a grasp, its x within the cone of palm_x), every
+collision pair at least ``bound`` apart (safety_distance, plus damper_margin when the damper is
+on: where the damper holds the arm), the other joints where they are. For an approach it then
+asks the same of the touch: the palm on the point itself, the hand's pairs with the target's
+own body filtered out for that solve (through the checker, and back after it). A target whose
 pre-grasp is clear but whose touch is not (the forearm against the rim behind it) is refused
 here instead of stalling at the end of the approach. With the path planner on, the posture
 handed on (``q_arm``, where a planned path leads) is re-solved near the touch's and
-path_clearance from everything. SNOPT is in Drake's wheel. The integrator keeps the checker's
-diagram Context in a cache entry (scratch data in the Context, as Drake's systems keep theirs).
+path_clearance from everything. SNOPT is in Drake's wheel. The integrator keeps a Context of
+the checker in a cache entry (scratch data in the Context, as Drake's systems keep theirs); the
+IK's distance constraint reads that Context's scene graph, where the checker keeps its filters.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.tree import BodyIndex
 from pydrake.solvers import SnoptSolver, Solve
-from pydrake.systems.framework import DiagramBuilder, LeafSystem, ValueProducer
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from diagram.reach.planning_scene import PlanningScene
 
 SEEDS = 4                 # the measured pose, the start pose, then random arm poses
 MAJOR_ITERATIONS = 60     # SNOPT's major iteration limit per seed: bounds the time
@@ -63,17 +67,15 @@ class Feasibility:
 
 
 class PregraspFeasibility:
-    """Collision-free pre-grasp IK on a private copy of the scene (see the module docstring)."""
+    """Collision-free pre-grasp IK on the planning scene (see the module docstring).
+    ``scene``: the PlanningScene (the process's shared one for ``config`` by default)."""
 
     def __init__(self, *, config, arm_joints, hand_parts=(), palm_frame: str = "r_palm",
-                 hand_frame: str = "r_hand", base_frame: str = "pelvis") -> None:
-        from diagram.scene import add_scene  # the same models, filters and welds
-
-        builder = DiagramBuilder()
-        scene = add_scene(builder, config)
-        self.diagram = builder.Build()
-        self.plant = scene.plant
-        self._scene_graph = scene.scene_graph
+                 hand_frame: str = "r_hand", base_frame: str = "pelvis",
+                 scene: PlanningScene | None = None) -> None:
+        self.scene = PlanningScene.shared(config) if scene is None else scene
+        self.diagram = self.scene.diagram
+        self.plant = self.scene.plant
         self._hand_parts = [self.plant.GetBodyByName(n) for n in hand_parts]
         self._cfg = config.reach
         self._palm = self.plant.GetFrameByName(palm_frame)
@@ -93,11 +95,12 @@ class PregraspFeasibility:
                                                   if self._cfg.repulsion else 0.0)
 
     def declare_context(self, system: LeafSystem):
-        """A cache entry of ``system`` holding this checker's diagram Context (scratch)."""
+        """A cache entry of ``system`` holding a Context of the planning scene's checker
+        (scratch; a cloned system Context gets a new one)."""
         return system.DeclareCacheEntry(
             description="feasibility scratch context",
             value_producer=ValueProducer(
-                allocate=lambda: AbstractValue.Make(self.diagram.CreateDefaultContext()),
+                allocate=lambda: AbstractValue.Make(self.scene.make_context()),
                 calc=lambda context, value: None),
             prerequisites_of_calc={system.nothing_ticket()})
 
@@ -120,10 +123,15 @@ class PregraspFeasibility:
         clearance: the measured pose (the cost draws the arm towards it), the start pose, two
         random poses; if none gives a solution, the problem again drawn towards the start pose
         and towards each of ``postures`` (arm joints of earlier arrivals), each from itself.
-        ``Feasibility.seed`` says which found the posture."""
+        ``Feasibility.seed`` says which found the posture.
+
+        ``diagram_context``: the scratch, a Context from ``declare_context``'s entry (or any
+        Context of the planning scene's checker); a Context of ``diagram`` itself, as callers
+        made before the scene was shared, is taken for the scene's own scratch."""
         cfg = self._cfg
         t0 = time.perf_counter()
-        plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
+        diagram_context = self.scene.checker_context(diagram_context)
+        plant_context = diagram_context.plant_context()
         problem = (plant_context, q_full, p_pregrasp, normal, palm_x)
         rng = np.random.default_rng(RANDOM_SEED)
         randoms = [rng.uniform(self._lo, self._hi) for _ in range(SEEDS - 2)]
@@ -173,41 +181,37 @@ class PregraspFeasibility:
         safety_distance from the others, the hand's pair with the target exempt), else (why
         not, None). Drawn towards the pre-grasp posture and seeded from it first, then as
         ``_seeded`` does."""
-        cfg = self._cfg
-        plant_context = self.plant.GetMyMutableContextFromRoot(diagram_context)
-        manager = self._scene_graph.collision_filter_manager(
-            self._scene_graph.GetMyMutableContextFromRoot(diagram_context))
-        exempt = None
+        plant_context = diagram_context.plant_context()
+        exempt = contextlib.nullcontext()
         if target_bodies:
-            hand = GeometrySet([g for b in self._hand_parts
-                                for g in self.plant.GetCollisionGeometriesForBody(b)])
-            target = GeometrySet([g for b in target_bodies
-                                  for g in self.plant.GetCollisionGeometriesForBody(
-                                      self.plant.get_body(BodyIndex(int(b))))])
-            exempt = manager.ApplyTransient(
-                CollisionFilterDeclaration().ExcludeBetween(hand, target))
-        try:
-            problem = (plant_context, q_full, point, normal, palm_x)
-            near = q_pregrasp[self._q_idx]
-            _, _, _, reach, _, _ = self._seeded(problem, None, [(near, "pregrasp")], postures,
-                                                randoms, near=near)
-            if reach is None:
-                return (f"the palm cannot touch the point within the {cfg.approach_cone_deg:g}° "
-                        f"cone (joint limits)"), None
-            _, _, _, touching, _, _ = self._seeded(
-                problem, self.bound, [(near, "pregrasp"), (reach[self._q_idx], "reach")],
-                postures, randoms, near=near)
-            if touching is not None:
-                return "", touching
-            self.plant.SetPositions(plant_context, reach)
-            distance, pair = self._min_distance(diagram_context)
-            return (f"no collision-free touch: a pre-grasp exists, but touching the point with "
-                    f"the {self._where(normal, palm_x)} puts {pair} {_gap(distance)}, "
-                    f"and no other posture keeps every body "
-                    f"{self.bound * 1000:g} mm from the others"), None
-        finally:
-            if exempt is not None:
-                manager.RemoveDeclaration(exempt)
+            exempt = self.scene.filtered_between(
+                self._hand_parts, [self.plant.get_body(BodyIndex(int(b))) for b in target_bodies])
+        with exempt:
+            return self._touch_solve(diagram_context, plant_context, q_full, q_pregrasp, point,
+                                     normal, palm_x, postures, randoms)
+
+    def _touch_solve(self, diagram_context, plant_context, q_full, q_pregrasp, point, normal,
+                     palm_x, postures, randoms) -> tuple[str, np.ndarray | None]:
+        """``_touch``'s solves, the hand's pairs with the target filtered."""
+        cfg = self._cfg
+        problem = (plant_context, q_full, point, normal, palm_x)
+        near = q_pregrasp[self._q_idx]
+        _, _, _, reach, _, _ = self._seeded(problem, None, [(near, "pregrasp")], postures,
+                                            randoms, near=near)
+        if reach is None:
+            return (f"the palm cannot touch the point within the {cfg.approach_cone_deg:g}° "
+                    f"cone (joint limits)"), None
+        _, _, _, touching, _, _ = self._seeded(
+            problem, self.bound, [(near, "pregrasp"), (reach[self._q_idx], "reach")],
+            postures, randoms, near=near)
+        if touching is not None:
+            return "", touching
+        self.plant.SetPositions(plant_context, reach)
+        distance, pair = self._min_distance(diagram_context)
+        return (f"no collision-free touch: a pre-grasp exists, but touching the point with "
+                f"the {self._where(normal, palm_x)} puts {pair} {_gap(distance)}, "
+                f"and no other posture keeps every body "
+                f"{self.bound * 1000:g} mm from the others"), None
 
     def _seeded(self, problem, bound, hints, postures, randoms, near=None):
         """(ik, q, prog, solution or None, seed label, tries) of the pose problem (with the
@@ -294,16 +298,7 @@ class PregraspFeasibility:
     def _min_distance(self, diagram_context) -> tuple[float | None, str]:
         """The smallest signed distance between unfiltered collision pairs (within 0.2 m)
         and "body A and body B" of that pair."""
-        query = self.plant.get_geometry_query_input_port().Eval(
-            self.plant.GetMyContextFromRoot(diagram_context))
-        pairs = query.ComputeSignedDistancePairwiseClosestPoints(0.2)
-        if not pairs:
-            return None, ""
-        best = min(pairs, key=lambda p: p.distance)
-        inspector = query.inspector()
-        names = [self.plant.GetBodyFromFrameId(inspector.GetFrameId(g)).name()
-                 for g in (best.id_A, best.id_B)]
-        return float(best.distance), f"{names[0]} and {names[1]}"
+        return self.scene.closest_pair(diagram_context, 0.2)
 
 
 def _onto_equalities(prog, q, others: np.ndarray, held: np.ndarray) -> np.ndarray:
@@ -336,14 +331,15 @@ def _gap(distance: float | None) -> str:
 # pydrake's Solve holds the GIL, and every system of the diagram is Python: a check in a thread
 # would stop the simulation just as one on its own thread does. In real-time mode the checks
 # run in a process of their own, which builds the same PregraspFeasibility from the same
-# arguments, so that a verdict is the one the simulation thread would have reached.
+# arguments (and so the process's own planning scene, once), so that a verdict is the one the
+# simulation thread would have reached.
 _WORKER: tuple | None = None      # (checker, its diagram Context), in the worker process only
 
 
 def _worker_init(kwargs: dict) -> None:
     global _WORKER
     checker = PregraspFeasibility(**kwargs)
-    _WORKER = (checker, checker.diagram.CreateDefaultContext())
+    _WORKER = (checker, checker.scene.make_context())
 
 
 def _worker_ready() -> bool:

@@ -7,16 +7,18 @@ happens, the integrator asks ``ArmPathPlanner`` for a path in the six arm joints
 arm is to the collision-free pre-grasp posture the plan-before-execute check found
 (feasibility.py), follows it, and then goes on with Jᵀ.
 
-The planner is RRT-Connect (Kuffner and LaValle, 2000) with random shortcutting, on Drake's
-``SceneGraphCollisionChecker`` over a private ``RobotDiagramBuilder`` copy of the scene (the
-same models and welds, so the same geometry and Drake's adjacent-body filters). A
-configuration is valid when every arm body is at least ``clearance`` from the cabin and the
-robot's other bodies (``CalcRobotClearance``), except pairs that are already closer at the
-path's start or goal: those may not get closer than they are there less 1 mm (the arm at rest
-has its upper arm a few millimetres off the torso). The hand never counts against the
-target's own body. Edges are checked every ``edge_step`` rad. Everything is deterministic: the
-random numbers come from a generator seeded per call, and the limits are counted in
-collision checks, not seconds.
+The planner is RRT-Connect (Kuffner and LaValle, 2000) with random shortcutting, on the
+process's planning scene (diagram/reach/planning_scene.py: one RobotDiagram and its
+``SceneGraphCollisionChecker``, shared with the feasibility check). A configuration is valid
+when every arm body is farther than ``clearance`` from the cabin and the robot's other bodies,
+except pairs that are already closer at the path's start or goal: those may not get closer
+than they are there less 1 mm (the arm at rest has its upper arm a few millimetres off the
+torso). The hand never counts against the target's own body, nor the arm against itself. For
+one plan those rules are the checker's paddings (``SetPaddingBetween``), configurations are
+checked with ``CheckConfigCollisionFree`` and edges with ``CheckEdgeCollisionFree``, every
+``edge_step`` rad of the fastest joint. Everything is deterministic: the random numbers come
+from a generator seeded per call, and the limits are counted in collision checks (an edge
+counts its configurations beyond its start), not seconds.
 """
 
 from __future__ import annotations
@@ -26,16 +28,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.common import Parallelism
-from pydrake.multibody.parsing import Parser
-from pydrake.multibody.tree import BodyIndex
-from pydrake.planning import (
-    CollisionCheckerParams,
-    RobotDiagramBuilder,
-    SceneGraphCollisionChecker,
-)
 
-from diagram.scene import add_models
+from diagram.reach.planning_scene import PlanningScene
 
 RANDOM_SEED = 29          # the planner's generator; the same call gives the same path
 START_SLACK = 0.001       # m: a pair already nearer than clearance may come this much nearer
@@ -64,27 +58,23 @@ class PlannedPath:
 
 
 class ArmPathPlanner:
-    """RRT-Connect over the arm joints on a SceneGraphCollisionChecker (module docstring)."""
+    """RRT-Connect over the arm joints on the planning scene's SceneGraphCollisionChecker
+    (module docstring). ``scene``: the PlanningScene (the process's shared one by default)."""
 
     def __init__(self, *, arm_joints, arm_bodies, hand_parts, clearance: float,
                  edge_step: float = 0.02, extend_step: float = 0.25,
-                 max_checks: int = 6000, shortcut_passes: int = 60) -> None:
+                 max_checks: int = 6000, shortcut_passes: int = 60,
+                 scene: PlanningScene | None = None) -> None:
         for name, value in (("clearance", clearance), ("edge_step", edge_step),
                             ("extend_step", extend_step)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} must be a positive number")
         if max_checks < 10:
             raise ValueError(f"max_checks={max_checks!r} must be at least 10")
-        builder = RobotDiagramBuilder(time_step=0.0)
-        plant = builder.plant()
-        _, robot = add_models(Parser(plant), plant)
-        plant.Finalize()
-        self._diagram = builder.Build()
-        self.plant = self._diagram.plant()
-        self.checker = SceneGraphCollisionChecker(CollisionCheckerParams(
-            model=self._diagram, robot_model_instances=[robot], edge_step_size=edge_step,
-            env_collision_padding=0.0, self_collision_padding=0.0,
-            implicit_context_parallelism=Parallelism(1)))      # checks run on the caller's thread
+        self.scene = PlanningScene.shared() if scene is None else scene
+        self.plant = self.scene.plant
+        self.checker = self.scene.checker
+        robot = self.scene.robot
         joints = [self.plant.GetJointByName(n, robot) for n in arm_joints]
         self._q_idx = np.array([j.position_start() for j in joints], int)
         self._lo = np.array([j.position_lower_limits()[0] for j in joints])
@@ -124,7 +114,7 @@ class ArmPathPlanner:
         if not pairs:
             return math.inf, ""
         (a, b), d = min(pairs.items(), key=lambda item: item[1])
-        names = [self.plant.get_body(BodyIndex(i)).name() for i in (a, b)]
+        names = [self.scene.body_name(i) for i in (a, b)]
         return d, "/".join(names)
 
     def clearance_along(self, q_full: np.ndarray, waypoints, step: float | None = None,
@@ -159,23 +149,34 @@ class ArmPathPlanner:
             for key, d in self._pairs(self._full(q_full, q), exempt).items():
                 if d < self.clearance:
                     limits[key] = min(limits.get(key, self.clearance), d - START_SLACK)
-        checks = [0]
+        with self.scene.padded(self._padding(limits, exempt), self.edge_step):
+            return self._plan(q_full, start, goal, seed, t0)
 
-        def valid(q_arm: np.ndarray) -> bool:
-            checks[0] += 1
-            for key, d in self._pairs(self._full(q_full, q_arm), exempt).items():
-                if d < limits.get(key, self.clearance):
-                    return False
-            return True
+    def _padding(self, limits: dict, exempt: int | None) -> dict:
+        """{(arm body, other body): padding} for one plan: clearance, or the pair's limit where
+        it is closer at the start or the goal; the hand's pairs with ``exempt`` left out (the
+        scene then ignores them, as it does the arm's pairs with itself)."""
+        out = {}
+        for a in self._arm:
+            for b in range(self.plant.num_bodies()):
+                if b in self._arm or (exempt is not None and b == exempt and a in self._hand):
+                    continue
+                out[(a, b)] = limits.get((a, b), self.clearance)
+        return out
+
+    def _plan(self, q_full: np.ndarray, start: np.ndarray, goal: np.ndarray, seed: int,
+              t0: float) -> PlannedPath:
+        """RRT-Connect from ``start`` to ``goal`` (arm joints) with the scene padded for it."""
+        checks = [0]
 
         def edge_free(a: np.ndarray, b: np.ndarray) -> bool:
             steps = int(math.ceil(float(np.max(np.abs(b - a))) / self.edge_step))
-            for i in range(1, steps + 1):
-                if checks[0] >= self.max_checks:
-                    return False
-                if not valid(a + (b - a) * (i / steps)):
-                    return False
-            return True
+            if checks[0] + steps > self.max_checks:
+                checks[0] = self.max_checks
+                return False
+            checks[0] += steps
+            return self.checker.CheckEdgeCollisionFree(self._full(q_full, a),
+                                                       self._full(q_full, b))
 
         def done(path, reason=""):
             return PlannedPath(tuple(np.array(p) for p in path), reason, checks[0],
