@@ -73,10 +73,10 @@ class PlanningScene:
         self.checker = SceneGraphCollisionChecker(CollisionCheckerParams(
             model=self.diagram, robot_model_instances=[self.robot], edge_step_size=EDGE_STEP,
             env_collision_padding=0.0, self_collision_padding=0.0,
+            # An edge's length is its largest joint change: Drake samples it every edge_step
+            # of that (the planner's rule before the scene was shared).
+            configuration_distance_function=_largest_joint_change,
             implicit_context_parallelism=Parallelism(1)))  # checks run on the caller's thread
-        # An edge's length is its largest joint change: Drake samples it every edge_step of
-        # that (the planner's rule before the scene was shared).
-        self.checker.SetConfigurationDistanceFunction(_largest_joint_change)
         self.filter_hand_controls = bool(filter_hand_controls)
         if self.filter_hand_controls:
             hand, controls = HAND_CONTROL_FILTER
