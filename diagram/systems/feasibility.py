@@ -254,10 +254,11 @@ class PregraspFeasibility:
         others = np.setdiff1d(np.arange(self.plant.num_positions()), self._q_idx)
         if len(others):
             # Where they are, within their limits, and on the linear equalities the program
-            # has on them: InverseKinematics adds the hand's coupler constraint (r_finger_b =
-            # r_finger_a), which SAP's coupler keeps only to a few µrad; held as measured, two
-            # fingers 3 µrad apart made every goal "out of the arm's joint limits" (after the
-            # hub: an empty program).
+            # has on them: InverseKinematics adds a plant's coupler constraints (the simulated
+            # plant's r_finger_b = r_finger_a, which SAP keeps only to a few µrad: held as
+            # measured, two fingers 3 µrad apart made every goal "out of the arm's joint
+            # limits"). The planning scene's plant is continuous and has none; the projection
+            # stays for a scene that has them.
             held = np.clip(q_full[others], self._q_lo_all[others], self._q_hi_all[others])
             held = _onto_equalities(prog, q, others, held)
             prog.AddBoundingBoxConstraint(held, held, q[others])
