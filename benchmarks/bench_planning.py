@@ -12,9 +12,11 @@ sys.path), so that build times and memory are each one's alone:
 - every bench_collision target, from the start pose, with the touch (approach "normal", the
   target's touched bodies exempt), at the defaults and at Drake's 5 mm: the verdict, its
   reason, tries, the check's time;
-- for every accepted target: the path planner from the start pose to the verdict's posture
-  (found, waypoints, collision checks, time, least clearance along it sampled every 5 mrad);
-  where the straight line is clear, the plan is one edge check, timed alone.
+- the path planner from the start pose to every accepted verdict's posture, and from each
+  such posture to the next (found, waypoints, collision checks, time, least clearance along it
+  sampled every 5 mrad); where the straight line is clear, the plan is one edge check;
+- (this tree only) seeded edges checked the planner's old way and by the checker's edge
+  checks on the same scene.
 
 Run from the repository root as ``python -m benchmarks.bench_planning`` (``--before REV``: the
 tree to compare, by default the commit before diagram/reach/planning_scene.py was added).
@@ -88,14 +90,19 @@ def measure() -> dict:
                              "q_arm": None if v.q_arm is None else [float(x) for x in v.q_arm]})
     out["verdicts"] = verdicts
     plans = []
-    for v in verdicts:
-        if v["config"] != "defaults" or not v["feasible"]:
-            continue
-        path = planner.plan(q0, np.array(v["q_arm"]))
-        plans.append({"target": v["target"], "found": path.found,
+    postures = [(f"{v['target']} [{v['config']}]", np.array(v["q_arm"])) for v in verdicts
+                if v["feasible"]]
+    ways = [(f"start -> {name}", q0, q) for name, q in postures]
+    for (name_a, a), (name_b, b) in zip(postures, postures[1:], strict=False):
+        q_a = q0.copy()
+        q_a[planner._q_idx] = a                   # the arm at one posture, to the next
+        ways.append((f"{name_a} -> {name_b}", q_a, b))
+    for name, q_from, q_to in ways:
+        path = planner.plan(q_from, q_to)
+        plans.append({"target": name, "found": path.found,
                       "waypoints": len(path.waypoints), "checks": path.checks,
                       "seconds": path.seconds, "nodes": path.nodes,
-                      "along": planner.clearance_along(q0, path.waypoints, step=0.005)
+                      "along": planner.clearance_along(q_from, path.waypoints, step=0.005)
                       if path.found else None})
     out["plans"] = plans
     out["worker"] = _worker(FeasibilityWorker, config, HAND_PARTS, q0, goals)
@@ -266,8 +273,15 @@ def report(before: dict, after: dict, rev: str) -> None:
                      a["waypoints"], cell(b, "checks"), a["checks"],
                      "-" if b is None else _ms(b["seconds"]), _ms(a["seconds"]),
                      along(b), along(a)))
-    print_table("RRT from the start pose to the accepted verdicts' postures (one edge check "
-                "where waypoints = 1)",
+    rows.append(("total", "", "", "", "", sum(p["checks"] for p in before["plans"]),
+                 sum(p["checks"] for p in after["plans"]),
+                 _ms(sum(p["seconds"] for p in before["plans"])),
+                 _ms(sum(p["seconds"] for p in after["plans"])), "", ""))
+    found = [sum(p["found"] for p in side["plans"]) for side in (before, after)]
+    alike = sum((b["found"], b["waypoints"]) == (a["found"], a["waypoints"])
+                for b, a in zip(before["plans"], after["plans"], strict=True))
+    print_table(f"RRT: found {found[0]} before, {found[1]} after of {len(after['plans'])}; "
+                f"{alike} alike (found, waypoints); one edge check where waypoints = 1",
                 ("target", "found b", "found a", "wp b", "wp a", "checks b", "checks a",
                  "ms b", "ms a", "clear b mm", "clear a mm"), rows)
     e = after["edge_checks"]

@@ -90,7 +90,9 @@ class ArmPathPlanner:
     # ------------------------------------------------------------------ distances
     def _pairs(self, q_full: np.ndarray, exempt: int | None) -> dict:
         """{(arm body, other body): signed distance} for the arm bodies' pairs within
-        2·clearance (the hand's pairs with ``exempt``, the target's body, left out)."""
+        2·clearance (the hand's pairs with ``exempt``, the target's body, left out). The
+        scene's paddings at rest (0, outside ``plan``): the checker's clearance is the
+        distance less the padding."""
         found = self.checker.CalcRobotClearance(q_full, 2.0 * self.clearance)
         out = {}
         for d, a, b in zip(found.distances(), found.robot_indices(),
