@@ -133,6 +133,14 @@ def test_paddings_hold_for_one_plan_and_edges_are_checked_at_every_step_of_the_f
             sampled = all(checker.CheckConfigCollisionFree(a + (b - a) * (i / steps))
                           for i in range(steps + 1))
             assert checker.CheckEdgeCollisionFree(a, b) == sampled
+            measure = checker.MeasureEdgeCollisionFree(a, b)
+            assert measure.completely_free() == sampled
+            if not sampled:       # free up to the configuration before the first collision
+                first = next(i for i in range(steps + 1)
+                             if not checker.CheckConfigCollisionFree(a + (b - a) * (i / steps)))
+                assert measure.partially_free() == (first > 0)
+                if first > 0:
+                    assert measure.alpha() == pytest.approx((first - 1) / steps)
             outcomes.append(sampled)
     print("edges free:", outcomes)
     assert True in outcomes and False in outcomes          # both kinds were checked

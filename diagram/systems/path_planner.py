@@ -14,11 +14,15 @@ when every arm body is farther than ``clearance`` from the cabin and the robot's
 except pairs that are already closer at the path's start or goal: those may not get closer
 than they are there less 1 mm (the arm at rest has its upper arm a few millimetres off the
 torso). The hand never counts against the target's own body, nor the arm against itself. For
-one plan those rules are the checker's paddings (``SetPaddingBetween``), configurations are
-checked with ``CheckConfigCollisionFree`` and edges with ``CheckEdgeCollisionFree``, every
-``edge_step`` rad of the fastest joint. Everything is deterministic: the random numbers come
-from a generator seeded per call, and the limits are counted in collision checks (an edge
-counts its configurations beyond its start), not seconds.
+one plan those rules are the checker's paddings (``SetPaddingBetween``), and edges are checked
+by the checker every ``edge_step`` rad of the fastest joint: ``MeasureEdgeCollisionFree``, which
+walks the edge from its start and says how far it is free, so that an edge counts the
+configurations up to its first collision, as the planner counted them before the scene was
+shared. (``CheckEdgeCollisionFree`` gives the same answers on the same configurations,
+bench_planning, but looks at the edge's end first and cannot say how many it looked at:
+counted whole, the plans' checks doubled and the max_checks budget with them.) Everything is
+deterministic: the random numbers come from a generator seeded per call, and the limits are
+counted in collision checks, not seconds.
 """
 
 from __future__ import annotations
@@ -172,13 +176,20 @@ class ArmPathPlanner:
         checks = [0]
 
         def edge_free(a: np.ndarray, b: np.ndarray) -> bool:
+            """The checker's edge check from ``a`` on; counted as the configurations it
+            looked at beyond ``a`` (the free part and the first in collision); an edge the
+            budget ends before its end is not free."""
             steps = int(math.ceil(float(np.max(np.abs(b - a))) / self.edge_step))
-            if checks[0] + steps > self.max_checks:
-                checks[0] = self.max_checks
+            if checks[0] >= self.max_checks:
                 return False
-            checks[0] += steps
-            return self.checker.CheckEdgeCollisionFree(self._full(q_full, a),
-                                                       self._full(q_full, b))
+            measure = self.checker.MeasureEdgeCollisionFree(self._full(q_full, a),
+                                                            self._full(q_full, b))
+            needed = (steps if measure.completely_free() else
+                      int(round(measure.alpha() * steps)) + 1 if measure.partially_free()
+                      else 1)                          # alpha() is only for a free start
+            free = measure.completely_free() and checks[0] + needed <= self.max_checks
+            checks[0] = min(checks[0] + needed, self.max_checks)   # the budget ends an edge
+            return free
 
         def done(path, reason=""):
             return PlannedPath(tuple(np.array(p) for p in path), reason, checks[0],
