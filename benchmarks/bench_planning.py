@@ -296,12 +296,12 @@ def report(before: dict, after: dict, rev: str) -> None:
           f"{e['agree_measure']}/{e['edges']}")])
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", default=None, help="git revision of the tree before")
     parser.add_argument("--measure", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--root", default=str(ROOT), help=argparse.SUPPRESS)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.measure:
         sys.path.insert(0, args.root)
         print(MARK + json.dumps(measure()), flush=True)
