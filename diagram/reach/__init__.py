@@ -8,4 +8,6 @@
 - ``stall``: pin and no-progress detection; ``paths``: joint-space ways followed;
 - ``commands``: stop, undo, open; ``status``: the ReachStatus message;
 - ``task_step``: one control step; ``integrator``: the system, JacobianTransposeIntegrator.
+- ``planning_scene``: the one RobotDiagram and SceneGraphCollisionChecker (per process) of the
+  feasibility check, the path planner and the worker.
 """
