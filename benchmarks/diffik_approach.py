@@ -245,8 +245,8 @@ class DiffIkApproachCommand(LeafSystem):
         self._hi = np.array([j.position_upper_limits()[0] for j in joints])
         self._n = n = len(joints)
         self._nq = plant.num_positions()
-        self._hand = (plant.GetBodyByName(HAND_BODY).index(),)
-        self._robot_bodies = tuple(plant.GetBodyIndices(robot))
+        self._hand = (int(plant.GetBodyByName(HAND_BODY).index()),)
+        self._robot_bodies = tuple(int(b) for b in plant.GetBodyIndices(robot))
         self._scratch = plant.CreateDefaultContext()    # kinematics only, never simulated
         self._state_port = self.DeclareVectorInputPort("robot_state",
                                                        plant.num_multibody_states())

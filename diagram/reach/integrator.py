@@ -102,15 +102,17 @@ class JacobianTransposeIntegrator(LeafSystem):
         self.arm = ArmModel(self, plant, config.joints, hand_frame=hand_frame,
                             palm_frame=palm_frame, base_frame=base_frame)
         hand = plant.GetBodyByName(HAND_BODY)
-        self._hand_bodies = frozenset({hand.index()})
         self._robot_bodies = frozenset(plant.GetBodyIndices(hand.model_instance()))
+        # As ints for contact_forces (a BodyIndex converts slowly: 0.8 ms a step for the robot).
+        self._hand_ints = frozenset({int(hand.index())})
+        self._robot_ints = frozenset(int(b) for b in self._robot_bodies)
         # The way out of a local minimum: an ArmPathPlanner (path_planner.py), used at most once
         # per goal, to the feasibility check's posture.
         self._planner = planner
         self.intake = GoalIntake(self, plant, config, base_frame, self._robot_bodies,
                                  feasibility, feasibility_worker)
         self.terms = CollisionTerms(self.arm, config, self.intake.bodies.geometry_body)
-        self._arm_bodies = self.terms.arm_bodies
+        self._arm_ints = frozenset(int(b) for b in self.terms.arm_bodies)
         self.task = TaskStep(self)
         self._declare_ports(plant)
         n = self.arm.n
@@ -245,13 +247,13 @@ class JacobianTransposeIntegrator(LeafSystem):
         obstacle, not the target."""
         if not self._contact_port.HasValue(context):
             return 0.0
-        return total_force(self._contact_port.Eval(context), bodies, self._robot_bodies)
+        return total_force(self._contact_port.Eval(context), bodies, self._robot_ints)
 
     def hand_force(self, context) -> float:
-        return self._contact_force(context, self._hand_bodies)
+        return self._contact_force(context, self._hand_ints)
 
     def arm_force(self, context) -> float:
-        return self._contact_force(context, self._arm_bodies)
+        return self._contact_force(context, self._arm_ints)
 
     def controlled_point(self, context, q_full) -> np.ndarray:
         if self._cfg.approach == "none":

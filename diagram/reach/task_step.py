@@ -43,8 +43,7 @@ class TaskStep:
         if angle is None:
             _, angle = palm_pose_error(R, -g.normal, g.palm_x)
         return seq.Measurement(t=context.get_time(), p=X.translation(), angle=angle,
-                               z_palm=R[:, 2], force=force, arm_force=0.0,
-                               hand=self._r.hand_status(context), dt=self._cfg.period)
+                               z_palm=R[:, 2], force=force, dt=self._cfg.period)
 
     def step(self, context, state, g: ReachGoal, q_full, q_meas, q_to, force):
         if self._cfg.approach == "none":
@@ -191,8 +190,10 @@ class TaskStep:
         """A grasp closing with exactly one finger on the object: the hold target moved
         CENTRING_STEP towards that finger's side (the palm's +y for finger a), at most
         CENTRING_LIMIT from where the palm touched; None otherwise."""
+        if not (g.grasp and g.hold_target is not None):
+            return None
         hand = self._r.hand_status(context)
-        if not (g.grasp and g.hold_target is not None and hand is not None):
+        if hand is None:
             return None
         if hand.state != "closing" or hand.touching[0] == hand.touching[1]:
             return None
