@@ -38,6 +38,8 @@ def test_pregrasp_becomes_approach_within_tolerance_and_cone_only():
 
 
 def test_the_approach_sub_goal_stays_a_lead_ahead_and_a_touch_decides_contact_or_block():
+    """(A touch found at a step is contact wherever it is, as the reach always took it; the
+    goal check between steps blocks one CONTACT_WINDOW before the surface.)"""
     s = _state("approach")
     far = P + 0.06 * N                     # the palm 6 cm out
     step = seq.advance(s, seq.Measurement(t=1.0, p=far, dt=CFG.period), CFG)
@@ -48,9 +50,11 @@ def test_the_approach_sub_goal_stays_a_lead_ahead_and_a_touch_decides_contact_or
                                              force=CFG.contact_force + 1), CFG)
     assert touched.state.phase == "contact" and touched.lead == "contact"
     np.testing.assert_allclose(touched.target, P + (0.005 - CFG.press_depth) * N)
-    early = seq.advance(s, seq.Measurement(t=1.0, p=P + (seq.CONTACT_WINDOW + 0.01) * N,
-                                           force=CFG.contact_force + 1), CFG)
-    assert early.state.phase == "approach" and "touched an obstacle" in early.blocked
+    early = seq.Measurement(t=1.0, p=P + (seq.CONTACT_WINDOW + 0.01) * N,
+                            force=CFG.contact_force + 1)
+    state, why = seq.touch(s, early, CFG)            # between steps: an obstacle
+    assert state.phase == "approach" and "touched an obstacle" in why
+    assert seq.advance(s, early, CFG).state.phase == "contact"    # at a step: contact
     past = seq.advance(s, seq.Measurement(t=1.0, p=P - (CFG.overtravel + 0.001) * N), CFG)
     assert "no contact" in past.blocked
 

@@ -18,8 +18,8 @@ arrived  the goal point                 out of arrive_tolerance -> reaching     
 pregrasp p + standoff·n                 within pregrasp_tolerance and the cone  bump
                                         (not on a way home) -> approach
 approach p + s·n, s falling at          hand force > contact_force -> contact   max
-         approach_speed, ≤ lead ahead   (or blocked: CONTACT_WINDOW before the
-                                        surface); overtravel past p -> blocked
+         approach_speed, ≤ lead ahead   (between steps: blocked if CONTACT_WINDOW
+                                        before the surface); overtravel -> blocked
 contact  hold: palm − press_depth·n     hold_settle later -> holding            contact
 holding  hold                           a new goal (depart/release), open       contact
 release  depart target (held still)     the hand open -> depart; not open in    max
@@ -158,12 +158,14 @@ def lead(s, m: Measurement, cfg) -> str:
     return kind
 
 
-def touch(s, m: Measurement, cfg):
-    """The contact rule: the hand feels more than contact_force in the approach. A touch more
-    than CONTACT_WINDOW before the picked surface is an obstacle: (state, "blocked reason");
-    else contact, the hold target press_depth into the surface: (state, "")."""
+def touch(s, m: Measurement, cfg, window: bool = True):
+    """The contact rule: the hand feels more than contact_force in the approach. Between steps
+    (``window``) a touch more than CONTACT_WINDOW before the picked surface is an obstacle:
+    (state, "blocked reason"); else, and always at a step (a touch the goal check missed, the
+    palm already pressing: as the reach has always taken it), contact, the hold target
+    press_depth into the surface: (state, "")."""
     along = float((m.p - s.p_goal) @ s.normal)
-    if along > CONTACT_WINDOW:
+    if window and along > CONTACT_WINDOW:
         return s, (f"touched an obstacle ({m.force:.1f} N on the hand) {along * 1000:.0f} mm "
                    f"before the picked surface")
     return _replace(s, phase="contact", phase_time=m.t, contact_time=m.t - s.goal_time,
@@ -176,7 +178,7 @@ def _approach(s, m: Measurement, cfg) -> tuple:
     hit hard), the lead shrinking to press_depth as the palm nears the picked surface (the
     touch is soft); overtravel past the point without a touch: blocked."""
     if m.force > cfg.contact_force:
-        return touch(s, m, cfg)
+        return touch(s, m, cfg, window=False)
     along = float((m.p - s.p_goal) @ s.normal)
     ahead = min(cfg.approach_lead, cfg.press_depth + 0.3 * max(along, 0.0))
     standoff = max(s.standoff - cfg.approach_speed * m.dt, along - ahead)
