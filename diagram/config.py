@@ -195,6 +195,11 @@ class ReachConfig:
     damper_rate: float = 0.5            # per step, a near body may close at most this share of
                                         # its distance beyond safety_distance (the damper)
     damper_margin: float = 0.003        # m: the damper aims this far beyond safety_distance
+    # "qp": the Jᵀ step changed by the least amount that keeps every damper constraint, the
+    # joint limits and the step bound exactly (diagram/reach/damper.py, a MathematicalProgram);
+    # "sweeps": three projection sweeps over the pairs, which only approximate them.
+    damper: str = "qp"
+    damper_solver: str = "clarabel"     # "clarabel" or "osqp"
     # A way out of local minima (diagram/systems/path_planner.py): when the Jᵀ step stalls on
     # the way to the pre-grasp (no progress for stall_time, or pinned), RRT-Connect plans a
     # joint-space path to the feasibility check's posture, every arm body path_clearance from

@@ -264,6 +264,8 @@ class ReachStatus:
     min_clearance: float | None = None      # m, least arm-obstacle distance seen by the
                                             # repulsion at the last step (None: none near)
     repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
+    damper: str = ""                        # how the collision damper found the last step:
+                                            # "exact", "relaxed: why", "fallback: why", ...
     goal_min_clearance: float | None = None  # m, the least of those over the current goal
     checking: int = 0                       # seq of a goal message whose check is still
                                             # running (real-time mode's worker), 0: none
