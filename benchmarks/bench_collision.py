@@ -87,6 +87,8 @@ TARGETS = {
 
 VARIANTS = {       # the defaults: the check, the damper and the path planner on
     "ours (default)": {"feasibility_check": True, "repulsion": True},
+    "ours, sweep damper (before the QP)": {"feasibility_check": True, "repulsion": True,
+                                           "damper": "sweeps"},
     "ours, safety 5 mm (Drake's)": {"feasibility_check": True, "repulsion": True,
                                     "safety_distance": 0.005, "path_clearance": 0.010},
     "ours, no path planner": {"feasibility_check": True, "repulsion": True,
@@ -233,7 +235,9 @@ def step_costs() -> list[list]:
     """Our step at a pose near the rim (on the way to the rim's right), with and without the
     collision terms, against the period and one simulated period of the whole rig."""
     rows = []
-    for label, reach in (("with the collision terms", {"repulsion": True}),
+    for label, reach in (("with the collision terms (QP damper)", {"repulsion": True}),
+                         ("with the collision terms (sweep damper)",
+                          {"repulsion": True, "damper": "sweeps"}),
                          ("without", {"repulsion": False})):
         rig = Rig(approach="normal", **reach)
         p, n = TARGETS["rim right (rim)"]
@@ -265,18 +269,24 @@ def step_costs() -> list[list]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="the first 6 targets")
+    parser.add_argument("--only", metavar="WORD", action="append",
+                        help="only the variants whose name contains WORD (repeatable; "
+                             "'Drake' for DiffIK)")
     args = parser.parse_args(argv)
     names = list(TARGETS)[:6] if args.quick else list(TARGETS)
+    chosen = [v for v in (*VARIANTS, DRAKE) if not args.only or any(w in v for w in args.only)]
     print_header("bench_collision: the collision-aware reach against Drake's DiffIK with a "
                  "CollisionConstraint (targets past the rim, column and dashboard edge)")
-    results = {v: [] for v in (*VARIANTS, DRAKE)}
+    results = {v: [] for v in chosen}
     for i, name in enumerate(names):
         p, n = TARGETS[name]
         for variant, reach in VARIANTS.items():
-            progress(f"target {i + 1}/{len(names)} {name}: {variant}")
-            results[variant].append(run_ours(p, n, **reach))
-        progress(f"target {i + 1}/{len(names)} {name}: Drake DiffIK")
-        results[DRAKE].append(run_drake(p, n))
+            if variant in results:
+                progress(f"target {i + 1}/{len(names)} {name}: {variant}")
+                results[variant].append(run_ours(p, n, **reach))
+        if DRAKE in results:
+            progress(f"target {i + 1}/{len(names)} {name}: Drake DiffIK")
+            results[DRAKE].append(run_drake(p, n))
     progress("InverseKinematics: which targets can be touched keeping 5 mm and 13 mm")
     touch = touchable(names)
     rows = []
@@ -308,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{len(kept)}/{len(runs)}",
             fmt(float(np.median([r["contact"] for r in ok])) if ok else None, digits=2),
             fmt(min((r["clearance"] for r in ok), default=None), 1000),
+            str(sum(1 for r in runs if r["clearance"] < r["safety"])),
             str(sum(1 for r in runs if r["phase"] == "rejected")),
             str(sum(1 for r in runs if r["path"])),
             fmt(max((r["peak"] for r in runs), default=None), digits=0)])
@@ -315,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     print_table(f"Table 2: summary (IK finds a touch keeping 5 mm at {able[0]} of "
                 f"{len(names)} targets, 13 mm at {able[1]})",
                 ["controller", "safety mm", "success", "success keeping its safety distance",
-                 "median contact s", "least clearance on a success mm", "rejected before moving",
+                 "median contact s", "least clearance on a success mm",
+                 "targets with an arm body inside its safety distance", "rejected before moving",
                  "paths planned", "largest arm force N"], summary)
     print_table("Table 3: cost of one of our steps at a pose near the rim (median of 20)",
                 ["step", "ms", "of the 0.1 s period", "one simulated 0.1 s (ms)",

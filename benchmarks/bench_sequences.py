@@ -110,10 +110,25 @@ def summarize(runs: list[dict]) -> str:
         lines.append(f"the max: {worst['target']} ({worst['mode']}), phase "
                      f"{worst['peak_force_phase'] or '?'}, between "
                      f"{' and '.join(worst['peak_force_pair']) or '?'}")
+    by_phase = collections.defaultdict(list)
+    for c in goals:
+        by_phase[c["peak_force_phase"] or "-"].append(c["peak_force"])
+    lines.append("goals' peaks by the phase of each peak: " + ", ".join(
+        f"{phase} {len(v)} (max {max(v):.1f} N)" for phase, v in sorted(by_phase.items())))
     timeouts = [c for c in clicks if c["outcome"] == "timeout"]
     for c in timeouts:
         lines.append(f"no named outcome: {c['target']} ({c['mode']}), phase {c['phase']}")
     return "\n".join(lines)
+
+
+def _field(item: str) -> tuple[str, object]:
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--reach {item!r}: expected KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--resolution", default="640x360", help="WxH (default %(default)s)")
     parser.add_argument("--json", metavar="FILE", help="also write every click's record")
+    parser.add_argument("--reach", metavar="KEY=VALUE", action="append", default=[],
+                        help="a ReachConfig field for every sequence, e.g. force_guard=0 or "
+                             "damper=sweeps (repeatable; the value read as JSON, else a string)")
     parser.add_argument("--from", dest="from_dir", metavar="DIR",
                         help="summarize a campaign's sequence trials instead of running them "
                              "(python -m benchmarks.campaign run "
@@ -144,10 +162,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"trial {r['id']} failed: {r.get('error', '')[:200]}")
         return 0
     w, h = (int(x) for x in args.resolution.lower().split("x"))
+    reach = dict(_field(item) for item in args.reach)
     runs = []
     for k in range(args.sequences):
         seed = args.first_seed + k
-        run = run_sequence(seed, args.clicks, (w, h))
+        run = run_sequence(seed, args.clicks, (w, h), {"reach": reach} if reach else None)
         runs.append(run)
         print(f"sequence {k + 1}/{args.sequences} (seed {seed}, {run['wall_seconds']:.0f} s): "
               + "; ".join(f"{c['target']}/{c['mode']} {c['outcome']} {c['peak_force']:.1f} N"

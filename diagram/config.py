@@ -200,6 +200,16 @@ class ReachConfig:
     # "sweeps": three projection sweeps over the pairs, which only approximate them.
     damper: str = "qp"
     damper_solver: str = "clarabel"     # "clarabel" or "osqp"
+    damper_watch: float = 0.12          # m: the QP's rows cover pairs this near (beyond
+                                        # influence_distance they only bound a step's approach)
+    # The contact-force guard (diagram/reach/force_guard.py), in every phase: one arm contact
+    # with anything outside the robot over force_guard N and the command becomes the measured
+    # arm plus its droop (no press) backed off force_backoff m along the contact normal, at
+    # once (every goal check) and at each step; over force_soft N a step may not press it
+    # further. 0 turns the guard off. Under issue 22's bound of 30 N per contact.
+    force_guard: float = 24.0           # N
+    force_soft: float = 15.0            # N
+    force_backoff: float = 0.003        # m
     # A way out of local minima (diagram/systems/path_planner.py): when the Jᵀ step stalls on
     # the way to the pre-grasp (no progress for stall_time, or pinned), RRT-Connect plans a
     # joint-space path to the feasibility check's posture, every arm body path_clearance from

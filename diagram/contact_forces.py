@@ -21,6 +21,8 @@ class Contact:
     other: int         # BodyIndex (as int) of the body it touches
     depth: float       # penetration (m)
     force: float       # |contact force| (N)
+    point: tuple = ()  # the contact point in world (m)
+    normal: tuple = ()  # unit, world: the way ``body`` moves out of ``other``
 
 
 def contacts_between(results: ContactResults, bodies: Iterable[int],
@@ -34,12 +36,15 @@ def contacts_between(results: ContactResults, bodies: Iterable[int],
     for i in range(results.num_point_pair_contacts()):
         info = results.point_pair_contact_info(i)
         a, b = int(info.bodyA_index()), int(info.bodyB_index())
+        away = np.asarray(info.point_pair().nhat_BA_W, float)     # from B into A
         if b in mine and a not in mine:
-            a, b = b, a
+            a, b, away = b, a, -away
         if a not in mine or b in skip:
             continue
         out.append(Contact(a, b, float(info.point_pair().depth),
-                           float(np.linalg.norm(info.contact_force()))))
+                           float(np.linalg.norm(info.contact_force())),
+                           tuple(float(c) for c in info.contact_point()),
+                           tuple(float(c) for c in away)))
     return out
 
 

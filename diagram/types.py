@@ -266,6 +266,8 @@ class ReachStatus:
     repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
     damper: str = ""                        # how the collision damper found the last step:
                                             # "exact", "relaxed: why", "fallback: why", ...
+    force_guard: str = ""                   # the force guard's last back-off (when, which
+                                            # contact, how hard), "" if it never acted
     goal_min_clearance: float | None = None  # m, the least of those over the current goal
     checking: int = 0                       # seq of a goal message whose check is still
                                             # running (real-time mode's worker), 0: none

@@ -31,7 +31,7 @@ import numpy as np
 from pydrake.solvers import ClarabelSolver, MathematicalProgram, OsqpSolver, SolverOptions
 
 SOLVERS = ("clarabel", "osqp")
-SLACK_WEIGHT = 1e4        # of the objective, per m² of slack in a relaxed (infeasible) program
+SLACK_WEIGHT = 1e6        # of the objective (rad²) per m² of slack: 1 mm of slack weighs 1 rad²
 
 
 @dataclass(frozen=True)
