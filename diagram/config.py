@@ -205,7 +205,8 @@ class ReachConfig:
     # The contact-force guard (diagram/reach/force_guard.py), in every phase: one arm contact
     # with anything outside the robot over force_guard N and the command becomes the measured
     # arm plus its droop (no press) backed off force_backoff m along the contact normal, at
-    # once (every goal check) and at each step; over force_soft N a step may not press it
+    # each step (and at every goal check in the approach); over force_soft N a step may not
+    # press it
     # further. 0 turns the guard off. Under issue 22's bound of 30 N per contact.
     force_guard: float = 24.0           # N
     force_soft: float = 15.0            # N
