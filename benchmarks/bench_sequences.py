@@ -52,7 +52,10 @@ def run_sequence(seed: int, clicks: int, resolution=(640, 360),
               **overrides.pop("stereo", {})}
     cfg = Config().with_overrides(
         stereo=stereo, meshcat={"port": 0, **overrides.pop("meshcat", {})},
-        server={"port": 0, "linger_after_error": 0.0, **overrides.pop("server", {})},
+        # Deterministic: how long a click waits for the simulation's answer in wall time
+        # says nothing here (on a loaded machine 2 s went by before the first frame's answer).
+        server={"port": 0, "linger_after_error": 0.0, "click_timeout": 60.0,
+                **overrides.pop("server", {})},
         **overrides)
     out, err = io.StringIO(), io.StringIO()
     wall0 = time.perf_counter()

@@ -7,9 +7,10 @@ at rest). So when any one point contact between an arm body and something outsid
 carries more than ``force_guard`` N, the command becomes the measured pose plus that droop
 (no press left) plus a back-off step: the joint step that moves every contact point over the
 soft limit ``force_backoff`` m out along its contact normal (damped least squares over the
-contacts' rows), within the step bound and the joint limits. Between the guard's looks (the
-goal-check period) and the control step, a contact over ``force_soft`` N may not be pressed
-further: the step's component into it is taken out (``into_contacts_removed``).
+contacts' rows), within the step bound and the joint limits. The guard looks at every
+control step, and in the approach also at every goal check (where the touch check reads the
+contact results anyway). A contact over ``force_soft`` N may not be pressed further by a
+step: the step's component into it is taken out (``into_contacts_removed``).
 
 ``ForceGuard`` reads the plant (contact rows); ``backoff_step``, ``into_contacts_removed``
 and ``guarded_command`` are the pure maths.
