@@ -87,8 +87,7 @@ TARGETS = {
 
 VARIANTS = {       # the defaults: the check, the damper and the path planner on
     "ours (default)": {"feasibility_check": True, "repulsion": True},
-    "ours, sweep damper (before the QP)": {"feasibility_check": True, "repulsion": True,
-                                           "damper": "sweeps"},
+    "ours, QP damper": {"feasibility_check": True, "repulsion": True, "damper": "qp"},
     "ours, safety 5 mm (Drake's)": {"feasibility_check": True, "repulsion": True,
                                     "safety_distance": 0.005, "path_clearance": 0.010},
     "ours, no path planner": {"feasibility_check": True, "repulsion": True,
@@ -235,9 +234,9 @@ def step_costs() -> list[list]:
     """Our step at a pose near the rim (on the way to the rim's right), with and without the
     collision terms, against the period and one simulated period of the whole rig."""
     rows = []
-    for label, reach in (("with the collision terms (QP damper)", {"repulsion": True}),
-                         ("with the collision terms (sweep damper)",
-                          {"repulsion": True, "damper": "sweeps"}),
+    for label, reach in (("with the collision terms (sweep damper)", {"repulsion": True}),
+                         ("with the collision terms (QP damper)",
+                          {"repulsion": True, "damper": "qp"}),
                          ("without", {"repulsion": False})):
         rig = Rig(approach="normal", **reach)
         p, n = TARGETS["rim right (rim)"]

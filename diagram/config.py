@@ -197,8 +197,11 @@ class ReachConfig:
     damper_margin: float = 0.003        # m: the damper aims this far beyond safety_distance
     # "qp": the Jᵀ step changed by the least amount that keeps every damper constraint, the
     # joint limits and the step bound exactly (diagram/reach/damper.py, a MathematicalProgram);
-    # "sweeps": three projection sweeps over the pairs, which only approximate them.
-    damper: str = "qp"
+    # "sweeps": three projection sweeps over the pairs, which only approximate them. Sweeps
+    # by default: behind the rim, high, at 5 mm safety (tests/test_collision.py) the QP's
+    # exact constraints slowed the way in (pre-grasp at 8.8 s against 6.4 s, no contact in
+    # 11 s); see bench_collision's "QP damper" variant.
+    damper: str = "sweeps"
     damper_solver: str = "clarabel"     # "clarabel" or "osqp"
     damper_watch: float = 0.12          # m: the QP's rows cover pairs this near (beyond
                                         # influence_distance they only bound a step's approach)
