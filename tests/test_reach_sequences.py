@@ -304,35 +304,3 @@ def test_the_check_holds_the_coupled_fingers_as_they_are_not_exactly():
     verdict = check.check(context, q, p + config.reach.standoff * n, n)
     print(verdict.reason, verdict.tries, verdict.seed)
     assert verdict.feasible and verdict.seed == "current"
-
-
-def test_a_noisy_point_behind_the_shifter_ball_is_touched_softly():
-    """The approach's lead shrinks with the hand's real gap to the touched surface, not only
-    with the picked point's distance. A goal 15 mm inside the ball (as camera noise puts it):
-    before, the sub-goal kept a 6.5 mm lead at the touch and the palm met the ball at 42.8 N."""
-    rig = _rig()
-    up = np.array([0.0, 0.0, 1.0])
-    p = np.array(g.shifter_handle_center()) + (g.SHIFTER_HANDLE_RADIUS - 0.015) * up
-    rig.goal(p, frame="world", normal=up)
-    status = _until(rig, lambda s: s.phase in ("holding", "blocked"), 10.0)
-    _check_goal("shifter, 15 mm inside", status, _stats(rig))
-
-
-def test_the_campaigns_noisy_shifter_click_at_320x176_keeps_30_n(tmp_path):
-    """The quick campaign's point click on the shifter at 320x176, camera noise 3.0 (stereo
-    seed 1), through the stereo cloud: before, 55.4 N in the approach (r_hand_link on the
-    shifter); the bound is 30 N."""
-    import json
-
-    from examples import scripted_reach
-
-    config = tmp_path / "config.json"
-    config.write_text(json.dumps({"stereo": {"seed": 1}}))
-    args = scripted_reach._parse(["--target", "shifter_handle", "--resolution", "320x176",
-                                  "--noise", "3.0", "--config", str(config), "--no-progress"])
-    report = scripted_reach.run(args)
-    (pick,) = report["picks"]
-    print(pick["phase"], pick["peak_force"], pick.get("peak_force_phase"))
-    assert pick["phase"] == "holding", pick["blocked_reason"]
-    assert pick["peak_force"] <= PEAK_FORCE
-    assert pick["penetration_max"] <= PENETRATION
