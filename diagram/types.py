@@ -264,8 +264,6 @@ class ReachStatus:
     min_clearance: float | None = None      # m, least arm-obstacle distance seen by the
                                             # repulsion at the last step (None: none near)
     repelled: tuple = ()                    # "arm body/obstacle" the repulsion pushed then
-    damper: str = ""                        # how the collision damper found the last step:
-                                            # "exact", "relaxed: why", "fallback: why", ...
     force_guard: str = ""                   # the force guard's last back-off (when, which
                                             # contact, how hard), "" if it never acted
     goal_min_clearance: float | None = None  # m, the least of those over the current goal

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable
 
+from diagram.reach.damper import damped_step
 from diagram.reach.intake import TOUCH_RADIUS
 from diagram.reach.maths import jacobian_transpose_step
 
@@ -32,7 +33,7 @@ class CollisionTerms:
         self.hand_parts = frozenset(plant.GetBodyByName(b).index() for b in HAND_PARTS)
 
     def near_pairs(self, query, context, q_full, exempt_hand: bool, target: int | None = None,
-                    touch: tuple = (), goal: tuple | None = None):
+                    touch: tuple = (), goal: tuple | None = None, within: float | None = None):
         """The arm bodies within the influence distance ρ of the cabin or the robot's other
         bodies: ([(J_n, d, "arm body/obstacle")], least distance). J_n is the row n·J of the
         body's closest point (n the unit normal away from the other body, pelvis frame; J its
@@ -58,7 +59,8 @@ class CollisionTerms:
         goal_W = X_WP @ goal[0] if goal is not None else None
         normal_W = X_WP.rotation() @ goal[1] if goal is not None else None
         out, clearance = [], None
-        for pair in query.ComputeSignedDistancePairwiseClosestPoints(cfg.influence_distance):
+        for pair in query.ComputeSignedDistancePairwiseClosestPoints(
+                within or cfg.influence_distance):
             a, b = self._geometry_body[pair.id_A], self._geometry_body[pair.id_B]
             p_G, normal = pair.p_ACa, pair.nhat_BA_W          # normal points from B to A
             geometry = pair.id_A
@@ -78,7 +80,8 @@ class CollisionTerms:
                         float(off @ normal_W) >= 0.0:
                     continue
             d = float(pair.distance)
-            clearance = d if clearance is None else min(clearance, d)
+            if d <= cfg.influence_distance:
+                clearance = d if clearance is None else min(clearance, d)
             J = self._plant.CalcJacobianTranslationalVelocity(
                 pc, JacobianWrtVariable.kV, body.body_frame(), p_BC, self._base, self._base)
             out.append(((R_PW @ normal) @ J[:, self._v_idx], d,
@@ -87,7 +90,7 @@ class CollisionTerms:
 
     def repulsion(self, query, context, q_full, dq: np.ndarray, exempt_hand: bool,
                    target: int | None = None, touch: tuple = (), act: bool = True,
-                   goal: tuple | None = None):
+                   goal: tuple | None = None, q_cmd: np.ndarray | None = None):
         """The Jᵀ step ``dq`` made collision-aware: (dq, least clearance m, "arm body/obstacle"
         of each pair that acted).
 
@@ -103,18 +106,30 @@ class CollisionTerms:
            from closing in, which a push alone does not (it balances the task instead, and the
            hand stalls short of its pre-grasp)."""
         cfg = self._cfg
-        pairs, clearance = self.near_pairs(query, context, q_full, exempt_hand, target, touch, goal)
+        # The QP damper (damper="qp") also bounds bodies out to damper_watch: one step may move
+        # the hand farther than ρ (with the push on, from 6 cm out into the rim: 120 N).
+        qp = cfg.damper == "qp" and q_cmd is not None
+        within = max(cfg.damper_watch, cfg.influence_distance) if qp else None
+        pairs, clearance = self.near_pairs(query, context, q_full, exempt_hand, target, touch,
+                                           goal, within)
         if not pairs or not act:
             return dq, clearance, ()
+        near = [p for p in pairs if p[1] <= cfg.influence_distance]
         rho, safe = cfg.influence_distance, cfg.safety_distance
         acted = set()
-        for J_n, d, label in pairs:
+        for J_n, d, label in near:
             push = cfg.repulsion_gain * min(((rho - d) / (rho - safe)) ** 2, 4.0)
             dq = dq + jacobian_transpose_step(J_n[None, :], np.array([push]), None,
                                               cfg.max_step)
             acted.add(label)
+        if qp:
+            # The damper's constraints held exactly: a small QP (diagram/reach/damper.py).
+            result = damped_step(dq, pairs, q_cmd=q_cmd, lo=self._arm.lo, hi=self._arm.hi,
+                                 max_step=cfg.max_step, rate=cfg.damper_rate,
+                                 safe=safe + cfg.damper_margin, solver=cfg.damper_solver)
+            return result.dq, clearance, tuple(sorted(acted))
         for _ in range(3):
-            for J_n, d, _ in pairs:
+            for J_n, d, _ in near:
                 allowed = cfg.damper_rate * (d - safe - cfg.damper_margin)
                 rate = float(J_n @ dq)
                 norm2 = float(J_n @ J_n)

@@ -119,3 +119,64 @@ def surface_gap(query, geometry_body: dict, hand_parts, bodies, within: float
 
 __all__ = ["ContactRow", "ForceGuard", "surface_gap", "backoff_step", "guarded_command",
            "into_contacts_removed"]
+
+
+def _rows(reach, context, q_full, over: float) -> list[ContactRow]:
+    port = reach.contact_results_input_port()
+    if not port.HasValue(context):
+        return []
+    pc = reach.arm.scratch(context)
+    reach.arm.plant.SetPositions(pc, q_full)
+    return reach.force_guard.contacts(port.Eval(context), pc, over)
+
+
+def _note(context, rows, limit: float) -> str:
+    worst = max(rows, key=lambda r: r.force)
+    return (f"backed off at t={context.get_time():.2f} s: {worst.label} {worst.force:.1f} N "
+            f"> force_guard={limit:g} N")
+
+
+def guard_step(reach, context, q_full, q_meas, q_to, q_new, g):
+    """The step's command ``q_new`` through the guard (the reach integrator's commit): a
+    contact over force_guard N: the guarded command; over force_soft N: the step's part
+    pressing further into it taken out. (q_new, goal)."""
+    from dataclasses import replace
+    cfg = reach.config
+    if cfg.force_guard <= 0:
+        return q_new, g
+    if g.guard_time is not None and g.guard_time > context.get_time() - cfg.period:
+        # The guard acted since the last step: its command is this period's step.
+        return q_to.copy(), replace(g, guard_time=None, guard_from=None)
+    rows = _rows(reach, context, q_full, min(cfg.force_soft, cfg.force_guard))
+    hard = [r for r in rows if r.force > cfg.force_guard]
+    lo, hi = reach.arm.lo, reach.arm.hi
+    if hard:
+        q_g = guarded_command(q_to, q_meas, reach.arm.droop(context, q_full, q_meas),
+                              [r.row for r in hard], cfg.force_backoff, cfg.max_step, lo, hi)
+        return q_g, replace(g, guard=_note(context, hard, cfg.force_guard))
+    if rows:
+        dq = into_contacts_removed(q_new - q_to, [r.row for r in rows])
+        return np.clip(q_to + dq, lo, hi), g
+    return q_new, g
+
+
+def guard_now(reach, context, g):
+    """Between steps (goal checks in the approach): the command the guard sets at once, and
+    the goal; None if no contact is over force_guard N. At most max_step from the command of
+    the last step however often it acts between."""
+    from dataclasses import replace
+    cfg = reach.config
+    if cfg.force_guard <= 0 or g.q_home is None:
+        return None
+    q_full, q_meas = reach.measured(context)
+    hard = _rows(reach, context, q_full, cfg.force_guard)
+    if not hard:
+        return None
+    t = context.get_time()
+    since = g.guard_time is not None and g.guard_time > t - cfg.period
+    start = g.guard_from if since else reach.command(context)
+    q_g = guarded_command(start, q_meas, reach.arm.droop(context, q_full, q_meas),
+                          [r.row for r in hard], cfg.force_backoff, cfg.max_step,
+                          reach.arm.lo, reach.arm.hi)
+    return q_g, replace(g, guard=_note(context, hard, cfg.force_guard), guard_time=t,
+                        guard_from=start)

@@ -64,6 +64,9 @@ class ReachGoal:
     check_request: tuple | None = None       # ... (prepared goal, check args, kwargs): the
                                              # future is in the integrator's table by seq
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
+    guard: str = ""                          # the force guard's last back-off (force_guard.py)
+    guard_time: float | None = None          # ... when it acted between steps, and the
+    guard_from: np.ndarray | None = None     # command it started from then (the step bound)
     hold_target: np.ndarray | None = None    # palm target while in contact
     touch_point: np.ndarray | None = None    # the hold target before a grasp's centring
     pregrasp_time: float | None = None       # s after the goal

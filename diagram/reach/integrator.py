@@ -22,6 +22,8 @@ from diagram.contact_forces import total_force
 from diagram.reach import commands, paths
 from diagram.reach import sequencer as seq
 from diagram.reach.collision_terms import CollisionTerms
+from diagram.reach.damper import SOLVERS
+from diagram.reach.force_guard import ForceGuard, guard_now, guard_step
 from diagram.reach.goal import ReachGoal, replace
 from diagram.reach.goal_intake import GoalIntake
 from diagram.reach.kinematics import ArmModel
@@ -54,6 +56,9 @@ def check_config(config: ReachConfig) -> None:
             raise ValueError(f"{name}={value!r} must be positive")
     if not 0 < config.approach_cone_deg < 90:
         raise ValueError(f"approach_cone_deg={config.approach_cone_deg!r} must be in (0, 90)")
+    if config.damper not in ("qp", "sweeps") or config.damper_solver not in SOLVERS:
+        raise ValueError(f"damper={config.damper!r} must be 'qp' or 'sweeps' and "
+                         f"damper_solver={config.damper_solver!r} one of {SOLVERS}")
     if config.standoff < 0 or config.move_duration < 0:
         raise ValueError(f"standoff={config.standoff!r} and move_duration="
                          f"{config.move_duration!r} must be >= 0")
@@ -113,6 +118,8 @@ class JacobianTransposeIntegrator(LeafSystem):
                                  feasibility, feasibility_worker)
         self.terms = CollisionTerms(self.arm, config, self.intake.bodies.geometry_body)
         self._arm_ints = frozenset(int(b) for b in self.terms.arm_bodies)
+        self.force_guard = ForceGuard(plant, self.terms.arm_bodies, self._robot_bodies,
+                                      self.arm.v_idx)
         self.task = TaskStep(self)
         self._declare_ports(plant)
         n = self.arm.n
@@ -290,6 +297,14 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def _check_goal(self, context, state):
         old = self.goal_state(context)
+        guarded = guard_now(self, context, old) if old.phase == "approach" else None
+        if guarded is not None:
+            # (In the approach only, where the touch check reads the contact results anyway.)
+            q_g, g = guarded
+            state.get_mutable_discrete_state(self._xd).set_value(
+                np.concatenate([q_g, q_g, [context.get_time()]]))
+            state.get_mutable_abstract_state(self._goal_state).set_value(g)
+            return EventStatus.Succeeded()
         commanded = commands.apply(self, context, state, old)
         if commanded is not old:
             state.get_mutable_abstract_state(self._goal_state).set_value(commanded)
@@ -325,6 +340,8 @@ class JacobianTransposeIntegrator(LeafSystem):
         n, t = self.arm.n, context.get_time()
         x = state.get_discrete_state().get_vector(self._xd).get_value()
         q_now, _ = smooth_move(x[:n], x[n:2 * n], x[2 * n], self._cfg.move_duration, t)
+        q_full, q_meas = self.measured(context)
+        q_new, goal = guard_step(self, context, q_full, q_meas, x[n:2 * n].copy(), q_new, goal)
         state.get_mutable_discrete_state(self._xd).set_value(np.concatenate([q_now, q_new, [t]]))
         state.get_mutable_abstract_state(self._goal_state).set_value(goal)
         return EventStatus.Succeeded()

@@ -46,7 +46,7 @@ def reach_status(g: ReachGoal, cfg, command: np.ndarray) -> ReachStatus:
         palm_error=float(np.linalg.norm(g.p_hand - g.p_goal)) if has_goal else None,
         approach_angle_deg=g.angle, contact_angle_deg=g.contact_angle,
         contact_force=g.force, pregrasp_time=g.pregrasp_time, contact_time=g.contact_time,
-        min_clearance=g.clearance, repelled=g.repelled,
+        min_clearance=g.clearance, repelled=g.repelled, force_guard=g.guard,
         goal_min_clearance=g.goal_clearance, feasibility=g.feasibility,
         checking=g.checking, path=g.path_info, rejected=bool(g.rejected_reason),
         reason=g.rejected_reason or g.blocked_reason or g.note,

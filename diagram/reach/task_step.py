@@ -90,7 +90,8 @@ class TaskStep:
         dq = self._arm.pose_step(context, q_full, J6, rot, error, target, axis, w_now, cfg,
                                  palm_x)
         dq, g, following = self._way(context, g, dq, q_full, q_meas, q_to)
-        dq, g = self._collision(context, g, dq, q_full, following)
+        dq, g = self._collision(context, g, dq, q_full, following,
+                                q_to if self._cfg.mode == "commanded" else q_meas)
         if seq.PHASES[g.phase].arrived:
             return self._hold(context, state, g, q_full, q_meas, q_to, X, J6, error, angle,
                               force)
@@ -142,7 +143,7 @@ class TaskStep:
                 following = False
         return dq, g, following
 
-    def _collision(self, context, g: ReachGoal, dq, q_full, following: bool):
+    def _collision(self, context, g: ReachGoal, dq, q_full, following: bool, q_cmd=None):
         """Khatib's potential field in the same Jᵀ step: each arm body within the influence
         distance of the cabin or the robot's other bodies is pushed away at its closest point
         (the hand not from the goal's own body near the goal point, and not at all while it
@@ -154,7 +155,7 @@ class TaskStep:
         dq, clearance, repelled = self._r.terms.repulsion(
             self._r.query(context), context, q_full, dq, exempt_hand=g.phase == "approach",
             target=g.target_body, act=not following,
-            goal=(g.p_goal, g.normal) if g.normal is not None else None,
+            goal=(g.p_goal, g.normal) if g.normal is not None else None, q_cmd=q_cmd,
             touch=g.touch_bodies if g.phase == "approach" else (
                 g.left_bodies if g.phase == "depart" else ()))
         dq = scale_to_max_step(dq, cfg.max_step)
