@@ -102,22 +102,7 @@ class ForceGuard:
         return out
 
 
-def surface_gap(query, geometry_body: dict, hand_parts, bodies, within: float
-                ) -> float | None:
-    """The least signed distance (m) from a hand part to one of ``bodies`` (the touched
-        surface) in the scene, None if none is within ``within``: how far the palm really is
-    from what it is about to touch, whatever the picked point's noise says."""
-    hand, surface = set(hand_parts), set(bodies)
-    least = None
-    for pair in query.ComputeSignedDistancePairwiseClosestPoints(within):
-        a, b = geometry_body.get(pair.id_A), geometry_body.get(pair.id_B)
-        if (a in hand and b in surface) or (b in hand and a in surface):
-            d = float(pair.distance)
-            least = d if least is None else min(least, d)
-    return least
-
-
-__all__ = ["ContactRow", "ForceGuard", "surface_gap", "backoff_step", "guarded_command",
+__all__ = ["ContactRow", "ForceGuard", "guard_now", "guard_step", "backoff_step", "guarded_command",
            "into_contacts_removed"]
 
 
