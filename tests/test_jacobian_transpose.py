@@ -114,7 +114,9 @@ def test_only_masked_joints_move_and_no_update_exceeds_max_step_or_a_limit():
 
 def _press_dashboard(anti_windup: bool) -> tuple[list[float], float, float]:
     """10 s pressing towards a goal inside the dashboard, then 5 s towards free space."""
-    rig = Rig(anti_windup=anti_windup)
+    # Anti-windup alone: the force guard (diagram/reach/force_guard.py) bounds the press by
+    # itself (without anti-windup, 82 N at most with it on against 106 N rising).
+    rig = Rig(anti_windup=anti_windup, force_guard=0.0)
     rig.goal(DASH_GOAL)
     peaks = []
     for second in range(10):
