@@ -324,6 +324,13 @@ def new_tab(browser, width: int, height: int, timeout_ms: int):
     tab.on("console", lambda m: errors.append(f"console {m.type}: {m.text}")
            if m.type == "error" else None)
     tab.errors = errors
+    # Poll conditions every 100 ms, not on animation frames: the page's 3-D view gates
+    # requestAnimationFrame to 2 frames a second (view3d.js), and Playwright's default rAF
+    # polling then lost most turns to Meshcat's own render loop: a hover that had arrived was
+    # still unseen after 60 s in 3 of 4 runs of the running example's test.
+    wait_for_function = tab.wait_for_function
+    tab.wait_for_function = lambda expression, *, polling=100, **kw: wait_for_function(
+        expression, polling=polling, **kw)
     return tab
 
 
