@@ -18,6 +18,7 @@ pytestmark = pytest.mark.timeout(300)
 
 DASH_GOAL = np.array([0.68, -0.30, 0.25])     # 10 cm inside the dashboard (pelvis frame)
 FREE_GOAL = np.array([0.45, -0.29, 0.29])     # straight back from the dashboard, in free space
+SETTLE = 1.0                                  # s a target run goes on after it arrived
 
 
 def test_jacobian_matches_finite_differences():
@@ -59,11 +60,25 @@ def test_smooth_move_starts_and_ends_at_rest():
 
 
 def _run_targets(mode: str) -> list[float]:
+    """Each target's hand error at the end: 6 s after the goal at most. A run ends earlier
+    once its error can change no more: the goal arrived within 1 cm and held there for
+    SETTLE s more (commanded mode), or the reach gave up for lack of progress (actual mode's
+    droop: blocked, the command frozen)."""
     errors = []
     for offset in TARGET_OFFSETS:
         rig = Rig(mode=mode)
         rig.goal(rig.hand() + np.array(offset))
-        rig.sim.AdvanceTo(6.0)
+        arrived_at = None
+        while rig.context.get_time() < 6.0 - 1e-9:
+            rig.sim.AdvanceTo(min(6.0, rig.context.get_time() + 0.25))
+            status = rig.status()
+            if status.phase == "blocked":
+                break
+            if arrived_at is None and status.phase == "arrived" and \
+                    status.hand_error_norm < 0.01:
+                arrived_at = rig.context.get_time()
+            if arrived_at is not None and rig.context.get_time() >= arrived_at + SETTLE:
+                break
         errors.append(rig.status().hand_error_norm)
     return errors
 
