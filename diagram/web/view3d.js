@@ -1,9 +1,10 @@
 // The 3-D view: Meshcat's own viewer, connected to the Meshcat server, drawn at most VIEW_FPS
-// times a second; a shift-click on the stereo cloud picks that point (with the cloud's
+// times a second with what Meshcat sent by then (view_pace.js); a shift-click on the stereo cloud picks that point (with the cloud's
 // stamp); the previewed approach as a ghost palm (only here, not in the Meshcat server).
 import { $, DRAG_PIXELS, FRONT_MARGIN_M, PICK_TOLERANCE_PX, state } from "./state.js";
 import { fetchConfig } from "./api.js";
 import { pick, showMessage } from "./preview.js";
+import { VIEW_FPS, drawSoon, holdMessages, throttleAnimationFrames } from "./view_pace.js";
 
 /* global MeshCat */
 
@@ -73,6 +74,7 @@ export function drawGhost() {
   if (!probe || !probe.accepted || !Array.isArray(X)) {
     try { viewer.scene_tree.find(path).set_property("visible", false); } catch (e) { /* none */ }
     viewer.set_dirty();
+    drawSoon();
     return;
   }
   const toWorld = (v, w) => new THREE.Vector3(
@@ -95,6 +97,7 @@ export function drawGhost() {
   viewer.set_object(path, group);
   viewer.scene_tree.find(path).set_property("visible", true);
   viewer.set_dirty();
+  drawSoon();
 }
 
 // The cloud point drawn nearest the cursor, within PICK_TOLERANCE_PX screen pixels, on the
@@ -174,6 +177,7 @@ function connectViewer(isReconnect) {
   const url = state.config.meshcat_ws_url;
   if (isReconnect) {
     // The server resends its whole scene on connect; drop ours so nothing stale remains.
+    viewer.dropMessages();
     try { viewer.handle_command({ type: "delete", path: "/drake" }); } catch (e) { /* empty */ }
   }
   try {
@@ -192,50 +196,6 @@ function connectViewer(isReconnect) {
     note3d(`Meshcat at ${state.config.meshcat_url} is not answering; retrying…`);
     setTimeout(() => connectViewer(true), 2000);
   });
-}
-
-// Meshcat's viewer draws on every animation frame it is dirty (any message: the arm moves,
-// the cloud is replaced). In a browser without a GPU each draw costs milliseconds of CPU on
-// the cores the simulation runs on, so the page's 3-D view draws at most VIEW_FPS (2) frames
-// a wall second (?view_fps=N sets it; 0: every frame) and, while the simulation runs, as many
-// per simulated second: a slow simulation's scene is drawn as often per simulated motion as a
-// real-time one's, no more (its scene changes as slowly). The pointer or a key in the view
-// (orbiting) draws at the wall rate; nothing waits more than VIEW_HELD_MS. The page itself
-// never asks for animation frames, so only the viewer is slowed.
-const VIEW_FPS = (() => {
-  const value = Number(new URLSearchParams(window.location.search).get("view_fps"));
-  return Number.isFinite(value) && value >= 0 && new URLSearchParams(window.location.search)
-    .has("view_fps") ? value : 2;
-})();
-const VIEW_HELD_MS = 5000;
-const drawn = { wall: -Infinity, sim: null, touched: false };
-
-// Whether a draw may start now; if so it counts as drawn at once, so that a second chain of
-// animation frames (Meshcat may run more than one) firing in the same tick waits its turn.
-function viewMayDraw(now) {
-  const sim = state.status && state.status.sim_time;
-  const may = now - drawn.wall >= 1000 / VIEW_FPS - 1 && (drawn.touched || !Number.isFinite(sim)
-    || !Number.isFinite(drawn.sim) || now - drawn.wall >= VIEW_HELD_MS
-    || !(sim > drawn.sim && sim - drawn.sim < 1 / VIEW_FPS));
-  if (may) Object.assign(drawn, { wall: now, sim: Number.isFinite(sim) ? sim : null, touched: false });
-  return may;
-}
-
-function throttleAnimationFrames(fps) {
-  if (!(fps > 0)) return;
-  const frame = window.requestAnimationFrame.bind(window);
-  for (const kind of ["pointerdown", "pointermove", "wheel", "keydown"]) {  // orbiting
-    $("meshcat-pane").addEventListener(kind, (e) => {
-      if (kind !== "pointermove" || e.buttons) drawn.touched = true;
-    }, true);
-  }
-  window.requestAnimationFrame = (callback) => {
-    const attempt = (wait) => setTimeout(() => {
-      if (!viewMayDraw(performance.now())) { attempt(1000 / fps); return; }  // ask again then
-      frame(callback);
-    }, wait);
-    return attempt(Math.max(0, drawn.wall + 1000 / fps - performance.now()));
-  };
 }
 
 // Where WebGL is a software rasterizer (no GPU: SwiftShader, llvmpipe) the view draws without
@@ -290,6 +250,7 @@ function startViewer() {
   keepPointsPrograms();
   try {
     state.viewer = new MeshCat.Viewer(pane, true, viewRenderer(pane));
+    holdMessages(state.viewer);
   } catch (error) {
     note3d(`The 3-D viewer could not start (is WebGL available?): ${error.message}`);
     return;
