@@ -126,6 +126,31 @@ def _process_kind(pid: int) -> str:
     return "driver"
 
 
+def _renderer_threads_cpu(root: int) -> dict[str, float]:
+    """CPU seconds of the threads of the page's renderer processes under ``root``, by thread
+    name (CrRendererMain: JavaScript, style, layout; Compositor; CompositorTileW: raster;
+    ThreadPool...: image decode and the like)."""
+    processes = _processes()
+    parents = {pid: parent for pid, (parent, _) in processes.items()}
+    out: dict[str, float] = {}
+    stack = [root]
+    while stack:
+        pid = stack.pop()
+        stack.extend(p for p, parent in parents.items() if parent == pid)
+        if _process_kind(pid) != "renderer":
+            continue
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            try:
+                with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                    text = f.read()
+            except OSError:
+                continue
+            name = text[text.index("(") + 1:text.rindex(")")].rstrip("0123456789")
+            fields = text.rsplit(")", 1)[1].split()
+            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / TICK
+    return out
+
+
 def _process_tree_cpu(root: int) -> dict[str, float]:
     """CPU seconds of ``root`` and all its descendants (the browser's processes), per
     BROWSER_PARTS kind."""
@@ -142,7 +167,7 @@ def _process_tree_cpu(root: int) -> dict[str, float]:
 
 
 _BROWSER = r"""
-import sys, time
+import json, os, sys, time
 from playwright.sync_api import sync_playwright
 with sync_playwright() as p:
     browser = p.chromium.launch(executable_path=sys.argv[2], args=sys.argv[3:])
@@ -151,7 +176,28 @@ with sync_playwright() as p:
     page.wait_for_function("() => { const i = document.querySelector('#cloud');"
                            " return i && i.naturalWidth > 0; }", timeout=120000)
     print("open", flush=True)
+    profile = os.environ.get("BENCH_PROFILE")  # a file: the page's JavaScript profile summary
+    cdp = page.context.new_cdp_session(page) if profile else None
+    trace = os.environ.get("BENCH_TRACE")  # a file: Chromium's trace of the measured window
+    started = sys.stdin.readline().strip() == "start"
+    if started and trace:
+        browser.start_tracing(page=page, path=trace, categories=[
+            "toplevel", "devtools.timeline", "disabled-by-default-devtools.timeline"])
+    if started and cdp is not None:   # the measured window
+        cdp.send("Performance.enable")
+        metrics0 = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
+        cdp.send("Profiler.enable")
+        cdp.send("Profiler.setSamplingInterval", {"interval": 1000})
+        cdp.send("Profiler.start")
     sys.stdin.read()           # until the benchmark closes our stdin
+    if started and trace:
+        browser.stop_tracing()
+    if cdp is not None:
+        metrics1 = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
+        nodes = cdp.send("Profiler.stop")["profile"]
+        with open(profile, "w") as f:
+            json.dump({"metrics": {k: metrics1[k] - metrics0.get(k, 0) for k in metrics1},
+                       "profile": nodes}, f)
     browser.close()
 """
 
@@ -269,7 +315,11 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             stop.wait(3.5)                          # the next target once this one is reached
 
     none = dict.fromkeys(BROWSER_PARTS, 0.0)
+    if browser is not None:
+        browser.stdin.write("start\n")
+        browser.stdin.flush()
     cpu0, browser0 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else none
+    threads0 = _renderer_threads_cpu(browser.pid) if browser else {}
     check0 = _worker_processes_cpu()
     total0 = _process_cpu()
     stats0, sim0, wall0 = stereo.stats(sc), context.get_time(), time.perf_counter()
@@ -296,6 +346,7 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     wall = time.perf_counter() - wall0
     sim_s = context.get_time() - sim0
     cpu1, browser1 = _task_cpu(), _process_tree_cpu(browser.pid) if browser else none
+    threads1 = _renderer_threads_cpu(browser.pid) if browser else {}
     check1 = _worker_processes_cpu()
     total1 = _process_cpu()
     stats1 = stereo.stats(sc)
@@ -377,6 +428,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             "to_goal_ms": [1000 * x for x in latency],
             "refused": refused, "unseen": unseen,
             "browser_parts": {k: v / sim_s for k, v in parts.items()},
+            "renderer_threads": {k: (v - threads0.get(k, 0.0)) / sim_s
+                                 for k, v in threads1.items() if v > threads0.get(k, 0.0)},
             "cv_threads": cv2.getNumThreads()}
 
 
