@@ -7,8 +7,8 @@ left image, the camera's poses and the selector's kept clouds for the hover prob
 ``publish_status`` and ``publish_picks`` (every pick resolved since the last call, each with an
 int ``seq``). A click becomes a ``Click`` in the ``ClickQueue``, the one door into the diagram;
 the answer waits up to ``click_timeout`` for the selector's result (202 if it has not come).
-Tornado serves it (diagram/web_handlers.py: the routes, who may ask, the push). Pixel convention
-of a click (OpenCV's and Drake's): integer (u, v) are pixel centres.
+Tornado serves it (diagram/web_handlers.py); what a request means is diagram/page_requests.py.
+Pixel convention of a click (OpenCV's and Drake's): integer (u, v) are pixel centres.
 """
 
 from __future__ import annotations
@@ -21,159 +21,30 @@ import re
 import secrets
 import socket
 import threading
-import time
 import urllib.parse
 import urllib.request
 import uuid
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-import cv2
 import numpy as np
-from tornado.web import HTTPError
 
 from diagram.click_queue import ClickQueue
 from diagram.config import BLOCK_SIZE, STANDOFF, SelectorConfig, ServerConfig
+from diagram.page_frames import PNG, ImageSlot
 from diagram.page_publisher import HoverProbe, jsonable
-from diagram.types import CLICK_MODES, OperatorCommand
+from diagram.page_requests import RequestError, parse_click_body  # noqa: F401 (the API's)
+from diagram.types import OperatorCommand
 
 WEB_DIR = Path(__file__).resolve().parent / "web"  # the only folder files are served from
 MAX_CLICK_BODY_BYTES = 4096     # largest accepted POST body
 PICKS_KEPT, PICKS_SHOWN = 100, 20   # picks remembered, and in /api/status "picks"
 TOKEN_HEADER, TOKEN_PARAMETER = "X-Pickreach-Token", "token"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
-NUMBER = "a finite number"
-# A POST body's fields: what each must be (NUMBER, bool or the choices) and its default
-# (None: required).
-CLICK_BODY = {"u": (NUMBER, None), "v": (NUMBER, None), "stamp": (NUMBER, None),
-              "mode": (CLICK_MODES, "point"), "preview": (bool, False)}
-HAND_BODY = {"command": (("open", "close"), None)}
-# The pushed images are JPEG (at 1024x544 a ninth of PNG's encoding CPU, and cheaper for the
-# browser to decode); GET /api/frame stays lossless PNG for scripts.
-PNG = (".png", [cv2.IMWRITE_PNG_COMPRESSION, 1], "image/png")
-JPEG = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
-                 cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444], "image/jpeg")
-
-
-class RequestError(HTTPError):
-    """A refused request: the HTTP status and a message naming what was wrong; a ``refusal``
-    ("host", "token", "origin", "content-type") is counted; ``details`` join the JSON answer."""
-
-    def __init__(self, status: int, message: str, headers: Mapping[str, str] | None = None,
-                 refusal: str | None = None, **details: object):
-        super().__init__(int(status))
-        self.status, self.message, self.headers = int(status), message, dict(headers or {})
-        self.refusal, self.details = refusal, details
-
-
-def parse_body(body: bytes, fields: Mapping[str, tuple]) -> dict:
-    """A POST body checked against ``fields`` (CLICK_BODY, HAND_BODY), or RequestError(400)
-    naming the bad field and what it must be."""
-    names = ", ".join(fields)
-    try:
-        data = json.loads(body.decode("utf-8"))
-    except UnicodeDecodeError as error:
-        raise RequestError(400, f"body is not UTF-8 text ({error.reason} at byte "
-                                f"{error.start})") from None
-    except json.JSONDecodeError as error:
-        raise RequestError(400, f"body is not valid JSON: {error.msg} at line {error.lineno} "
-                                f"column {error.colno}; expected an object of {names}") from None
-    except RecursionError:
-        raise RequestError(400, "body JSON is nested too deeply; expected a flat object") from None
-    if not isinstance(data, dict) or set(data) - set(fields):
-        raise RequestError(400, f"body must be a JSON object of {names}; got a JSON "
-                                f"{_json_kind(data)}" if not isinstance(data, dict) else
-                           f"unknown field {sorted(set(data) - set(fields))[0]!r}; allowed "
-                           f"fields are {names}")
-    out = {}
-    for name, (kind, default) in fields.items():
-        value = out[name] = data.get(name, default)
-        what = NUMBER if kind is NUMBER else "true or false" if kind is bool else (
-            f"one of {', '.join(kind)}")
-        if name not in data and default is None:
-            raise RequestError(400, f"missing field {name!r}: expected {what}" + (
-                " (u = column, v = row in image pixels, stamp = image stamp in s)"
-                if kind is NUMBER else ""))
-        if kind is NUMBER and (isinstance(value, bool) or not isinstance(value, (int, float))):
-            raise RequestError(400, f"field {name!r} must be {what}, got a JSON "
-                                    f"{_json_kind(value)}")
-        if kind is NUMBER:
-            out[name] = float(value) if isinstance(value, float) or abs(value) < 1e308 else (
-                math.inf)  # an int too large for a float
-            if not math.isfinite(out[name]):
-                raise RequestError(400, f"field {name!r} must be {what}, got {out[name]!r}")
-        elif not (isinstance(value, bool) if kind is bool else isinstance(value, str)
-                  and value in kind):
-            raise RequestError(400, f"field {name!r} must be {what}; got {value!r}"[:200])
-    return out
-
-
-def parse_click_body(body: bytes) -> tuple[float, float, float]:
-    """(u, v, stamp) of a POST /api/click body, or RequestError(400) naming the bad field."""
-    click = parse_body(body, CLICK_BODY)
-    return click["u"], click["v"], click["stamp"]
-
-
-def _json_kind(value: object) -> str:
-    if isinstance(value, bool):
-        return f"boolean ({json.dumps(value)})"
-    return {type(None): "null", str: "string", list: "array", dict: "object"}.get(
-        type(value), "number")
 
 
 def json_bytes(payload: object) -> bytes:
     return json.dumps(payload, allow_nan=False, separators=(",", ":")).encode("utf-8")
-
-
-class ImageSlot:
-    """The newest image of one kind, encoded at most once per version and format by whoever
-    asks first (the push or a script's GET); ``publish`` replaces one tuple."""
-
-    def __init__(self, kind: str, channels: tuple[int, ...], script_format=JPEG) -> None:
-        self.kind, self.channels, self.script_format = kind, channels, script_format
-        self._latest: tuple | None = None     # (version, stamp, image, pose, published)
-        self._encoded: dict[str, tuple] = {}  # extension -> (version, bytes, latest)
-        self._lock = threading.Lock()
-        self.encodings = 0  # how many times an image was encoded (tests: once per frame)
-
-    def publish(self, image: np.ndarray, stamp: float, pose: list | None) -> None:
-        array = np.asarray(image)
-        if array.dtype != np.uint8:
-            raise ValueError(f"{self.kind} image must have dtype uint8, got {array.dtype}")
-        if not (array.ndim == 3 and array.shape[2] in self.channels or array.ndim == 2
-                and 1 in self.channels) or 0 in array.shape[:2]:
-            allowed = " or ".join(f"(H, W, {c})" if c != 1 else "(H, W)" for c in self.channels)
-            raise ValueError(f"{self.kind} image must have shape {allowed}, got {array.shape}")
-        latest = self._latest  # the same stamp is the same capture; "published": for ages
-        version = 1 if latest is None else latest[0] + (stamp != latest[1])
-        self._latest = (version, stamp, array.copy(), pose, time.monotonic())
-
-    @property
-    def version(self) -> int:
-        return 0 if self._latest is None else self._latest[0]
-
-    @property
-    def stamp(self) -> float | None:
-        return None if self._latest is None else self._latest[1]
-
-    def encoded(self, image_format=JPEG) -> tuple | None:
-        """(version, stamp, bytes, content type, pose (X_WC row-major 3x4 or None), published)
-        of the newest image, None before any."""
-        extension, params, content_type = image_format
-        with self._lock:
-            latest, done = self._latest, self._encoded.get(extension)
-            if latest is not None and (done is None or done[0] < latest[0]):
-                image = latest[2]
-                if image.ndim == 3:
-                    image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGR if image.shape[2] == 4
-                                         else cv2.COLOR_RGB2BGR)
-                done = self._encoded[extension] = (
-                    latest[0], cv2.imencode(extension, image, params)[1].tobytes(), latest)
-                self.encodings += 1
-        if done is None:
-            return None
-        version, data, (_, stamp, _, pose, published) = done
-        return version, stamp, data, content_type, pose, published
 
 
 class PickServer:
@@ -191,8 +62,7 @@ class PickServer:
                  cloud_path: str | None = None, click_timeout: float = ServerConfig.click_timeout,
                  max_connections: int = ServerConfig.max_connections,
                  header_timeout: float = ServerConfig.header_timeout,
-                 body_timeout: float = ServerConfig.body_timeout,
-                 token: str | None = None,
+                 body_timeout: float = ServerConfig.body_timeout, token: str | None = None,
                  selector_config: SelectorConfig | None = None, block_size: int = BLOCK_SIZE,
                  standoff: float = STANDOFF) -> None:
         if not isinstance(click_queue, ClickQueue):
@@ -284,12 +154,14 @@ class PickServer:
 
     @property
     def serving(self) -> bool:
-        return self._web is not None and self._web._thread.is_alive()
+        return self._web is not None and self._web.thread.is_alive()
 
     @property
     def connections(self) -> dict[str, int]:
         """Open HTTP connections and WebSocket viewers now."""
-        return self._web.connections() if self._web is not None else {"http": 0, "viewers": 0}
+        web = self._web
+        return {"http": len(web.http._connections), "viewers": len(web.viewers)} if web else {
+            "http": 0, "viewers": 0}
 
     # ---- called from the simulation thread -------------------------------------------------
 
@@ -384,26 +256,21 @@ class PickServer:
             "server_instance": self._instance, "stopped": stopped}
 
     def config(self) -> dict:
-        """What /api/config answers: the Meshcat the 3-D view connects to (asks Meshcat for the
-        script its page loads, under a content-addressed name: blocks up to 1 s)."""
-        url, ws_url, scripts = self._meshcat_url, None, []
-        if url is not None:
-            if self._meshcat_script is None:
-                try:
-                    with urllib.request.urlopen(url + "/", timeout=1.0) as response:
-                        html = response.read(1 << 20).decode("utf-8", "replace")
-                    self._meshcat_script = next((urllib.parse.urljoin(url + "/", src) for src in
-                                                 re.findall(r"<script[^>]*\bsrc=[\"']([^\"']+)",
-                                                            html)
-                                                 if "meshcat" in src or src.startswith("cas-")),
-                                                None)
-                except (OSError, ValueError, http.client.HTTPException):
-                    pass
-            scripts = [self._meshcat_script] if self._meshcat_script else []
-            parts = urllib.parse.urlsplit(url)
-            ws_url = f"{'wss' if parts.scheme == 'https' else 'ws'}://{parts.netloc}"
-        return {"meshcat_url": url, "meshcat_ws_url": ws_url, "meshcat_script_urls": scripts,
-                "cloud_path": self._status.get("cloud_path", self._cloud_path),
+        """What /api/config answers: the Meshcat the 3-D view connects to and the script its
+        page loads (asked of Meshcat once, a content-addressed name: blocks up to 1 s)."""
+        url = self._meshcat_url
+        if url is not None and self._meshcat_script is None:
+            try:
+                with urllib.request.urlopen(url + "/", timeout=1.0) as response:
+                    html = response.read(1 << 20).decode("utf-8", "replace")
+            except (OSError, ValueError, http.client.HTTPException):
+                html = ""
+            self._meshcat_script = next((urllib.parse.urljoin(url + "/", src) for src in re.findall(
+                r"<script[^>]*\bsrc=[\"']([^\"']+)", html) if "meshcat" in src
+                or src.startswith("cas-")), None)
+        return {"meshcat_url": url, "meshcat_ws_url": url and re.sub(r"^http", "ws", url, count=1),
+                "meshcat_script_urls": [self._meshcat_script] if url and self._meshcat_script
+                else [], "cloud_path": self._status.get("cloud_path", self._cloud_path),
                 "max_click_body_bytes": MAX_CLICK_BODY_BYTES}
 
 

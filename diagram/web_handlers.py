@@ -30,8 +30,9 @@ from tornado.netutil import bind_sockets
 from tornado.web import Application, HTTPError, RequestHandler, StaticFileHandler
 from tornado.websocket import WebSocketClosedError, WebSocketHandler
 
+from diagram import page_requests as rq
 from diagram import pick_server as ps
-from diagram.pick_server import RequestError
+from diagram.page_requests import RequestError
 from diagram.types import Click, OperatorCommand
 
 _log = logging.getLogger("diagram.pick_server")
@@ -39,12 +40,8 @@ MAX_HEADER_BYTES = 16384        # a request's start line and headers (Tornado: e
 MAX_BODY_BYTES = 65536          # Tornado's own limit (else 400, closed); ours is 4096 (413)
 MAX_PROBES = 2                  # probes computed at once (beyond: 503)
 # The status goes to the viewers at most twice a wall second and, while the simulation runs,
-# twice a simulated second: a slow simulation's page does per simulated second what a
-# real-time one's does (its status changes as slowly). A pick, a stop, a preview's verdict or a
-# change with the simulated time standing still go at once; what is held back goes within
-# STATUS_HELD wall s. An operator reads its numbers no faster, and each push costs the page a
-# layout and the server an encoding (bench_realtime: 5 a wall second were a third of the page
-# server's CPU at a real-time factor of 0.1).
+# twice a simulated second (what a real-time page gets); a pick, a stop, a verdict or a change
+# with the simulated time standing still at once; nothing is held over STATUS_HELD wall s.
 STATUS_PUSH_PERIOD, STATUS_SIM_PERIOD, STATUS_HELD = 0.5, 0.5, 5.0
 
 
@@ -55,8 +52,8 @@ class WebServer:
         self.pick, self._sockets = pick, bind_sockets(pick._port, pick.host or None)
         self.port = int(self._sockets[0].getsockname()[1])
         self.loop = IOLoop(make_current=False)   # runs on the thread; callbacks from any
-        self._thread = threading.Thread(target=self._run, name=f"PickServer:{self.port}",
-                                        daemon=True)
+        self.thread = threading.Thread(target=self._run, name=f"PickServer:{self.port}",
+                                       daemon=True)
         self.viewers: set[StreamHandler] = set()
         self.pool = ThreadPoolExecutor(32, "PickServer")  # encodes, probes, waits on answers
         self.probes = 0                                   # being computed now
@@ -64,16 +61,9 @@ class WebServer:
         self.status = (0, "")                             # (version, message), newest pushed
         self._encoding, self._status_at, self._status_timer = False, -math.inf, None
         self._status_sim = None                           # its sim_time
-
-    def start(self) -> None:   # the sockets listen already: clients wait in their backlog
-        self._thread.start()
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self.loop.asyncio_loop)
-        pick = self.pick
         files = {"path": ps.WEB_DIR, "default_filename": "index.html"}
         # "/+": a client that joins "http://host:port/" and "/api/click" sends "//api/click".
-        app = Application([(r"/+" + path, *rest) for path, *rest in (
+        self.app = Application([(r"/+" + path, *rest) for path, *rest in (
             (r"()", StaticHandler, files), (r"(index\.html)", StaticHandler, files),
             (r"static/([A-Za-z0-9_-][A-Za-z0-9_.-]{0,99})", StaticHandler, files),
             (r"api/stream", StreamHandler), (r"api/(frame|left|status|config|probe)", GetHandler),
@@ -81,19 +71,25 @@ class WebServer:
             default_handler_class=NotFoundHandler, web=self, pick=pick,
             websocket_max_message_size=4096, websocket_ping_interval=10.0,
             log_function=lambda handler: None)
+
+    def start(self) -> None:   # the sockets listen already: clients wait in their backlog
+        self.thread.start()
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop.asyncio_loop)
         self.http = _BoundedHTTPServer(
-            app, idle_connection_timeout=pick.header_timeout, body_timeout=pick.body_timeout,
-            max_header_size=MAX_HEADER_BYTES, max_body_size=MAX_BODY_BYTES,
-            max_buffer_size=4 * MAX_BODY_BYTES)
-        self.http.max_connections = pick.max_connections
+            self.app, idle_connection_timeout=self.pick.header_timeout,
+            body_timeout=self.pick.body_timeout, max_header_size=MAX_HEADER_BYTES,
+            max_body_size=MAX_BODY_BYTES, max_buffer_size=4 * MAX_BODY_BYTES)
+        self.http.max_connections = self.pick.max_connections
         self.http.add_sockets(self._sockets)
         self.loop.start()
         self.loop.close(all_fds=True)
 
     def stop(self) -> None:
-        if self._thread.is_alive():
+        if self.thread.is_alive():
             self.loop.add_callback(self._shutdown)
-            self._thread.join(timeout=5.0)
+            self.thread.join(timeout=5.0)
         self.pool.shutdown(wait=False, cancel_futures=True)
 
     def _shutdown(self) -> None:
@@ -101,9 +97,6 @@ class WebServer:
         for viewer in list(self.viewers):
             viewer.close(1001, "the server stopped")
         self.loop.add_callback(self.loop.stop)   # then close(all_fds) closes the connections
-
-    def connections(self) -> dict[str, int]:
-        return {"http": len(self.http._connections), "viewers": len(self.viewers)}
 
     def run(self, function, *args):
         """``function(*args)`` on a worker thread, awaited on the IOLoop."""
@@ -128,8 +121,9 @@ class WebServer:
                     version, stamp, data, content_type, pose, published = await self.run(
                         slot.encoded)
                     header = ps.json_bytes({"type": "frame", "kind": slot.kind, "stamp": stamp,
-                                         "version": version, "pose": pose,
-                                         "published": published, "content_type": content_type})
+                                            "version": version, "pose": pose,
+                                            "published": published,
+                                            "content_type": content_type})
                     self.frames[slot.kind] = (version, struct.pack(">I", len(header)) + header
                                               + data)
                     for viewer in list(self.viewers):
@@ -144,12 +138,11 @@ class WebServer:
         sim, shown = self.pick._status.get("sim_time"), self._status_sim
         held = (isinstance(sim, float) and isinstance(shown, float)
                 and 0 < sim - shown < STATUS_SIM_PERIOD)
-        wait = (self._status_at + (STATUS_HELD if held else STATUS_PUSH_PERIOD)
-                - time.monotonic())
-        if self._status_timer is not None and (urgent or not held):
-            self.loop.remove_timeout(self._status_timer)
-        elif self._status_timer is not None:
+        if self._status_timer is not None and held and not urgent:
             return
+        if self._status_timer is not None:
+            self.loop.remove_timeout(self._status_timer)
+        wait = self._status_at + (STATUS_HELD if held else STATUS_PUSH_PERIOD) - time.monotonic()
         self._status_timer = self.loop.call_later(0.0 if urgent else max(0.0, wait),
                                                   self._send_status)
 
@@ -178,7 +171,7 @@ class _BoundedHTTPServer(HTTPServer):
         if len(self._connections) < self.max_connections:
             return super().handle_stream(stream, address)
         body = ps.json_bytes({"error": f"the server is busy: {self.max_connections} connections "
-                                    f"are open; retry shortly"})
+                                       f"are open; retry shortly"})
         stream.write(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
                      b"Content-Length: %d\r\nRetry-After: 1\r\nConnection: close\r\n\r\n%s"
                      % (len(body), body)).add_done_callback(lambda _: stream.close())
@@ -190,13 +183,10 @@ class _Checked:
     api = True                # needs the token
     allow = ("GET", "HEAD")   # the methods answered (the Allow of a 405)
 
-    @property
-    def pick(self) -> ps.PickServer:
-        return self.application.settings["pick"]
-
-    @property
-    def web(self) -> WebServer:
-        return self.application.settings["web"]
+    def initialize(self, **files) -> None:
+        self.pick, self.web = self.settings["pick"], self.settings["web"]
+        if files:
+            super().initialize(**files)
 
     def prepare(self) -> None:
         host = self.check_host()
@@ -226,9 +216,8 @@ class _Checked:
             self.request.query_arguments.get(ps.TOKEN_PARAMETER, [])]
         where = (f"send it as the header {ps.TOKEN_HEADER} or the query parameter "
                  f"{ps.TOKEN_PARAMETER}; it is in the page's URL that the server printed")
-        expected = self.pick.token.encode()
         if not given or not all(hmac.compare_digest(v.strip().encode("utf-8", "replace"),
-                                                    expected) for v in given):
+                                                    self.pick.token.encode()) for v in given):
             raise RequestError(403, f"wrong token: {where}" if given else
                                f"this API call needs the run's token: {where}", refusal="token")
 
@@ -289,7 +278,8 @@ class _Checked:
             message = (f"method {self.request.method[:40]} is not allowed on "
                        f"{self.request.path[:80]}; use {' or '.join(self.allow)}")
         elif status_code == 404:
-            message = f"no resource at {self.request.path[:80]!r}"
+            message = (f"no resource at {self.request.path[:80]!r}; see the routes in "
+                       f"diagram/web_handlers.py: /, /static/<name>, /api/...")
         self.send_json(status_code, {**getattr(error, "details", {}), "error": message})
 
 
@@ -298,8 +288,7 @@ class NotFoundHandler(_Checked, RequestHandler):
 
     def prepare(self) -> None:
         super().prepare()
-        raise RequestError(404, f"no resource at {self.request.path[:80]!r}; see the routes "
-                                   f"in diagram/web_handlers.py: /, /static/<name>, /api/...")
+        raise HTTPError(404)
 
 
 class StaticHandler(_Checked, StaticFileHandler):
@@ -308,9 +297,9 @@ class StaticHandler(_Checked, StaticFileHandler):
     api = False
 
     def set_default_headers(self) -> None:
-        for name, value in (("Cache-Control", "no-cache"), ("X-Content-Type-Options", "nosniff"),
-                            ("Referrer-Policy", "no-referrer")):
-            self.set_header(name, value)
+        self.set_header("Cache-Control", "no-cache")
+        self.set_header("X-Content-Type-Options", "nosniff")
+        self.set_header("Referrer-Policy", "no-referrer")
 
 
 class GetHandler(_Checked, RequestHandler):
@@ -320,7 +309,7 @@ class GetHandler(_Checked, RequestHandler):
         if what == "config":   # may ask Meshcat for its page: off the IOLoop
             return self.send_json(200, await self.web.run(self.pick.config))
         if what == "probe":
-            return await self.probe()
+            return await self.probe(rq.parse_probe_query(self.request.query_arguments))
         slot = self.pick.cloud if what == "frame" else self.pick.left
         encoded = await self.web.run(slot.encoded, slot.script_format)
         if encoded is None:
@@ -339,18 +328,7 @@ class GetHandler(_Checked, RequestHandler):
 
     head = get
 
-    async def probe(self) -> None:
-        values = []
-        for name, what in (("u", "column"), ("v", "row"), ("stamp", "the image's X-Stamp, s")):
-            given = self.request.query_arguments.get(name)
-            try:
-                values.append(float(given[-1]) if given and len(given) == 1 else math.nan)
-            except ValueError:
-                values.append(math.nan)
-            if not math.isfinite(values[-1]):
-                shown = "missing" if not given else repr(given[-1][:40].decode("utf-8", "replace"))
-                raise RequestError(400, f"{name}={shown}: /api/probe needs ?u=&v=&stamp=, "
-                                        f"each one finite number ({name} = {what})")
+    async def probe(self, values: list[float]) -> None:
         if self.web.probes >= MAX_PROBES:
             raise RequestError(503, f"{MAX_PROBES} probes are being computed; ask again after "
                                     f"the answer to the last one", {"Retry-After": "1"})
@@ -370,11 +348,11 @@ class PostHandler(_Checked, RequestHandler):
 
     async def post(self, kind: str) -> None:
         if kind == "click":
-            c = ps.parse_body(self.request.body, ps.CLICK_BODY)
+            c = rq.parse_body(self.request.body, rq.CLICK_BODY)
             item = Click(c["u"], c["v"], image_stamp=c["stamp"], source="page", mode=c["mode"],
                          preview=c["preview"])
         else:
-            item = OperatorCommand(ps.parse_body(self.request.body, ps.HAND_BODY)["command"]
+            item = OperatorCommand(rq.parse_body(self.request.body, rq.HAND_BODY)["command"]
                                    if kind == "hand" else kind, source="page")
         self.send_json(*await self.web.run(self.pick.submit, item))
 
@@ -434,9 +412,9 @@ class StreamHandler(_Checked, WebSocketHandler):
             if future is not None:
                 future.add_done_callback(lambda _: self._status_written())
 
-    def _status_written(self) -> None:
+    def _status_written(self) -> None:   # then a newer one that came meanwhile
         self.status_writing = False
-        self.send_status()   # a newer one came meanwhile
+        self.send_status()
 
     def _write(self, message, binary: bool):
         try:
