@@ -5,8 +5,9 @@ CPU budget (what one frame costs, what the rest leaves it, the rate that allows)
 deterministic loop at three resolutions.
 
     python -m benchmarks.bench_realtime [--quick] [--seconds S] [--renderers vtk,gl]
-    python -m benchmarks.bench_realtime --against DIR [--repeats N]   # the page's CPU, before
-                                      # (a checkout at DIR) and after (this one), alternating
+    python -m benchmarks.bench_realtime --against DIR[,DIR] [--repeats N] [--browsers
+                                      playwright,plain]   # the page's CPU, before (the
+                                      # checkouts at DIR) and after (this one), in turn
 
 Each live case runs in its own process (RenderEngineGl and VTK do not share one well, and the
 thread accounting wants a clean process), as hmi_reach's loop does: 50 ms chunks, WallClock
@@ -202,6 +203,44 @@ with sync_playwright() as p:
 """
 
 
+# The page in Chromium without an automation client attached: Playwright enables the DevTools
+# Network domain, and the renderer then copies every WebSocket message (Meshcat's, the push's)
+# into a DevTools event for the driver; a user's browser does not. One DevTools call (Runtime,
+# no domain enabled) asks whether the page shows a frame; then the connection closes.
+_PLAIN_BROWSER = r"""
+import asyncio, json, re, subprocess, sys, threading, urllib.request
+from tornado.websocket import websocket_connect
+chromium = subprocess.Popen([sys.argv[2], *sys.argv[3:], "--remote-debugging-port=0",
+                             "--window-size=1280,720", sys.argv[1]], stderr=subprocess.PIPE,
+                            text=True)
+for line in chromium.stderr:
+    found = re.search(r"DevTools listening on ws://[^:]+:(\d+)/", line)
+    if found:
+        break
+threading.Thread(target=chromium.stderr.read, daemon=True).start()
+SHOWN = ("(() => { const i = document.querySelector('#cloud');"
+         " return !!(i && i.naturalWidth > 0); })()")
+async def shown():
+    pages = []
+    while not pages:
+        with urllib.request.urlopen(f"http://127.0.0.1:{found[1]}/json/list") as r:
+            pages = [t for t in json.load(r) if t["type"] == "page"]
+    ws = await websocket_connect(pages[0]["webSocketDebuggerUrl"])
+    for n in range(1, 10**6):
+        ws.write_message(json.dumps({"id": n, "method": "Runtime.evaluate", "params": {
+            "expression": SHOWN, "returnByValue": True}}))
+        if json.loads(await ws.read_message())["result"]["result"].get("value"):
+            break
+        await asyncio.sleep(0.2)
+    ws.close()
+asyncio.run(asyncio.wait_for(shown(), 120))
+print("open", flush=True)
+sys.stdin.read()           # until the benchmark closes our stdin
+chromium.terminate()
+chromium.wait(timeout=30)
+"""
+
+
 # ------------------------------------------------------------------------------ one live case
 def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int = 1024,
              height: int = 544, overrides: dict | None = None) -> dict:
@@ -233,7 +272,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
     clock = WallClock(cfg.realtime)
     queue = ClickQueue()
     server = PickServer(click_queue=queue, port=0,
-                        meshcat_url=meshcat.web_url() if meshcat is not None else None,
+                        meshcat_url=meshcat.web_url() if meshcat is not None
+                        and not os.environ.get("BENCH_NO_VIEW") else None,  # no 3-D view
                         cloud_path=cfg.meshcat.cloud_path, selector_config=cfg.selector,
                         block_size=cfg.stereo.block_size, standoff=cfg.reach.standoff)
     built = build_diagram(cfg, meshcat=meshcat, click_queue=queue, pipelined_stereo=True,
@@ -260,7 +300,8 @@ def run_case(renderer: str, moving: bool, page: bool, seconds: float, width: int
             url += f"&view_fps={os.environ['BENCH_VIEW_FPS']}"
         if os.environ.get("BENCH_VIEW_QUALITY"):   # the 3-D view's renderer (pick.js)
             url += f"&view_quality={os.environ['BENCH_VIEW_QUALITY']}"
-        browser = subprocess.Popen([sys.executable, "-c", _BROWSER, url, CHROMIUM,
+        script = _PLAIN_BROWSER if os.environ.get("BENCH_BROWSER") == "plain" else _BROWSER
+        browser = subprocess.Popen([sys.executable, "-c", script, url, CHROMIUM,
                                     *CHROMIUM_ARGS], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, text=True)
     samples: list[tuple[float, float]] = []                     # (wall, sim) per chunk
@@ -583,31 +624,44 @@ def live_table(seconds: float, renderers, pages, stereo: dict | None = None) -> 
 TARGET_HZ = {"vtk": 5.0, "gl": 8.0}
 
 
-def compare_table(against: str, seconds: float, repeats: int) -> None:
-    """The page's costs, vtk with the arm moving and the page open, in the checkout at
-    ``against`` ("before") and in this one ("after"), alternating, ``repeats`` times each: on
-    a machine whose load changes, before and after then see the same load."""
-    rows = []
+def compare_table(against: list[str], seconds: float, repeats: int,
+                  browsers: tuple[str, ...] = ("playwright",)) -> None:
+    """The page's costs, vtk with the arm moving and the page open, in the checkouts at
+    ``against`` (before) and in this one (after), in turn, ``repeats`` times each: on a
+    machine whose load changes, before and after then see the same load. ``browsers``:
+    "playwright" (the page driven by Playwright, as the issue measured it) and/or "plain"
+    (Chromium with no automation client attached, what a user runs)."""
+    rows, trees = [], [*((d, d) for d in against), ("this checkout", None)]
     for i in range(repeats):
-        for label, cwd in (("before", against), ("after", None)):
-            case = {"renderer": "vtk", "moving": True, "page": True, "seconds": seconds}
-            progress(f"compare {label} {i + 1}/{repeats}: {case}")
-            r = _case_in_subprocess(case, None, cwd=cwd)
-            b, per_wall = r["browser_parts"], r["sim_s"] / r["wall_s"]
-            rows.append([label, f"{i + 1}", f"{r['rtf']:.2f}", f"{r['frames'] / r['sim_s']:.1f}",
-                         f"{r['cpu']['page'] * 1000:.0f}", f"{b['renderer'] * 1000:.0f}",
-                         f"{b['gpu'] * 1000:.0f}", f"{sum(b.values()) * 1000:.0f}",
-                         f"{r['cpu']['page'] * per_wall * 1000:.0f}",
-                         f"{b['renderer'] * per_wall * 1000:.0f}"])
+        for browser in browsers:
+            for label, cwd in trees:
+                case = {"renderer": "vtk", "moving": True, "page": True, "seconds": seconds}
+                progress(f"compare {label} {browser} {i + 1}/{repeats}: {case}")
+                os.environ["BENCH_BROWSER"] = browser
+                r = _case_in_subprocess(case, None, cwd=cwd)
+                b, per_wall = r["browser_parts"], r["sim_s"] / r["wall_s"]
+                main = r.get("renderer_threads", {}).get("chromium")
+                rows.append([label, browser, f"{i + 1}", f"{r['rtf']:.2f}",
+                             f"{r['frames'] / r['sim_s']:.1f}", f"{r['cpu']['page'] * 1000:.0f}",
+                             f"{b['renderer'] * 1000:.0f}",
+                             f"{main * 1000:.0f}" if main is not None else "-",
+                             f"{b['gpu'] * 1000:.0f}", f"{sum(b.values()) * 1000:.0f}",
+                             f"{r['cpu']['page'] * per_wall * 1000:.0f}",
+                             f"{b['renderer'] * per_wall * 1000:.0f}"])
+    os.environ.pop("BENCH_BROWSER", None)
     print_table(
-        f"Table 0. The page's CPU before ({against}) and after (this checkout), same run: vtk, "
-        f"arm moving, page open, 1024x544, {seconds:g} simulated s per row",
-        ["tree", "run", "RTF", "stereo Hz", "page ms/s", "renderer ms/s", "gpu ms/s",
-         "browser ms/s", "page ms/wall s", "renderer ms/wall s"], rows, left=2, notes=[
+        f"Table 0. The page's CPU in {', '.join(against)} and this checkout, in turn, same run: "
+        f"vtk, arm moving, page open, 1024x544, {seconds:g} simulated s per row",
+        ["tree", "browser", "run", "RTF", "stereo Hz", "page ms/s", "renderer ms/s",
+         "its main ms/s", "gpu ms/s", "browser ms/s", "page ms/wall s", "renderer ms/wall s"],
+        rows, left=3, notes=[
             "ms/s = CPU ms per simulated second (the target's unit); ms/wall s = the same per "
-            "wall second (RTF below 1 multiplies per-simulated-second costs that run by the "
-            "wall clock: the status push, the 3-D view's redraws); page = the PickServer's "
-            "threads + the publisher; renderer = Chromium's page renderer process."])
+            "wall second (an RTF below 1 gives each simulated second more wall time, and more "
+            "stereo frames, so per simulated second costs grow as the RTF falls: compare rows "
+            "of like RTF); page = the PickServer's threads + the publisher; renderer = "
+            "Chromium's page renderer process, its main = that process's main thread "
+            "(JavaScript, style, layout, the WebSocket messages); browser = every Chromium "
+            "process with the driver (playwright: its node and Python client; plain: none)."])
 
 
 def _budget_row(r: dict) -> list[str]:
@@ -701,9 +755,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stereo", action="append", default=[], metavar="FIELD=VALUE",
                         help="a StereoConfig override for the live cases, the value as JSON "
                              "(e.g. --stereo coarse_to_fine=true); repeatable")
-    parser.add_argument("--against", default=None, metavar="DIR",
-                        help="only the page's costs, before (a checkout at DIR) and after "
-                             "(this one), alternating")
+    parser.add_argument("--against", default=None, metavar="DIR[,DIR]",
+                        help="only the page's costs, before (the checkouts at DIR, comma-"
+                             "separated) and after (this one), in turn")
+    parser.add_argument("--browsers", default="playwright", metavar="KIND[,KIND]",
+                        help="with --against: playwright (driven, as the issue measured) "
+                             "and/or plain (no automation client attached)")
     parser.add_argument("--repeats", type=int, default=2, help="runs per tree with --against")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -729,7 +786,8 @@ def main(argv: list[str] | None = None) -> int:
             stereo[name] = value                      # a bare string, e.g. mode=sgbm
     if args.against is not None:
         print_header("pickreach: the page's CPU, before and after")
-        compare_table(args.against, args.seconds, args.repeats)
+        compare_table(args.against.split(","), args.seconds, args.repeats,
+                      tuple(args.browsers.split(",")))
         return 0
     renderers = ("vtk",) if args.quick else tuple(args.renderers.split(","))
     have_browser = os.path.exists(CHROMIUM)
