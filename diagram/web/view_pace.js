@@ -89,10 +89,16 @@ const REPLACEABLE = new Set(["set_transform", "set_object", "set_property", "rea
 // Meshcat's messages held until the view draws: the newest of each key, in the order of their
 // arrival. Any other message (a delete, an animation, a capture) applies what is held and
 // then itself, at once. ``viewer.flushMessages()`` applies what is held; ``dropMessages()``
-// forgets it (a new connection resends the whole scene).
+// forgets it (a new connection resends the whole scene); ``viewer.held`` counts the messages
+// received and applied.
 export function holdMessages(viewer) {
-  const apply = viewer.handle_command_message.bind(viewer);
+  const handle = viewer.handle_command_message.bind(viewer);
   const held = new Map();
+  viewer.held = { received: 0, applied: 0 };
+  const apply = (message) => {
+    viewer.held.applied += 1;
+    handle(message);
+  };
   viewer.flushMessages = () => {
     const messages = [...held.values()];
     held.clear();
@@ -100,6 +106,7 @@ export function holdMessages(viewer) {
   };
   viewer.dropMessages = () => held.clear();
   viewer.handle_command_message = (message) => {
+    viewer.held.received += 1;
     const head = message.data instanceof ArrayBuffer
       ? messageHead(new Uint8Array(message.data)) : null;
     if (!head || !REPLACEABLE.has(head.type)) {

@@ -602,6 +602,48 @@ def test_browser_shift_click_on_the_real_stereo_cloud_is_accepted(page):
 
 
 @pytest.mark.timeout(120)
+def test_browser_3d_view_applies_only_the_newest_of_each_kind_when_it_draws(queue, page):
+    """At the default 2 frames a second the 3-D view applies Meshcat's messages when it draws:
+    of a burst of 50 transforms of one path, the newest (and at most a few others); of two
+    clouds drawn in a row, the second with its own stamp (a property after its object)."""
+    from playwright.sync_api import expect
+    from pydrake.geometry import Box, Rgba
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from diagram.build import start_meshcat
+    from diagram.config import MeshcatConfig
+    from diagram.systems.cloud_visualizer import draw_cloud
+
+    meshcat = start_meshcat(MeshcatConfig())
+    with PickServer(click_queue=queue, port=0, meshcat_url=meshcat.web_url()) as server:
+        open_page(page, server.url, preview=False, view_fps=None)
+        expect(page.locator("#meshcat-note")).to_contain_text("Connected to Meshcat")
+        meshcat.SetObject("/pickreach_test/box", Box(0.1, 0.1, 0.1), Rgba(1, 0, 0, 1))
+        box = "window.pickreach.state.viewer.scene_tree.find(['pickreach_test', 'box'])"
+        page.wait_for_function(f"() => {box}.children['<object>'] !== undefined"
+                               f" && {box}.children['<object>'].object.isMesh === true")
+        held = "() => ({...window.pickreach.state.viewer.held})"
+        before = page.evaluate(held)
+        for i in range(1, 51):
+            meshcat.SetTransform("/pickreach_test/box", RigidTransform([0.01 * i, 0.0, 0.0]))
+        page.wait_for_function(f"() => Math.abs({box}.object.position.x - 0.5) < 1e-9")
+        after = page.evaluate(held)
+        assert after["received"] - before["received"] >= 50
+        assert after["applied"] - before["applied"] <= 10, (before, after)
+
+        R_WC = RotationMatrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+        for stamp in (1.0, 2.0):
+            draw_cloud(meshcat, CLOUD_PATH, synthetic_cloud(stamp),
+                       RigidTransform(R_WC, [0.0, 0.0, 1.0]), point_size=0.01, stride=1)
+        page.wait_for_function(
+            "(path) => { const c = window.pickreach.findCloudObjects(path);"
+            " return c.length === 1 && window.pickreach.cloudStamp(c[0]) === 2.0; }",
+            arg=CLOUD_PATH)
+        assert server.internal_errors == 0
+    assert page.errors == []
+
+
+@pytest.mark.timeout(120)
 def test_browser_the_page_fits_1280x720_with_the_image_readout_preview_arm_and_plot(
         server, browser):
     """At 1280x720 nothing scrolls; the image, the hover readout, the preview, the arm's state
