@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import collections
 import http.client
-import json
 import math
 import re
 import secrets
@@ -41,10 +40,6 @@ MAX_CLICK_BODY_BYTES = 4096     # largest accepted POST body
 PICKS_KEPT, PICKS_SHOWN = 100, 20   # picks remembered, and in /api/status "picks"
 TOKEN_HEADER, TOKEN_PARAMETER = "X-Pickreach-Token", "token"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
-
-
-def json_bytes(payload: object) -> bytes:
-    return json.dumps(payload, allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
 class PickServer:

@@ -24,6 +24,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 from tornado import httputil
+from tornado.escape import json_encode
 from tornado.httpserver import HTTPServer
 from tornado.ioloop import IOLoop
 from tornado.netutil import bind_sockets
@@ -120,10 +121,10 @@ class WebServer:
                 for slot in slots:
                     version, stamp, data, content_type, pose, published = await self.run(
                         slot.encoded)
-                    header = ps.json_bytes({"type": "frame", "kind": slot.kind, "stamp": stamp,
-                                            "version": version, "pose": pose,
-                                            "published": published,
-                                            "content_type": content_type})
+                    header = json_encode({"type": "frame", "kind": slot.kind, "stamp": stamp,
+                                          "version": version, "pose": pose,
+                                          "published": published,
+                                          "content_type": content_type}).encode()
                     self.frames[slot.kind] = (version, struct.pack(">I", len(header)) + header
                                               + data)
                     for viewer in list(self.viewers):
@@ -158,7 +159,7 @@ class WebServer:
     def refresh_status(self) -> None:
         version, snapshot = self.pick.status_snapshot()
         if version != self.status[0] or not self.status[1]:
-            self.status = (version, ps.json_bytes({"type": "status", "status": snapshot}).decode())
+            self.status = (version, json_encode({"type": "status", "status": snapshot}))
 
 
 class _BoundedHTTPServer(HTTPServer):
@@ -170,8 +171,8 @@ class _BoundedHTTPServer(HTTPServer):
     def handle_stream(self, stream, address) -> None:
         if len(self._connections) < self.max_connections:
             return super().handle_stream(stream, address)
-        body = ps.json_bytes({"error": f"the server is busy: {self.max_connections} connections "
-                                       f"are open; retry shortly"})
+        body = json_encode({"error": f"the server is busy: {self.max_connections} connections "
+                                     f"are open; retry shortly"}).encode()
         stream.write(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
                      b"Content-Length: %d\r\nRetry-After: 1\r\nConnection: close\r\n\r\n%s"
                      % (len(body), body)).add_done_callback(lambda _: stream.close())
@@ -253,7 +254,7 @@ class _Checked:
     def send_json(self, code: int, payload: object) -> None:
         self.set_status(code)
         self.set_header("Content-Type", "application/json")
-        self.finish(ps.json_bytes(payload))
+        self.finish(json_encode(payload))   # jsonable payloads: no NaN
 
     def log_exception(self, typ, value, tb) -> None:
         if isinstance(value, RequestError) and value.refusal is not None:
