@@ -24,8 +24,9 @@ contact  hold: palm − press_depth·n     hold_settle later -> holding         
 holding  hold                           a new goal (depart/release), open       contact
 release  depart target (held still)     the hand open -> depart; not open in    max
                                         RELEASE_TIMEOUT -> blocked
-depart   p_touch + standoff·n           within pregrasp_tolerance -> retreated, bump
-                                        the undo's way, or pregrasp (via home)
+depart   p_touch + standoff·n, at most  within pregrasp_tolerance -> retreated, bump
+         DEPART_LEAD ahead of the palm  the undo's way, or pregrasp (via home)
+         on the line out
 retreated depart target                 a new goal                              max
 undo     (joint-space way)              at the pose -> its held phase           max
 stopped  none (held)                    a new goal or undo                      max
@@ -33,7 +34,9 @@ blocked  none (held)                    a new goal or undo                      
 ======== ============================== ======================================= ==========
 
 Lead: "max" is max_lead, "contact" contact_lead, "bump" contact_lead once an arm body is
-pressed on something (arm force > contact_force), else max_lead.
+pressed on something (arm force > contact_force), else max_lead. In the depart the lead is
+counted from the arm's unpressed command (the measured angles plus the droop), not from the
+measured angles (task_step.TaskStep.finish).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ import numpy as np
 
 CONTACT_WINDOW = 0.02       # m: a touch farther than this before the picked surface is an obstacle
 RELEASE_TIMEOUT = 3.0       # s for the hand to open before a grasp's release ends blocked
+DEPART_LEAD = 0.015         # m: the depart's target runs at most this far out ahead of the palm
 
 
 @dataclass(frozen=True)
@@ -148,6 +152,19 @@ def target(s, approach: str = "normal") -> np.ndarray | None:
     if s.phase in ("depart", "release", "retreated") and s.depart_target is not None:
         return s.depart_target
     return s.p_goal + s.standoff * s.normal
+
+
+def depart_target(s, p: np.ndarray) -> np.ndarray:
+    """The depart's target with the palm at ``p``: on the line out along the depart axis
+    through ``depart_target`` (the way the palm came in, reversed), at most DEPART_LEAD beyond
+    the palm's own place along it. The palm backs straight out: pulled at once towards the far
+    target, the Jᵀ step also pitched the wrist and slid the palm over the shifter's ball it
+    was leaving (30 N, issue 22)."""
+    if s.depart_axis is None:
+        return s.depart_target
+    out = -np.asarray(s.depart_axis, float)
+    left = float((s.depart_target - p) @ out)
+    return s.depart_target - max(left - DEPART_LEAD, 0.0) * out
 
 
 def lead(s, m: Measurement, cfg) -> str:

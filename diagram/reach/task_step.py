@@ -72,7 +72,7 @@ class TaskStep:
             # shifter that swept the hand into the rim (the goal's own body, against which the
             # damper left the hand free), 881 N.
             return r.commit(context, state, q_to.copy(), replace(g, p_hand=p, force=force))
-        target = r.target(g)
+        target = seq.depart_target(g, p) if g.phase == "depart" else r.target(g)
         error = target - p
         w = cfg.rotation_weight
         err = float(np.linalg.norm(np.concatenate([w * rot, error])))
@@ -99,6 +99,8 @@ class TaskStep:
         # sub-goal that moves; along a planned path, the joint-space way left (rad).
         if g.phase == "approach":
             err = float((p - g.p_goal) @ g.normal)
+        elif g.phase == "depart":
+            err = float(np.linalg.norm(g.depart_target - p))    # the target moves out too
         elif following:
             err = way_left(q_meas, g.path, g.path_index)
         return self.finish(context, state, g, q_full, q_meas, q_to, dq, p=p, error=error,
@@ -225,7 +227,13 @@ class TaskStep:
             m = seq.Measurement(t=t, p=p, arm_force=self._r.arm_force(context)
                                 if phase in ("pregrasp", "depart") else 0.0)
             lead = cfg.contact_lead if seq.lead(g, m, cfg) == "contact" else cfg.max_lead
-            lead_lo, lead_hi = q_meas - lead, q_meas + lead
+            # Leaving a surface, the lead is counted from the arm's unpressed command (the
+            # measured angles plus the droop): the elbow's droop (0.034 rad) is more than
+            # contact_lead, so counted from the measured angles the command could not even
+            # carry the arm's weight off the shifter's ball it was leaving.
+            centre = q_meas + self._arm.droop(context, q_full, q_meas) \
+                if phase == "depart" else q_meas
+            lead_lo, lead_hi = centre - lead, centre + lead
             is_pinned = stall.pinned(q_new, dq, lead_lo, lead_hi)
             q_new = np.clip(q_new, lead_lo, lead_hi)
             pinned_steps, window, stalled = stall.watch(
