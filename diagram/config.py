@@ -235,6 +235,9 @@ class HandConfig:
     open_angle: float = FINGER_OPEN     # rad, swept back along the hand's sides
     closed_angle: float = FINGER_CLOSED  # rad, fully closed (on nothing)
     closing_speed: float = 4.0          # rad/s of the closing command
+    opening_speed: float = 8.0          # rad/s of the opening command (a step to open_angle
+                                        # swung the fingers at 140 rad/s: the hand's reaction
+                                        # knocked the palm on the shifter's ball, 23 N)
     touch_force: float = 0.5            # N between a finger and the object: that side touches
     squeeze: float = 0.15               # rad the command leads the fingers once both touch
                                         # (about 13 N per finger at the default gain)

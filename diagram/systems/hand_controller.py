@@ -71,6 +71,7 @@ class HandController(LeafSystem):
     def __init__(self, *, plant, config: HandConfig) -> None:
         super().__init__()
         for name, value in (("period", config.period), ("closing_speed", config.closing_speed),
+                            ("opening_speed", config.opening_speed),
                             ("settle", config.settle), ("touch_force", config.touch_force)):
             if not value > 0:
                 raise ValueError(f"{name}={value!r} must be positive")
@@ -154,13 +155,13 @@ class HandController(LeafSystem):
         the hand with the command's number taken."""
         if not self._command_port.HasValue(context):
             return h
-        cmd, cfg, s = self._command_port.Eval(context), self._cfg, h.status
+        cmd, s = self._command_port.Eval(context), h.status
         if cmd.seq <= h.command_seq:
             return h
         if cmd.kind not in ("open", "close"):
             return dataclasses.replace(h, command_seq=cmd.seq)
         if cmd.kind == "open":
-            _become(changes, "opening", t, command="open", target=cfg.open_angle,
+            _become(changes, "opening", t, command="open", target=min(s.target, angle),
                     closed_on_object=False, reason="opened by the operator")
         else:
             _become(changes, "closing", t, command="close", goal_seq=0, closed_on_object=False,
@@ -180,7 +181,7 @@ class HandController(LeafSystem):
                     closed_on_object=False, reason="", target=max(s.target, angle))
         elif s.goal_seq and reach.goal_seq != s.goal_seq and s.state in (
                 "closing", "grasped", "missed"):
-            _become(changes, "opening", t, command="open", target=self._cfg.open_angle,
+            _become(changes, "opening", t, command="open", target=min(s.target, angle),
                     goal_seq=0, closed_on_object=False, reason="a new goal")
 
     def _progress(self, h: _Hand, angle: float, target: float, touched: list, touching: tuple,
@@ -212,8 +213,11 @@ class HandController(LeafSystem):
                 if t - lost_since >= cfg.settle - 1e-9:
                     _become(changes, "missed", t, closed_on_object=False,
                             reason="lost the contact on one side")
-        elif state_now == "opening" and abs(angle - cfg.open_angle) <= cfg.open_tolerance:
-            _become(changes, "open", t)
+        elif state_now == "opening":
+            # At opening_speed from where the fingers are (the squeeze let go at once).
+            target = max(target - cfg.opening_speed * cfg.period, cfg.open_angle)
+            if abs(angle - cfg.open_angle) <= cfg.open_tolerance:
+                _become(changes, "open", t)
         return dataclasses.replace(h, touch_since=touch_since, lost_since=lost_since), target
 
     def _closing_target(self, s: HandStatus, angle: float, target: float, touching: tuple,
