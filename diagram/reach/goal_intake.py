@@ -200,6 +200,11 @@ class GoalIntake:
             new = replace(new, phase="release" if old.grasp else "depart",
                           phase_time=context.get_time(), left_bodies=old.touch_bodies,
                           depart_target=p + cfg.standoff * old.normal, depart_axis=-old.normal)
+        elif old.phase == "retreated" and not blocked and cfg.approach != "none":
+            # Backed out of a touch already (an "open"'s depart): on by the start pose, as
+            # every depart's end goes (straight from over the shifter to under the rim, a
+            # finger ran along the rim's underside: 36 N).
+            new = replace(new, **self.way_home(new))
         return replace(new, p_hand=p, error=r.target(new) - p,
                        retreat_steps=retreat or new.retreat_steps)
 
