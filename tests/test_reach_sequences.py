@@ -7,7 +7,8 @@ force at most 30 N and penetration at most 3 mm (ContactMonitor, per goal), and 
 The rig is benchmarks/reach_rig.py's with the defaults of the reach (the plan-before-execute
 check, the damper, the path planner) and no stereo: goals are the true surface points and
 normals (diagram/ground_truth.py), so the sequences run in seconds; one pipeline test clicks
-through the stereo cloud at 640x360 as examples/scripted_reach.py does."""
+through the stereo cloud at 640x360 as examples/scripted_reach.py does, and one runs the
+example as the operator does (benchmarks/bench_sequences.py's run_sequence, 640x360)."""
 
 from __future__ import annotations
 
@@ -275,6 +276,36 @@ def test_scripted_shifter_then_wheel_through_the_stereo_cloud():
         assert pick["phase"] == "holding", pick["blocked_reason"]
         assert pick["peak_force"] <= PEAK_FORCE
         assert pick["penetration_max"] <= PENETRATION
+
+
+def test_a_handle_grasp_then_a_dashboard_point_opens_then_backs_straight_out_of_the_ball():
+    """bench_sequences' seed 2, its first two clicks, as the operator makes them (the example
+    built as hmi_reach builds it, Meshcat on, 640x360, deterministic): a handle grasp on the
+    shifter, then a point on the dashboard. Before: 30.2 N in the depart, r_hand_link on the
+    shifter (seed 18, a wheel grasp after the same grasp, the same depart: 30.2 N). The first
+    depart step pulled at the target 8 cm out, pitching the wrist and sliding the palm over
+    the ball, while the contact lead, counted from the measured angles, was less than the
+    elbow's droop and kept the palm pressed; and the fingers, opened by a step to open_angle,
+    swung at 140 rad/s and knocked the palm on the ball (23 N in the release). Now the hand
+    opens at opening_speed, and only then does the palm back out along the approach axis."""
+    from benchmarks.bench_sequences import random_sequence, run_sequence
+
+    assert random_sequence(2, 2) == [("shifter_handle", "handle"), ("dashboard", "point")]
+    run = run_sequence(2, 2)
+    assert run["error"] is None, run["error"]
+    grasp, point = run["clicks"]
+    for click in run["clicks"]:
+        print(click["target"], click["outcome"], f"{click['peak_force']:.1f} N",
+              click["peak_force_phase"], click["peak_force_pair"],
+              f"{click['penetration'] * 1000:.2f} mm")
+        assert click["peak_force"] <= PEAK_FORCE, click
+        assert click["penetration"] <= PENETRATION, click
+    assert grasp["outcome"] == "grasped", grasp
+    assert point["outcome"] == "holding", point
+    lines = point["lines"]
+    opened = next(i for i, line in enumerate(lines) if "hand: open " in line)
+    departed = next(i for i, line in enumerate(lines) if "depart: backing" in line)
+    assert opened < departed, lines
 
 
 def test_the_check_holds_the_coupled_fingers_as_they_are_not_exactly():
