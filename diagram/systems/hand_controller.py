@@ -64,8 +64,9 @@ class HandController(LeafSystem):
     once both fingers touch the same body that is not the robot's, it stops ``squeeze`` ahead of
     the measured angle, and after ``settle`` s of both contacts the state is "grasped"
     (``closed_on_object``). Reaching the closed limit without both contacts, or losing them
-    for ``settle`` s, is "missed". An operator "open" or a new reach goal opens the hand
-    ("opening", then "open" within ``open_tolerance``); "close" closes it by hand.
+    for ``settle`` s, is "missed". An operator "open" or a new reach goal opens the hand at
+    ``opening_speed`` from where the fingers are ("opening", then "open" within
+    ``open_tolerance``); "close" closes it by hand.
     """
 
     def __init__(self, *, plant, config: HandConfig) -> None:
