@@ -191,6 +191,10 @@ class EventLog:
         self._hand = ("open", 0)
         self.lines: list[str] = []
 
+    def say(self, t: float, text: str) -> None:
+        """A line of the script's own (e.g. examples/clear_view.py's commands)."""
+        self._say(t, text)
+
     def _say(self, t: float, text: str) -> None:
         line = f"[t={t:7.2f}] {text}"
         self.lines.append(line)

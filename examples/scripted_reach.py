@@ -30,6 +30,7 @@ from diagram.ground_truth import ground_truth, named_target_points, visible_surf
 from diagram.systems.recorder import close_all as close_recordings
 from diagram.systems.shape_fit import angle_between_deg
 from diagram.types import Click
+from examples.clear_view import ViewClearer
 from examples.common import (
     EventLog,
     StopSignals,
@@ -72,6 +73,7 @@ class PickRecord:
     peak_force_pair: list | None = None  # (arm body, other body) of the peak force
     peak_force_time: float | None = None
     hidden: str = ""                    # a target hidden from the camera (what hides it)
+    cleared_view: str = ""              # the commands sent to clear the view before the click
     final_palm_error: float | None = None
     pick_error: float | None = None
     goal_pelvis: list | None = None
@@ -120,6 +122,7 @@ class PickRecord:
             "peak_force_pair": self.peak_force_pair,
             "peak_force_time": self.peak_force_time,
             "hidden": self.hidden,
+            "cleared_view": self.cleared_view,
             "final_palm_error": self.final_palm_error,
             "feasible": ({"verdict": self.feasibility["feasible"],
                           "seconds": round(self.feasibility["seconds"], 4),
@@ -168,6 +171,10 @@ def _parse(argv):
     parser.add_argument("--meshcat", action="store_true", help="also draw in Meshcat")
     parser.add_argument("--record", metavar="FILE.html", default=None,
                         help="record the run with Meshcat into a standalone HTML file")
+    parser.add_argument("--no-clear-view", dest="clear_view", action="store_false",
+                        help="click a --target even when the arm hides it from the cameras "
+                             "(default: open the hand if it holds an object and undo first, "
+                             "as an operator would; examples/clear_view.py)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     base = base_config(argv)
     add_config_flags(parser, base)
@@ -280,6 +287,7 @@ def run(args, stop: StopSignals | None = None) -> dict:
     records: list[PickRecord] = []
     active: PickRecord | None = None
     log = EventLog()
+    clearer = ViewClearer(queue, log.say)
     errors_t: list[tuple[float, float]] = []
     wall0 = time.perf_counter()
     duration = args.duration
@@ -312,8 +320,15 @@ def run(args, stop: StopSignals | None = None) -> dict:
             if plans and plans[0].at <= t + 1e-9:
                 active = submit(plans.pop(0), t)
                 records.append(active)
-            elif targets and not plans and t >= next_target_time - 1e-9:
+            elif targets and not plans and t >= next_target_time - 1e-9 and (
+                    not args.clear_view or clearer.ready(
+                        t, targets[0], lambda: _visible_pixel(
+                            built, context, _latest_frame(built, context), targets[0].target)[2],
+                        reach.status_output_port().Eval(reach_ctx),
+                        hand.status_output_port().Eval(hand_ctx),
+                        _latest_frame(built, context).cloud.header.stamp)):
                 active = submit(targets.pop(0), t)
+                active.cleared_view = clearer.notes.get(id(active.plan), "")
                 records.append(active)
             elif not plans and not targets and duration is None:
                 break

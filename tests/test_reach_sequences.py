@@ -278,6 +278,30 @@ def test_scripted_shifter_then_wheel_through_the_stereo_cloud():
         assert pick["penetration_max"] <= PENETRATION
 
 
+def test_scripted_dashboard_then_shifter_clears_the_view_first_and_holds_both():
+    """The issue's second reproduction, in-process at 640x360: after the dashboard the forearm
+    hides the shifter from the cameras (a click at its pixel picks r_larm and is refused, as
+    test_a_goal_on_the_robots_own_arm_is_refused_with_that_reason shows). The script then does
+    what an operator does: undo (back to the start pose), and clicks the shifter once the
+    cameras see it; it is held. Without clearing the view, the click is refused."""
+    from examples import scripted_reach
+
+    args = scripted_reach._parse(["--target", "dashboard", "--target", "shifter_handle",
+                                  "--resolution", "640x360", "--no-progress"])
+    report = scripted_reach.run(args)
+    dashboard, shifter = report["picks"]
+    for pick in report["picks"]:
+        print(pick["target"], pick["phase"], pick["peak_force"], pick["penetration_max"],
+              pick["cleared_view"])
+        assert pick["phase"] == "holding", pick["blocked_reason"]
+        assert pick["peak_force"] <= PEAK_FORCE
+        assert pick["penetration_max"] <= PENETRATION
+    assert dashboard["cleared_view"] == ""
+    assert shifter["cleared_view"].startswith("undo at ") and shifter["cleared_view"].endswith(
+        ": there"), shifter["cleared_view"]
+    assert not shifter["hidden"]
+
+
 def test_a_handle_grasp_then_a_dashboard_point_opens_then_backs_straight_out_of_the_ball():
     """bench_sequences' seed 2, its first two clicks, as the operator makes them (the example
     built as hmi_reach builds it, Meshcat on, 640x360, deterministic): a handle grasp on the
