@@ -242,12 +242,12 @@ def step_costs() -> list[list]:
         p, n = TARGETS["rim right (rim)"]
         rig.goal(p, frame="world", normal=n)
         rig.sim.AdvanceTo(1.0)
-        reach_sys = rig.reach
+        reach_sys = rig.built.systems["reach.integrator"]
         costs = []
         for _ in range(20):
             clone, out = rig.context.Clone(), rig.context.Clone()
             rc = reach_sys.GetMyContextFromRoot(clone)
-            for port in (reach_sys.goal_input_port(), reach_sys.transforms_input_port(),
+            for port in (reach_sys.verdict_input_port(), reach_sys.transforms_input_port(),
                          reach_sys.robot_state_input_port(),
                          reach_sys.contact_results_input_port(),
                          reach_sys.query_object_input_port()):

@@ -462,7 +462,7 @@ def run_ours_approach(name: str, duration: float, hold: float) -> ApproachRun:
     X_PW = plant.GetFrameByName("pelvis").CalcPoseInWorld(pc).inverse()
     t_goal = rig.context.get_time()
     rig.goal(p_W, frame="world", normal=n_W)
-    reach = rig.reach
+    reach = rig.built.systems["reach.integrator"]
 
     def phase() -> str:
         return rig.status().phase
@@ -472,7 +472,7 @@ def run_ours_approach(name: str, duration: float, hold: float) -> ApproachRun:
         # inputs evaluated first; the new state goes into a second clone.
         clone, out = rig.context.Clone(), rig.context.Clone()
         rc = reach.GetMyContextFromRoot(clone)
-        for port in (reach.goal_input_port(), reach.transforms_input_port(),
+        for port in (reach.verdict_input_port(), reach.transforms_input_port(),
                      reach.robot_state_input_port(), reach.contact_results_input_port()):
             port.EvalAbstract(rc)
         state = reach.GetMyMutableContextFromRoot(out).get_mutable_state()

@@ -26,8 +26,8 @@ from diagram.click_queue import ClickQueue
 from diagram.config import Config, MeshcatConfig
 from diagram.page_publisher import PagePublisher
 from diagram.reach.collision_terms import ARM_BODIES, HAND_PARTS
+from diagram.reach.controller import ReachController
 from diagram.reach.intake import TOUCH_RADIUS
-from diagram.reach.integrator import JacobianTransposeIntegrator
 from diagram.scene import (
     FRAME_TREE,
     Scene,
@@ -267,9 +267,9 @@ def add_reach(builder, config: Config, scene: Scene, systems: dict,
                                 hand_parts=HAND_PARTS)
               if feasibility is not None and wall_clock is not None
               and config.reach.check_in_worker else None)
-    reach = builder.AddNamedSystem("reach", JacobianTransposeIntegrator(
+    reach = builder.AddNamedSystem("reach", ReachController(
         plant=plant, config=config.reach, feasibility=feasibility, planner=planner,
-        feasibility_worker=worker))
+        worker=worker))
     builder.Connect(store.transforms_output_port(), reach.transforms_input_port())
     builder.Connect(plant.get_state_output_port(), reach.robot_state_input_port())
     builder.Connect(plant.get_contact_results_output_port(), reach.contact_results_input_port())
@@ -277,6 +277,7 @@ def add_reach(builder, config: Config, scene: Scene, systems: dict,
     builder.Connect(reach.desired_state_output_port(),
                     systems["joint_command"].arm_desired_state_input_port())
     systems["reach"] = reach
+    systems["reach.intake"], systems["reach.integrator"] = reach.intake, reach.integrator
     selector = systems.get("selector")
     if selector is None:
         return

@@ -29,9 +29,9 @@ def apply(r, context, state, g: ReachGoal) -> ReachGoal:
         return g                    # the hand controller's
     if g.checking:
         # Stop and undo drop a goal still being checked (it would start the arm after them);
-        # undo then has done its work: the goal before that one goes on.
-        r.intake.cancel(g.checking)
-        g = refused(replace(g, checking=0, check_request=None), g.checking,
+        # undo then has done its work: the goal before that one goes on. (The intake system
+        # cancels the worker's check once it sees the reach has handled that seq.)
+        g = refused(replace(g, checking=0), g.checking,
                     f"goal seq {g.checking} dropped: {cmd.kind} came while it was being "
                     f"checked")
         if cmd.kind == "undo":
@@ -40,7 +40,7 @@ def apply(r, context, state, g: ReachGoal) -> ReachGoal:
         r.freeze(context, state)
         return replace(g, phase="stopped", phase_time=t, blocked_reason="", retreat_steps=0,
                        arrived=False, way_to="", way_q=None, path=None, path_ref=None,
-                       undo_to=None, undone=False)
+                       undo_to=None, undone=False, plan_around="")
     if cmd.kind == "undo":
         return undo(r, context, g)
     return g
@@ -69,8 +69,9 @@ def undo(r, context, g: ReachGoal) -> ReachGoal:
                     f"{g.phase})" if g.active_seq else
                     "the pose the arm held when undo came (no goal)")
     g = replace(g, undo_pose=left, undo_to=pose, blocked_reason="", retreat_steps=0,
+                plan_around="",
                 path=None, path_ref=None, path_index=0, q_plan=None, checking=0,
-                check_request=None, note=f"undo: back to {pose.label}")
+                note=f"undo: back to {pose.label}")
     if g.phase in ("contact", "holding") and g.normal is not None and \
             r.config.approach != "none":
         here = r.controlled_point(context, q_full)

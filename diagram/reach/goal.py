@@ -59,10 +59,11 @@ class ReachGoal:
     path_index: int = 0                      # the waypoint followed now
     path_ref: np.ndarray | None = None       # where on the path the arm should be now
     path_info: dict | None = None            # the plan: why, waypoints, checks, seconds
+    plan_around: str = ""                    # a stall's reason, its way round to be planned
+                                             # (in the integrator's planning event)
     feasibility: dict | None = None          # the check's verdict on the last goal message
     checking: int = 0                        # seq of a goal message being checked in the worker
-    check_request: tuple | None = None       # ... (prepared goal, check args, kwargs): the
-                                             # future is in the integrator's table by seq
+                                             # (the intake system's, on its verdict port)
     repelled: tuple = ()                     # arm bodies the repulsion pushed at the last step
     guard: str = ""                          # the force guard's last back-off (force_guard.py)
     guard_time: float | None = None          # ... when it acted between steps, and the

@@ -1,158 +1,48 @@
-"""The reach's goal intake: a new goal message taken (intake.take), checked before anything
-moves (the PregraspFeasibility, here or in the FeasibilityWorker in real-time mode), and then
-the goal state's new goal, or the old one with the refusal and its reason.
-
-Worker checks are keyed by the goal's seq in a table the intake owns (``_checks``): an
-update that runs twice for the same message (a Context copy, a repeated event) finds the
-check already submitted and submits nothing again; the Context holds only the seq and the
-check's arguments, plain data.
+"""The integrator's side of the goal intake: the verdicts of the intake system
+(goal_intake_system.GoalIntakeSystem, on the integrator's ``verdict`` port) taken into the goal
+state, each seq once: a refusal (the old goal kept, the reason recorded) or the new goal, its
+bookkeeping started afresh, and how the arm leaves the old one (release, depart, a way home).
 """
 
 from __future__ import annotations
 
-import dataclasses
-
-from diagram.reach import intake as take_in
 from diagram.reach.goal import ReachGoal, held, refused, replace
 from diagram.systems.arm_postures import UndoPose
-from diagram.systems.scratch import scratch_context
-from diagram.systems.transform_buffer import TransformError
 
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
-KEPT_CHECKS = 16            # worker checks kept in the table (by seq), the newest
 
 
 class GoalIntake:
-    """The intake of ``reach`` (the owning JacobianTransposeIntegrator)."""
+    """The goal taking of ``reach`` (the owning JacobianTransposeIntegrator)."""
 
-    def __init__(self, reach, plant, cfg, base_frame: str, robot_bodies, feasibility,
-                 worker) -> None:
+    def __init__(self, reach, cfg) -> None:
         self._r = reach
         self._cfg = cfg
-        self._base_name = base_frame
-        self.bodies = take_in.BodiesAt(plant, robot_bodies)
-        # Plan before execute: a PregraspFeasibility (diagram/systems/feasibility.py) checks
-        # each new goal; its diagram Context is scratch data in a cache entry of the reach's.
-        self._feasibility = feasibility
-        self._feasibility_scratch = (feasibility.declare_context(reach)
-                                     if feasibility is not None else None)
-        # Real-time mode: the same check in a process of its own (FeasibilityWorker), so that
-        # a click never stops the simulation while InverseKinematics runs; the goal is taken
-        # (or refused) at the first goal check after the verdict, the old goal going on.
-        self.worker = worker if feasibility is not None else None
-        self._checks: dict[int, object] = {}
 
-    def close(self) -> None:
-        if self.worker is not None:
-            self.worker.close()
-
-    # ------------------------------------------------------------------ the worker's table
-    def _submit(self, seq: int, args: tuple, kwargs: dict):
-        """The check of goal ``seq`` in the worker: submitted once, the same future after."""
-        future = self._checks.get(seq)
-        if future is None:
-            future = self.worker.submit(*args, **kwargs)
-            self._checks[seq] = future
-            for old in sorted(self._checks)[:-KEPT_CHECKS]:
-                del self._checks[old]
-        return future
-
-    def cancel(self, seq: int) -> None:
-        """Cancels goal ``seq``'s worker check if it has not started (idempotent)."""
-        future = self._checks.get(seq)
-        if future is not None:
-            future.cancel()
-
-    def _check_here(self, context, args: tuple, kwargs: dict, error: Exception):
-        """The check on the simulation thread, its reason saying why the worker did not."""
-        result = self._feasibility.check(
-            scratch_context(self._feasibility_scratch, context), *args, **kwargs)
-        return dataclasses.replace(result, reason=(
-            result.reason + f" (checked on the simulation thread: the feasibility worker "
-            f"failed: {type(error).__name__}: {error})").lstrip())
-
-    def _pending(self, context, g: ReachGoal) -> ReachGoal:
-        """The goal state with the check in the worker looked at: unchanged while it runs."""
-        prepared, args, kwargs = g.check_request
-        try:
-            future = self._submit(g.checking, args, kwargs)
-            if not future.done():
-                return g
-            result = future.result()
-        except Exception as e:     # noqa: BLE001 - a dead worker must not end the loop
-            result = self._check_here(context, args, kwargs, e)
-        return self._decided(context, replace(g, checking=0, check_request=None), prepared,
-                             result)
-
-    # ------------------------------------------------------------------ a new goal message
     def new_goal(self, context, g: ReachGoal) -> ReachGoal:
-        """The goal state after looking at the goal port: unchanged (the same object) if there
-        is no new goal message (or its check is still running in the worker)."""
-        msg = self._r.goal_message(context)
-        if msg is None:
+        """The goal state after looking at the verdict port: unchanged (the same object) if
+        there is no verdict the reach has not taken (a seq is taken once), except that a check
+        running in the worker is named (``checking``) while it runs."""
+        v = self._r.verdict(context)
+        if v is None:
             return g
-        if g.checking and msg.seq == g.checking:
-            return self._pending(context, g)
-        if msg.seq <= 0 or msg.seq == g.goal_seq:
+        checking = v.checking if v.checking != g.goal_seq else 0
+        if checking != g.checking:
+            g = replace(g, checking=checking)
+        if v.seq <= 0 or v.seq == g.goal_seq:
             return g
-        cfg, r = self._cfg, self._r
-        q_full, _ = r.measured(context)
-        X_palm, _ = r.arm.palm_and_jacobian(context, q_full)
-        pc = r.arm.scratch(context)             # at q_full (palm_and_jacobian set it)
-        try:
-            got = take_in.take(msg, r.transforms(context), self._base_name, cfg.approach,
-                               X_base_world=r.arm.base.CalcPoseInWorld(pc),
-                               x_palm=X_palm.rotation().matrix()[:, 0], bodies=self.bodies,
-                               query=r.query(context))
-        except TransformError as e:
-            # The notes' try/catch: a point too old for the cache is skipped, not fatal.
-            return refused(self._drop(g), msg.seq, f"goal seq {msg.seq} rejected: {e}")
-        if got.on_robot and cfg.approach != "none":
-            # A point on the robot's own arm or body (the arm between the camera and what was
-            # clicked): there is nothing there to touch once the arm moves.
-            return refused(self._drop(g), msg.seq, take_in.on_robot_reason(msg.seq,
-                                                                           got.on_robot))
-        if self._feasibility is None:
-            return self._decided(context, g, got, None)
-        approach = cfg.approach != "none"
-        args = (q_full, got.p + cfg.standoff * got.n if approach else got.p,
-                got.n if approach else None, got.palm_x)
-        kwargs = {"contact_point": got.p if approach else None, "target_bodies": got.touch,
-                  "postures": g.arrivals}
-        if self.worker is not None:
-            if g.checking:
-                self.cancel(g.checking)              # superseded (if it has not started)
-            return self._pending(context, replace(g, checking=msg.seq,
-                                                  check_request=(got, args, kwargs)))
-        result = self._feasibility.check(
-            scratch_context(self._feasibility_scratch, context), *args, **kwargs)
-        return self._decided(context, self._drop(g), got, result)
-
-    @staticmethod
-    def _drop(g: ReachGoal) -> ReachGoal:
-        return replace(g, checking=0, check_request=None)
-
-    def _decided(self, context, g: ReachGoal, got: take_in.Intake, result) -> ReachGoal:
-        """The goal state once a goal message's check (``result``, None without one) is in:
-        refused before moving (the old goal kept), or the new goal."""
-        q_plan, verdict = None, None
-        if result is not None:
-            verdict = result.to_dict()
-            if not result.feasible:
-                # Plan before execute: rejected before any joint moves, the old goal kept.
-                return refused(replace(g, feasibility=verdict), got.seq,
-                               f"goal seq {got.seq} rejected before moving: {result.reason}")
-            q_plan = result.q_arm
+        g = replace(g, checking=checking if checking != v.seq else 0)
+        if not v.accepted:
+            return refused(replace(g, feasibility=v.feasibility if v.feasibility is not None
+                                   else g.feasibility), v.seq, v.reason)
+        got = v.goal
         fresh = self._fresh(context, g, got)
-        # Found only from another seed than the measured pose: no collision-free pre-grasp
-        # near where the arm is; go by the start pose (a checked joint-space way), then reach.
-        via_start = result is not None and result.seed not in ("current", "") and \
-            self._cfg.approach != "none"
-        return replace(fresh, q_plan=q_plan if self._cfg.plan_posture else None,
-                       q_pregrasp=q_plan, feasibility=verdict, target_body=got.target_body,
-                       touch_bodies=got.touch, **(self.way_home(fresh) if via_start else {}))
+        return replace(fresh, q_plan=v.q_plan if self._cfg.plan_posture else None,
+                       q_pregrasp=v.q_plan, feasibility=v.feasibility,
+                       target_body=got.target_body, touch_bodies=got.touch,
+                       **(self.way_home(fresh) if v.via_start else {}))
 
-    def _fresh(self, context, g: ReachGoal, got: take_in.Intake) -> ReachGoal:
+    def _fresh(self, context, g: ReachGoal, got) -> ReachGoal:
         """The goal ``got``, its bookkeeping started afresh; the arm's pose now (and the goal
         it held) is kept for undo."""
         _, q_meas = self._r.measured(context)
@@ -173,6 +63,7 @@ class GoalIntake:
                        window_error=None, goal_clearance=None, q_plan=None, target_body=None,
                        q_pregrasp=None, touch_bodies=(), path=None, path_index=0,
                        path_info=None, path_ref=None, window_start=None, arrived=False,
+                       plan_around="",
                        num_goals=g.num_goals + 1)
 
     def accept(self, context, old: ReachGoal) -> ReachGoal:

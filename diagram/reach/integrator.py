@@ -26,12 +26,14 @@ from diagram.reach.damper import SOLVERS
 from diagram.reach.force_guard import ForceGuard, guard_now, guard_step
 from diagram.reach.goal import ReachGoal, replace
 from diagram.reach.goal_intake import GoalIntake
+from diagram.reach.goal_intake_system import GoalVerdict
+from diagram.reach.intake import BodiesAt
 from diagram.reach.kinematics import ArmModel
 from diagram.reach.maths import palm_alignment, smooth_move, straight_step
 from diagram.reach.status import reach_status
 from diagram.reach.task_step import TaskStep
 from diagram.systems.transform_buffer import TransformBuffer
-from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
+from diagram.types import HandStatus, OperatorCommand, ReachStatus
 
 PELVIS = "pelvis"
 PALM_FRAME = "r_palm"
@@ -71,7 +73,7 @@ class JacobianTransposeIntegrator(LeafSystem):
 
         name: JacobianTransposeIntegrator
         input_ports:
-        - goal (optional)
+        - verdict (optional)
         - transforms
         - robot_state
         - contact_results (optional)
@@ -81,11 +83,13 @@ class JacobianTransposeIntegrator(LeafSystem):
         output_ports:
         - desired_state
         - status
+        - goal_state
 
-    Every ``goal_check_period`` s a new goal (an ApproachTarget whose ``seq`` changed) is
-    taken in (intake.py: ``pelvis`` at its own stamp; refused with its reason if that fails
-    or the plan-before-execute check refuses it, the previous goal kept); operator commands
-    are applied, and a touch in the approach is caught (sequencer.touch). Every ``period`` s
+    Every ``goal_check_period`` s a new verdict of the goal intake (GoalIntakeSystem, on
+    ``verdict``: a goal message taken in at its own stamp and checked before moving, accepted
+    or refused with its reason; each seq taken once) goes into the goal state (goal_intake.py:
+    a refusal keeps the previous goal); operator commands are applied, and a touch in the
+    approach is caught (sequencer.touch). Every ``period`` s
     one step: the sequencer's phase rule, the Jᵀ step towards its target (task_step.py),
     dq scaled so max|dq| ≤ max_step and added to the previous command (mode ``commanded``)
     or the measured angles (``actual``), clamped to the joint limits and, with anti-windup,
@@ -94,12 +98,12 @@ class JacobianTransposeIntegrator(LeafSystem):
     follows a minimum-jerk move of move_duration from the previous command to the new one.
 
     The discrete state is [q_from, q_to, t0]; the goal and its bookkeeping are abstract state
-    (goal.ReachGoal).
+    (goal.ReachGoal), on ``goal_state`` for the intake (which seq was handled, the arrivals).
     """
 
     def __init__(self, *, plant, config: ReachConfig, hand_frame: str = "r_hand",
                  palm_frame: str = PALM_FRAME, base_frame: str = PELVIS,
-                 feasibility=None, planner=None, feasibility_worker=None) -> None:
+                 planner=None) -> None:
         super().__init__()
         check_config(config)
         self._plant = plant
@@ -108,15 +112,16 @@ class JacobianTransposeIntegrator(LeafSystem):
                             palm_frame=palm_frame, base_frame=base_frame)
         hand = plant.GetBodyByName(HAND_BODY)
         self._robot_bodies = frozenset(plant.GetBodyIndices(hand.model_instance()))
+        self.robot_bodies = self._robot_bodies
         # As ints for contact_forces (a BodyIndex converts slowly: 0.8 ms a step for the robot).
         self._hand_ints = frozenset({int(hand.index())})
         self._robot_ints = frozenset(int(b) for b in self._robot_bodies)
         # The way out of a local minimum: an ArmPathPlanner (path_planner.py), used at most once
         # per goal, to the feasibility check's posture.
         self._planner = planner
-        self.intake = GoalIntake(self, plant, config, base_frame, self._robot_bodies,
-                                 feasibility, feasibility_worker)
-        self.terms = CollisionTerms(self.arm, config, self.intake.bodies.geometry_body)
+        self.intake = GoalIntake(self, config)
+        self.terms = CollisionTerms(self.arm, config,
+                                    BodiesAt(plant, self._robot_bodies).geometry_body)
         self._arm_ints = frozenset(int(b) for b in self.terms.arm_bodies)
         self.force_guard = ForceGuard(plant, self.terms.arm_bodies, self._robot_bodies,
                                       self.arm.v_idx)
@@ -133,17 +138,24 @@ class JacobianTransposeIntegrator(LeafSystem):
             # milliseconds; offset by half a check period so it never coincides with a step.
             self.DeclarePeriodicUnrestrictedUpdateEvent(
                 config.goal_check_period, config.goal_check_period / 2, self._check_goal)
+        # The planner's ways (paths.plan_way, plan_around: RRT-Connect) in an event of their
+        # own, between the goal checks and the next step, never inside the step.
+        if planner is not None:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(*planning_timing(config), self._plan)
         self._desired_port = self.DeclareVectorOutputPort(
             "desired_state", BasicVector(2 * n), self._calc_desired,
             {self.time_ticket(), self.discrete_state_ticket(self._xd)})
         self._status_port = self.DeclareAbstractOutputPort(
             "status", lambda: AbstractValue.Make(ReachStatus()), self._calc_status,
             {self.abstract_state_ticket(self._goal_state), self.discrete_state_ticket(self._xd)})
+        self._goal_state_port = self.DeclareAbstractOutputPort(
+            "goal_state", lambda: AbstractValue.Make(ReachGoal()),
+            lambda context, out: out.set_value(self.goal_state(context)),
+            {self.abstract_state_ticket(self._goal_state)})
 
     def _declare_ports(self, plant) -> None:
-        self._goal_port = self.DeclareAbstractInputPort(
-            "goal", AbstractValue.Make(ApproachTarget(Header(-1.0, PELVIS), np.zeros(3),
-                                                      np.array([-1.0, 0.0, 0.0]))))
+        self._verdict_port = self.DeclareAbstractInputPort(
+            "verdict", AbstractValue.Make(GoalVerdict()))
         self._transforms_port = self.DeclareAbstractInputPort(
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._state_port = self.DeclareVectorInputPort("robot_state",
@@ -158,8 +170,8 @@ class JacobianTransposeIntegrator(LeafSystem):
             "hand_status", AbstractValue.Make(HandStatus()))
 
     # ------------------------------------------------------------------ accessors
-    def goal_input_port(self):
-        return self._goal_port
+    def verdict_input_port(self):
+        return self._verdict_port
 
     def transforms_input_port(self):
         return self._transforms_port
@@ -185,6 +197,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     def status_output_port(self):
         return self._status_port
 
+    def goal_state_output_port(self):
+        return self._goal_state_port
+
     @property
     def config(self) -> ReachConfig:
         return self._cfg
@@ -192,10 +207,6 @@ class JacobianTransposeIntegrator(LeafSystem):
     @property
     def planner(self):
         return self._planner
-
-    @property
-    def _worker(self):
-        return self.intake.worker
 
     @property
     def _q_idx(self) -> np.ndarray:
@@ -219,10 +230,6 @@ class JacobianTransposeIntegrator(LeafSystem):
     def palm_and_jacobian(self, context, q_full: np.ndarray):
         return self.arm.palm_and_jacobian(context, q_full)
 
-    def close(self) -> None:
-        """Ends the feasibility worker's process (real-time mode), if there is one."""
-        self.intake.close()
-
     # ------------------------------------------------------------------ inputs, measured
     def measured(self, context) -> tuple[np.ndarray, np.ndarray]:
         x = self._state_port.Eval(context)
@@ -238,8 +245,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     def hand_status(self, context):
         return self._hand_port.Eval(context) if self._hand_port.HasValue(context) else None
 
-    def goal_message(self, context):
-        return self._goal_port.Eval(context) if self._goal_port.HasValue(context) else None
+    def verdict(self, context):
+        return (self._verdict_port.Eval(context) if self._verdict_port.HasValue(context)
+                else None)
 
     def operator_command(self, context):
         return (self._command_port.Eval(context) if self._command_port.HasValue(context)
@@ -363,9 +371,15 @@ class JacobianTransposeIntegrator(LeafSystem):
             elif g.phase == "release":
                 return self.commit(context, state, q_to, replace(
                     g, p_hand=m.p, force=force, error=self.target(g) - m.p))
-        if g.way_to and g.path is None and g.phase in ("pregrasp", "undo") and \
-                not g.blocked_reason:
-            g = paths.plan_way(self._planner, g, q_full, q_meas)
+        if self._wants_way(g):
+            if self._planner is not None:
+                # Planned in the planning event before the next step; until then the command
+                # holds (an undo or a goal taken at this very step).
+                return self.commit(context, state, q_to, replace(
+                    g, p_hand=self.controlled_point(context, q_full), force=force))
+            g = paths.plan_way(None, g, q_full, q_meas)      # the straight line, unchecked
+        if g.plan_around:
+            return self.commit(context, state, q_to, g)
         if g.phase == "undo":
             return commands.step_undo(self, context, state, g, q_full, q_meas, q_to, force)
         if g.p_goal is None or g.blocked_reason or g.phase == "stopped" or g.undone:
@@ -377,6 +391,31 @@ class JacobianTransposeIntegrator(LeafSystem):
         if g.retreat_steps > 0:
             return self._retreat(context, state, g, q_full, q_meas, q_to, force)
         return self.task.step(context, state, g, q_full, q_meas, q_to, force)
+
+    @staticmethod
+    def _wants_way(g: ReachGoal) -> bool:
+        """A joint-space way is asked for (``way_to``) and not planned yet."""
+        return bool(g.way_to and g.path is None and g.phase in ("pregrasp", "undo")
+                    and not g.blocked_reason)
+
+    def _plan(self, context, state):
+        """The planning event: the way a goal state asks for (to the start pose, an undo's
+        pose: paths.plan_way), or the way round a stall (paths.plan_around), planned from the
+        measured pose; nothing when none is asked for."""
+        g = self.goal_state(context)
+        if self._planner is None or not (self._wants_way(g) or g.plan_around):
+            return EventStatus.DidNothing()
+        q_full, q_meas = self.measured(context)
+        if self._wants_way(g):
+            g = paths.plan_way(self._planner, g, q_full, q_meas)
+        else:
+            g, blocked = paths.plan_around(
+                self._planner, self.arm, context, replace(g, plan_around=""), q_full, q_meas,
+                context.get_time(), g.plan_around, self._cfg.standoff)
+            if blocked:
+                g = replace(g, phase="blocked", blocked_reason=blocked)
+        state.get_mutable_abstract_state(self._goal_state).set_value(g)
+        return EventStatus.Succeeded()
 
     def _retreat(self, context, state, g: ReachGoal, q_full, q_meas, q_to, force):
         """Backing out: straight towards the last free pose (after a depart: the start pose),
@@ -406,6 +445,15 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def _calc_status(self, context, out) -> None:
         out.set_value(reach_status(self.goal_state(context), self._cfg, self.command(context)))
+
+
+def planning_timing(cfg: ReachConfig) -> tuple[float, float]:
+    """(period, offset) of the planning event: every goal_check_period, three quarters into
+    it (after the intake at a quarter and the goal check at a half, before the next step);
+    without goal checks, halfway between steps."""
+    if cfg.goal_check_period > 0:
+        return cfg.goal_check_period, cfg.goal_check_period * 3 / 4
+    return cfg.period, cfg.period / 2
 
 
 def finite_difference_jacobian(system: JacobianTransposeIntegrator, context, q_full: np.ndarray,

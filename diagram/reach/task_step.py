@@ -236,13 +236,11 @@ class TaskStep:
                 blocked += "; a local minimum of the repulsion near " + ", ".join(
                     sorted({r.split("/")[1] for r in g.repelled}))
             if blocked and paths.can_plan(self._r.planner, g, phase):
-                # Not the end yet: a planned joint-space way around, once per goal.
-                g, blocked = paths.plan_around(self._r.planner, self._arm, context, g, q_full,
-                                               q_meas, t, blocked, cfg.standoff)
-                if not blocked:
-                    phase = "pregrasp"
-                    pinned_steps, window = 0, stall.Window(window.error, None)
-                    q_new = q_to.copy()
+                # Not the end yet: a planned joint-space way around, once per goal, planned
+                # in the integrator's planning event (not in this step); the command holds.
+                g, blocked = replace(g, plan_around=blocked), ""
+                pinned_steps, window = 0, stall.Window(window.error, None)
+                q_new = q_to.copy()
         if blocked:
             q_new = q_to.copy()         # hold: press with the bounded lead, do not integrate
         lo, hi = self._arm.lo, self._arm.hi

@@ -93,6 +93,7 @@ class PregraspFeasibility:
         # (safety_distance + damper_margin), so that "feasible" means the reach can get there.
         self.bound = self._cfg.safety_distance + (self._cfg.damper_margin
                                                   if self._cfg.repulsion else 0.0)
+        self.solves = 0             # check() calls in this process (for tests and benchmarks)
 
     def declare_context(self, system: LeafSystem):
         """A cache entry of ``system`` holding a Context of the planning scene's checker
@@ -130,6 +131,7 @@ class PregraspFeasibility:
         made before the scene was shared, is taken for the scene's own scratch."""
         cfg = self._cfg
         t0 = time.perf_counter()
+        self.solves += 1
         diagram_context = self.scene.checker_context(diagram_context)
         plant_context = diagram_context.plant_context()
         problem = (plant_context, q_full, p_pregrasp, normal, palm_x)
@@ -368,9 +370,11 @@ class FeasibilityWorker:
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init, initargs=(kwargs,))
         self._pool.submit(_worker_ready)
+        self.submitted = 0          # checks submitted (for tests)
 
     def submit(self, q_full, p_pregrasp, normal, palm_x=None, *, contact_point=None,
                target_bodies=(), postures=()):
+        self.submitted += 1
         args = (np.asarray(q_full, float), np.asarray(p_pregrasp, float),
                 None if normal is None else np.asarray(normal, float),
                 None if palm_x is None else np.asarray(palm_x, float))

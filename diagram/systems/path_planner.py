@@ -90,6 +90,7 @@ class ArmPathPlanner:
         self.extend_step = float(extend_step)
         self.max_checks = int(max_checks)
         self.shortcut_passes = int(shortcut_passes)
+        self.plans = 0              # plan() calls (for tests and benchmarks)
 
     # ------------------------------------------------------------------ distances
     def _pairs(self, q_full: np.ndarray, exempt: int | None) -> dict:
@@ -147,6 +148,7 @@ class ArmPathPlanner:
         ``exempt``: the body index (in this planner's plant, the same numbering as the
         simulated plant's) the hand may be near."""
         t0 = time.perf_counter()
+        self.plans += 1
         q_full = np.asarray(q_full, float).copy()
         start = q_full[self._q_idx].copy()
         goal = np.clip(np.asarray(q_goal_arm, float), self._lo, self._hi)
