@@ -37,12 +37,12 @@ def test_a_refused_goal_is_on_the_intake_port_with_its_reason_and_taken_once():
     rig.sim.AdvanceTo(0.1)
     command = rig.reach.command(rig.rc)
     rig.goal((0.4, 0.0, 0.0), frame="no_such_frame")
-    rig.sim.AdvanceTo(0.108)                  # the intake at 0.105, not yet the goal check
+    rig.sim.AdvanceTo(0.1005)                 # the intake at 0.1, not yet the step at 0.101
     verdict = rig.reach.verdict(rig.rc)
     assert verdict.seq == 1 and not verdict.accepted and verdict.goal is None
     assert verdict.reason.startswith("goal seq 1 rejected: ") and "no_such_frame" in \
         verdict.reason, verdict.reason
-    assert rig.status().goal_seq == 0         # the integrator takes it at its goal check
+    assert rig.status().goal_seq == 0         # the integrator takes it at its step
     rig.sim.AdvanceTo(0.3)
     status = rig.status()
     assert (status.goal_seq, status.refused_seq, status.rejected) == (1, 1, True)
@@ -51,14 +51,17 @@ def test_a_refused_goal_is_on_the_intake_port_with_its_reason_and_taken_once():
 
 
 def _event_instants(cfg, start: float, until: float) -> list[tuple[float, str]]:
-    """The reach's event instants in (start, until] and their kinds: steps, intake, goal
-    checks, planning (never two at one instant with the default periods)."""
+    """The reach's event instants in [start, until] (those at start still pending) and their
+    kinds: intake, steps, goal checks, planning (never two at one instant by default)."""
+    from diagram.reach.integrator import STEP_LAG
+
     period, check = cfg.period, cfg.goal_check_period
-    times = [(k * period, "step") for k in range(1, int(until / period) + 1)]
+    times = [(k * period + lag, kind) for k in range(1, int(until / period) + 1)
+             for lag, kind in ((0.0, "intake"), (STEP_LAG, "step"))]
     for k in range(int(until / check) + 1):
         times += [(k * check + check / 4, "intake"), (k * check + check / 2, "check"),
                   (k * check + check * 3 / 4, "plan")]
-    return sorted((t, kind) for t, kind in times if start < t <= until)
+    return sorted((t, kind) for t, kind in times if start - 1e-9 <= t <= until)
 
 
 def test_the_feasibility_ik_runs_in_the_intake_event_and_the_rrt_in_the_planning_event():

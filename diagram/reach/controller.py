@@ -115,6 +115,11 @@ class ReachController(Diagram):
         return self.integrator.arm.q_idx
 
     @property
+    def arm(self):
+        """The integrator's ArmModel (its methods take the integrator's Context)."""
+        return self.integrator.arm
+
+    @property
     def config(self) -> ReachConfig:
         return self.integrator.config
 

@@ -1,7 +1,8 @@
 """The reach's goal intake as a system of its own (``reach.intake`` in the ReachController).
 
-Every ``goal_check_period`` s (offset by a quarter of it: between the reach's steps, and just
-before the integrator's goal checks at half a period) it looks at the goal message: a new one
+At every step's instant (just before the integrator's step, which follows STEP_LAG later) and
+every ``goal_check_period`` s (offset by a quarter of it: just before the integrator's goal
+checks at half a period) it looks at the goal message: a new one
 (an ApproachTarget whose seq the reach has not handled) is taken into ``pelvis`` at the pick's
 own stamp (intake.take: the normal, the grasp's palm x, the bodies at the point), and checked
 before anything moves (the PregraspFeasibility, in this event, or the FeasibilityWorker in
@@ -117,8 +118,8 @@ class GoalIntakeSystem(LeafSystem):
         self._reach_port = self.DeclareAbstractInputPort(
             "reach_goal", AbstractValue.Make(ReachGoal()))
         self._state = self.DeclareAbstractState(AbstractValue.Make(_State()))
-        period, offset = intake_timing(config)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
+        for period, offset in intake_timing(config):
+            self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         self._verdict_port = self.DeclareAbstractOutputPort(
             "verdict", lambda: AbstractValue.Make(GoalVerdict()),
             lambda context, out: out.set_value(self.verdict(context)),
@@ -266,10 +267,12 @@ class GoalIntakeSystem(LeafSystem):
             f"failed: {type(error).__name__}: {error})").lstrip())
 
 
-def intake_timing(cfg: ReachConfig) -> tuple[float, float]:
-    """(period, offset) of the intake's event: every goal_check_period, a quarter of it before
-    the integrator's goal checks (at half a period); without goal checks, every period, a
-    quarter period before each step (the integrator then takes goals at its steps)."""
+def intake_timing(cfg: ReachConfig) -> list[tuple[float, float]]:
+    """(period, offset) of the intake's events: at every step's instant (the integrator's step
+    follows STEP_LAG later and takes the verdict, so a goal that came at that instant starts
+    moving at that step), and every goal_check_period a quarter of it before the integrator's
+    goal checks (at half a period), so a click is taken within milliseconds."""
+    events = [(cfg.period, 0.0)]
     if cfg.goal_check_period > 0:
-        return cfg.goal_check_period, cfg.goal_check_period / 4
-    return cfg.period, cfg.period * 3 / 4
+        events.append((cfg.goal_check_period, cfg.goal_check_period / 4))
+    return events

@@ -43,6 +43,8 @@ APPROACHES = ("normal", "ray", "none")
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
 RETREAT_TOLERANCE = 0.03    # rad: backed out once every joint is this close to the free pose
 RETREAT_REST = 0.05         # rad/s: ... or commanded there and every joint slower than this
+STEP_LAG = 0.001            # s: each step this long after the period's instant, where the goal
+                            # intake looks at the goal (a goal that came then is this step's)
 
 
 def check_config(config: ReachConfig) -> None:
@@ -131,8 +133,10 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(ReachGoal()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        # The first step one period after the start: at t = 0 only the initialization runs.
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period, self._update)
+        # The first step one period after the start (at t = 0 only the initialization runs),
+        # STEP_LAG after the intake's event at that instant.
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period + STEP_LAG,
+                                                    self._update)
         if config.goal_check_period > 0:
             # Accept (or reject) a new goal between steps, so a click becomes the goal within
             # milliseconds; offset by half a check period so it never coincides with a step.
