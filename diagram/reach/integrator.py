@@ -91,13 +91,14 @@ class JacobianTransposeIntegrator(LeafSystem):
     ``verdict``: a goal message taken in at its own stamp and checked before moving, accepted
     or refused with its reason; each seq taken once) goes into the goal state (goal_intake.py:
     a refusal keeps the previous goal); operator commands are applied, and a touch in the
-    approach is caught (sequencer.touch). Every ``period`` s
-    one step: the sequencer's phase rule, the Jᵀ step towards its target (task_step.py),
-    dq scaled so max|dq| ≤ max_step and added to the previous command (mode ``commanded``)
-    or the measured angles (``actual``), clamped to the joint limits and, with anti-windup,
-    to within the phase's lead of the measured angles; the stall watch (stall.py) ends a goal
-    "blocked", or a planned path gets round (paths.py). Between steps ``desired_state``
-    follows a minimum-jerk move of move_duration from the previous command to the new one.
+    approach is caught (sequencer.touch). Every ``period`` s (STEP_LAG after the intake's
+    event at the period's instant) one step: the sequencer's phase rule, the Jᵀ step towards
+    its target (task_step.py), dq scaled so max|dq| ≤ max_step and added to the previous
+    command (mode ``commanded``) or the measured angles (``actual``), clamped to the joint
+    limits and, with anti-windup, to within the phase's lead of the measured angles; the
+    stall watch (stall.py) ends a goal "blocked", or a way round is asked of the planning
+    event (paths.py). Between steps ``desired_state`` follows a minimum-jerk move of
+    move_duration from the previous command to the new one.
 
     The discrete state is [q_from, q_to, t0]; the goal and its bookkeeping are abstract state
     (goal.ReachGoal), on ``goal_state`` for the intake (which seq was handled, the arrivals).
