@@ -37,7 +37,7 @@ def test_a_refused_goal_is_on_the_intake_port_with_its_reason_and_taken_once():
     rig.sim.AdvanceTo(0.1)
     command = rig.reach.command(rig.rc)
     rig.goal((0.4, 0.0, 0.0), frame="no_such_frame")
-    rig.sim.AdvanceTo(0.1005)                 # the intake at 0.1, not yet the step at 0.101
+    rig.sim.AdvanceTo(0.1 + 4e-7)             # the intake at 0.1, not yet the step after it
     verdict = rig.reach.verdict(rig.rc)
     assert verdict.seq == 1 and not verdict.accepted and verdict.goal is None
     assert verdict.reason.startswith("goal seq 1 rejected: ") and "no_such_frame" in \
@@ -52,15 +52,16 @@ def test_a_refused_goal_is_on_the_intake_port_with_its_reason_and_taken_once():
 
 def _event_instants(cfg, start: float, until: float) -> list[tuple[float, str]]:
     """The reach's event instants in [start, until] (those at start still pending) and their
-    kinds: intake, steps, goal checks, planning (never two at one instant by default)."""
+    kinds: intake, planning, steps (the intake's at a step's instant with the step, which then
+    defers to STEP_LAG later if a goal message came), goal checks."""
+    from diagram.reach.goal_intake_system import EARLY
     from diagram.reach.integrator import STEP_LAG
 
     period, check = cfg.period, cfg.goal_check_period
     times = [(k * period + lag, kind) for k in range(1, int(until / period) + 1)
-             for lag, kind in ((0.0, "intake"), (STEP_LAG, "step"))]
+             for lag, kind in ((-STEP_LAG, "plan"), (0.0, "intake+step"), (STEP_LAG, "step"))]
     for k in range(int(until / check) + 1):
-        times += [(k * check + check / 4, "intake"), (k * check + check / 2, "check"),
-                  (k * check + check * 3 / 4, "plan")]
+        times += [(k * check + check / 2 - EARLY, "intake"), (k * check + check / 2, "check")]
     return sorted((t, kind) for t, kind in times if start - 1e-9 <= t <= until)
 
 
@@ -79,13 +80,14 @@ def test_the_feasibility_ik_runs_in_the_intake_event_and_the_rrt_in_the_planning
         if t > 0.8 and not rig.reach.operator_command_input_port().HasValue(rig.rc):
             rig.reach.operator_command_input_port().FixValue(rig.rc, OperatorCommand("undo", 1))
         before = (feasibility.solves, planner.plans)
-        rig.sim.AdvanceTo(t + 1e-4)           # the updates at t happen at the start of this
+        rig.sim.AdvanceTo(t + 1e-7)           # the updates at t happen at the start of this
         solves[kind] = solves.get(kind, 0) + feasibility.solves - before[0]
         plans[kind] = plans.get(kind, 0) + planner.plans - before[1]
     status = rig.status()
     assert status.goal_seq == 1 and status.way is not None, status.reason
-    assert solves == {"intake": 1, "check": 0, "plan": 0, "step": 0}
-    assert plans["plan"] >= 1 and plans["intake"] == plans["check"] == plans["step"] == 0
+    assert solves == {"intake+step": 1, "check": 0, "plan": 0, "step": 0, "intake": 0}
+    assert plans["plan"] >= 1
+    assert plans["intake"] == plans["check"] == plans["step"] == plans["intake+step"] == 0
 
 
 def test_a_repeated_intake_update_submits_a_worker_check_once():

@@ -4,6 +4,7 @@ exports the ports build.py connects, so the rest of the diagram sees one system.
 
 ```
  goal ─────────────► intake ── verdict ──► integrator ──► desired_state, status
+      └──────────────────────────────────►┘ (a goal at a step's instant: the step waits)
  transforms, robot_state,   ◄─ goal_state ─┘   ▲ contact_results, operator_command,
  query_object ──► both                         │ hand_status
 ```
@@ -43,7 +44,8 @@ class ReachController(Diagram):
                         self.integrator.verdict_input_port())
         builder.Connect(self.integrator.goal_state_output_port(),
                         self.intake.reach_goal_input_port())
-        builder.ExportInput(self.intake.goal_input_port(), "goal")
+        index = builder.ExportInput(self.intake.goal_input_port(), "goal")
+        builder.ConnectInput(index, self.integrator.goal_input_port())
         for name in SHARED_INPUTS:
             index = builder.ExportInput(self.intake.GetInputPort(name), name)
             builder.ConnectInput(index, self.integrator.GetInputPort(name))

@@ -59,6 +59,8 @@ class ReachGoal:
     path_index: int = 0                      # the waypoint followed now
     path_ref: np.ndarray | None = None       # where on the path the arm should be now
     path_info: dict | None = None            # the plan: why, waypoints, checks, seconds
+    deferred: bool = False                   # the step at this period's instant waits STEP_LAG
+                                             # for the intake's verdict on a goal that came then
     plan_around: str = ""                    # a stall's reason, its way round to be planned
                                              # (in the integrator's planning event)
     feasibility: dict | None = None          # the check's verdict on the last goal message

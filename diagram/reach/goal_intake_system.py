@@ -1,8 +1,8 @@
 """The reach's goal intake as a system of its own (``reach.intake`` in the ReachController).
 
-At every step's instant (just before the integrator's step, which follows STEP_LAG later) and
-every ``goal_check_period`` s (offset by a quarter of it: just before the integrator's goal
-checks at half a period) it looks at the goal message: a new one
+At every step's instant (a goal that came then: the integrator's step waits for it) and
+every ``goal_check_period`` s (EARLY before the integrator's goal checks at half a period) it
+looks at the goal message: a new one
 (an ApproachTarget whose seq the reach has not handled) is taken into ``pelvis`` at the pick's
 own stamp (intake.take: the normal, the grasp's palm x, the bodies at the point), and checked
 before anything moves (the PregraspFeasibility, in this event, or the FeasibilityWorker in
@@ -37,6 +37,7 @@ from diagram.types import ApproachTarget, Header
 PELVIS = "pelvis"
 PALM_FRAME = "r_palm"
 KEPT_CHECKS = 16            # worker checks kept in the table (by seq), the newest
+EARLY = 1e-6                # s: the intake's check events this long before the integrator's
 
 
 @dataclass(frozen=True)
@@ -268,11 +269,12 @@ class GoalIntakeSystem(LeafSystem):
 
 
 def intake_timing(cfg: ReachConfig) -> list[tuple[float, float]]:
-    """(period, offset) of the intake's events: at every step's instant (the integrator's step
-    follows STEP_LAG later and takes the verdict, so a goal that came at that instant starts
-    moving at that step), and every goal_check_period a quarter of it before the integrator's
-    goal checks (at half a period), so a click is taken within milliseconds."""
+    """(period, offset) of the intake's events: at every step's instant (a goal message that
+    came then: the integrator's step waits STEP_LAG for the verdict, so that goal starts
+    moving at that step), and every goal_check_period EARLY before the integrator's goal
+    checks (at half a period), so a click is taken within milliseconds, the check made on the
+    state the goal check sees."""
     events = [(cfg.period, 0.0)]
     if cfg.goal_check_period > 0:
-        events.append((cfg.goal_check_period, cfg.goal_check_period / 4))
+        events.append((cfg.goal_check_period, cfg.goal_check_period / 2 - EARLY))
     return events

@@ -33,7 +33,7 @@ from diagram.reach.maths import palm_alignment, smooth_move, straight_step
 from diagram.reach.status import reach_status
 from diagram.reach.task_step import TaskStep
 from diagram.systems.transform_buffer import TransformBuffer
-from diagram.types import HandStatus, OperatorCommand, ReachStatus
+from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
 
 PELVIS = "pelvis"
 PALM_FRAME = "r_palm"
@@ -43,8 +43,9 @@ APPROACHES = ("normal", "ray", "none")
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
 RETREAT_TOLERANCE = 0.03    # rad: backed out once every joint is this close to the free pose
 RETREAT_REST = 0.05         # rad/s: ... or commanded there and every joint slower than this
-STEP_LAG = 0.001            # s: each step this long after the period's instant, where the goal
-                            # intake looks at the goal (a goal that came then is this step's)
+STEP_LAG = 1e-6             # s: a step deferred at a period's instant (a goal message came
+                            # then, which the intake takes at that instant) runs this later;
+                            # the planning event runs this long before each step
 
 
 def check_config(config: ReachConfig) -> None:
@@ -76,6 +77,7 @@ class JacobianTransposeIntegrator(LeafSystem):
         name: JacobianTransposeIntegrator
         input_ports:
         - verdict (optional)
+        - goal (optional)
         - transforms
         - robot_state
         - contact_results (optional)
@@ -88,17 +90,17 @@ class JacobianTransposeIntegrator(LeafSystem):
         - goal_state
 
     Every ``goal_check_period`` s a new verdict of the goal intake (GoalIntakeSystem, on
-    ``verdict``: a goal message taken in at its own stamp and checked before moving, accepted
-    or refused with its reason; each seq taken once) goes into the goal state (goal_intake.py:
-    a refusal keeps the previous goal); operator commands are applied, and a touch in the
-    approach is caught (sequencer.touch). Every ``period`` s (STEP_LAG after the intake's
-    event at the period's instant) one step: the sequencer's phase rule, the Jᵀ step towards
-    its target (task_step.py), dq scaled so max|dq| ≤ max_step and added to the previous
+    ``verdict``: a goal message taken in at its own stamp and checked before moving, accepted or
+    refused with its reason; each seq taken once) goes into the goal state (goal_intake.py: a
+    refusal keeps the previous goal); operator commands are applied, and a touch in the approach
+    is caught (sequencer.touch). Every ``period`` s (STEP_LAG later when a goal message came at
+    that instant: the intake decides it then) one step: the sequencer's phase rule, the Jᵀ step
+    towards its target (task_step.py), dq scaled so max|dq| ≤ max_step and added to the previous
     command (mode ``commanded``) or the measured angles (``actual``), clamped to the joint
-    limits and, with anti-windup, to within the phase's lead of the measured angles; the
-    stall watch (stall.py) ends a goal "blocked", or a way round is asked of the planning
-    event (paths.py). Between steps ``desired_state`` follows a minimum-jerk move of
-    move_duration from the previous command to the new one.
+    limits and, with anti-windup, to within the phase's lead of the measured angles; the stall
+    watch (stall.py) ends a goal "blocked", or a way round is asked of the planning event
+    (paths.py). Between steps ``desired_state`` follows a minimum-jerk move of move_duration
+    from the previous command to the new one.
 
     The discrete state is [q_from, q_to, t0]; the goal and its bookkeeping are abstract state
     (goal.ReachGoal), on ``goal_state`` for the intake (which seq was handled, the arrivals).
@@ -134,19 +136,23 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(ReachGoal()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        # The first step one period after the start (at t = 0 only the initialization runs),
-        # STEP_LAG after the intake's event at that instant.
+        # The first step one period after the start: at t = 0 only the initialization runs. A
+        # goal message that came at a step's instant (as rigs fix one) is taken by the intake
+        # at that instant; the step waits for its verdict, STEP_LAG, and then takes it, as a
+        # step took a goal when the intake was part of it.
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period, self._step)
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period + STEP_LAG,
-                                                    self._update)
+                                                    self._deferred_step)
         if config.goal_check_period > 0:
             # Accept (or reject) a new goal between steps, so a click becomes the goal within
             # milliseconds; offset by half a check period so it never coincides with a step.
             self.DeclarePeriodicUnrestrictedUpdateEvent(
                 config.goal_check_period, config.goal_check_period / 2, self._check_goal)
         # The planner's ways (paths.plan_way, plan_around: RRT-Connect) in an event of their
-        # own, between the goal checks and the next step, never inside the step.
+        # own just before each step (after the intake), never inside the step.
         if planner is not None:
-            self.DeclarePeriodicUnrestrictedUpdateEvent(*planning_timing(config), self._plan)
+            self.DeclarePeriodicUnrestrictedUpdateEvent(
+                config.period, config.period - STEP_LAG, self._plan)
         self._desired_port = self.DeclareVectorOutputPort(
             "desired_state", BasicVector(2 * n), self._calc_desired,
             {self.time_ticket(), self.discrete_state_ticket(self._xd)})
@@ -161,6 +167,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     def _declare_ports(self, plant) -> None:
         self._verdict_port = self.DeclareAbstractInputPort(
             "verdict", AbstractValue.Make(GoalVerdict()))
+        self._goal_port = self.DeclareAbstractInputPort(
+            "goal", AbstractValue.Make(ApproachTarget(Header(-1.0, PELVIS), np.zeros(3),
+                                                      np.array([-1.0, 0.0, 0.0]))))
         self._transforms_port = self.DeclareAbstractInputPort(
             "transforms", AbstractValue.Make(TransformBuffer()))
         self._state_port = self.DeclareVectorInputPort("robot_state",
@@ -177,6 +186,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     # ------------------------------------------------------------------ accessors
     def verdict_input_port(self):
         return self._verdict_port
+
+    def goal_input_port(self):
+        return self._goal_port
 
     def transforms_input_port(self):
         return self._transforms_port
@@ -249,6 +261,9 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def hand_status(self, context):
         return self._hand_port.Eval(context) if self._hand_port.HasValue(context) else None
+
+    def goal_message(self, context):
+        return self._goal_port.Eval(context) if self._goal_port.HasValue(context) else None
 
     def verdict(self, context):
         return (self._verdict_port.Eval(context) if self._verdict_port.HasValue(context)
@@ -359,8 +374,26 @@ class JacobianTransposeIntegrator(LeafSystem):
         state.get_mutable_abstract_state(self._goal_state).set_value(goal)
         return EventStatus.Succeeded()
 
+    def _step(self, context, state):
+        """The periodic step, deferred (to _deferred_step) while a goal message the intake has
+        not seen yet is on the goal port."""
+        msg, v = self.goal_message(context), self.verdict(context)
+        g = self.goal_state(context)
+        if msg is not None and msg.seq > 0 and msg.seq != g.goal_seq and (
+                v is None or msg.seq not in (v.seq, v.checking)):
+            state.get_mutable_abstract_state(self._goal_state).set_value(
+                replace(g, deferred=True))
+            return EventStatus.Succeeded()
+        return self._update(context, state)
+
+    def _deferred_step(self, context, state):
+        if not self.goal_state(context).deferred:
+            return EventStatus.DidNothing()
+        return self._update(context, state)
+
     def _update(self, context, state):
-        g = commands.apply(self, context, state, self.goal_state(context))
+        g = self.goal_state(context)
+        g = commands.apply(self, context, state, replace(g, deferred=False) if g.deferred else g)
         g = self.intake.accept(context, g)
         q_to = state.get_discrete_state().get_vector(self._xd).get_value()[
             self.arm.n:2 * self.arm.n].copy()
@@ -450,15 +483,6 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def _calc_status(self, context, out) -> None:
         out.set_value(reach_status(self.goal_state(context), self._cfg, self.command(context)))
-
-
-def planning_timing(cfg: ReachConfig) -> tuple[float, float]:
-    """(period, offset) of the planning event: every goal_check_period, three quarters into
-    it (after the intake at a quarter and the goal check at a half, before the next step);
-    without goal checks, halfway between steps."""
-    if cfg.goal_check_period > 0:
-        return cfg.goal_check_period, cfg.goal_check_period * 3 / 4
-    return cfg.period, cfg.period / 2
 
 
 def finite_difference_jacobian(system: JacobianTransposeIntegrator, context, q_full: np.ndarray,
