@@ -444,15 +444,9 @@ class JacobianTransposeIntegrator(LeafSystem):
         if self._planner is None or not (self._wants_way(g) or g.plan_around):
             return EventStatus.DidNothing()
         q_full, q_meas = self.measured(context)
-        if self._wants_way(g):
-            g = paths.plan_way(self._planner, g, q_full, q_meas)
-        else:
-            g, blocked = paths.plan_around(
-                self._planner, self.arm, context, replace(g, plan_around=""), q_full, q_meas,
-                context.get_time(), g.plan_around, self._cfg.standoff)
-            if blocked:
-                g = replace(g, phase="blocked", blocked_reason=blocked)
-        state.get_mutable_abstract_state(self._goal_state).set_value(g)
+        state.get_mutable_abstract_state(self._goal_state).set_value(paths.plan_asked(
+            self._planner, self.arm, context, g, q_full, q_meas, self._wants_way(g),
+            self._cfg.standoff))
         return EventStatus.Succeeded()
 
     def _retreat(self, context, state, g: ReachGoal, q_full, q_meas, q_to, force):
@@ -483,17 +477,3 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def _calc_status(self, context, out) -> None:
         out.set_value(reach_status(self.goal_state(context), self._cfg, self.command(context)))
-
-
-def finite_difference_jacobian(system: JacobianTransposeIntegrator, context, q_full: np.ndarray,
-                               h: float = 1e-6) -> np.ndarray:
-    """Central differences of p_PelvisHand wrt the masked joints (to check the Jacobian)."""
-    cols = []
-    for i in system.arm.q_idx:
-        qp, qm = q_full.copy(), q_full.copy()
-        qp[i] += h
-        qm[i] -= h
-        pp, _ = system.hand_and_jacobian(context, qp)
-        pm, _ = system.hand_and_jacobian(context, qm)
-        cols.append((pp - pm) / (2 * h))
-    return np.stack(cols, axis=1)

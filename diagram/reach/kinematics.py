@@ -123,3 +123,18 @@ class ArmModel:
             total += dq
             q[self.q_idx] = np.clip(q[self.q_idx] + dq, self.lo, self.hi)
         return scale_to_max_step(total, cfg.max_step)
+
+
+def finite_difference_jacobian(system, context, q_full: np.ndarray, h: float = 1e-6
+                               ) -> np.ndarray:
+    """Central differences of p_PelvisHand wrt the masked joints of ``system`` (the integrator
+    or the ReachController: its ``arm`` and ``hand_and_jacobian``), to check the Jacobian."""
+    cols = []
+    for i in system.arm.q_idx:
+        qp, qm = q_full.copy(), q_full.copy()
+        qp[i] += h
+        qm[i] -= h
+        pp, _ = system.hand_and_jacobian(context, qp)
+        pm, _ = system.hand_and_jacobian(context, qm)
+        cols.append((pp - pm) / (2 * h))
+    return np.stack(cols, axis=1)

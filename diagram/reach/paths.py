@@ -83,3 +83,15 @@ def plan_around(planner, arm, context, g: ReachGoal, q_full, q_meas, t: float, w
     # Stuck on the way in: back out to the planned pre-grasp posture and in again from there.
     return replace(g, path=path.waypoints, path_index=0, path_ref=q_meas.copy(),
                    phase="pregrasp", phase_time=t, standoff=standoff, approach_axis=None), ""
+
+
+def plan_asked(planner, arm, context, g: ReachGoal, q_full, q_meas, way: bool,
+               standoff: float) -> ReachGoal:
+    """The goal state after the integrator's planning event: the way ``way_to`` asks for
+    (``way``: plan_way), else the way round the stall ``plan_around`` names (none found:
+    blocked, with the reason)."""
+    if way:
+        return plan_way(planner, g, q_full, q_meas)
+    g, blocked = plan_around(planner, arm, context, replace(g, plan_around=""), q_full, q_meas,
+                             context.get_time(), g.plan_around, standoff)
+    return replace(g, phase="blocked", blocked_reason=blocked) if blocked else g

@@ -12,8 +12,8 @@ from diagram.reach.integrator import (
     PALM_FRAME,
     PELVIS,
     JacobianTransposeIntegrator,
-    finite_difference_jacobian,
 )
+from diagram.reach.kinematics import finite_difference_jacobian
 from diagram.reach.maths import (
     jacobian_transpose_step,
     palm_alignment,
