@@ -26,6 +26,8 @@ from diagram.reach.damper import SOLVERS
 from diagram.reach.force_guard import ForceGuard, guard_now, guard_step
 from diagram.reach.goal import ReachGoal, replace
 from diagram.reach.goal_intake import GoalIntake
+from diagram.reach.goal_intake_system import GoalVerdict
+from diagram.reach.intake import BodiesAt
 from diagram.reach.kinematics import ArmModel
 from diagram.reach.maths import palm_alignment, smooth_move, straight_step
 from diagram.reach.status import reach_status
@@ -41,6 +43,9 @@ APPROACHES = ("normal", "ray", "none")
 RETREAT_STEPS = 30          # at most this many steps backing out after a blocked goal
 RETREAT_TOLERANCE = 0.03    # rad: backed out once every joint is this close to the free pose
 RETREAT_REST = 0.05         # rad/s: ... or commanded there and every joint slower than this
+STEP_LAG = 1e-6             # s: a step deferred at a period's instant (a goal message came
+                            # then, which the intake takes at that instant) runs this later;
+                            # the planning event runs this long before each step
 
 
 def check_config(config: ReachConfig) -> None:
@@ -71,6 +76,7 @@ class JacobianTransposeIntegrator(LeafSystem):
 
         name: JacobianTransposeIntegrator
         input_ports:
+        - verdict (optional)
         - goal (optional)
         - transforms
         - robot_state
@@ -81,25 +87,28 @@ class JacobianTransposeIntegrator(LeafSystem):
         output_ports:
         - desired_state
         - status
+        - goal_state
 
-    Every ``goal_check_period`` s a new goal (an ApproachTarget whose ``seq`` changed) is
-    taken in (intake.py: ``pelvis`` at its own stamp; refused with its reason if that fails
-    or the plan-before-execute check refuses it, the previous goal kept); operator commands
-    are applied, and a touch in the approach is caught (sequencer.touch). Every ``period`` s
-    one step: the sequencer's phase rule, the Jᵀ step towards its target (task_step.py),
-    dq scaled so max|dq| ≤ max_step and added to the previous command (mode ``commanded``)
-    or the measured angles (``actual``), clamped to the joint limits and, with anti-windup,
-    to within the phase's lead of the measured angles; the stall watch (stall.py) ends a goal
-    "blocked", or a planned path gets round (paths.py). Between steps ``desired_state``
-    follows a minimum-jerk move of move_duration from the previous command to the new one.
+    Every ``goal_check_period`` s a new verdict of the goal intake (GoalIntakeSystem, on
+    ``verdict``: a goal message taken in at its own stamp and checked before moving, accepted or
+    refused with its reason; each seq taken once) goes into the goal state (goal_intake.py: a
+    refusal keeps the previous goal); operator commands are applied, and a touch in the approach
+    is caught (sequencer.touch). Every ``period`` s (STEP_LAG later when a goal message came at
+    that instant: the intake decides it then) one step: the sequencer's phase rule, the Jᵀ step
+    towards its target (task_step.py), dq scaled so max|dq| ≤ max_step and added to the previous
+    command (mode ``commanded``) or the measured angles (``actual``), clamped to the joint
+    limits and, with anti-windup, to within the phase's lead of the measured angles; the stall
+    watch (stall.py) ends a goal "blocked", or a way round is asked of the planning event
+    (paths.py). Between steps ``desired_state`` follows a minimum-jerk move of move_duration
+    from the previous command to the new one.
 
     The discrete state is [q_from, q_to, t0]; the goal and its bookkeeping are abstract state
-    (goal.ReachGoal).
+    (goal.ReachGoal), on ``goal_state`` for the intake (which seq was handled, the arrivals).
     """
 
     def __init__(self, *, plant, config: ReachConfig, hand_frame: str = "r_hand",
                  palm_frame: str = PALM_FRAME, base_frame: str = PELVIS,
-                 feasibility=None, planner=None, feasibility_worker=None) -> None:
+                 planner=None) -> None:
         super().__init__()
         check_config(config)
         self._plant = plant
@@ -108,15 +117,16 @@ class JacobianTransposeIntegrator(LeafSystem):
                             palm_frame=palm_frame, base_frame=base_frame)
         hand = plant.GetBodyByName(HAND_BODY)
         self._robot_bodies = frozenset(plant.GetBodyIndices(hand.model_instance()))
+        self.robot_bodies = self._robot_bodies
         # As ints for contact_forces (a BodyIndex converts slowly: 0.8 ms a step for the robot).
         self._hand_ints = frozenset({int(hand.index())})
         self._robot_ints = frozenset(int(b) for b in self._robot_bodies)
         # The way out of a local minimum: an ArmPathPlanner (path_planner.py), used at most once
         # per goal, to the feasibility check's posture.
         self._planner = planner
-        self.intake = GoalIntake(self, plant, config, base_frame, self._robot_bodies,
-                                 feasibility, feasibility_worker)
-        self.terms = CollisionTerms(self.arm, config, self.intake.bodies.geometry_body)
+        self.intake = GoalIntake(self, config)
+        self.terms = CollisionTerms(self.arm, config,
+                                    BodiesAt(plant, self._robot_bodies).geometry_body)
         self._arm_ints = frozenset(int(b) for b in self.terms.arm_bodies)
         self.force_guard = ForceGuard(plant, self.terms.arm_bodies, self._robot_bodies,
                                       self.arm.v_idx)
@@ -126,21 +136,37 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._xd = self.DeclareDiscreteState(2 * n + 1)
         self._goal_state = self.DeclareAbstractState(AbstractValue.Make(ReachGoal()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        # The first step one period after the start: at t = 0 only the initialization runs.
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period, self._update)
+        # The first step one period after the start: at t = 0 only the initialization runs. A
+        # goal message that came at a step's instant (as rigs fix one) is taken by the intake
+        # at that instant; the step waits for its verdict, STEP_LAG, and then takes it, as a
+        # step took a goal when the intake was part of it.
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period, self._step)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, config.period + STEP_LAG,
+                                                    self._deferred_step)
         if config.goal_check_period > 0:
             # Accept (or reject) a new goal between steps, so a click becomes the goal within
             # milliseconds; offset by half a check period so it never coincides with a step.
             self.DeclarePeriodicUnrestrictedUpdateEvent(
                 config.goal_check_period, config.goal_check_period / 2, self._check_goal)
+        # The planner's ways (paths.plan_way, plan_around: RRT-Connect) in an event of their
+        # own just before each step (after the intake), never inside the step.
+        if planner is not None:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(
+                config.period, config.period - STEP_LAG, self._plan)
         self._desired_port = self.DeclareVectorOutputPort(
             "desired_state", BasicVector(2 * n), self._calc_desired,
             {self.time_ticket(), self.discrete_state_ticket(self._xd)})
         self._status_port = self.DeclareAbstractOutputPort(
             "status", lambda: AbstractValue.Make(ReachStatus()), self._calc_status,
             {self.abstract_state_ticket(self._goal_state), self.discrete_state_ticket(self._xd)})
+        self._goal_state_port = self.DeclareAbstractOutputPort(
+            "goal_state", lambda: AbstractValue.Make(ReachGoal()),
+            lambda context, out: out.set_value(self.goal_state(context)),
+            {self.abstract_state_ticket(self._goal_state)})
 
     def _declare_ports(self, plant) -> None:
+        self._verdict_port = self.DeclareAbstractInputPort(
+            "verdict", AbstractValue.Make(GoalVerdict()))
         self._goal_port = self.DeclareAbstractInputPort(
             "goal", AbstractValue.Make(ApproachTarget(Header(-1.0, PELVIS), np.zeros(3),
                                                       np.array([-1.0, 0.0, 0.0]))))
@@ -158,6 +184,9 @@ class JacobianTransposeIntegrator(LeafSystem):
             "hand_status", AbstractValue.Make(HandStatus()))
 
     # ------------------------------------------------------------------ accessors
+    def verdict_input_port(self):
+        return self._verdict_port
+
     def goal_input_port(self):
         return self._goal_port
 
@@ -185,6 +214,9 @@ class JacobianTransposeIntegrator(LeafSystem):
     def status_output_port(self):
         return self._status_port
 
+    def goal_state_output_port(self):
+        return self._goal_state_port
+
     @property
     def config(self) -> ReachConfig:
         return self._cfg
@@ -192,10 +224,6 @@ class JacobianTransposeIntegrator(LeafSystem):
     @property
     def planner(self):
         return self._planner
-
-    @property
-    def _worker(self):
-        return self.intake.worker
 
     @property
     def _q_idx(self) -> np.ndarray:
@@ -219,10 +247,6 @@ class JacobianTransposeIntegrator(LeafSystem):
     def palm_and_jacobian(self, context, q_full: np.ndarray):
         return self.arm.palm_and_jacobian(context, q_full)
 
-    def close(self) -> None:
-        """Ends the feasibility worker's process (real-time mode), if there is one."""
-        self.intake.close()
-
     # ------------------------------------------------------------------ inputs, measured
     def measured(self, context) -> tuple[np.ndarray, np.ndarray]:
         x = self._state_port.Eval(context)
@@ -240,6 +264,10 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def goal_message(self, context):
         return self._goal_port.Eval(context) if self._goal_port.HasValue(context) else None
+
+    def verdict(self, context):
+        return (self._verdict_port.Eval(context) if self._verdict_port.HasValue(context)
+                else None)
 
     def operator_command(self, context):
         return (self._command_port.Eval(context) if self._command_port.HasValue(context)
@@ -346,8 +374,26 @@ class JacobianTransposeIntegrator(LeafSystem):
         state.get_mutable_abstract_state(self._goal_state).set_value(goal)
         return EventStatus.Succeeded()
 
+    def _step(self, context, state):
+        """The periodic step, deferred (to _deferred_step) while a goal message the intake has
+        not seen yet is on the goal port."""
+        msg, v = self.goal_message(context), self.verdict(context)
+        g = self.goal_state(context)
+        if msg is not None and msg.seq > 0 and msg.seq != g.goal_seq and (
+                v is None or msg.seq not in (v.seq, v.checking)):
+            state.get_mutable_abstract_state(self._goal_state).set_value(
+                replace(g, deferred=True))
+            return EventStatus.Succeeded()
+        return self._update(context, state)
+
+    def _deferred_step(self, context, state):
+        if not self.goal_state(context).deferred:
+            return EventStatus.DidNothing()
+        return self._update(context, state)
+
     def _update(self, context, state):
-        g = commands.apply(self, context, state, self.goal_state(context))
+        g = self.goal_state(context)
+        g = commands.apply(self, context, state, replace(g, deferred=False) if g.deferred else g)
         g = self.intake.accept(context, g)
         q_to = state.get_discrete_state().get_vector(self._xd).get_value()[
             self.arm.n:2 * self.arm.n].copy()
@@ -363,9 +409,15 @@ class JacobianTransposeIntegrator(LeafSystem):
             elif g.phase == "release":
                 return self.commit(context, state, q_to, replace(
                     g, p_hand=m.p, force=force, error=self.target(g) - m.p))
-        if g.way_to and g.path is None and g.phase in ("pregrasp", "undo") and \
-                not g.blocked_reason:
-            g = paths.plan_way(self._planner, g, q_full, q_meas)
+        if self._wants_way(g):
+            if self._planner is not None:
+                # Planned in the planning event before the next step; until then the command
+                # holds (an undo or a goal taken at this very step).
+                return self.commit(context, state, q_to, replace(
+                    g, p_hand=self.controlled_point(context, q_full), force=force))
+            g = paths.plan_way(None, g, q_full, q_meas)      # the straight line, unchecked
+        if g.plan_around:
+            return self.commit(context, state, q_to, g)
         if g.phase == "undo":
             return commands.step_undo(self, context, state, g, q_full, q_meas, q_to, force)
         if g.p_goal is None or g.blocked_reason or g.phase == "stopped" or g.undone:
@@ -377,6 +429,25 @@ class JacobianTransposeIntegrator(LeafSystem):
         if g.retreat_steps > 0:
             return self._retreat(context, state, g, q_full, q_meas, q_to, force)
         return self.task.step(context, state, g, q_full, q_meas, q_to, force)
+
+    @staticmethod
+    def _wants_way(g: ReachGoal) -> bool:
+        """A joint-space way is asked for (``way_to``) and not planned yet."""
+        return bool(g.way_to and g.path is None and g.phase in ("pregrasp", "undo")
+                    and not g.blocked_reason)
+
+    def _plan(self, context, state):
+        """The planning event: the way a goal state asks for (to the start pose, an undo's
+        pose: paths.plan_way), or the way round a stall (paths.plan_around), planned from the
+        measured pose; nothing when none is asked for."""
+        g = self.goal_state(context)
+        if self._planner is None or not (self._wants_way(g) or g.plan_around):
+            return EventStatus.DidNothing()
+        q_full, q_meas = self.measured(context)
+        state.get_mutable_abstract_state(self._goal_state).set_value(paths.plan_asked(
+            self._planner, self.arm, context, g, q_full, q_meas, self._wants_way(g),
+            self._cfg.standoff))
+        return EventStatus.Succeeded()
 
     def _retreat(self, context, state, g: ReachGoal, q_full, q_meas, q_to, force):
         """Backing out: straight towards the last free pose (after a depart: the start pose),
@@ -406,17 +477,3 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def _calc_status(self, context, out) -> None:
         out.set_value(reach_status(self.goal_state(context), self._cfg, self.command(context)))
-
-
-def finite_difference_jacobian(system: JacobianTransposeIntegrator, context, q_full: np.ndarray,
-                               h: float = 1e-6) -> np.ndarray:
-    """Central differences of p_PelvisHand wrt the masked joints (to check the Jacobian)."""
-    cols = []
-    for i in system.arm.q_idx:
-        qp, qm = q_full.copy(), q_full.copy()
-        qp[i] += h
-        qm[i] -= h
-        pp, _ = system.hand_and_jacobian(context, qp)
-        pm, _ = system.hand_and_jacobian(context, qm)
-        cols.append((pp - pm) / (2 * h))
-    return np.stack(cols, axis=1)
