@@ -5,8 +5,8 @@ exports the ports build.py connects, so the rest of the diagram sees one system.
 ```
  goal ─────────────► intake ── verdict ──► integrator ──► desired_state, status
       └──────────────────────────────────►┘ (a goal at a step's instant: the step waits)
- transforms, robot_state,   ◄─ goal_state ─┘   ▲ contact_results, operator_command,
- query_object ──► both                         │ hand_status
+ transforms ──► intake       ◄─ goal_state ─┘   ▲ contact_results, operator_command,
+ robot_state, query_object ──► both            │ hand_status
 ```
 
 The intake's verdict depends on its state only and the integrator's goal_state on its own,
@@ -21,7 +21,7 @@ from diagram.config import ReachConfig
 from diagram.reach.goal_intake_system import GoalIntakeSystem
 from diagram.reach.integrator import JacobianTransposeIntegrator
 
-SHARED_INPUTS = ("transforms", "robot_state", "query_object")
+SHARED_INPUTS = ("robot_state", "query_object")
 INTEGRATOR_INPUTS = ("contact_results", "operator_command", "hand_status")
 
 
@@ -46,6 +46,7 @@ class ReachController(Diagram):
                         self.intake.reach_goal_input_port())
         index = builder.ExportInput(self.intake.goal_input_port(), "goal")
         builder.ConnectInput(index, self.integrator.goal_input_port())
+        builder.ExportInput(self.intake.transforms_input_port(), "transforms")
         for name in SHARED_INPUTS:
             index = builder.ExportInput(self.intake.GetInputPort(name), name)
             builder.ConnectInput(index, self.integrator.GetInputPort(name))

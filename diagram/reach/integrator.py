@@ -32,7 +32,6 @@ from diagram.reach.kinematics import ArmModel
 from diagram.reach.maths import palm_alignment, smooth_move, straight_step
 from diagram.reach.status import reach_status
 from diagram.reach.task_step import TaskStep
-from diagram.systems.transform_buffer import TransformBuffer
 from diagram.types import ApproachTarget, HandStatus, Header, OperatorCommand, ReachStatus
 
 PELVIS = "pelvis"
@@ -78,7 +77,6 @@ class JacobianTransposeIntegrator(LeafSystem):
         input_ports:
         - verdict (optional)
         - goal (optional)
-        - transforms
         - robot_state
         - contact_results (optional)
         - query_object (optional)
@@ -170,8 +168,6 @@ class JacobianTransposeIntegrator(LeafSystem):
         self._goal_port = self.DeclareAbstractInputPort(
             "goal", AbstractValue.Make(ApproachTarget(Header(-1.0, PELVIS), np.zeros(3),
                                                       np.array([-1.0, 0.0, 0.0]))))
-        self._transforms_port = self.DeclareAbstractInputPort(
-            "transforms", AbstractValue.Make(TransformBuffer()))
         self._state_port = self.DeclareVectorInputPort("robot_state",
                                                        plant.num_multibody_states())
         self._contact_port = self.DeclareAbstractInputPort(
@@ -189,9 +185,6 @@ class JacobianTransposeIntegrator(LeafSystem):
 
     def goal_input_port(self):
         return self._goal_port
-
-    def transforms_input_port(self):
-        return self._transforms_port
 
     def robot_state_input_port(self):
         return self._state_port
@@ -272,9 +265,6 @@ class JacobianTransposeIntegrator(LeafSystem):
     def operator_command(self, context):
         return (self._command_port.Eval(context) if self._command_port.HasValue(context)
                 else None)
-
-    def transforms(self, context):
-        return self._transforms_port.Eval(context)
 
     def _contact_force(self, context, bodies) -> float:
         """|F| of every point contact between one of ``bodies`` and a body that is not the
