@@ -354,10 +354,14 @@ class PagePublisher(LeafSystem):
         values = {name: self._value(context, name) for name in self._ports
                   if name not in ("cloud_image", "left_image", "kept_clouds")}
         cloud = values.get("point_cloud")
-        if cloud is not None and cloud.header.stamp >= 0 and cloud.header.stamp != (
-                self._frame_stamp):
-            self._publish_frame(context, cloud, values)
         kept = self._value(context, "kept_clouds")
+        # A new frame goes to the page once the selector keeps its cloud (at its next period):
+        # a click or a probe on the frame shown then finds that cloud, never "no cloud
+        # stamped" for a frame newer than the selector's newest.
+        if cloud is not None and cloud.header.stamp >= 0 and cloud.header.stamp != (
+                self._frame_stamp) and (kept is None or any(
+                    abs(c.stamp - cloud.header.stamp) <= STAMP_TOLERANCE for c in kept.clouds)):
+            self._publish_frame(context, cloud, values, kept)
         if kept is not None:
             self._sink.publish_kept_clouds(kept)
         sel = values.get("selector_status")
@@ -385,7 +389,7 @@ class PagePublisher(LeafSystem):
         status["goal_outcomes"] = list(self._outcomes.values())
         self._sink.publish_status(status)
 
-    def _publish_frame(self, context, cloud, values) -> None:
+    def _publish_frame(self, context, cloud, values, kept) -> None:
         self._frame_stamp = stamp = cloud.header.stamp
         self._frames += 1
         X_pelvis_camera = None
@@ -399,5 +403,5 @@ class PagePublisher(LeafSystem):
         left = self._value(context, "left_image")
         self._sink.publish_frame(
             image.data, stamp, left.data[:, :, :3] if left is not None else None,
-            clouds=self._value(context, "kept_clouds"), X_WC=values.get("X_WC"),
+            clouds=kept, X_WC=values.get("X_WC"),
             X_pelvis_camera=X_pelvis_camera)
