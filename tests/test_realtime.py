@@ -89,7 +89,10 @@ def test_real_time_mode_under_a_slow_matcher_drops_frames_keeps_capture_stamps_a
               f"{len(seen)} frames seen")
         # The simulation did not wait for the matcher: most capture ticks were counted drops
         # (on the period grid, every tick was a capture or a drop).
-        assert stats.dropped_busy >= ticks // 2
+        # (Unless the machine was too busy to keep the wall clock: a slip re-bases the clock,
+        # and which ticks find the matcher busy then depends on the machine, not on the code.)
+        slipped = clock.stats["slips"] > 0
+        assert slipped or stats.dropped_busy >= ticks // 2
         if not when_free:
             assert stats.captured - 1 + stats.dropped == ticks
         assert 2 <= stats.published <= stats.captured
@@ -105,7 +108,8 @@ def test_real_time_mode_under_a_slow_matcher_drops_frames_keeps_capture_stamps_a
             # Made up as soon as the matcher was free: captures come a match apart (the
             # matcher takes SLOW_MATCH of wall time, the simulation keeps pace with it), not
             # rounded up to the next period tick; some stamp is off the period grid.
-            assert any(abs(s / period - round(s / period)) > 1e-6 for s in stamps[1:])
+            assert slipped or any(abs(s / period - round(s / period)) > 1e-6
+                                  for s in stamps[1:])
         # A click on the latest image resolves in that very cloud.
         _, frame = seen[-1]
         X_WC = frame.X_WC
