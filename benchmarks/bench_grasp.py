@@ -64,7 +64,7 @@ def capture(seed: int) -> Frame:
     cloud = stereo.point_cloud_output_port().Eval(stereo.GetMyContextFromRoot(context))
     pc = built.plant.GetMyContextFromRoot(context)
     X_WC = built.plant.GetFrameByName("left_camera_optical_frame").CalcPoseInWorld(pc)
-    depth, _ = ground_truth(built.scene_graph, context, cfg.stereo, X_WC)
+    depth, _ = ground_truth(built.render_scene_graph, context, cfg.stereo, X_WC)
     return Frame(cloud, X_WC, depth, cfg)
 
 

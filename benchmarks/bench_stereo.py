@@ -81,14 +81,15 @@ def capture(cfg: Config) -> tuple[BuiltDiagram, object, StereoFrame]:
 
 
 def query_object(built: BuiltDiagram, context):
-    sg = built.scene_graph
+    """The render scene's query object (what the stereo system renders with)."""
+    sg = built.render_scene_graph
     return sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
 
 
 def true_points(built: BuiltDiagram, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
     """Every left pixel's true point (left optical frame, NaN where the depth render has none)
     and the label image (body index), rendered by Drake at the capture pose X_WC."""
-    z, labels = ground_truth(built.scene_graph, context, built.config.stereo, X_WC)
+    z, labels = ground_truth(built.render_scene_graph, context, built.config.stereo, X_WC)
     z = z.astype(np.float64)
     z[~(np.isfinite(z) & (z > 0))] = np.nan
     return pixel_points(z, camera_intrinsics(built.config.stereo)), labels.astype(np.int64)
@@ -335,7 +336,7 @@ def time_size(width: int, height: int, repeats: int) -> dict[str, dict[str, list
     stereo = built.systems["stereo"]
     query = query_object(built, context)
     color_cam, depth_cam = render_cameras(cfg.stereo)
-    world = built.scene_graph.world_frame_id()
+    world = built.render_scene_graph.world_frame_id()
     X_WC = frame.X_WC
     k = stereo.intrinsics
     mode_cfgs = {m: dataclasses.replace(cfg.stereo, mode=m) for m in MODES}
@@ -480,7 +481,7 @@ def _render_times_at(renderer: str, width: int, height: int, repeats: int) -> di
     stereo = built.systems["stereo"]
     query = query_object(built, context)
     color_cam, depth_cam = render_cameras(cfg.stereo)
-    world = built.scene_graph.world_frame_id()
+    world = built.render_scene_graph.world_frame_id()
     # A camera 100 m above the cabin looking up sees nothing: the render's fixed cost (clear,
     # passes, read-back) without a fragment of the scene.
     X_empty = RigidTransform([0.0, 0.0, 100.0])

@@ -75,6 +75,11 @@ class BuiltDiagram:
     def scene_graph(self):
         return self.scene.scene_graph
 
+    @property
+    def render_scene_graph(self):
+        """The scene graph the cameras render (diagram/render_scene.py)."""
+        return self.scene.render.scene_graph
+
     def create_context(self):
         """A root Context with the robot in its start pose."""
         context = self.diagram.CreateDefaultContext()
@@ -211,14 +216,15 @@ def _add_stereo(builder, config: Config, scene: Scene, systems: dict, pipelined:
                 wall_clock: WallClock | None) -> None:
     """The stereo renderer (and, in real-time mode, its frame gate)."""
     plant = scene.plant
-    add_stereo_renderer(scene.scene_graph, config.stereo)
+    add_stereo_renderer(scene.render.scene_graph, config.stereo)
     color_camera, _ = render_cameras(config.stereo)
     X_HL, X_HR = camera_poses_in_head(plant)
     stereo = builder.AddNamedSystem("stereo", StereoDepthRenderer(
         plant=plant, config=config.stereo, intrinsics=camera_intrinsics(config.stereo),
         color_camera=color_camera, X_HeadLeft=X_HL, X_HeadRight=X_HR,
-        cloud_stride=_cloud_stride(config), pipelined=pipelined))
-    builder.Connect(scene.scene_graph.get_query_output_port(),
+        cloud_stride=_cloud_stride(config), pipelined=pipelined,
+        frame_id=scene.render.frame_id))
+    builder.Connect(scene.render.scene_graph.get_query_output_port(),
                     stereo.query_object_input_port())
     systems["stereo"] = stereo
     if wall_clock is not None:

@@ -21,7 +21,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.sensors import CameraInfo
 
 from diagram.config import StereoConfig
-from diagram.scene import RENDERER
+from diagram.render_scene import RENDERER
 from diagram.types import CameraIntrinsics
 
 

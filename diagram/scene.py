@@ -10,17 +10,15 @@ import numpy as np
 from pydrake.geometry import (
     CollisionFilterDeclaration,
     GeometrySet,
-    MakeRenderEngineVtk,
-    RenderEngineVtkParams,
 )
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import PdControllerGains, RevoluteJoint
 
 from diagram.config import Config
+from diagram.render_scene import RenderScene
 from models import MODELS_DIR
 
-RENDERER = "vtk"
 # Approach "none" (position only): the hand and forearm may pass through the wheel and the
 # shifter (_filter_hand_controls; the planning scene filters the same pairs).
 HAND_CONTROL_FILTER = (("r_hand_link", "r_wrist", "r_larm", "r_finger_a_link",
@@ -72,6 +70,7 @@ class Scene:
     robot: object            # ModelInstanceIndex
     vehicle: object
     actuated_joints: tuple   # joint names in the robot's actuator order
+    render: RenderScene      # the render engines' own scene graph (diagram/render_scene.py)
 
 
 def add_models(parser: Parser, plant: MultibodyPlant):
@@ -85,15 +84,15 @@ def add_models(parser: Parser, plant: MultibodyPlant):
 
 
 def add_scene(builder, config: Config) -> Scene:
-    """Adds the discrete (SAP) plant, the scene graph with a VTK renderer, both models, welds,
-    actuators with PD gains and the hand's collision filter; returns the finalized plant."""
+    """Adds the discrete (SAP) plant and its scene graph, both models, welds, actuators with PD
+    gains and the hand's collision filter, and the render scene (its VTK engine); returns the
+    finalized plant."""
     plant_config = MultibodyPlantConfig(
         time_step=config.plant.time_step,
         discrete_contact_approximation="sap",
         contact_model=config.plant.contact_model,
     )
     plant, scene_graph = AddMultibodyPlant(plant_config, builder)
-    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
     vehicle, robot = add_models(Parser(plant), plant)
 
     names = []
@@ -121,7 +120,8 @@ def add_scene(builder, config: Config) -> Scene:
 
     if config.reach.approach == "none":
         _filter_hand_controls(plant, scene_graph, robot, vehicle)
-    return Scene(plant, scene_graph, robot, vehicle, tuple(names))
+    return Scene(plant, scene_graph, robot, vehicle, tuple(names),
+                 RenderScene(builder, plant, scene_graph))
 
 
 def _filter_hand_controls(plant, scene_graph, robot, vehicle) -> None:

@@ -203,7 +203,7 @@ def _latest_frame(built: BuiltDiagram, context):
 def _truth_at_pixel(built: BuiltDiagram, context, frame, u: float, v: float):
     """The true surface point under pixel (u, v) of ``frame`` (its optical frame), from a Drake
     depth render at the frame's capture pose."""
-    z, _ = ground_truth(built.scene_graph, context, built.config.stereo, frame.X_WC)
+    z, _ = ground_truth(built.render_scene_graph, context, built.config.stereo, frame.X_WC)
     iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
     k = frame.cloud.intrinsics
     if not (0 <= iu < k.width and 0 <= iv < k.height) or not np.isfinite(z[iv, iu]):
@@ -227,7 +227,7 @@ def _visible_pixel(built: BuiltDiagram, context, frame, target: str
     iu, iv = math.floor(u + 0.5), math.floor(v + 0.5)
     if not (0 <= iu < k.width and 0 <= iv < k.height):
         return u, v, "hidden: outside the image"
-    z, _ = ground_truth(built.scene_graph, context, built.config.stereo, frame.X_WC)
+    z, _ = ground_truth(built.render_scene_graph, context, built.config.stereo, frame.X_WC)
     gap = np.linalg.norm(pixel_points(z, k) - p_C, axis=2)
     # Of the stereo points in the selector's window (what its robust pick sees), the share on
     # the target; and stereo at the pixel itself (an operator clicks a non-red pixel).

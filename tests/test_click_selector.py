@@ -40,7 +40,7 @@ def target_pixel(built, context, name: str) -> tuple[float, float, np.ndarray]:
 def true_points(built, context, X_WC) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth for a cloud captured at camera pose X_WC: every left pixel's point (left
     optical frame) and the label image."""
-    z, labels = ground_truth(built.scene_graph, context, built.config.stereo, X_WC)
+    z, labels = ground_truth(built.render_scene_graph, context, built.config.stereo, X_WC)
     return pixel_points(z, camera_intrinsics(built.config.stereo)), labels
 
 

@@ -184,7 +184,7 @@ context = built.create_context()
 Simulator(built.diagram, context).AdvanceTo(0.25)
 stereo = built.systems["stereo"]
 frame = stereo.frame(stereo.GetMyContextFromRoot(context))
-z_true, _ = ground_truth(built.scene_graph, context, cfg.stereo, frame.X_WC)
+z_true, _ = ground_truth(built.render_scene_graph, context, cfg.stereo, frame.X_WC)
 z = frame.cloud.xyz[..., 2]
 ok = np.isfinite(z) & np.isfinite(z_true) & (z_true < 2.0)
 err = np.abs(z[ok] - z_true[ok])

@@ -151,10 +151,10 @@ def test_five_seconds_twice_give_identical_states(bare):
 def test_left_camera_sees_the_steering_wheel_and_the_shifter_handle(bare):
     built = build_diagram(bare)
     context = built.create_context()
-    sg = built.scene_graph
+    sg = built.render_scene_graph
     query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
     color_camera, _ = render_cameras(bare.stereo)
-    head = built.plant.GetBodyFrameIdOrThrow(built.plant.GetBodyByName("head").index())
+    head = built.scene.render.frame_id(built.plant.GetBodyByName("head").index())
     X_HL, _ = camera_poses_in_head(built.plant)
     labels = np.array(query.RenderLabelImage(color_camera, head, X_HL).data)[:, :, 0]
     total = labels.size

@@ -129,7 +129,7 @@ def _stereo_diagram(neck: float | None = None):
 
 def _truth(built, context, X_WC):
     """Ground-truth depth and labels of a camera at X_WC (the cloud's capture pose)."""
-    return ground_truth(built.scene_graph, context, built.config.stereo, X_WC)
+    return ground_truth(built.render_scene_graph, context, built.config.stereo, X_WC)
 
 
 def test_wheel_and_shifter_handle_points_lie_within_1cm_of_ground_truth_and_cloud_is_stamped():

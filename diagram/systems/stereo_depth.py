@@ -129,7 +129,7 @@ class StereoDepthRenderer(LeafSystem):
     def __init__(self, *, plant, config: StereoConfig, intrinsics: CameraIntrinsics,
                  color_camera, head_body_name: str = "head", X_HeadLeft: RigidTransform,
                  X_HeadRight: RigidTransform, cloud_stride: int = 2,
-                 pipelined: bool = False) -> None:
+                 pipelined: bool = False, frame_id=None) -> None:
         super().__init__()
         if config.rate_hz <= 0:
             raise ValueError(f"rate_hz={config.rate_hz!r} must be positive")
@@ -141,8 +141,10 @@ class StereoDepthRenderer(LeafSystem):
         self._cfg = config
         self._k = intrinsics
         self._camera = color_camera
-        self._head_frame_id = plant.GetBodyFrameIdOrThrow(
-            plant.GetBodyByName(head_body_name).index())
+        # frame_id(body index): the body's frame in the scene graph ``query_object`` comes from
+        # (the render scene's, diagram/render_scene.py; by default the plant's own).
+        frame_id = frame_id or plant.GetBodyFrameIdIfExists
+        self._head_frame_id = frame_id(plant.GetBodyByName(head_body_name).index())
         self._X_HL = X_HeadLeft
         self._X_HR = X_HeadRight
         self._stride = cloud_stride
@@ -150,10 +152,9 @@ class StereoDepthRenderer(LeafSystem):
         # The geometry frames that can move (every body not welded to the world): a capture
         # with none of them moved since the last render reuses that render.
         self._moving_frames = tuple(
-            fid for fid in (plant.GetBodyFrameIdIfExists(BodyIndex(i))
-                            for i in range(1, plant.num_bodies())
-                            if not plant.IsAnchored(plant.get_body(BodyIndex(i))))
-            if fid is not None)
+            frame_id(BodyIndex(i)) for i in range(1, plant.num_bodies())
+            if not plant.IsAnchored(plant.get_body(BodyIndex(i)))
+            and plant.GetBodyFrameIdIfExists(BodyIndex(i)) is not None)
         # Constant for the system's life (drawn from config.seed), not state.
         self._noise = NoiseBank(intrinsics.height, intrinsics.width, 3, config.noise_std,
                                 config.seed)
