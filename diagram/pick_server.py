@@ -46,11 +46,7 @@ class PickServer:
     """Serves the picking page and its API; feeds clicks into ``click_queue``.
 
     ``start()`` binds ``host:port`` (port 0 picks a free port; OSError if taken) and serves on
-    a Tornado IOLoop in a daemon thread; ``stop()`` ends it. The ``publish_*`` methods are for
-    the simulation thread: each copies its input, swaps a reference and wakes the IOLoop.
-    Limits (ServerConfig): ``header_timeout`` s for a request's headers (and an idle keep-alive
-    connection), ``body_timeout`` s for its body, ``max_connections`` HTTP connections (beyond:
-    503) and as many WebSocket viewers."""
+    a Tornado IOLoop in a daemon thread; ``stop()`` ends it. Limits: ServerConfig's."""
 
     def __init__(self, *, click_queue: ClickQueue, host: str = ServerConfig.host,
                  port: int = ServerConfig.port, meshcat_url: str | None = None,
@@ -71,7 +67,6 @@ class PickServer:
         self.set_meshcat_url(meshcat_url)
         self.click_timeout, self.max_connections = float(click_timeout), int(max_connections)
         self.header_timeout, self.body_timeout = float(header_timeout), float(body_timeout)
-        self.allowed_hosts = allowed_hosts(host, port) if port else ()  # Host headers answered
         self.hover = HoverProbe(selector_config or SelectorConfig(), block_size, standoff)
         self.cloud = ImageSlot("cloud", (4, 3), script_format=PNG)
         self.left = ImageSlot("left", (3, 4, 1))
@@ -80,7 +75,8 @@ class PickServer:
         self._status_version = self.urgent_version = 0  # urgent: the last pick, stop, preview
         self._stopped: str | None = None
         self._picks: collections.deque[dict] = collections.deque(maxlen=PICKS_KEPT)
-        self.counts: collections.Counter[str] = collections.Counter()  # refusals, "internal"
+        self.refusals: collections.Counter[str] = collections.Counter()  # host, token, origin, ...
+        self.internal_errors = 0               # requests that hit a bug here (answered 500)
         self._instance = uuid.uuid4().hex[:8]  # a restarted server's differs
         self._web = None                       # web_handlers.WebServer while serving
 
@@ -99,9 +95,7 @@ class PickServer:
 
         if self._web is not None:
             raise RuntimeError(f"PickServer is already serving at {self.url}")
-        self._web = WebServer(self)   # binds now: OSError here if the port is taken
-        self.allowed_hosts = allowed_hosts(self.host, self.port)
-        self._web.start()
+        self._web = WebServer(self)   # binds and serves: OSError here if the port is taken
         return self
 
     def stop(self) -> None:
@@ -138,16 +132,6 @@ class PickServer:
         return self.host in LOOPBACK_HOSTS or self.host.startswith("127.")
 
     @property
-    def refusals(self) -> dict[str, int]:
-        """How many requests were refused, by reason: host, token, origin, content-type."""
-        return {k: n for k, n in self.counts.items() if k != "internal"}
-
-    @property
-    def internal_errors(self) -> int:
-        """How many requests hit a bug in this server (answered 500); tests expect 0."""
-        return self.counts["internal"]
-
-    @property
     def serving(self) -> bool:
         return self._web is not None and self._web.thread.is_alive()
 
@@ -155,8 +139,8 @@ class PickServer:
     def connections(self) -> dict[str, int]:
         """Open HTTP connections and WebSocket viewers now."""
         web = self._web
-        return {"http": len(web.http._connections), "viewers": len(web.viewers)} if web else {
-            "http": 0, "viewers": 0}
+        return {"http": len(web.http._connections) if web else 0,
+                "viewers": len(web.viewers) if web else 0}
 
     # ---- called from the simulation thread -------------------------------------------------
 

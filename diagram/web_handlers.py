@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import json
 import logging
 import math
 import struct
@@ -24,7 +23,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 from tornado import httputil
-from tornado.escape import json_encode
+from tornado.escape import json_decode, json_encode
 from tornado.httpserver import HTTPServer
 from tornado.ioloop import IOLoop
 from tornado.netutil import bind_sockets
@@ -47,19 +46,19 @@ STATUS_PUSH_PERIOD, STATUS_SIM_PERIOD, STATUS_HELD = 0.5, 0.5, 5.0
 
 
 class WebServer:
-    """The IOLoop thread, the HTTP server and the viewers of one PickServer."""
+    """The IOLoop thread, the HTTP server and the viewers of one PickServer; it binds
+    ``pick.host:pick._port`` (OSError if taken) and serves from then on."""
 
     def __init__(self, pick: ps.PickServer) -> None:
         self.pick, self._sockets = pick, bind_sockets(pick._port, pick.host or None)
         self.port = int(self._sockets[0].getsockname()[1])
+        self.allowed_hosts = ps.allowed_hosts(pick.host, self.port)  # Host headers answered
         self.loop = IOLoop(make_current=False)   # runs on the thread; callbacks from any
-        self.thread = threading.Thread(target=self._run, name=f"PickServer:{self.port}",
-                                       daemon=True)
         self.viewers: set[StreamHandler] = set()
         self.pool = ThreadPoolExecutor(32, "PickServer")  # encodes, probes, waits on answers
-        self.probes = 0                                   # being computed now
-        self.frames: dict[str, tuple[int, bytes]] = {}    # kind -> (version, message), newest
-        self.status = (0, "")                             # (version, message), newest pushed
+        self.probes = asyncio.Semaphore(MAX_PROBES)       # one held per probe being computed
+        # The newest message of each kind ("cloud", "left", "status"): (version, message).
+        self.messages: dict[str, tuple[int, bytes | str]] = {}
         self._encoding, self._status_at, self._status_timer = False, -math.inf, None
         self._status_sim = None                           # its sim_time
         files = {"path": ps.WEB_DIR, "default_filename": "index.html"}
@@ -72,9 +71,9 @@ class WebServer:
             default_handler_class=NotFoundHandler, web=self, pick=pick,
             websocket_max_message_size=4096, websocket_ping_interval=10.0,
             log_function=lambda handler: None)
-
-    def start(self) -> None:   # the sockets listen already: clients wait in their backlog
-        self.thread.start()
+        self.thread = threading.Thread(target=self._run, name=f"PickServer:{self.port}",
+                                       daemon=True)
+        self.thread.start()   # the sockets listen already: clients wait in their backlog
 
     def _run(self) -> None:
         asyncio.set_event_loop(self.loop.asyncio_loop)
@@ -109,6 +108,13 @@ class WebServer:
         """From any thread: a new frame or status was published."""
         self.loop.add_callback(self._push_frames if what == "frame" else self._push_status)
 
+    def version(self, kind: str) -> int:
+        return self.messages.get(kind, (0,))[0]
+
+    def offer(self, kind: str) -> None:
+        for viewer in list(self.viewers):
+            viewer.send(kind)   # to those that want it and have not got this version
+
     async def _push_frames(self) -> None:
         """Encodes the newest image of each kind a viewer wants, once, and offers it to all."""
         if self._encoding:
@@ -116,7 +122,7 @@ class WebServer:
         self._encoding = True
         try:
             while slots := [s for s in (self.pick.cloud, self.pick.left)
-                            if s.version > self.frames.get(s.kind, (0,))[0]
+                            if s.version > self.version(s.kind)
                             and any(s.kind in v.kinds for v in self.viewers)]:
                 for slot in slots:
                     version, stamp, data, content_type, pose, published = await self.run(
@@ -125,17 +131,16 @@ class WebServer:
                                           "version": version, "pose": pose,
                                           "published": published,
                                           "content_type": content_type}).encode()
-                    self.frames[slot.kind] = (version, struct.pack(">I", len(header)) + header
-                                              + data)
-                    for viewer in list(self.viewers):
-                        viewer.send_frame(slot.kind)
+                    self.messages[slot.kind] = (version, struct.pack(">I", len(header)) + header
+                                                + data)
+                    self.offer(slot.kind)
         except RuntimeError:        # the pool was shut down: the server is stopping
             pass
         finally:
             self._encoding = False
 
     def _push_status(self) -> None:
-        urgent = self.pick.urgent_version > self.status[0]   # a pick, a stop, a verdict
+        urgent = self.pick.urgent_version > self.version("status")  # a pick, a stop, a verdict
         sim, shown = self.pick._status.get("sim_time"), self._status_sim
         held = (isinstance(sim, float) and isinstance(shown, float)
                 and 0 < sim - shown < STATUS_SIM_PERIOD)
@@ -153,13 +158,13 @@ class WebServer:
             self._status_at, self._status_sim = time.monotonic(), self.pick._status.get(
                 "sim_time")
             self.refresh_status()
-            for viewer in list(self.viewers):
-                viewer.send_status()   # to those that have not got this version
+            self.offer("status")
 
     def refresh_status(self) -> None:
         version, snapshot = self.pick.status_snapshot()
-        if version != self.status[0] or not self.status[1]:
-            self.status = (version, json_encode({"type": "status", "status": snapshot}))
+        if self.messages.get("status", (None,))[0] != version:
+            self.messages["status"] = (version, json_encode({"type": "status",
+                                                             "status": snapshot}))
 
 
 class _BoundedHTTPServer(HTTPServer):
@@ -183,6 +188,7 @@ class _Checked:
 
     api = True                # needs the token
     allow = ("GET", "HEAD")   # the methods answered (the Allow of a 405)
+    cache = "no-store"        # the Cache-Control of every answer
 
     def initialize(self, **files) -> None:
         self.pick, self.web = self.settings["pick"], self.settings["web"]
@@ -190,15 +196,15 @@ class _Checked:
             super().initialize(**files)
 
     def prepare(self) -> None:
-        host = self.check_host()
+        self.host = self.check_host()
         if self.api:
             self.check_token()
         if self.request.method == "POST" and "POST" in self.allow:
-            self.check_post(host)
+            self.check_post()
 
     def check_host(self) -> str:
         """The request's Host (lower case) if it is one of the server's own addresses."""
-        allowed, values = self.pick.allowed_hosts, self.request.headers.get_list("Host")
+        allowed, values = self.web.allowed_hosts, self.request.headers.get_list("Host")
         host = values[0].strip().lower() if len(values) == 1 else None
         if host is not None and ":" not in host.rsplit("]", 1)[-1]:
             host += ":80"  # a Host without a port names the default one
@@ -222,10 +228,10 @@ class _Checked:
             raise RequestError(403, f"wrong token: {where}" if given else
                                f"this API call needs the run's token: {where}", refusal="token")
 
-    def check_post(self, host: str) -> None:
-        """A state-changing request must come from the page itself (or not from a page), as
-        JSON (a cross-site JSON POST needs a CORS preflight, never granted), and be small."""
-        own, headers, body = f"http://{host}", self.request.headers, self.request.body
+    def check_same_origin(self) -> None:
+        """A request that moves the arm or opens the stream must come from the page itself
+        (its Origin, and what the browser says in Sec-Fetch-Site), or not from a page."""
+        own, headers = f"http://{self.host}", self.request.headers
         origins = headers.get_list("Origin")
         if origins and (len(origins) != 1 or origins[0].strip().lower() != own):
             raise RequestError(403, f"Origin {', '.join(repr(v[:80]) for v in origins)} is not "
@@ -236,20 +242,26 @@ class _Checked:
             raise RequestError(403, f"Sec-Fetch-Site {site[:40]!r}: the browser says this "
                                     f"request comes from another site; only the page itself "
                                     f"may move the arm", refusal="origin")
-        kind = headers.get("Content-Type")
+
+    def check_post(self) -> None:
+        """A state-changing request: from the page itself, as JSON (a cross-site JSON POST
+        needs a CORS preflight, never granted), and small."""
+        self.check_same_origin()
+        kind, body = self.request.headers.get("Content-Type"), self.request.body
         if kind is None or kind.split(";", 1)[0].strip().lower() != "application/json":
             raise RequestError(415, f"Content-Type must be application/json, got "
                                     f"{'none' if kind is None else repr(kind[:80])}",
                                refusal="content-type")
-        if "Content-Length" not in headers:
+        if "Content-Length" not in self.request.headers:
             raise RequestError(411, "a Content-Length header is required")
         if len(body) > ps.MAX_CLICK_BODY_BYTES:
             raise RequestError(413, f"body of {len(body)} bytes is larger than the "
                                     f"{ps.MAX_CLICK_BODY_BYTES}-byte limit")
 
-    def set_default_headers(self) -> None:
-        self.set_header("Cache-Control", "no-store")
+    def set_default_headers(self) -> None:   # the page's URL carries the token: no Referer
+        self.set_header("Cache-Control", self.cache)
         self.set_header("X-Content-Type-Options", "nosniff")
+        self.set_header("Referrer-Policy", "no-referrer")
 
     def send_json(self, code: int, payload: object) -> None:
         self.set_status(code)
@@ -258,17 +270,16 @@ class _Checked:
 
     def log_exception(self, typ, value, tb) -> None:
         if isinstance(value, RequestError) and value.refusal is not None:
-            self.pick.counts[value.refusal] += 1
+            self.pick.refusals[value.refusal] += 1
             _log.info("PickServer: refused %s %r from %s: %s", self.request.method,
                       self.request.uri[:200], self.request.remote_ip, value.message)
         elif not isinstance(value, HTTPError):
-            self.pick.counts["internal"] += 1
+            self.pick.internal_errors += 1
             _log.error("PickServer: internal error answering %s %r", self.request.method,
                        self.request.uri[:200], exc_info=(typ, value, tb))
 
     def write_error(self, status_code: int, **kwargs) -> None:
         error = kwargs.get("exc_info", (None, None))[1]
-        self.clear_header("Etag")
         message = httputil.responses.get(status_code, "error")
         if isinstance(error, RequestError):
             for key, value in error.headers.items():
@@ -278,7 +289,7 @@ class _Checked:
             self.set_header("Allow", ", ".join(self.allow))
             message = (f"method {self.request.method[:40]} is not allowed on "
                        f"{self.request.path[:80]}; use {' or '.join(self.allow)}")
-        elif status_code == 404:
+        elif status_code == 404:   # no route, or no such file in web/
             message = (f"no resource at {self.request.path[:80]!r}; see the routes in "
                        f"diagram/web_handlers.py: /, /static/<name>, /api/...")
         self.send_json(status_code, {**getattr(error, "details", {}), "error": message})
@@ -293,14 +304,9 @@ class NotFoundHandler(_Checked, RequestHandler):
 
 
 class StaticHandler(_Checked, StaticFileHandler):
-    """The page and its files (``web/``); its URL carries the token: no Referer with it."""
+    """The page and its files (``web/``)."""
 
-    api = False
-
-    def set_default_headers(self) -> None:
-        self.set_header("Cache-Control", "no-cache")
-        self.set_header("X-Content-Type-Options", "nosniff")
-        self.set_header("Referrer-Policy", "no-referrer")
+    api, cache = False, "no-cache"
 
 
 class GetHandler(_Checked, RequestHandler):
@@ -330,16 +336,15 @@ class GetHandler(_Checked, RequestHandler):
     head = get
 
     async def probe(self, values: list[float]) -> None:
-        if self.web.probes >= MAX_PROBES:
+        if self.web.probes.locked():
             raise RequestError(503, f"{MAX_PROBES} probes are being computed; ask again after "
                                     f"the answer to the last one", {"Retry-After": "1"})
-        self.web.probes += 1
-        try:
-            self.send_json(200, ps.jsonable(await self.web.run(self.pick.hover.probe, *values)))
-        except ValueError as error:   # a pixel outside the image
-            raise RequestError(400, str(error)) from None
-        finally:
-            self.web.probes -= 1
+        async with self.web.probes:
+            try:
+                answer = await self.web.run(self.pick.hover.probe, *values)
+            except ValueError as error:   # a pixel outside the image
+                raise RequestError(400, str(error)) from None
+        self.send_json(200, ps.jsonable(answer))
 
 
 class PostHandler(_Checked, RequestHandler):
@@ -359,71 +364,58 @@ class PostHandler(_Checked, RequestHandler):
 
 
 class StreamHandler(_Checked, WebSocketHandler):
-    """One page's push: frames (binary) and status (JSON text). A frame of a kind goes only
-    after the page acknowledged the last one of that kind ({"ack": kind}), and it is the newest
-    then: a slow page skips frames, never queues them; a status goes once the last is written."""
+    """One page's push: frames (binary) and status (JSON text). A message of a kind goes only
+    once the page has taken the last of that kind (a frame: it acknowledged it with
+    ``{"ack": kind}``; a status: it was written), and it is the newest then: a slow page skips
+    frames and statuses, never queues them."""
 
     allow = ("GET",)
 
-    def check_origin(self, origin: str) -> bool:
-        own = f"http://{self.check_host()}"
-        if origin.strip().lower() != own:
-            self.pick.counts["origin"] += 1
-            _log.info("PickServer: refused a WebSocket from Origin %r (not %s)", origin[:80], own)
-        return origin.strip().lower() == own
+    def check_origin(self, origin: str) -> bool:   # Tornado's hook: the same check as a POST's
+        self.check_same_origin()   # (a refusal is a RequestError: 403, JSON, counted)
+        return True
 
     def open(self) -> None:
         if len(self.web.viewers) >= self.pick.max_connections:
             return self.close(1013, f"{self.pick.max_connections} viewers already; retry shortly")
         self.set_nodelay(True)
-        self.kinds, self.sent, self.unacked = {"cloud"}, {}, set()
-        self.status_sent, self.status_writing = -1, False
+        self.kinds, self.sent, self.unsent = {"status", "cloud"}, {}, set()
         self.web.viewers.add(self)
         self.web.refresh_status()
-        self.send_status()
-        self.send_frame("cloud")
+        self.send("status")
+        self.send("cloud")
         self.web.wake("frame")
 
     def on_message(self, message) -> None:
         try:
-            data = json.loads(message)
+            data = json_decode(message)
         except (ValueError, TypeError):
             return
         if isinstance(data, dict) and data.get("ack") in ("cloud", "left"):
-            self.unacked.discard(data["ack"])
-            self.send_frame(data["ack"])
+            self.taken(data["ack"])
         if isinstance(data, dict) and isinstance(data.get("left"), bool):
             (self.kinds.add if data["left"] else self.kinds.discard)("left")
-            self.send_frame("left")
+            self.send("left")
             self.web.wake("frame")
 
-    def send_frame(self, kind: str) -> None:
-        """The newest frame of ``kind`` if this page wants it, lacks it and showed the last."""
-        version, message = self.web.frames.get(kind, (0, b""))
-        if kind in self.kinds and kind not in self.unacked and version > self.sent.get(kind, 0):
-            self.sent[kind] = version
-            self.unacked.add(kind)
-            self._write(message, binary=True)
-
-    def send_status(self) -> None:
-        version, message = self.web.status
-        if not self.status_writing and version > self.status_sent and message:
-            self.status_sent, self.status_writing = version, True
-            future = self._write(message, binary=False)
-            if future is not None:
-                future.add_done_callback(lambda _: self._status_written())
-
-    def _status_written(self) -> None:   # then a newer one that came meanwhile
-        self.status_writing = False
-        self.send_status()
-
-    def _write(self, message, binary: bool):
+    def send(self, kind: str) -> None:
+        """The newest message of ``kind`` if this page wants it, lacks it and took the last."""
+        version, message = self.web.messages.get(kind, (0, b""))
+        if not (message and kind in self.kinds and kind not in self.unsent
+                and version > self.sent.get(kind, -1)):
+            return
+        self.sent[kind] = version
+        self.unsent.add(kind)
         try:
-            future = self.write_message(message, binary=binary)
+            future = self.write_message(message, binary=kind != "status")
         except WebSocketClosedError:
-            return None
-        future.add_done_callback(lambda f: f.exception())  # a closed socket: on_close follows
-        return future
+            return
+        future.add_done_callback(   # an error: the socket closed (on_close follows)
+            lambda f: f.exception() is None and kind == "status" and self.taken(kind))
+
+    def taken(self, kind: str) -> None:   # then a newer one that came meanwhile
+        self.unsent.discard(kind)
+        self.send(kind)
 
     def on_close(self) -> None:
         self.web.viewers.discard(self)
