@@ -661,10 +661,11 @@ def test_browser_the_page_fits_1280x720_with_the_image_readout_preview_arm_and_p
            "reason": "goal #4 is out of reach: no collision-free pre-grasp pose",
            "refused_seq": 4, "refused_reason": "goal #4 is out of reach: no collision-free "
            "pre-grasp pose", "rejected": True, "goal_min_clearance": 0.02, "control_mode": "x"}
-    server.publish_status({"sim_time": 2.0, "goal": [0.45, -0.25, 0.1], "goal_frame": "pelvis",
-                           "hand_error": 0.031, "arm": arm, "hand": {"state": "open"},
-                           "camera": {"fx": 500.0, "fy": 500.0, "cx": w / 2, "cy": h / 2,
-                                      "width": w, "height": h}})
+    status = {"sim_time": 2.0, "goal": [0.45, -0.25, 0.1], "goal_frame": "pelvis",
+              "hand_error": 0.031, "arm": arm, "hand": {"state": "open"},
+              "camera": {"fx": 500.0, "fy": 500.0, "cx": w / 2, "cy": h / 2,
+                         "width": w, "height": h}}
+    server.publish_status(status)
     server.publish_picks([{"seq": n, "accepted": True, "reason": "", "source": "page",
                            "pixel": [100 + 40 * n, 300], "image_stamp": 1.0,
                            "point": {"frame": FRAME, "stamp": 1.0, "xyz": [0.1, 0.0, 0.8]}}
@@ -698,6 +699,32 @@ def test_browser_the_page_fits_1280x720_with_the_image_readout_preview_arm_and_p
         tab.wait_for_function("() => window.pickreach.state.hover !== null")
         tab.mouse.move(box["x"] + 200, box["y"] + box["height"] + 300)
         expect(tab.locator("#hover-readout")).to_have_text("move the cursor over the cloud image")
+        # A long refusal in "Last pick": two lines at rest, the whole reason on hover (or
+        # focus, or by scrolling the box), and still nothing scrolls the page.
+        reason = ("goal #4 is out of reach: the pre-grasp pose 0.12 m before the handle is "
+                  "0.08 m outside the arm's workspace (the shoulder reaches 0.62 m, the "
+                  "pre-grasp is 0.70 m from it); no collision-free pre-grasp pose within 30° "
+                  "of the surface normal: the nearest candidate's forearm is 13 mm inside the "
+                  "steering wheel's rim and its palm 4 mm inside the dashboard; move the seat "
+                  "or pick a point nearer the shoulder. END-OF-REASON")
+        server.publish_status({**status, "sim_time": 2.1, "goal_outcomes": [
+            {"seq": 4, "outcome": "refused", "reason": reason}]})
+        result = tab.locator("#pick-result")
+        expect(result).to_contain_text("END-OF-REASON")
+        fits = "(e) => e.scrollHeight <= e.clientHeight + 1"
+        assert not result.evaluate(fits)   # clipped at rest: the box keeps its two lines
+        assert result.evaluate("(e) => getComputedStyle(e).overflowY") == "auto"  # scrolls
+        tab.screenshot(path=str(SCREENSHOT_DIR / "page_1280x720_long_refusal_at_rest.png"))
+        result.hover()
+        tab.wait_for_function(f"() => ({fits})(document.getElementById('pick-result'))")
+        box = result.bounding_box()
+        assert box["y"] >= 0 and box["y"] + box["height"] <= 720, box
+        assert tab.evaluate("() => document.documentElement.scrollHeight") <= 720
+        tab.screenshot(path=str(SCREENSHOT_DIR / "page_1280x720_long_refusal.png"))
+        tab.mouse.move(5, 5)
+        tab.wait_for_function(f"() => !({fits})(document.getElementById('pick-result'))")
+        result.focus()   # the keyboard's way: the same
+        tab.wait_for_function(f"() => ({fits})(document.getElementById('pick-result'))")
         tab.locator("#arm-details summary").click()
         assert tab.evaluate("() => document.documentElement.scrollHeight") <= 720
         tab.screenshot(path=str(SCREENSHOT_DIR / "page_1280x720_details.png"))
