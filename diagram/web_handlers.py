@@ -45,9 +45,9 @@ MAX_PROBES = 2                  # probes computed at once (beyond: 503)
 STATUS_PUSH_PERIOD, STATUS_SIM_PERIOD, STATUS_HELD = 0.5, 0.5, 5.0
 
 
-class WebServer:
-    """The IOLoop thread, the HTTP server and the viewers of one PickServer; it binds
-    ``pick.host:pick._port`` (OSError if taken) and serves from then on."""
+class WebServer(Application):
+    """The routes, the IOLoop thread, the HTTP server and the viewers of one PickServer; it
+    binds ``pick.host:pick._port`` (OSError if taken) and serves from then on."""
 
     def __init__(self, pick: ps.PickServer) -> None:
         self.pick, self._sockets = pick, bind_sockets(pick._port, pick.host or None)
@@ -63,14 +63,13 @@ class WebServer:
         self._status_sim = None                           # its sim_time
         files = {"path": ps.WEB_DIR, "default_filename": "index.html"}
         # "/+": a client that joins "http://host:port/" and "/api/click" sends "//api/click".
-        self.app = Application([(r"/+" + path, *rest) for path, *rest in (
+        super().__init__([(r"/+" + path, *rest) for path, *rest in (
             (r"()", StaticHandler, files), (r"(index\.html)", StaticHandler, files),
             (r"static/([A-Za-z0-9_-][A-Za-z0-9_.-]{0,99})", StaticHandler, files),
             (r"api/stream", StreamHandler), (r"api/(frame|left|status|config|probe)", GetHandler),
             (r"api/(click|stop|undo|hand)", PostHandler))],
-            default_handler_class=NotFoundHandler, web=self, pick=pick,
-            websocket_max_message_size=4096, websocket_ping_interval=10.0,
-            log_function=lambda handler: None)
+            default_handler_class=NotFoundHandler, websocket_max_message_size=4096,
+            websocket_ping_interval=10.0, log_function=lambda handler: None)
         self.thread = threading.Thread(target=self._run, name=f"PickServer:{self.port}",
                                        daemon=True)
         self.thread.start()   # the sockets listen already: clients wait in their backlog
@@ -78,7 +77,7 @@ class WebServer:
     def _run(self) -> None:
         asyncio.set_event_loop(self.loop.asyncio_loop)
         self.http = _BoundedHTTPServer(
-            self.app, idle_connection_timeout=self.pick.header_timeout,
+            self, idle_connection_timeout=self.pick.header_timeout,
             body_timeout=self.pick.body_timeout, max_header_size=MAX_HEADER_BYTES,
             max_body_size=MAX_BODY_BYTES, max_buffer_size=4 * MAX_BODY_BYTES)
         self.http.max_connections = self.pick.max_connections
@@ -190,10 +189,8 @@ class _Checked:
     allow = ("GET", "HEAD")   # the methods answered (the Allow of a 405)
     cache = "no-store"        # the Cache-Control of every answer
 
-    def initialize(self, **files) -> None:
-        self.pick, self.web = self.settings["pick"], self.settings["web"]
-        if files:
-            super().initialize(**files)
+    web = property(lambda self: self.application)         # the WebServer
+    pick = property(lambda self: self.application.pick)   # its PickServer
 
     def prepare(self) -> None:
         self.host = self.check_host()
@@ -382,8 +379,8 @@ class StreamHandler(_Checked, WebSocketHandler):
         self.kinds, self.sent, self.unsent = {"status", "cloud"}, {}, set()
         self.web.viewers.add(self)
         self.web.refresh_status()
-        self.send("status")
-        self.send("cloud")
+        for kind in self.kinds:
+            self.send(kind)
         self.web.wake("frame")
 
     def on_message(self, message) -> None:
