@@ -379,7 +379,7 @@ class StreamHandler(_Checked, WebSocketHandler):
         self.kinds, self.sent, self.unsent = {"status", "cloud"}, {}, set()
         self.web.viewers.add(self)
         self.web.refresh_status()
-        for kind in self.kinds:
+        for kind in ("status", "cloud"):   # the status first
             self.send(kind)
         self.web.wake("frame")
 
