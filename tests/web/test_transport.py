@@ -177,3 +177,26 @@ def test_the_stream_needs_the_token_and_the_pages_own_origin(queue):
         asyncio.run(run(server))
         assert server.refusals == {"origin": 2, "token": 1}
         assert server.internal_errors == 0
+
+
+@pytest.mark.timeout(60)
+def test_a_refused_stream_says_why_as_json_like_a_refused_post(queue):
+    """The WebSocket's check_origin is the POSTs' check: another Origin, or a browser that
+    says the request is cross-site, gets the same 403 JSON message."""
+    async def run(server: PickServer) -> None:
+        own = f"http://127.0.0.1:{server.port}"
+        for headers, mentions in (({"Origin": "http://evil.example"},
+                                   f"is not this page's origin {own}"),
+                                  ({"Origin": own, "Sec-Fetch-Site": "cross-site"},
+                                   "Sec-Fetch-Site 'cross-site'")):
+            with pytest.raises(HTTPClientError) as error:
+                await websocket_connect(HTTPRequest(
+                    f"ws://127.0.0.1:{server.port}/api/stream?token={server.token}",
+                    headers=headers))
+            assert error.value.code == 403
+            assert mentions in json.loads(error.value.response.body)["error"]
+
+    with PickServer(click_queue=queue, port=0) as server:
+        asyncio.run(run(server))
+        assert server.refusals == {"origin": 2}
+        assert server.internal_errors == 0
