@@ -9,6 +9,14 @@ import pytest
 
 from diagram.config import Config
 
+# The stereo rate of the tests that run sequences through the cameras, as the operator does
+# (the scenarios, scripted_reach, bench_sequences' run): 5 frames per simulated second, the
+# default's half. It is still above what the operator gets: in real time on this machine
+# the matcher keeps 2.0-2.5 Hz with the page open and 4.6 Hz without (README, bench_realtime),
+# and at 10 Hz deterministic those tests spent over a third of their CPU matching frames
+# nobody clicked on (the operator scenario: 74 -> 46 CPU s).
+OPERATOR_STEREO_RATE = 5.0
+
 
 def bare_config(**sections) -> Config:
     """The robot in the cabin, no stereo, selector or reach, no Meshcat."""

@@ -23,10 +23,12 @@ from diagram.cameras import camera_intrinsics, project_to_pixel
 from diagram.config import Config
 from diagram.ground_truth import visible_surface_point
 from examples import scripted_reach
+from tests.conftest import OPERATOR_STEREO_RATE
 
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
 SMALL = ["--resolution", "640x360"]
+SCRIPTED = [*SMALL, "--stereo-rate", str(OPERATOR_STEREO_RATE)]   # tests/conftest.py
 
 
 @pytest.mark.timeout(400)
@@ -36,7 +38,7 @@ def test_scripted_reach_position_only_on_three_named_targets_writes_report_and_p
     report_path = tmp_path / "report.json"
     code = scripted_reach.main([
         "--target", "shifter_handle", "--target", "steering_wheel",
-        "--target", "steering_wheel_hub", *SMALL, "--no-progress", "--approach", "none",
+        "--target", "steering_wheel_hub", *SCRIPTED, "--no-progress", "--approach", "none",
         "--report", str(report_path), "--plot-dir", str(tmp_path / "plots")])
     assert code == 0
     report = json.loads(report_path.read_text())
@@ -65,7 +67,7 @@ def test_scripted_reach_with_the_approach_reports_each_touch(tmp_path):
     way crosses the rim: that ends blocked until the reach avoids collisions.)"""
     report_path = tmp_path / "report.json"
     code = scripted_reach.main([
-        "--target", "steering_wheel", "--target", "steering_wheel_hub", *SMALL,
+        "--target", "steering_wheel", "--target", "steering_wheel_hub", *SCRIPTED,
         "--no-progress", "--report", str(report_path)])
     assert code == 0
     picks = json.loads(report_path.read_text())["picks"]

@@ -19,6 +19,7 @@ from benchmarks.reach_rig import Rig
 from diagram.ground_truth import visible_surface_normal, visible_surface_point
 from diagram.types import ApproachTarget, Header, OperatorCommand
 from models import geometry as g
+from tests.conftest import OPERATOR_STEREO_RATE
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -269,7 +270,8 @@ def test_scripted_shifter_then_wheel_through_the_stereo_cloud():
     from examples import scripted_reach
 
     args = scripted_reach._parse(["--target", "shifter_handle", "--target", "steering_wheel",
-                                  "--resolution", "640x360", "--no-progress"])
+                                  "--resolution", "640x360", "--stereo-rate",
+                                  str(OPERATOR_STEREO_RATE), "--no-progress"])
     report = scripted_reach.run(args)
     for pick in report["picks"]:
         print(pick["target"], pick["phase"], pick["peak_force"], pick["penetration_max"])
@@ -287,7 +289,8 @@ def test_scripted_dashboard_then_shifter_clears_the_view_first_and_holds_both():
     from examples import scripted_reach
 
     args = scripted_reach._parse(["--target", "dashboard", "--target", "shifter_handle",
-                                  "--resolution", "640x360", "--no-progress"])
+                                  "--resolution", "640x360", "--stereo-rate",
+                                  str(OPERATOR_STEREO_RATE), "--no-progress"])
     report = scripted_reach.run(args)
     dashboard, shifter = report["picks"]
     for pick in report["picks"]:
@@ -315,7 +318,7 @@ def test_a_handle_grasp_then_a_dashboard_point_opens_then_backs_straight_out_of_
     from benchmarks.bench_sequences import random_sequence, run_sequence
 
     assert random_sequence(2, 2) == [("shifter_handle", "handle"), ("dashboard", "point")]
-    run = run_sequence(2, 2)
+    run = run_sequence(2, 2, overrides={"stereo": {"rate_hz": OPERATOR_STEREO_RATE}})
     assert run["error"] is None, run["error"]
     grasp, point = run["clicks"]
     for click in run["clicks"]:

@@ -4,8 +4,9 @@ deterministic mode, driven through the page's own HTTP API in sequences of click
 commands. At every step: the outcome the operator would see, and the physical bounds on every
 goal (peak arm-cabin force, penetration), and no exception in any event.
 
-Stereo at 640x360 (the picks and fits are checked at full resolution elsewhere; what matters
-here is the sequence). About 2 minutes on 2 cores.
+Stereo at 640x360 and 5 Hz (the picks and fits are checked at full resolution elsewhere; what
+matters here is the sequence; the rate is tests/conftest.py's OPERATOR_STEREO_RATE). About a
+minute and a half on 2 cores.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from benchmarks.bench_collision import TARGETS
 from diagram.config import Config
 from examples.operator import Operator
 from examples.session import OperatorSession
+from tests.conftest import OPERATOR_STEREO_RATE
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -27,8 +29,10 @@ MAX_PENETRATION = 0.003   # m
 
 
 def scenario_config(**sections) -> Config:
-    """hmi_reach's config at 640x360, Meshcat and the page on free ports."""
-    return Config().with_overrides(stereo={"width": 640, "height": 360, "renderer": "vtk"},
+    """hmi_reach's config at 640x360 and 5 Hz (tests/conftest.py's OPERATOR_STEREO_RATE),
+    Meshcat and the page on free ports."""
+    return Config().with_overrides(stereo={"width": 640, "height": 360, "renderer": "vtk",
+                                           "rate_hz": OPERATOR_STEREO_RATE},
                                    meshcat={"port": 0}, server={"port": 0,
                                                                 "linger_after_error": 0.0},
                                    **sections)
