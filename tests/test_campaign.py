@@ -1,6 +1,6 @@
 """Campaigns on a real local Ray (num_cpus=2): every trial recorded once, the same report as a
 serial run to the bit, a worker that dies retried by Ray (or recorded as failed), a campaign
-stopped part way resumed, and the summary's numbers checked by hand. About 60 s."""
+stopped part way resumed, and the summary's numbers checked by hand. About 40 s."""
 
 from __future__ import annotations
 
@@ -49,19 +49,30 @@ def _comparable(value):
     return value
 
 
-def test_the_quick_campaign_runs_every_trial_once_and_resumes_after_a_stop(local_ray, tmp_path):
-    trials = expand(load_campaign(QUICK))
-    assert len(trials) == 8 and len({trial_id(t) for t in trials}) == 8
-    first = run_campaign(QUICK, tmp_path, limit=3, progress=False)      # stopped after 3
-    assert first["ran"] == 3
-    assert len(read_trials(tmp_path)) == 3
-    second = run_campaign(QUICK, tmp_path, progress=False)              # run again
-    assert second["ran"] == 5 and second["skipped"] == 3
-    records = read_trials(tmp_path)
+def test_a_campaign_runs_every_trial_once_and_resumes_after_a_stop(local_ray, tmp_path):
+    """Half the quick campaign (its point and handle cases at both noise levels: 4 trials;
+    the whole one, 8, is the README's and CI's run of the campaign, not this test's)."""
+    import yaml
+
+    assert len(expand(load_campaign(QUICK))) == 8
+    half = yaml.safe_load(open(QUICK))
+    half["name"], half["axes"]["case"] = "half", half["axes"]["case"][::3]
+    campaign = tmp_path / "half.yaml"
+    campaign.write_text(yaml.safe_dump(half))
+    trials = expand(load_campaign(campaign))
+    assert len(trials) == 4 and len({trial_id(t) for t in trials}) == 4
+    assert {t["mode"] for t in trials} == {"point", "handle"}
+    out = tmp_path / "out"
+    first = run_campaign(campaign, out, limit=1, progress=False)        # stopped after 1
+    assert first["ran"] == 1
+    assert len(read_trials(out)) == 1
+    second = run_campaign(campaign, out, progress=False)                # run again
+    assert second["ran"] == 3 and second["skipped"] == 1
+    records = read_trials(out)
     assert sorted(r["id"] for r in records) == sorted(trial_id(t) for t in trials)
     assert all(r["status"] == "ok" and r["report"]["picks"] for r in records), [
         r.get("error") for r in records]
-    assert run_campaign(QUICK, tmp_path, progress=False)["ran"] == 0    # nothing left
+    assert run_campaign(campaign, out, progress=False)["ran"] == 0      # nothing left
     # Determinism across processes: the same trial, here, serially, gives the same report.
     record = next(r for r in records if r["trial"]["mode"] == "point")
     serial = run_trial(record["trial"])
