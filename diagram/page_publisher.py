@@ -106,7 +106,7 @@ def arm_of(rs, config) -> dict:
     """The arm as the page shows it: what an operator reads, then the internals."""
     arm = {k: getattr(rs, k) for k in (
         "mode", "phase", "approach", "reason", "control_mode", "anti_windup", "goal_seq",
-        "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
+        "active_seq", "rejected", "arrived", "blocked", "goal_time", "approach_angle_deg",
         "contact_angle_deg", "contact_force", "pregrasp_time", "contact_time",
         "palm_error", "normal_pelvis", "pregrasp_pelvis", "grasp", "palm_x_pelvis",
         "checking")}

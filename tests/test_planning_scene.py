@@ -13,7 +13,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
 from benchmarks.bench_collision import TARGETS, _touched
 from diagram.config import RIGHT_ARM_JOINTS, Config
-from diagram.reach.planning_scene import IGNORED, PlanningScene
+from diagram.reach.planning_scene import FINGERS, IGNORED, PlanningScene
 from diagram.scene import HAND_CONTROL_FILTER, add_scene, set_start_pose
 from diagram.systems.feasibility import PregraspFeasibility
 from diagram.systems.jacobian_transpose import ARM_BODIES, HAND_PARTS
@@ -56,7 +56,8 @@ def test_the_check_and_the_planner_share_one_scene_with_no_renderer_and_the_simu
     kept = scene.make_context()
     ours = _pairs(scene.plant, kept.value.GetQueryObject())
     print(len(ours), "unfiltered pairs")
-    assert ours == _pairs(simulated.plant, sim_query) and len(ours) > 20
+    # The simulated pairs but the fingers' against each other (the hand's, not the arm's).
+    assert ours == _pairs(simulated.plant, sim_query) - {FINGERS} and len(ours) > 20
     assert simulated.plant.num_positions() == scene.plant.num_positions()
 
     hand, controls = HAND_CONTROL_FILTER

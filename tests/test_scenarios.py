@@ -144,6 +144,34 @@ def test_point_handle_open_wheel_stop_undo_open_undo_refused_point_as_the_operat
     assert session.error is None
 
 
+def test_with_the_wheel_grasped_a_refused_goal_keeps_the_grasp_and_the_hub_is_then_reached(
+        operator):
+    """Wheel grasp, then a point the reach refuses, then the hub. Before: the refused goal
+    opened the hand (it followed the newest goal's seq, not the one the arm holds) and let go
+    of the rim; and every goal after a wheel grasp was refused before moving, the closed
+    fingers 12.7 mm apart under the check's 13 mm bound ("reaching it puts r_finger_a_link
+    and r_finger_b_link 13 mm apart"), though the hand opens before the arm moves."""
+    op, session = operator, operator.session
+    wheel = op.click_and_follow("steering_wheel", "wheel")
+    assert_bounded(wheel)
+    assert wheel.outcome == "grasped", wheel.to_dict()
+
+    p, _ = TARGETS["dashboard behind the rim, low (rim, column)"]
+    refused = op.click_and_follow(p, name="dashboard behind the rim, low")
+    assert_bounded(refused)
+    assert refused.outcome == "refused", refused.to_dict()
+    assert "r_finger_a_link and r_finger_b_link" not in refused.reason, refused.reason
+    session.run_until(session.time + 1.0)
+    status = op.status()
+    assert status["hand"]["state"] == "grasped" and status["hand"]["goal_seq"] == wheel.seq
+    assert status["arm"]["active_seq"] == wheel.seq and status["arm"]["phase"] == "holding"
+
+    hub = op.click_and_follow("steering_wheel_hub")
+    print(hub.to_dict())
+    assert_bounded(hub)
+    assert hub.outcome == "holding", hub.to_dict()
+
+
 def test_a_preview_resolves_as_executing_it_would_and_says_whether_it_will_be_taken(operator):
     """Wheel mode: the preview is the fitted grasp, not the plane-fit point, and carries the
     reach's verdict; a refused target previews as refused, with the reason the reach gives."""

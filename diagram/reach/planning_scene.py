@@ -6,7 +6,8 @@ there), the arm's path planner (path_planner.py: configuration and edge checks, 
 clearance) and the feasibility worker's process (which builds its own, once).
 
 Collision filters are the checker's: Drake's adjacent and welded bodies as the simulated
-plant filters them (the same 63 unfiltered pairs), approach "none"'s hand-against-controls
+plant filters them (the same unfiltered pairs), the two fingers against each other (FINGERS:
+their distance is the hand's, not the arm's), approach "none"'s hand-against-controls
 pairs (scene.HAND_CONTROL_FILTER), and, for one touch solve at a time, the hand against the
 target's own body (``filtered_between``). The checker pushes every change to the SceneGraph
 Context of each Context it keeps (``make_context``), and the IK's distance constraint reads
@@ -32,6 +33,7 @@ from pydrake.planning import (
 
 from diagram.scene import HAND_CONTROL_FILTER, add_models
 
+FINGERS = ("r_finger_a_link", "r_finger_b_link")   # the hand's two fingers
 EDGE_STEP = 0.02          # rad: the checker's default edge step (a planner sets its own)
 # m: the padding of a pair a check leaves out (a planner's pairs without the arm, the hand's with
 # the target): no two bodies here are a metre into each other.
@@ -77,6 +79,13 @@ class PlanningScene:
             # of that (the planner's rule before the scene was shared).
             configuration_distance_function=_largest_joint_change,
             implicit_context_parallelism=Parallelism(1)))  # checks run on the caller's thread
+        # The two fingers against each other: how far apart they are is the hand's angle
+        # alone, which no arm posture changes. Unfiltered, a hand closed on the wheel's rim
+        # (0.80 rad: the fingers 12.7 mm apart, under the 13 mm bound) made every posture
+        # "collide", and every goal was refused ("reaching it puts r_finger_a_link and
+        # r_finger_b_link 13 mm apart"), though the hand opens before the arm moves.
+        self.set_filtered([self.body(FINGERS[0], self.robot)],
+                          [self.body(FINGERS[1], self.robot)], True)
         self.filter_hand_controls = bool(filter_hand_controls)
         if self.filter_hand_controls:
             hand, controls = HAND_CONTROL_FILTER

@@ -174,13 +174,16 @@ class HandController(LeafSystem):
         """Closing once a grasp's palm has touched; opening for a new goal."""
         if not self._reach_port.HasValue(context):
             return
+        # The goal the arm pursues or holds (active_seq), not the newest one handled
+        # (goal_seq): a goal refused before moving leaves the arm, and the hand, as they were.
         reach = self._reach_port.Eval(context)
-        grasp_goal = bool(reach.grasp) and reach.goal_seq > 0
-        if grasp_goal and reach.phase in GRASP_PHASES and reach.goal_seq != s.goal_seq \
+        seq = reach.active_seq
+        grasp_goal = bool(reach.grasp) and seq > 0
+        if grasp_goal and reach.phase in GRASP_PHASES and seq != s.goal_seq \
                 and s.state in ("open", "opening"):
-            _become(changes, "closing", t, command="close", goal_seq=reach.goal_seq,
+            _become(changes, "closing", t, command="close", goal_seq=seq,
                     closed_on_object=False, reason="", target=max(s.target, angle))
-        elif s.goal_seq and reach.goal_seq != s.goal_seq and s.state in (
+        elif s.goal_seq and seq != s.goal_seq and s.state in (
                 "closing", "grasped", "missed"):
             _become(changes, "opening", t, command="open", target=min(s.target, angle),
                     goal_seq=0, closed_on_object=False, reason="a new goal")
