@@ -77,8 +77,12 @@ def status_of(values: Mapping, *, sim_time: float, config, intrinsics=None,
                          "height": k.height, "frame": CAMERA_FRAME}
     sel = values.get("selector_status")
     if sel is not None:
-        out["preview"] = (sel.preview_result.to_dict() | {"preview_seq": sel.num_previews}
-                          if sel.preview_result is not None else None)
+        # With the click's queue number: a page whose preview POST was answered "queued"
+        # (the simulation slower than the server's click_timeout) finds its resolution here.
+        out["preview"] = (sel.preview_result.to_dict() | {
+            "preview": True, "preview_seq": sel.num_previews,
+            "click_index": sel.preview_result.click_index}
+            if sel.preview_result is not None else None)
     if values.get("preview_verdict") is not None:
         out["preview_verdict"] = values["preview_verdict"].to_dict()
     rs = values.get("reach_status")

@@ -211,10 +211,11 @@ class PickServer:
     def submit(self, item) -> tuple[int, dict]:
         """A Click or an OperatorCommand (stop, undo, open, close) through the one door, in
         order; blocks up to click_timeout for the answer (run it off the IOLoop)."""
-        result = self._queue.put(item).wait(self.click_timeout)
-        if result is None:
+        ticket = self._queue.put(item)
+        result = ticket.wait(self.click_timeout)
+        if result is None:  # click_index: the page finds a preview's resolution in the status
             what = {"command": item.kind} if isinstance(item, OperatorCommand) else {"seq": None}
-            return 202, {"accepted": None, **what, "reason": (
+            return 202, {"accepted": None, **what, "click_index": ticket.index, "reason": (
                 f"queued; the simulation has not answered within {self.click_timeout:g} s; "
                 f"the outcome will appear in the log when it does")}
         snapshot = jsonable(result)

@@ -159,7 +159,7 @@ export function pick(u, v, stamp, origin) {
 async function startPreview(u, v, stamp, origin, note) {
   const mode = clickMode();
   const preview = { u, v, stamp, origin, mode, probe: null, resolved: null, verdict: null,
-    note: note || "" };
+    note: note || "", queued: null, since: performance.now() };
   state.preview = preview;
   if (!note) {
     showMessage("superseded", state.newestSeq
@@ -179,7 +179,24 @@ async function startPreview(u, v, stamp, origin, note) {
     resolved = { accepted: false, reason: `the preview could not be sent (${error.message})` };
   }
   if (state.preview !== preview) return;
+  if (resolved.accepted !== true && resolved.accepted !== false
+      && Number.isInteger(resolved.click_index)) {
+    // Queued: the simulation has not resolved it within the server's wait (a slow machine).
+    // Its resolution comes in a status (status.preview, by the click's queue number).
+    preview.queued = { index: resolved.click_index, reason: resolved.reason || "" };
+    if (state.status) checkPreview(state.status);
+    showPreview();
+    return;
+  }
+  adoptResolution(preview, resolved);
+}
+
+// The selector's resolution of the preview (the POST's answer, or the status's for a queued
+// one): what executing it gives; then the verdict on it, from the newest status.
+function adoptResolution(preview, resolved) {
   preview.resolved = resolved;
+  preview.since = performance.now();   // from here the wait is the reach's check
+  const probe = preview.probe;
   if (resolved.accepted === true && probe && !probe.error) {
     // Draw what executing it gives: the fitted grasp, not the plane-fit point.
     probe.point = xyzOf(resolved.point) || probe.point;
@@ -198,6 +215,12 @@ async function startPreview(u, v, stamp, origin, note) {
 export function checkPreview(status) {
   const preview = state.preview;
   if (!preview) return;
+  const answer = status.preview;
+  if (preview.queued && !preview.resolved && answer && answer.preview
+      && answer.click_index === preview.queued.index) {
+    adoptResolution(preview, answer);   // it checks the verdict in this status
+    return;
+  }
   const verdict = status.preview_verdict;
   const resolved = preview.resolved;
   if (resolved && resolved.preview && verdict && verdict.seq === resolved.preview_seq
@@ -234,6 +257,40 @@ export function discardPreview() {
   $("cloud-marker").hidden = true;
 }
 
+// The panel's text: the verdict first (what Enter will do), then where, then how.
+function previewText(preview) {
+  const [pu, pv] = pixelOf(preview.u, preview.v);
+  const head = `target: pixel (${pu}, ${pv}) of ${seconds(preview.stamp)}`;
+  const keys = "Enter executes, Esc discards";
+  const probe = preview.probe;
+  const resolved = preview.resolved;
+  const verdict = preview.verdict;
+  let first;
+  if (!resolved && preview.queued) {
+    first = `the simulation has not resolved the preview yet (queued ${waited(preview)}); `
+      + "Execute waits for it, Esc discards";
+  } else if (!probe || (probe.accepted && !resolved)) first = "computing…";
+  else if (probe.error) first = `no preview: ${probe.error}`;
+  else if (probe.available === false) first = `no preview: ${probe.reason}`;
+  else if (!probe.accepted) first = `would be rejected: ${probe.reason}; Esc discards`;
+  else if (!verdict) first = `checking whether the reach would take it… (${waited(preview)})`;
+  else if (verdict.taken) first = `${verdict.reason} · ${keys}`;
+  else first = `Execute is off: ${verdict.reason}`;
+  let text = first;
+  if (probe && !probe.error && probe.available !== false && probe.accepted) {
+    const source = resolved && resolved.normal_source ? resolved.normal_source
+      : probe.normal_source;
+    text += `\n${head} → ${probe.pelvis_frame} ${xyzText(probe.point_pelvis)}`
+      + `\napproach along ${vecText(probe.normal_pelvis)} (${source}), `
+      + `pre-grasp ${mm(probe.standoff)} mm out`;
+    if (resolved && resolved.fit && resolved.fit.accepted) {
+      text += `; ${resolved.fit.shape} fit: the grasp point, ${resolved.fit.inliers} inliers`;
+    }
+  } else if (probe) text += `\n${head}`;
+  if (preview.note) text = `${preview.note}\n${text}`;
+  return text;
+}
+
 export function showPreview() {
   const preview = state.preview;
   const panel = $("preview-panel");
@@ -248,36 +305,40 @@ export function showPreview() {
       ? "no target: click the cloud image (Enter then executes it)"
       : "preview off: a click moves the arm at once";
   } else {
-    const [pu, pv] = pixelOf(preview.u, preview.v);
-    const head = `target: pixel (${pu}, ${pv}) of ${seconds(preview.stamp)}`;
-    const keys = "Enter executes, Esc discards";
-    const probe = preview.probe;
-    const resolved = preview.resolved;
+    $("preview-text").textContent = previewText(preview);
     const verdict = preview.verdict;
-    // The verdict first (what Enter will do), then where, then how.
-    let first;
-    if (!probe || (probe.accepted && !resolved)) first = "computing…";
-    else if (probe.error) first = `no preview: ${probe.error}`;
-    else if (probe.available === false) first = `no preview: ${probe.reason}`;
-    else if (!probe.accepted) first = `would be rejected: ${probe.reason}; Esc discards`;
-    else if (!verdict) first = "checking whether the reach would take it…";
-    else if (verdict.taken) first = `${verdict.reason} · ${keys}`;
-    else first = `Execute is off: ${verdict.reason}`;
-    let text = first;
-    if (probe && !probe.error && probe.available !== false && probe.accepted) {
-      const source = resolved && resolved.normal_source ? resolved.normal_source
-        : probe.normal_source;
-      text += `\n${head} → ${probe.pelvis_frame} ${xyzText(probe.point_pelvis)}`
-        + `\napproach along ${vecText(probe.normal_pelvis)} (${source}), `
-        + `pre-grasp ${mm(probe.standoff)} mm out`;
-      if (resolved && resolved.fit && resolved.fit.accepted) {
-        text += `; ${resolved.fit.shape} fit: the grasp point, ${resolved.fit.inliers} inliers`;
-      }
-    } else if (probe) text += `\n${head}`;
-    if (preview.note) text = `${preview.note}\n${text}`;
     panel.dataset.verdict = !verdict ? "pending" : (verdict.taken ? "taken" : "refused");
-    $("preview-text").textContent = text;
   }
+  pendingTick(preview);
   drawOverlay();
   drawGhost();
+}
+
+// How long the preview has waited (for the selector, then for the reach's check), and how
+// fast the simulation runs when it is behind: on a busy machine the check can take many
+// seconds (it runs in the simulation's time), and the panel says so rather than stand still.
+function waited(preview) {
+  const s = Math.floor((performance.now() - preview.since) / 1000);
+  const rates = state.status && state.status.rates;
+  const factor = rates ? Number(rates.realtime_factor) : NaN;
+  return `${s} s so far` + (rates && Number.isFinite(factor) && factor < 0.9
+    ? `; the simulation runs at ${factor.toFixed(2)}× real time` : "");
+}
+
+// While a preview waits, its panel's seconds go on once a second (the text only).
+let pendingTimer = null;
+function pendingTick(preview) {
+  const pending = preview && !preview.verdict && (preview.queued
+    || (preview.resolved && preview.resolved.accepted === true));
+  if (pending && pendingTimer === null) {
+    pendingTimer = setInterval(() => {
+      const p = state.preview;
+      if (!p || p.verdict || !(p.queued || (p.resolved && p.resolved.accepted === true))) {
+        clearInterval(pendingTimer);
+        pendingTimer = null;
+      } else {
+        $("preview-text").textContent = previewText(p);
+      }
+    }, 1000);
+  }
 }

@@ -24,6 +24,12 @@ from tests.web.rig import (
     wait_until_serving,
 )
 
+# How long a preview may wait for the selector's resolution and the reach's verdict. Both come
+# in simulated time, on the simulation's thread: at load 12 on the 2 cores here the example ran
+# at 0.01-0.1x real time and the refused target's check alone took 3.8-4.1 s of wall time, its
+# verdict 5-6 s after the click (Playwright's default 5 s failed 4 runs of 5).
+VERDICT_WAIT_MS = 120_000
+
 
 @pytest.mark.timeout(240)
 def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(browser):
@@ -106,7 +112,7 @@ def test_browser_on_the_running_example_hover_preview_execute_and_a_screenshot(b
         page.mouse.click(x, y)
         expect(panel).to_have_attribute("data-state", "preview")
         # Execute waits for the selector's resolution of the preview and the reach's verdict.
-        expect(page.locator("#execute-button")).to_be_enabled(timeout=60_000)
+        expect(page.locator("#execute-button")).to_be_enabled(timeout=VERDICT_WAIT_MS)
         expect(page.locator("#preview-text")).to_contain_text("the reach would take it")
         assert previews and all(p["preview"] for p in previews)
         with page.expect_response(lambda r: r.url.endswith("/api/click")
@@ -290,8 +296,8 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
         page.keyboard.press("2")                                  # wheel mode
         page.mouse.click(*pixel_of("steering_wheel"))
         expect(panel).to_have_attribute("data-state", "preview")
-        expect(text).to_contain_text("torus fit: the grasp point")
-        expect(text).to_contain_text("the reach would take it")
+        expect(text).to_contain_text("torus fit: the grasp point", timeout=VERDICT_WAIT_MS)
+        expect(text).to_contain_text("the reach would take it", timeout=VERDICT_WAIT_MS)
         expect(execute).to_be_enabled()
         page.screenshot(path=str(SCREENSHOT_DIR / "wheel_preview.png"))
         resolved = page.evaluate("() => window.pickreach.state.preview.resolved")
@@ -310,7 +316,8 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
         p, _ = TARGETS["dashboard behind the rim, low (rim, column)"]
         page.keyboard.press("1")                                  # point mode
         page.mouse.click(*pixel_of(p))
-        expect(text).to_contain_text("Execute is off: the reach would refuse it before moving")
+        expect(text).to_contain_text("Execute is off: the reach would refuse it before moving",
+                                     timeout=VERDICT_WAIT_MS)
         expect(panel).to_have_attribute("data-verdict", "refused")
         expect(execute).to_be_disabled()
         page.screenshot(path=str(SCREENSHOT_DIR / "refused_preview.png"))
@@ -330,7 +337,7 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
         page.keyboard.press("3")
         page.mouse.click(*pixel_of("shifter_handle"))
         expect(panel).to_have_attribute("data-state", "preview")
-        expect(text).to_contain_text("fit")
+        expect(text).to_contain_text("fit", timeout=VERDICT_WAIT_MS)
         page.screenshot(path=str(SCREENSHOT_DIR / "handle_preview.png"))
         assert page.evaluate("() => document.documentElement.scrollHeight") <= 720
         errors = [e for e in page.errors if "net::" not in e]
