@@ -216,10 +216,19 @@ export function checkPreview(status) {
   const preview = state.preview;
   if (!preview) return;
   const answer = status.preview;
-  if (preview.queued && !preview.resolved && answer && answer.preview
-      && answer.click_index === preview.queued.index) {
-    adoptResolution(preview, answer);   // it checks the verdict in this status
-    return;
+  const queued = preview.queued;
+  if (queued && !preview.resolved && answer && answer.preview
+      && Number.isInteger(answer.click_index)) {
+    if (answer.click_index === queued.index) {
+      adoptResolution(preview, answer);   // it checks the verdict in this status
+      return;
+    }
+    // The queue is resolved in order: a newer preview shown means this one's resolution
+    // (and verdict) went by unseen, replaced by another client's preview.
+    if (answer.click_index > queued.index && queued.supersededBy !== answer.click_index) {
+      queued.supersededBy = answer.click_index;
+      showPreview();
+    }
   }
   const verdict = status.preview_verdict;
   const resolved = preview.resolved;
@@ -266,7 +275,11 @@ function previewText(preview) {
   const resolved = preview.resolved;
   const verdict = preview.verdict;
   let first;
-  if (!resolved && preview.queued) {
+  if (!resolved && preview.queued && preview.queued.supersededBy) {
+    first = `no verdict: another preview (queued #${preview.queued.supersededBy}) was `
+      + `resolved after this one (#${preview.queued.index}) before the page saw it; `
+      + "click again to preview this target, Esc discards";
+  } else if (!resolved && preview.queued) {
     first = `the simulation has not resolved the preview yet (queued ${waited(preview)}); `
       + "Execute waits for it, Esc discards";
   } else if (!probe || (probe.accepted && !resolved)) first = "computing…";
@@ -327,13 +340,13 @@ function waited(preview) {
 
 // While a preview waits, its panel's seconds go on once a second (the text only).
 let pendingTimer = null;
+const waiting = (p) => p && !p.verdict && ((p.queued && !p.queued.supersededBy && !p.resolved)
+  || (p.resolved && p.resolved.accepted === true));
 function pendingTick(preview) {
-  const pending = preview && !preview.verdict && (preview.queued
-    || (preview.resolved && preview.resolved.accepted === true));
-  if (pending && pendingTimer === null) {
+  if (waiting(preview) && pendingTimer === null) {
     pendingTimer = setInterval(() => {
       const p = state.preview;
-      if (!p || p.verdict || !(p.queued || (p.resolved && p.resolved.accepted === true))) {
+      if (!waiting(p)) {
         clearInterval(pendingTimer);
         pendingTimer = null;
       } else {

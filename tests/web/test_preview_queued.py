@@ -56,49 +56,97 @@ def test_the_status_preview_carries_the_click_queue_number_of_the_newest_preview
                      config=Config())["preview"] is None
 
 
-@pytest.mark.timeout(120)
-def test_browser_a_queued_preview_gets_its_resolution_and_verdict_from_the_status(page):
-    """click_timeout 0: every POST is answered 202 before the simulation steps. The page says
-    the preview is queued (Execute off, not "would be rejected"); once the simulation steps,
-    the status's resolution (by queue number) and the verdict enable Execute, and Enter sends
-    the previewed click."""
-    from playwright.sync_api import expect
+class QueuedPage:
+    """A PickServer answering every POST at once (click_timeout 0: 202 before the simulation
+    steps), the rig's simulation publishing the newest preview's answer in the status, and
+    the page open on it with "preview before executing" on."""
 
-    queue, consumer = ClickQueue(), PreviewConsumer()
-    with PickServer(click_queue=queue, port=0, click_timeout=0.0) as server:
-        wait_until_serving(server)
-        publish = server.publish_status
-        server.publish_status = lambda status: publish(
-            {**status, "preview": consumer.last_preview})
-        sim = StereoSim(server, queue, consumer)
-        sim.step(3)
-        open_page(page, server.url)                     # "preview before executing" on
+    def __init__(self, page) -> None:
+        self.queue, self.consumer = ClickQueue(), PreviewConsumer()
+        self.server = PickServer(click_queue=self.queue, port=0, click_timeout=0.0).start()
+        wait_until_serving(self.server)
+        publish = self.server.publish_status
+        self.server.publish_status = lambda status: publish(
+            {**status, "preview": self.consumer.last_preview})
+        self.sim = StereoSim(self.server, self.queue, self.consumer)
+        self.sim.step(3)
+        self.page = page
+        open_page(page, self.server.url)
         page.wait_for_function("() => window.pickreach && window.pickreach.state.displayedStamp"
                                " !== null && document.getElementById('cloud').naturalWidth > 0")
-        shown = page.evaluate("() => window.pickreach.state.displayedStamp")
-        box = page.locator("#cloud").bounding_box()
+        self.shown = page.evaluate("() => window.pickreach.state.displayedStamp")
+
+    def click(self, u: int, v: int) -> None:
+        box = self.page.locator("#cloud").bounding_box()
+        self.page.mouse.click(box["x"] + (u + 0.5) * box["width"] / W,
+                              box["y"] + (v + 0.5) * box["height"] / H)
+
+    def close(self) -> None:
+        self.server.stop()
+        assert self.server.internal_errors == 0
+        errors = [e for e in self.page.errors if "net::" not in e]
+        assert not errors, errors
+
+
+@pytest.mark.timeout(120)
+def test_browser_a_queued_preview_gets_its_resolution_and_verdict_from_the_status(page):
+    """The page says the preview is queued (Execute off, not "would be rejected"); once the
+    simulation steps, the status's resolution (by queue number) and the verdict enable
+    Execute, and Enter sends the previewed click."""
+    from playwright.sync_api import expect
+
+    rig = QueuedPage(page)
+    try:
         u0, v0 = 40, 20
-        page.mouse.click(box["x"] + (u0 + 0.5) * box["width"] / W,
-                         box["y"] + (v0 + 0.5) * box["height"] / H)
+        rig.click(u0, v0)
         text, execute = page.locator("#preview-text"), page.locator("#execute-button")
         expect(text).to_contain_text("the simulation has not resolved the preview yet (queued")
         expect(text).to_contain_text("s so far")
         expect(page.locator("#preview-panel")).to_have_attribute("data-verdict", "pending")
         expect(execute).to_be_disabled()
         queued = page.evaluate("() => window.pickreach.state.preview.queued")
-        assert queued["index"] == 1 and consumer.previews == 0 and len(queue) == 1
+        assert queued["index"] == 1 and rig.consumer.previews == 0 and len(rig.queue) == 1
 
-        assert sim.run_until(lambda: consumer.previews >= 1)
+        assert rig.sim.run_until(lambda: rig.consumer.previews >= 1)
         expect(text).to_contain_text("the reach would take it")
         expect(execute).to_be_enabled()
         resolved = page.evaluate("() => window.pickreach.state.preview.resolved")
         assert resolved["click_index"] == 1 and resolved["preview_seq"] == 1, resolved
         assert resolved["accepted"] is True
         page.keyboard.press("Enter")
-        assert sim.run_until(lambda: len(consumer.handled) >= 1)
-        click, result = consumer.handled[0]
+        assert rig.sim.run_until(lambda: len(rig.consumer.handled) >= 1)
+        click, result = rig.consumer.handled[0]
         assert (math.floor(click.u + 0.5), math.floor(click.v + 0.5)) == (u0, v0)
-        assert click.image_stamp == shown and not click.preview and result["accepted"]
-        errors = [e for e in page.errors if "net::" not in e]
-        assert not errors, errors
-    assert server.internal_errors == 0
+        assert click.image_stamp == rig.shown and not click.preview and result["accepted"]
+    finally:
+        rig.close()
+
+
+@pytest.mark.timeout(120)
+def test_browser_a_queued_preview_replaced_by_another_clients_says_so_and_a_new_click_works(
+        page):
+    """Another client's preview is resolved in the same step as the page's queued one: the
+    status shows only the newer, and the page says its preview's verdict went by (not
+    "queued" for ever); clicking again gets a verdict."""
+    from playwright.sync_api import expect
+
+    rig = QueuedPage(page)
+    try:
+        text = page.locator("#preview-text")
+        rig.click(40, 20)
+        expect(text).to_contain_text("the simulation has not resolved the preview yet (queued")
+        code, other = rig.server.submit(Click(10.0, 10.0, image_stamp=rig.shown, source="api",
+                                              preview=True))
+        assert code == 202 and other["click_index"] == 2
+        assert rig.sim.run_until(lambda: rig.consumer.previews >= 2)
+        expect(text).to_contain_text("no verdict: another preview (queued #2) was resolved "
+                                     "after this one (#1)")
+        expect(page.locator("#execute-button")).to_be_disabled()
+        rig.click(40, 20)
+        expect(text).to_contain_text("(queued")
+        assert rig.sim.run_until(lambda: rig.consumer.previews >= 3)
+        expect(text).to_contain_text("the reach would take it")
+        expect(page.locator("#execute-button")).to_be_enabled()
+        assert page.evaluate("() => window.pickreach.state.preview.resolved.click_index") == 3
+    finally:
+        rig.close()
