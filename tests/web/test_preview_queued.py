@@ -22,6 +22,13 @@ class PreviewConsumer(CloudPickConsumer):
     def __init__(self) -> None:
         super().__init__()
         self.last_preview: dict | None = None
+        self.hold_verdict = False   # True: the verdict stays the last one given (a slow check)
+        self._verdict = super().preview_verdict()
+
+    def preview_verdict(self) -> dict:
+        if not self.hold_verdict:
+            self._verdict = super().preview_verdict()
+        return self._verdict
 
     def resolve_clicks(self, queue: ClickQueue) -> list[dict]:
         numbers = [i for i, click in queue.pending(self.taken) if click.preview]
@@ -91,8 +98,9 @@ class QueuedPage:
 @pytest.mark.timeout(120)
 def test_browser_a_queued_preview_gets_its_resolution_and_verdict_from_the_status(page):
     """The page says the preview is queued (Execute off, not "would be rejected"); once the
-    simulation steps, the status's resolution (by queue number) and the verdict enable
-    Execute, and Enter sends the previewed click."""
+    simulation steps, it takes the status's resolution (by queue number) and says the check is
+    running until the verdict comes; the verdict enables Execute, and Enter sends the
+    previewed click."""
     from playwright.sync_api import expect
 
     rig = QueuedPage(page)
@@ -107,8 +115,15 @@ def test_browser_a_queued_preview_gets_its_resolution_and_verdict_from_the_statu
         queued = page.evaluate("() => window.pickreach.state.preview.queued")
         assert queued["index"] == 1 and rig.consumer.previews == 0 and len(rig.queue) == 1
 
+        # Resolved, its verdict not in yet (the check still running): the panel says so.
+        rig.consumer.hold_verdict = True
         assert rig.sim.run_until(lambda: rig.consumer.previews >= 1)
-        expect(text).to_contain_text("the reach would take it")
+        expect(text).to_contain_text("checking whether the reach would take it… (")
+        expect(text).to_contain_text("s so far")
+        expect(execute).to_be_disabled()
+        rig.consumer.hold_verdict = False
+        rig.sim.step()
+        expect(text).to_contain_text("the reach would take it ·")
         expect(execute).to_be_enabled()
         resolved = page.evaluate("() => window.pickreach.state.preview.resolved")
         assert resolved["click_index"] == 1 and resolved["preview_seq"] == 1, resolved
