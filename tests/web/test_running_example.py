@@ -27,7 +27,8 @@ from tests.web.rig import (
 # How long a preview may wait for the selector's resolution and the reach's verdict. Both come
 # in simulated time, on the simulation's thread: at load 12 on the 2 cores here the example ran
 # at 0.01-0.1x real time and the refused target's check alone took 3.8-4.1 s of wall time, its
-# verdict 5-6 s after the click (Playwright's default 5 s failed 4 runs of 5).
+# verdict 5-6 s after the click (Playwright's default 5 s failed 4 runs of 5); the reach's
+# refusal of that goal, executed, is the same check.
 VERDICT_WAIT_MS = 120_000
 
 
@@ -328,8 +329,9 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
             page.mouse.click(*pixel_of(p))
         refused = answer.value.json()
         assert refused["accepted"], refused
-        expect(page.locator("#pick-result")).to_contain_text(
-            f"Pick #{refused['seq']} accepted, but the reach refused its goal")
+        expect(page.locator("#pick-result")).to_contain_text(  # the reach's own check
+            f"Pick #{refused['seq']} accepted, but the reach refused its goal",
+            timeout=VERDICT_WAIT_MS)
         page.wait_for_function("(n) => window.pickreach.state.marks.some("
                                "(m) => m.seq === n && m.goalRefused)", arg=refused["seq"])
         page.screenshot(path=str(SCREENSHOT_DIR / "refused_goal.png"))
