@@ -6,8 +6,9 @@ deterministic loop at three resolutions.
 
     python -m benchmarks.bench_realtime [--quick] [--seconds S] [--renderers vtk,gl]
     python -m benchmarks.bench_realtime --against DIR[,DIR] [--repeats N] [--browsers
-                                      playwright,plain]   # the page's CPU, before (the
-                                      # checkouts at DIR) and after (this one), in turn
+                                      playwright,plain] [--rate R]   # the page's CPU,
+                                      # before (the checkouts at DIR) and after (this one),
+                                      # in turn; --rate: all paced at one realtime rate
 
 Each live case runs in its own process (RenderEngineGl and VTK do not share one well, and the
 thread accounting wants a clean process), as hmi_reach's loop does: 50 ms chunks, WallClock
@@ -173,18 +174,26 @@ from playwright.sync_api import sync_playwright
 with sync_playwright() as p:
     browser = p.chromium.launch(executable_path=sys.argv[2], args=sys.argv[3:])
     page = browser.new_page(viewport={"width": 1280, "height": 720})
+    profile = os.environ.get("BENCH_PROFILE")  # a file: the page's JavaScript profile summary
+    if profile:   # count the WebGL programs linked (a compile in the GPU process each)
+        page.add_init_script("for (const C of [WebGLRenderingContext, WebGL2RenderingContext]) {"
+                             " const link = C.prototype.linkProgram; C.prototype.linkProgram ="
+                             " function (p) { window.__links = (window.__links || 0) + 1;"
+                             " return link.call(this, p); }; }")
     page.goto(sys.argv[1])
     page.wait_for_function("() => { const i = document.querySelector('#cloud');"
                            " return i && i.naturalWidth > 0; }", timeout=120000)
     print("open", flush=True)
-    profile = os.environ.get("BENCH_PROFILE")  # a file: the page's JavaScript profile summary
     cdp = page.context.new_cdp_session(page) if profile else None
     trace = os.environ.get("BENCH_TRACE")  # a file: Chromium's trace of the measured window
     started = sys.stdin.readline().strip() == "start"
     if started and trace:
         browser.start_tracing(page=page, path=trace, categories=[
             "toplevel", "devtools.timeline", "disabled-by-default-devtools.timeline"])
+    STATS = ("() => { const v = window.pickreach.state.viewer; return {links: window.__links,"
+             " held: v && {...v.held}, programs: v && v.renderer.info.programs.length}; }")
     if started and cdp is not None:   # the measured window
+        stats0 = page.evaluate(STATS)
         cdp.send("Performance.enable")
         metrics0 = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
         cdp.send("Profiler.enable")
@@ -198,7 +207,7 @@ with sync_playwright() as p:
         nodes = cdp.send("Profiler.stop")["profile"]
         with open(profile, "w") as f:
             json.dump({"metrics": {k: metrics1[k] - metrics0.get(k, 0) for k in metrics1},
-                       "profile": nodes}, f)
+                       "page": [stats0, page.evaluate(STATS)], "profile": nodes}, f)
     browser.close()
 """
 
@@ -208,7 +217,7 @@ with sync_playwright() as p:
 # into a DevTools event for the driver; a user's browser does not. One DevTools call (Runtime,
 # no domain enabled) asks whether the page shows a frame; then the connection closes.
 _PLAIN_BROWSER = r"""
-import asyncio, json, re, subprocess, sys, threading, urllib.request
+import asyncio, json, os, re, subprocess, sys, threading, urllib.request
 from tornado.websocket import websocket_connect
 chromium = subprocess.Popen([sys.argv[2], *sys.argv[3:], "--remote-debugging-port=0",
                              "--window-size=1280,720", sys.argv[1]], stderr=subprocess.PIPE,
@@ -220,11 +229,13 @@ for line in chromium.stderr:
 threading.Thread(target=chromium.stderr.read, daemon=True).start()
 SHOWN = ("(() => { const i = document.querySelector('#cloud');"
          " return !!(i && i.naturalWidth > 0); })()")
+def devtools(path):
+    with urllib.request.urlopen(f"http://127.0.0.1:{found[1]}/json/{path}") as r:
+        return json.load(r)
 async def shown():
     pages = []
     while not pages:
-        with urllib.request.urlopen(f"http://127.0.0.1:{found[1]}/json/list") as r:
-            pages = [t for t in json.load(r) if t["type"] == "page"]
+        pages = [t for t in devtools("list") if t["type"] == "page"]
     ws = await websocket_connect(pages[0]["webSocketDebuggerUrl"])
     for n in range(1, 10**6):
         ws.write_message(json.dumps({"id": n, "method": "Runtime.evaluate", "params": {
@@ -235,6 +246,31 @@ async def shown():
     ws.close()
 asyncio.run(asyncio.wait_for(shown(), 120))
 print("open", flush=True)
+# BENCH_TRACE (a file): Chromium's trace of the measured window, recorded through the browser
+# target's Tracing domain (no domain of the page's enabled), as Chrome's trace-event JSON.
+trace = os.environ.get("BENCH_TRACE")
+async def traced():
+    ws = await websocket_connect(devtools("version")["webSocketDebuggerUrl"],
+                                 max_message_size=1 << 30)
+    ws.write_message(json.dumps({"id": 1, "method": "Tracing.start", "params": {
+        "transferMode": "ReportEvents", "traceConfig": {"includedCategories": [
+            "toplevel", "devtools.timeline", "disabled-by-default-devtools.timeline", "v8",
+            "blink", "cc", "gpu", "ipc", "mojom", "net", "loading"]}}}))
+    await ws.read_message()
+    await asyncio.get_running_loop().run_in_executor(None, sys.stdin.read)
+    ws.write_message(json.dumps({"id": 2, "method": "Tracing.end"}))
+    events = []
+    while True:
+        message = json.loads(await ws.read_message())
+        if message.get("method") == "Tracing.dataCollected":
+            events.extend(message["params"]["value"])
+        elif message.get("method") == "Tracing.tracingComplete":
+            break
+    with open(trace, "w") as f:
+        json.dump({"traceEvents": events}, f)
+    ws.close()
+if trace and sys.stdin.readline().strip() == "start":
+    asyncio.run(traced())
 sys.stdin.read()           # until the benchmark closes our stdin
 chromium.terminate()
 chromium.wait(timeout=30)
@@ -625,17 +661,21 @@ TARGET_HZ = {"vtk": 5.0, "gl": 8.0}
 
 
 def compare_table(against: list[str], seconds: float, repeats: int,
-                  browsers: tuple[str, ...] = ("playwright",)) -> None:
+                  browsers: tuple[str, ...] = ("playwright",), rate: float | None = None) -> None:
     """The page's costs, vtk with the arm moving and the page open, in the checkouts at
     ``against`` (before) and in this one (after), in turn, ``repeats`` times each: on a
     machine whose load changes, before and after then see the same load. ``browsers``:
     "playwright" (the page driven by Playwright, as the issue measured it) and/or "plain"
-    (Chromium with no automation client attached, what a user runs)."""
+    (Chromium with no automation client attached, what a user runs). ``rate``: every tree's
+    simulation paced at that realtime rate (RealtimeConfig.rate) instead of 1, so that rows
+    whose trees can keep it have the same RTF (a cost per simulated second depends on it)."""
     rows, trees = [], [*((d, d) for d in against), ("this checkout", None)]
     for i in range(repeats):
         for browser in browsers:
             for label, cwd in trees:
                 case = {"renderer": "vtk", "moving": True, "page": True, "seconds": seconds}
+                if rate is not None:
+                    case["overrides"] = {"realtime": {"rate": rate}}
                 progress(f"compare {label} {browser} {i + 1}/{repeats}: {case}")
                 os.environ["BENCH_BROWSER"] = browser
                 r = _case_in_subprocess(case, None, cwd=cwd)
@@ -651,7 +691,8 @@ def compare_table(against: list[str], seconds: float, repeats: int,
     os.environ.pop("BENCH_BROWSER", None)
     print_table(
         f"Table 0. The page's CPU in {', '.join(against)} and this checkout, in turn, same run: "
-        f"vtk, arm moving, page open, 1024x544, {seconds:g} simulated s per row",
+        f"vtk, arm moving, page open, 1024x544, {seconds:g} simulated s per row"
+        + (f", paced at realtime rate {rate:g}" if rate is not None else ""),
         ["tree", "browser", "run", "RTF", "stereo Hz", "page ms/s", "renderer ms/s",
          "its main ms/s", "gpu ms/s", "browser ms/s", "page ms/wall s", "renderer ms/wall s"],
         rows, left=3, notes=[
@@ -762,6 +803,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="with --against: playwright (driven, as the issue measured) "
                              "and/or plain (no automation client attached)")
     parser.add_argument("--repeats", type=int, default=2, help="runs per tree with --against")
+    parser.add_argument("--rate", type=float, default=None,
+                        help="with --against: pace every tree at this realtime rate (below "
+                             "what the slowest keeps: rows of the same RTF)")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.case is not None:                        # one live case, in this process
@@ -786,8 +830,10 @@ def main(argv: list[str] | None = None) -> int:
             stereo[name] = value                      # a bare string, e.g. mode=sgbm
     if args.against is not None:
         print_header("pickreach: the page's CPU, before and after")
+        if args.rate is not None and not 0 < args.rate <= 1:
+            parser.error(f"--rate {args.rate!r}: want a realtime rate in (0, 1]")
         compare_table(args.against.split(","), args.seconds, args.repeats,
-                      tuple(args.browsers.split(",")))
+                      tuple(args.browsers.split(",")), args.rate)
         return 0
     renderers = ("vtk",) if args.quick else tuple(args.renderers.split(","))
     have_browser = os.path.exists(CHROMIUM)

@@ -230,14 +230,66 @@ function viewRenderer(pane) {
   return renderer;
 }
 
-// Meshcat replaces the stereo cloud's object at every publish and disposes the old one's
-// material; three.js then deletes that material's shader program and compiles the same
-// program again for the next cloud (getProgramInfoLog was the page's costliest JavaScript in
-// a CPU profile, and the compile is the GPU process's). A points material is not disposed
-// here, so its program stays compiled: the renderer's record of the material is a WeakMap
-// entry, collected with it; the geometry (the cloud's buffers) is still disposed.
-function keepPointsPrograms() {
-  MeshCat.THREE.PointsMaterial.prototype.dispose = function keepProgram() {};
+// Meshcat replaces the stereo cloud's object at every publish, and the markers' hand trail at
+// every draw of a moving arm, and disposes the old one's material; three.js then deletes that
+// material's shader program and compiles the same program again for the next one (a link in
+// the GPU process that the page waits for: getProgramInfoLog, then getProgramParameter, was
+// the page's costliest JavaScript in a CPU profile). A material is not disposed here, so its
+// program stays compiled: there is one per kind of material, and the renderer's record of a
+// material is a WeakMap entry, collected with it; geometries (the buffers) are still disposed.
+function keepPrograms() {
+  MeshCat.THREE.Material.prototype.dispose = function keepProgram() {};
+}
+
+// Each cloud Meshcat sends is a new THREE.Points of some 30,000 points, and Meshcat's loader
+// computes vertex normals for any geometry without them (a points material reads none), then
+// three.js computes the new geometry's bounding sphere at its first draw (to cull it and to
+// sort it): passes over every point, the costliest JavaScript of a draw in a CPU profile. The
+// cloud is loaded without the normals, not culled, and its sphere (for the sort) is that of
+// at most SPHERE_SAMPLES of its points.
+const SPHERE_SAMPLES = 2000;
+let loadingPoints = false;
+
+function sampledSphere(THREE, geometry) {
+  const position = geometry.attributes.position;
+  if (!position || position.count === 0) return;
+  const step = Math.max(1, Math.floor(position.count / SPHERE_SAMPLES));
+  const box = new THREE.Box3();
+  const p = new THREE.Vector3();
+  for (let i = 0; i < position.count; i += step) box.expandByPoint(p.fromBufferAttribute(position, i));
+  const sphere = new THREE.Sphere(box.getCenter(new THREE.Vector3()), 0);
+  for (let i = 0; i < position.count; i += step) {
+    sphere.radius = Math.max(sphere.radius, sphere.center.distanceTo(p.fromBufferAttribute(position, i)));
+  }
+  geometry.boundingSphere = sphere;
+}
+
+function loadCloudsCheaply(viewer) {
+  const THREE = MeshCat.THREE;
+  const normals = THREE.BufferGeometry.prototype.computeVertexNormals;
+  THREE.BufferGeometry.prototype.computeVertexNormals = function normalsUnlessPoints() {
+    if (!loadingPoints) normals.call(this);
+  };
+  const load = viewer.set_object_from_json.bind(viewer);
+  viewer.set_object_from_json = (path, command) => {
+    const points = !!(command && command.object && command.object.type === "Points");
+    loadingPoints = points;
+    try {
+      load(path, command);
+    } finally {
+      loadingPoints = false;
+    }
+    if (!points) return;
+    let object = null;
+    try {
+      object = viewer.scene_tree.find(path.concat(["<object>"])).object;
+    } catch (error) { return; }  // not there: nothing to draw
+    object.traverse((o) => {
+      if (!o.isPoints) return;
+      o.frustumCulled = false;
+      if (o.geometry && o.geometry.boundingSphere === null) sampledSphere(THREE, o.geometry);
+    });
+  };
 }
 
 function startViewer() {
@@ -247,9 +299,13 @@ function startViewer() {
     note3d("The Meshcat script loaded but defines no MeshCat.Viewer.");
     return;
   }
-  keepPointsPrograms();
+  keepPrograms();
   try {
     state.viewer = new MeshCat.Viewer(pane, true, viewRenderer(pane));
+    // three.js asks the GPU process for every new program's logs (a round trip that waits
+    // for the link) unless told not to.
+    state.viewer.renderer.debug.checkShaderErrors = VIEW_QUALITY === "debug";
+    loadCloudsCheaply(state.viewer);
     holdMessages(state.viewer);
   } catch (error) {
     note3d(`The 3-D viewer could not start (is WebGL available?): ${error.message}`);

@@ -18,7 +18,7 @@ export const VIEW_FPS = (() => {
   return Number.isFinite(value) && value >= 0 && query.has("view_fps") ? value : 2;
 })();
 const VIEW_HELD_MS = 5000;
-const drawn = { wall: -Infinity, sim: null, touched: false };
+const drawn = { wall: -Infinity, sim: null, touched: false, shown: true };
 
 // The next draw goes as soon as the wall rate lets it (the page changed the scene itself).
 export function drawSoon() {
@@ -31,14 +31,27 @@ export function drawSoon() {
 // per new status, and not again until the next (or VIEW_HELD_MS).
 function viewMayDraw(now) {
   const sim = state.status && state.status.sim_time;
-  const may = now - drawn.wall >= 1000 / VIEW_FPS - 1 && (drawn.touched || !Number.isFinite(sim)
+  const may = drawn.shown && now - drawn.wall >= 1000 / VIEW_FPS - 1 && (drawn.touched || !Number.isFinite(sim)
     || !Number.isFinite(drawn.sim) || now - drawn.wall >= VIEW_HELD_MS || sim < drawn.sim
     || sim - drawn.sim >= 1 / VIEW_FPS - 1e-3);
   if (may) Object.assign(drawn, { wall: now, sim: Number.isFinite(sim) ? sim : null, touched: false });
   return may;
 }
 
+// The view draws only while some of it is on screen (not behind the left camera's tab, not
+// scrolled away); what Meshcat sends meanwhile is held (the newest of each kind), and drawn
+// as soon as it shows again.
+function watchShown(pane) {
+  if (typeof IntersectionObserver === "undefined") return;
+  new IntersectionObserver((entries) => {
+    const shown = entries[entries.length - 1].isIntersecting;
+    if (shown && !drawn.shown) drawn.touched = true;
+    drawn.shown = shown;
+  }).observe(pane);
+}
+
 export function throttleAnimationFrames(fps) {
+  watchShown($("meshcat-pane"));
   if (!(fps > 0)) return;
   const frame = window.requestAnimationFrame.bind(window);
   for (const kind of ["pointerdown", "pointermove", "wheel", "keydown"]) {  // orbiting
@@ -55,6 +68,8 @@ export function throttleAnimationFrames(fps) {
   };
 }
 
+const UTF8 = new TextDecoder();  // one for every message (making one costs more than a head)
+
 // A Meshcat message's type, path and (set_property) property, read from the head of its
 // msgpack map (Drake's server writes them first), without decoding the rest; null if the
 // head is not that.
@@ -68,7 +83,7 @@ function messageHead(bytes) {
     else if (b === 0xd9) length = bytes[at++];
     else if (b === 0xda) { length = (bytes[at] << 8) | bytes[at + 1]; at += 2; }
     if (length < 0 || at + length > bytes.length) return null;
-    const text = new TextDecoder().decode(bytes.subarray(at, at + length));
+    const text = UTF8.decode(bytes.subarray(at, at + length));
     at += length;
     return text;
   };
@@ -90,11 +105,11 @@ const REPLACEABLE = new Set(["set_transform", "set_object", "set_property", "rea
 // arrival. Any other message (a delete, an animation, a capture) applies what is held and
 // then itself, at once. ``viewer.flushMessages()`` applies what is held; ``dropMessages()``
 // forgets it (a new connection resends the whole scene); ``viewer.held`` counts the messages
-// received and applied.
+// received and applied, and the draws.
 export function holdMessages(viewer) {
   const handle = viewer.handle_command_message.bind(viewer);
   const held = new Map();
-  viewer.held = { received: 0, applied: 0 };
+  viewer.held = { received: 0, applied: 0, draws: 0 };
   const apply = (message) => {
     viewer.held.applied += 1;
     handle(message);
@@ -127,6 +142,7 @@ export function holdMessages(viewer) {
   };
   const render = viewer.render.bind(viewer);
   viewer.render = (...args) => {
+    viewer.held.draws += 1;
     viewer.flushMessages();
     return render(...args);
   };
