@@ -6,9 +6,10 @@ deterministic loop at three resolutions.
 
     python -m benchmarks.bench_realtime [--quick] [--seconds S] [--renderers vtk,gl]
     python -m benchmarks.bench_realtime --against DIR[,DIR] [--repeats N] [--browsers
-                                      playwright,plain] [--rate R]   # the page's CPU,
-                                      # before (the checkouts at DIR) and after (this one),
-                                      # in turn; --rate: all paced at one realtime rate
+                                      playwright,plain] [--rate R] [--stereo rate_hz=N]
+                                      # the page's CPU, before (the checkouts at DIR) and
+                                      # after (this one), in turn; --rate, --stereo: every
+                                      # tree at one realtime rate and stereo rate
 
 Each live case runs in its own process (RenderEngineGl and VTK do not share one well, and the
 thread accounting wants a clean process), as hmi_reach's loop does: 50 ms chunks, WallClock
@@ -661,21 +662,26 @@ TARGET_HZ = {"vtk": 5.0, "gl": 8.0}
 
 
 def compare_table(against: list[str], seconds: float, repeats: int,
-                  browsers: tuple[str, ...] = ("playwright",), rate: float | None = None) -> None:
+                  browsers: tuple[str, ...] = ("playwright",), rate: float | None = None,
+                  stereo: dict | None = None) -> None:
     """The page's costs, vtk with the arm moving and the page open, in the checkouts at
     ``against`` (before) and in this one (after), in turn, ``repeats`` times each: on a
     machine whose load changes, before and after then see the same load. ``browsers``:
     "playwright" (the page driven by Playwright, as the issue measured it) and/or "plain"
     (Chromium with no automation client attached, what a user runs). ``rate``: every tree's
     simulation paced at that realtime rate (RealtimeConfig.rate) instead of 1, so that rows
-    whose trees can keep it have the same RTF (a cost per simulated second depends on it)."""
+    whose trees can keep it have the same RTF (a cost per simulated second depends on it);
+    ``stereo``: StereoConfig overrides for every tree (e.g. a rate_hz all of them keep, so
+    that all push as many frames per simulated second)."""
     rows, trees = [], [*((d, d) for d in against), ("this checkout", None)]
     for i in range(repeats):
         for browser in browsers:
             for label, cwd in trees:
                 case = {"renderer": "vtk", "moving": True, "page": True, "seconds": seconds}
-                if rate is not None:
-                    case["overrides"] = {"realtime": {"rate": rate}}
+                overrides = {**({"realtime": {"rate": rate}} if rate is not None else {}),
+                             **({"stereo": stereo} if stereo else {})}
+                if overrides:
+                    case["overrides"] = overrides
                 progress(f"compare {label} {browser} {i + 1}/{repeats}: {case}")
                 os.environ["BENCH_BROWSER"] = browser
                 r = _case_in_subprocess(case, None, cwd=cwd)
@@ -692,7 +698,8 @@ def compare_table(against: list[str], seconds: float, repeats: int,
     print_table(
         f"Table 0. The page's CPU in {', '.join(against)} and this checkout, in turn, same run: "
         f"vtk, arm moving, page open, 1024x544, {seconds:g} simulated s per row"
-        + (f", paced at realtime rate {rate:g}" if rate is not None else ""),
+        + (f", paced at realtime rate {rate:g}" if rate is not None else "")
+        + (f"; stereo {stereo}" if stereo else ""),
         ["tree", "browser", "run", "RTF", "stereo Hz", "page ms/s", "renderer ms/s",
          "its main ms/s", "gpu ms/s", "browser ms/s", "page ms/wall s", "renderer ms/wall s"],
         rows, left=3, notes=[
@@ -794,8 +801,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-page", action="store_true", help="never open the page")
     parser.add_argument("--live-only", action="store_true", help="only tables 1 and 2")
     parser.add_argument("--stereo", action="append", default=[], metavar="FIELD=VALUE",
-                        help="a StereoConfig override for the live cases, the value as JSON "
-                             "(e.g. --stereo coarse_to_fine=true); repeatable")
+                        help="a StereoConfig override for the live cases (with --against: "
+                             "for every tree's), the value as JSON (e.g. --stereo "
+                             "coarse_to_fine=true); repeatable")
     parser.add_argument("--against", default=None, metavar="DIR[,DIR]",
                         help="only the page's costs, before (the checkouts at DIR, comma-"
                              "separated) and after (this one), in turn")
@@ -833,7 +841,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.rate is not None and not 0 < args.rate <= 1:
             parser.error(f"--rate {args.rate!r}: want a realtime rate in (0, 1]")
         compare_table(args.against.split(","), args.seconds, args.repeats,
-                      tuple(args.browsers.split(",")), args.rate)
+                      tuple(args.browsers.split(",")), args.rate, stereo)
         return 0
     renderers = ("vtk",) if args.quick else tuple(args.renderers.split(","))
     have_browser = os.path.exists(CHROMIUM)

@@ -273,11 +273,15 @@ class MeshcatConfig:
     port: int | None = None             # None: Drake picks (7000 or the next free)
     host: str = "127.0.0.1"             # where Meshcat listens (hmi_reach's --host moves it
                                         # with the pick page, with the same warning)
-    publish_period: float = 0.05        # s, robot visualisation
+    publish_period: float = 0.1         # s, the robot (Drake's MeshcatVisualizer) and the
+                                        # markers: some 25 messages a draw, each one a cost in
+                                        # every viewer (the page's 3-D view draws twice a
+                                        # simulated second: docs/architecture.md, The page's share)
     cloud_period: float = 0.1           # s, stereo cloud visualisation
     cloud_stride: int = 2               # draw every n-th pixel of the cloud, at least ...
-    cloud_max_points: int = 64_000      # ... and a larger stride where that would draw more
-                                        # pixels (1024x544: every 3rd, 2048x1088: every 6th)
+    cloud_max_points: int = 30_000      # ... and a larger stride where that would draw more
+                                        # pixels (640x360: every 3rd, 1024x544: every 5th,
+                                        # 2048x1088: every 9th; 24 bytes a point to each viewer)
     cloud_path: str = "/drake/stereo_cloud"
 
 

@@ -258,7 +258,7 @@ def test_periodic_draws_send_meshcat_only_what_changed(meshcat):
     markers = built.systems["markers"]
     mc = markers.GetMyContextFromRoot(context)
     path = markers.path
-    sim.AdvanceTo(0.06)                     # the first periodic draw: everything
+    sim.AdvanceTo(built.config.meshcat.publish_period + 0.01)  # the first periodic draw: all
     first = markers.last_sent(mc)
     assert first >= 10
     # No goal, the arm held still (it settles onto its PD hold in the first 0.4 s, the trail
@@ -270,7 +270,7 @@ def test_periodic_draws_send_meshcat_only_what_changed(meshcat):
     # A goal: the periodic draws alone (no ForcedPublish) show it where it is, and move the
     # palm frame with the hand.
     give_goal(built, context)
-    sim.AdvanceTo(1.8)
+    sim.AdvanceTo(1.81)                     # just after the draw at 1.8
     assert markers.last_sent(mc) > 0
     X_WP = built.plant.GetFrameByName("pelvis").CalcPoseInWorld(
         built.plant.GetMyContextFromRoot(context))
@@ -279,7 +279,7 @@ def test_periodic_draws_send_meshcat_only_what_changed(meshcat):
                                X_WP.multiply(GOAL), atol=1e-6)
     X_W_palm = built.plant.GetFrameByName("r_palm").CalcPoseInWorld(
         built.plant.GetMyContextFromRoot(context))
-    # The palm frame as of the last draw (at most a publish period old), within 1 cm.
+    # The palm frame as of the last draw (0.01 s old), within 1 cm.
     np.testing.assert_allclose(world_matrix(meshcat, path("palm_frame"))[:3, 3],
                                X_W_palm.translation(), atol=0.01)
 
@@ -510,7 +510,7 @@ def test_the_picked_point_the_trail_and_the_repelled_bodies_are_drawn_where_they
                                * REPELLED_SCALE, atol=1e-4)
     # Nothing pushed any more: hidden at the next draw.
     markers.reach_status_input_port().FixValue(mc, ReachStatus())
-    sim.AdvanceTo(0.46)
+    sim.AdvanceTo(0.41 + built.config.meshcat.publish_period)
     assert not shown(meshcat, path("repelled/r_larm"))
 
 

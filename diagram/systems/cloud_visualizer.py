@@ -21,8 +21,8 @@ holds the drawn cloud's capture stamp; three.js keeps ``userData`` for applicati
 
 def cloud_stride_for(width: int, height: int, min_stride: int, max_points: int) -> int:
     """The smallest stride >= ``min_stride`` that draws at most ``max_points`` pixels of a
-    width x height cloud (MeshcatConfig.cloud_stride, cloud_max_points): 2 at 640x360, 3 at
-    1024x544, 6 at 2048x1088 with the defaults."""
+    width x height cloud (MeshcatConfig.cloud_stride, cloud_max_points): 3 at 640x360, 5 at
+    1024x544, 9 at 2048x1088 with the defaults."""
     if not (min_stride >= 1 and max_points >= 1):
         raise ValueError(f"min_stride={min_stride!r} and max_points={max_points!r} must be >= 1")
     stride = int(min_stride)

@@ -155,7 +155,7 @@ class MeshcatMarkers(LeafSystem):
     unchanged messages a second); ForcedPublish sends every command.
     """
 
-    def __init__(self, *, meshcat: Meshcat, plant, publish_period: float = 0.05,
+    def __init__(self, *, meshcat: Meshcat, plant, publish_period: float,
                  prefix: str = "/pickreach", scene_graph=None) -> None:
         super().__init__()
         from diagram.reach.collision_terms import ARM_BODIES

@@ -201,7 +201,8 @@ function connectViewer(isReconnect) {
 // Where WebGL is a software rasterizer (no GPU: SwiftShader, llvmpipe) the view draws without
 // Meshcat's 4x multisampling and shadow maps: bench_realtime table 1c measured the browser's
 // GPU process at 300-360 ms of CPU a second with them, at 2 draws a second. ?view_quality=full
-// keeps them anyway; ?view_quality=fast drops them on any GPU.
+// keeps them anyway; ?view_quality=fast drops them on any GPU; ?view_quality=debug is auto with
+// three.js's shader error checks on (off otherwise: see startViewer).
 const VIEW_QUALITY = new URLSearchParams(window.location.search).get("view_quality") || "auto";
 
 function softwareWebGL() {

@@ -556,8 +556,8 @@ def test_browser_shift_click_on_the_real_stereo_cloud_is_accepted(page):
         # Look along the left camera from just in front of it, as the operator would.
         p, z_axis = frame.X_WC.translation(), frame.X_WC.rotation().matrix()[:, 2]
         meshcat.SetCameraPose(camera_in_world=p + 0.05 * z_axis, target_in_world=p + z_axis)
-        # A drawn point (every cloud_stride-th pixel) in the middle of a densely matched patch.
-        s = cfg.meshcat.cloud_stride
+        # A drawn point (every stride-th pixel) in the middle of a densely matched patch.
+        s = viz._stride
         valid = np.isfinite(frame.cloud.xyz[..., 2]).astype(np.float32)
         density = cv2.boxFilter(valid, -1, (21, 21))
         density[:, : k.width // 4] = density[:, -k.width // 4:] = 0  # away from the borders
