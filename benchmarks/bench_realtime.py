@@ -686,6 +686,12 @@ def compare_table(against: list[str], seconds: float, repeats: int,
                 os.environ["BENCH_BROWSER"] = browser
                 r = _case_in_subprocess(case, None, cwd=cwd)
                 b, per_wall = r["browser_parts"], r["sim_s"] / r["wall_s"]
+                if browser == "plain" and b["driver"] > 0.02:
+                    # A checkout whose bench_realtime predates BENCH_BROWSER (81afb25's) drives
+                    # the page with Playwright whatever it is asked.
+                    raise RuntimeError(f"{label}: the page was driven ({b['driver'] * 1000:.0f} "
+                                       "ms/s of driver CPU): its bench_realtime has no plain "
+                                       "browser; give it this one's _PLAIN_BROWSER")
                 main = r.get("renderer_threads", {}).get("chromium")
                 rows.append([label, browser, f"{i + 1}", f"{r['rtf']:.2f}",
                              f"{r['frames'] / r['sim_s']:.1f}", f"{r['cpu']['page'] * 1000:.0f}",
