@@ -259,4 +259,6 @@ def test_hmi_reach_exits_1_with_the_traceback_when_an_event_raises(monkeypatch, 
     out = capsys.readouterr()
     assert status == 1
     assert "Traceback" in out.err and "injected fault at t > 0.5 s" in out.err
-    assert "the simulation stopped at t=0.5" in out.err
+    period = Config().meshcat.publish_period       # the markers' first draw after 0.5 s
+    assert f"the simulation stopped at t={(np.floor(0.5 / period + 1e-9) + 1) * period:.2f} s" \
+        in out.err, out.err
