@@ -300,6 +300,10 @@ def test_browser_on_the_running_example_wheel_preview_refused_preview_and_refuse
         expect(text).to_contain_text("torus fit: the grasp point", timeout=VERDICT_WAIT_MS)
         expect(text).to_contain_text("the reach would take it", timeout=VERDICT_WAIT_MS)
         expect(execute).to_be_enabled()
+        # The long preview scrolls in its box, which shows whole lines (none cut in half).
+        lines = text.evaluate("(e) => [e.scrollHeight > e.clientHeight + 1, e.clientHeight"
+                              " / parseFloat(getComputedStyle(e).lineHeight)]")
+        assert lines[0] and abs(lines[1] - round(lines[1])) < 0.05, lines
         page.screenshot(path=str(SCREENSHOT_DIR / "wheel_preview.png"))
         resolved = page.evaluate("() => window.pickreach.state.preview.resolved")
         with page.expect_response(lambda r: r.url.endswith("/api/click")
