@@ -24,15 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import QueryObject
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
 from diagram.reach import intake as take_in
 from diagram.reach.goal import ReachGoal
-from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
-from diagram.systems.transform_buffer import TransformBuffer, TransformError
-from diagram.types import ApproachTarget, Header
+from diagram.systems.scratch import scratch_context
+from diagram.systems.transform_buffer import TransformError
 
 PELVIS = "pelvis"
 PALM_FRAME = "r_palm"
@@ -92,13 +90,10 @@ class GoalIntakeSystem(LeafSystem):
     def __init__(self, *, plant, config: ReachConfig, robot_bodies, feasibility=None,
                  worker=None, base_frame: str = PELVIS, palm_frame: str = PALM_FRAME) -> None:
         super().__init__()
-        self._plant = plant
         self._cfg = config
-        self._base = plant.GetFrameByName(base_frame)
-        self._palm = plant.GetFrameByName(palm_frame)
-        self._base_name = base_frame
-        self.bodies = take_in.BodiesAt(plant, robot_bodies)
-        self._scratch = declare_scratch_plant_context(self, plant)
+        self._in = take_in.IntakeInputs(self, plant, "goal", base_frame, palm_frame,
+                                        take_in.BodiesAt(plant, robot_bodies))
+        self.bodies = self._in.bodies
         # Plan before execute: a PregraspFeasibility (diagram/systems/feasibility.py); its
         # scene's Context is scratch data in a cache entry of this system's.
         self._feasibility = feasibility
@@ -107,15 +102,6 @@ class GoalIntakeSystem(LeafSystem):
         # Real-time mode: the same check in a process of its own (FeasibilityWorker).
         self.worker = worker if feasibility is not None else None
         self._checks: dict[int, object] = {}
-        self._goal_port = self.DeclareAbstractInputPort(
-            "goal", AbstractValue.Make(ApproachTarget(Header(-1.0, PELVIS), np.zeros(3),
-                                                      np.array([-1.0, 0.0, 0.0]))))
-        self._transforms_port = self.DeclareAbstractInputPort(
-            "transforms", AbstractValue.Make(TransformBuffer()))
-        self._state_port = self.DeclareVectorInputPort("robot_state",
-                                                       plant.num_multibody_states())
-        self._query_port = self.DeclareAbstractInputPort(
-            "query_object", AbstractValue.Make(QueryObject()))
         self._reach_port = self.DeclareAbstractInputPort(
             "reach_goal", AbstractValue.Make(ReachGoal()))
         self._state = self.DeclareAbstractState(AbstractValue.Make(_State()))
@@ -128,16 +114,16 @@ class GoalIntakeSystem(LeafSystem):
 
     # ------------------------------------------------------------------ accessors
     def goal_input_port(self):
-        return self._goal_port
+        return self._in.goal
 
     def transforms_input_port(self):
-        return self._transforms_port
+        return self._in.transforms
 
     def robot_state_input_port(self):
-        return self._state_port
+        return self._in.state
 
     def query_object_input_port(self):
-        return self._query_port
+        return self._in.query
 
     def reach_goal_input_port(self):
         return self._reach_port
@@ -171,7 +157,8 @@ class GoalIntakeSystem(LeafSystem):
             # The reach dropped it (stop or undo while it was being checked).
             self.cancel(checking)
             s = _State(dataclasses.replace(s.verdict, checking=0), None)
-        msg = self._goal_port.Eval(context) if self._goal_port.HasValue(context) else None
+        goal = self._in.goal
+        msg = goal.Eval(context) if goal.HasValue(context) else None
         if msg is None or msg.seq <= 0:
             return s
         if checking and msg.seq == checking and s.request is not None:
@@ -185,16 +172,9 @@ class GoalIntakeSystem(LeafSystem):
     def _take(self, context, msg, arrivals) -> _State:
         """A new goal message taken in, refused, or checked (here, or submitted)."""
         cfg = self._cfg
-        pc = scratch_context(self._scratch, context)
-        q_full = np.asarray(self._state_port.Eval(context))[:self._plant.num_positions()]
-        self._plant.SetPositions(pc, q_full)
-        x_palm = self._plant.CalcRelativeTransform(pc, self._base, self._palm).rotation(
-        ).matrix()[:, 0]
-        query = self._query_port.Eval(context) if self._query_port.HasValue(context) else None
+        q_full = self._in.q_full(context)
         try:
-            got = take_in.take(msg, self._transforms_port.Eval(context), self._base_name,
-                               cfg.approach, X_base_world=self._base.CalcPoseInWorld(pc),
-                               x_palm=x_palm, bodies=self.bodies, query=query)
+            got = self._in.take(context, msg, cfg.approach)
         except TransformError as e:
             # The notes' try/catch: a point too old for the cache is skipped, not fatal.
             return _State(GoalVerdict(msg.seq, reason=f"goal seq {msg.seq} rejected: {e}"))

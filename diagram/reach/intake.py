@@ -6,7 +6,9 @@ the point and rotates the normal (approach "ray": the reversed viewing ray inste
 grasp's palm x into the sense nearer the palm's x now, and finds the bodies the point lies on
 (``BodiesAt``): the target body, every body within TOUCH_RADIUS of it (surfaces the touching
 hand may come near), and the robot's own body if the point is on it. It raises TransformError
-when the lookup fails; the callers word the refusal.
+when the lookup fails; the callers word the refusal. ``IntakeInputs`` declares the four
+inputs a goal is taken in from on a system and takes a message in at the robot's state now:
+the reach's goal intake and the preview's check have them from there.
 """
 
 from __future__ import annotations
@@ -14,9 +16,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import QueryObject
 from pydrake.multibody.tree import BodyIndex
 
+from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
 from diagram.systems.transform_buffer import TransformBuffer
+from diagram.types import ApproachTarget, Header
 from models.geometry import FINGER_THICKNESS, HAND_SIZE
 
 # Bodies this near the goal point are the touched surface: the palm face's half-diagonal
@@ -115,3 +121,38 @@ def on_robot_reason(seq: int, body: str) -> str:
     return (f"goal seq {seq} rejected before moving: the picked point is on the robot's own "
             f"{body} (the arm is between the camera and what was clicked: click again once "
             f"it is out of the way)")
+
+
+class IntakeInputs:
+    """On ``system``: the goal message input (``goal_name``), ``transforms``, ``robot_state``
+    and ``query_object`` (optional: the bodies the touch may come near), in that order, and a
+    scratch plant Context; ``take`` takes a message in at the robot's state now."""
+
+    def __init__(self, system, plant, goal_name: str, base_frame: str, palm_frame: str,
+                 bodies: BodiesAt) -> None:
+        self.plant, self.bodies, self.base_name = plant, bodies, base_frame
+        self.base, self.palm = plant.GetFrameByName(base_frame), plant.GetFrameByName(palm_frame)
+        self._scratch = declare_scratch_plant_context(system, plant)
+        self.goal = system.DeclareAbstractInputPort(goal_name, AbstractValue.Make(
+            ApproachTarget(Header(-1.0, base_frame), np.zeros(3), np.array([-1.0, 0.0, 0.0]))))
+        self.transforms = system.DeclareAbstractInputPort(
+            "transforms", AbstractValue.Make(TransformBuffer()))
+        self.state = system.DeclareVectorInputPort("robot_state", plant.num_multibody_states())
+        self.query = system.DeclareAbstractInputPort(
+            "query_object", AbstractValue.Make(QueryObject()))
+
+    def q_full(self, context) -> np.ndarray:
+        """The robot's positions now."""
+        return np.asarray(self.state.Eval(context))[:self.plant.num_positions()]
+
+    def take(self, context, msg, approach: str) -> Intake:
+        """``take`` of ``msg`` with the palm's x and the base's pose at the robot's state now
+        (raises TransformError)."""
+        pc = scratch_context(self._scratch, context)
+        self.plant.SetPositions(pc, self.q_full(context))
+        x_palm = self.plant.CalcRelativeTransform(pc, self.base, self.palm).rotation(
+        ).matrix()[:, 0]
+        query = self.query.Eval(context) if self.query.HasValue(context) else None
+        return take(msg, self.transforms.Eval(context), self.base_name, approach,
+                    X_base_world=self.base.CalcPoseInWorld(pc), x_palm=x_palm,
+                    bodies=self.bodies, query=query)

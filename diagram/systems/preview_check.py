@@ -17,16 +17,14 @@ import dataclasses
 import time
 from dataclasses import dataclass
 
-import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import QueryObject
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from diagram.config import ReachConfig
-from diagram.reach.intake import TOUCH_RADIUS, BodiesAt, on_robot_reason, take
-from diagram.systems.scratch import declare_scratch_plant_context, scratch_context
-from diagram.systems.transform_buffer import TransformBuffer, TransformError
-from diagram.types import ApproachTarget, Header
+from diagram.reach.intake import TOUCH_RADIUS, BodiesAt, IntakeInputs, on_robot_reason
+from diagram.systems.scratch import scratch_context
+from diagram.systems.transform_buffer import TransformError
+from diagram.types import ApproachTarget
 
 PELVIS = "pelvis"
 PALM_FRAME = "r_palm"
@@ -75,24 +73,12 @@ class PreviewCheck(LeafSystem):
         super().__init__()
         if not period > 0:
             raise ValueError(f"period={period!r} must be positive")
-        self._plant = plant
         self._cfg = config
         self._feasibility = feasibility
-        self._palm = plant.GetFrameByName(PALM_FRAME)
-        self._base = plant.GetFrameByName(PELVIS)
-        self._bodies = BodiesAt(plant, robot_bodies, touch_radius)
-        self._scratch = declare_scratch_plant_context(self, plant)
+        self._in = IntakeInputs(self, plant, "preview_target", PELVIS, PALM_FRAME,
+                                BodiesAt(plant, robot_bodies, touch_radius))
         self._feasibility_scratch = (feasibility.declare_context(self)
                                      if feasibility is not None else None)
-        self._target_port = self.DeclareAbstractInputPort(
-            "preview_target", AbstractValue.Make(ApproachTarget(
-                Header(-1.0, PELVIS), np.zeros(3), np.array([-1.0, 0.0, 0.0]))))
-        self._transforms_port = self.DeclareAbstractInputPort(
-            "transforms", AbstractValue.Make(TransformBuffer()))
-        self._state_port = self.DeclareVectorInputPort("robot_state",
-                                                       plant.num_multibody_states())
-        self._query_port = self.DeclareAbstractInputPort(
-            "query_object", AbstractValue.Make(QueryObject()))
         self._verdict = self.DeclareAbstractState(AbstractValue.Make(PreviewVerdict()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self._verdict_port = self.DeclareAbstractOutputPort(
@@ -101,16 +87,16 @@ class PreviewCheck(LeafSystem):
             {self.abstract_state_ticket(self._verdict)})
 
     def preview_target_input_port(self):
-        return self._target_port
+        return self._in.goal
 
     def transforms_input_port(self):
-        return self._transforms_port
+        return self._in.transforms
 
     def robot_state_input_port(self):
-        return self._state_port
+        return self._in.state
 
     def query_object_input_port(self):
-        return self._query_port
+        return self._in.query
 
     def verdict_output_port(self):
         return self._verdict_port
@@ -119,9 +105,9 @@ class PreviewCheck(LeafSystem):
         return context.get_abstract_state(self._verdict).get_value()
 
     def _update(self, context, state):
-        if not self._target_port.HasValue(context):
+        if not self._in.goal.HasValue(context):
             return EventStatus.DidNothing()
-        target = self._target_port.Eval(context)
+        target = self._in.goal.Eval(context)
         if target.seq <= 0 or target.seq == self.verdict(context).seq:
             return EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._verdict).set_value(self.check(context, target))
@@ -134,16 +120,9 @@ class PreviewCheck(LeafSystem):
         if target.header.stamp < 0:
             return PreviewVerdict(seq, False, "the preview was rejected by the selector")
         cfg = self._cfg
-        pc = scratch_context(self._scratch, context)
-        q_full = np.asarray(self._state_port.Eval(context))[:self._plant.num_positions()]
-        self._plant.SetPositions(pc, q_full)
-        x_palm = self._plant.CalcRelativeTransform(pc, self._base, self._palm).rotation(
-        ).matrix()[:, 0]
-        query = self._query_port.Eval(context) if self._query_port.HasValue(context) else None
+        q_full = self._in.q_full(context)
         try:
-            got = take(target, self._transforms_port.Eval(context), PELVIS, cfg.approach,
-                       X_base_world=self._base.CalcPoseInWorld(pc), x_palm=x_palm,
-                       bodies=self._bodies, query=query)
+            got = self._in.take(context, target, cfg.approach)
         except TransformError as e:
             return PreviewVerdict(seq, False, f"the goal would be rejected: {e}")
         p, n = got.p, got.n
