@@ -46,7 +46,11 @@ class PickServer:
     """Serves the picking page and its API; feeds clicks into ``click_queue``.
 
     ``start()`` binds ``host:port`` (port 0 picks a free port; OSError if taken) and serves on
-    a Tornado IOLoop in a daemon thread; ``stop()`` ends it. Limits: ServerConfig's."""
+    a Tornado IOLoop in a daemon thread; ``stop()`` ends it. The ``publish_*`` methods are for
+    the simulation thread: each copies its input, swaps a reference and wakes the IOLoop.
+    Limits (ServerConfig): ``header_timeout`` s for a request's headers (and an idle keep-alive
+    connection), ``body_timeout`` s for its body, ``max_connections`` HTTP connections (beyond:
+    503) and as many WebSocket viewers."""
 
     def __init__(self, *, click_queue: ClickQueue, host: str = ServerConfig.host,
                  port: int = ServerConfig.port, meshcat_url: str | None = None,
